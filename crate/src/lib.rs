@@ -1,0 +1,14 @@
+//! egopm: the Ego-centric Predictive Model (Ego-PM) in Rust.
+//!
+//! Given two past frames of a first-person or robot scene, a text prompt and
+//! the past hand boxes, Ego-PM predicts the next hand boxes, a narration of
+//! the next action and the next frames (paper: `shared/seed/ego-pm-paper.tex`).
+//! This crate holds the data pipeline ([`data`]), drawing ([`draw`]) and,
+//! as they land, the Stage I and Stage II models; the same code runs natively
+//! (CLI, evaluation, tests) and in WebAssembly.
+
+pub mod data;
+pub mod draw;
+pub mod error;
+
+pub use error::{Error, Result};
