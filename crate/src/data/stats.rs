@@ -144,7 +144,7 @@ impl fmt::Display for DatasetStats {
         let splits = if self.splits.is_empty() { "all splits".to_string() } else { self.splits.join("+") };
         writeln!(
             f,
-            "{splits}; motion = mean box-centre shift between states {} env steps apart; box size in px at {}x{}",
+            "# {splits}; motion = mean box-centre shift between states {} env steps apart; box size in px at {}x{}",
             self.spec.stride_steps, self.frame_size, self.frame_size
         )?;
         writeln!(

@@ -1,0 +1,45 @@
+#!/usr/bin/env bash
+# Sets up what egopm's tools and tests need, reusing whatever is already there.
+# Source it (`. scripts/setup.sh`) to get these variables:
+#   EGOPM_CACHE       persistent cache outside the clone (default ~/.cache/egopm)
+#   CARGO_TARGET_DIR  persistent cargo target dir (default $EGOPM_CACHE/target)
+#   EGOPM_PY          the Python of the data-tooling venv ($EGOPM_CACHE/venv)
+set -euo pipefail
+
+ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+export EGOPM_CACHE=${EGOPM_CACHE:-$HOME/.cache/egopm}
+export CARGO_TARGET_DIR=${CARGO_TARGET_DIR:-$EGOPM_CACHE/target}
+export MUJOCO_GL=${MUJOCO_GL:-egl}
+mkdir -p "$EGOPM_CACHE"
+
+say() { printf '[setup] %s\n' "$*" >&2; }
+
+# Debian libraries MuJoCo needs to render headless (EGL / OSMesa).
+APT_PKGS=(libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6)
+missing=()
+for p in "${APT_PKGS[@]}"; do
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+done
+if [ ${#missing[@]} -gt 0 ]; then
+  say "installing Debian packages: ${missing[*]}"
+  SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
+  $SUDO apt-get update -q >/dev/null
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -q "${missing[@]}" >/dev/null
+fi
+
+# Rust: the machine's toolchain (rustup's downloads are not reachable here).
+if ! command -v cargo >/dev/null 2>&1; then
+  say "cargo not found: install a Rust toolchain (1.85 or newer) first"; exit 1
+fi
+
+# Python venv for tools/metaworld, rebuilt only when its requirements change.
+VENV=$EGOPM_CACHE/venv
+REQ=$ROOT/tools/metaworld/requirements.txt
+want=$(sha256sum "$REQ" | cut -d' ' -f1)
+if [ ! -x "$VENV/bin/python" ] || [ "$(cat "$VENV/.requirements.sha256" 2>/dev/null)" != "$want" ]; then
+  say "creating the Python venv in $VENV (metaworld, mujoco, numpy, safetensors, pillow, pytest)"
+  python3 -m venv "$VENV"
+  "$VENV/bin/pip" install -q --disable-pip-version-check -r "$REQ"
+  echo "$want" > "$VENV/.requirements.sha256"
+fi
+export EGOPM_PY=$VENV/bin/python

@@ -1,0 +1,14 @@
+#!/usr/bin/env bash
+# Sets up everything and runs every test: the Rust crate (unit, integration,
+# CLI) and the Python data tools (projection vs segmentation, determinism,
+# generator end to end).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+. scripts/setup.sh
+
+echo "== cargo test (target dir: $CARGO_TARGET_DIR)"
+cargo test --workspace --locked
+
+echo "== pytest tools/metaworld"
+export LP_NUM_THREADS=1
+"$EGOPM_PY" -m pytest -q -p no:cacheprovider tools/metaworld/tests
