@@ -32,6 +32,12 @@ if ! command -v cargo >/dev/null 2>&1; then
   say "cargo not found: install a Rust toolchain (1.85 or newer) first"; exit 1
 fi
 
+# The wasm32 target: the crate must keep building for the browser.
+if ! rustup target list --installed 2>/dev/null | grep -qx wasm32-unknown-unknown; then
+  say "adding the Rust target wasm32-unknown-unknown"
+  rustup target add wasm32-unknown-unknown >/dev/null
+fi
+
 # Python venv for tools/metaworld, rebuilt only when its requirements change.
 VENV=$EGOPM_CACHE/venv
 REQ=$ROOT/tools/metaworld/requirements.txt

@@ -9,6 +9,9 @@ cd "$(dirname "$0")/.."
 echo "== cargo test (target dir: $CARGO_TARGET_DIR)"
 cargo test --workspace --locked
 
+echo "== cargo check --target wasm32-unknown-unknown (the library builds for the browser)"
+cargo check --lib --locked --target wasm32-unknown-unknown
+
 echo "== pytest tools/metaworld"
 export LP_NUM_THREADS=1
 "$EGOPM_PY" -m pytest -q -p no:cacheprovider tools/metaworld/tests

@@ -158,7 +158,8 @@ def _existing_ok(out: Path, job: dict) -> bool:
 
 
 def write_manifest(a: argparse.Namespace, jobs: list[dict]) -> dict:
-    import metaworld
+    import importlib.metadata
+
     import mujoco
     from mwgen.render import render_settings
     from mwgen.shards import DOMAIN, read_header
@@ -189,8 +190,7 @@ def write_manifest(a: argparse.Namespace, jobs: list[dict]) -> dict:
         "generator_version": GENERATOR_VERSION,
         "domain": DOMAIN,
         "benchmark": "Meta-World MT10 (v3), scripted expert policies",
-        "versions": {"metaworld": metaworld.__version__ if hasattr(metaworld, "__version__") else "3.1.1",
-                     "mujoco": mujoco.__version__},
+        "versions": {"metaworld": importlib.metadata.version("metaworld"), "mujoco": mujoco.__version__},
         "render": render_settings(),
         "resolutions": a.resolutions,
         "max_boxes": MAX_BOXES,

@@ -118,20 +118,22 @@ pub fn episodes_from_header(head: &[u8], name: &str) -> Result<Vec<EpisodeMeta>>
         .ok_or_else(|| Error::format(name, "header is cut short; truncated file?"))?;
     let header: serde_json::Value =
         serde_json::from_slice(json).map_err(|e| Error::format(name, format!("header is not JSON: {e}")))?;
-    let meta = header
-        .get("__metadata__")
-        .and_then(|m| m.get("egopm"))
-        .and_then(|v| v.as_str())
-        .ok_or_else(|| Error::format(name, "no `egopm` metadata in the safetensors header; not an egopm shard"))?;
+    let meta = header.get("__metadata__").and_then(|m| m.get("egopm")).and_then(|v| v.as_str());
+    Ok(parse_meta(meta, name)?.episodes)
+}
+
+/// The `egopm` metadata of a shard header, version checked first.
+fn parse_meta(json: Option<&str>, name: &str) -> Result<ShardMeta> {
+    let json =
+        json.ok_or_else(|| Error::format(name, "no `egopm` metadata in the safetensors header; not an egopm shard"))?;
     let value: serde_json::Value =
-        serde_json::from_str(meta).map_err(|e| Error::format(name, format!("`egopm` metadata is not JSON: {e}")))?;
+        serde_json::from_str(json).map_err(|e| Error::format(name, format!("`egopm` metadata is not JSON: {e}")))?;
     let found = value.get("format_version").and_then(|v| v.as_u64()).unwrap_or(0);
     if found != FORMAT_VERSION {
         return Err(Error::Version { file: name.into(), found, expected: FORMAT_VERSION });
     }
-    let meta: ShardMeta = serde_json::from_value(value)
-        .map_err(|e| Error::format(name, format!("`egopm` metadata does not match the format: {e}")))?;
-    Ok(meta.episodes)
+    serde_json::from_value(value)
+        .map_err(|e| Error::format(name, format!("`egopm` metadata does not match the format: {e}")))
 }
 
 /// Length of the JSON header of a safetensors file, from its first 8 bytes.
@@ -153,19 +155,7 @@ impl Shard {
     pub fn from_bytes(bytes: &[u8], name: &str, resolutions: &[u32], max_boxes: usize) -> Result<Shard> {
         let (_, header) = SafeTensors::read_metadata(bytes)
             .map_err(|e| Error::format(name, format!("not a readable safetensors file ({e}); truncated or corrupt?")))?;
-        let meta_json = header
-            .metadata()
-            .as_ref()
-            .and_then(|m| m.get("egopm"))
-            .ok_or_else(|| Error::format(name, "no `egopm` metadata in the safetensors header; not an egopm shard"))?;
-        let value: serde_json::Value = serde_json::from_str(meta_json)
-            .map_err(|e| Error::format(name, format!("`egopm` metadata is not JSON: {e}")))?;
-        let found = value.get("format_version").and_then(|v| v.as_u64()).unwrap_or(0);
-        if found != FORMAT_VERSION {
-            return Err(Error::Version { file: name.into(), found, expected: FORMAT_VERSION });
-        }
-        let meta: ShardMeta = serde_json::from_value(value)
-            .map_err(|e| Error::format(name, format!("`egopm` metadata does not match the format: {e}")))?;
+        let meta = parse_meta(header.metadata().as_ref().and_then(|m| m.get("egopm")).map(String::as_str), name)?;
         let st = SafeTensors::deserialize(bytes)
             .map_err(|e| Error::format(name, format!("not a readable safetensors file ({e}); truncated or corrupt?")))?;
 

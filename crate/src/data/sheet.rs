@@ -32,8 +32,7 @@ fn frame_tile(
     f: usize,
     trail: &[usize],
     label: &str,
-    x: i64,
-    y: i64,
+    (x, y): (i64, i64),
 ) -> Result<()> {
     let size = best_size(shard);
     let frame = frame_image(shard.frame(size, f)?, size, TILE / size)?;
@@ -99,7 +98,7 @@ pub fn episode_sheet(ds: &Dataset, shard: &Shard, episode: usize, cols: u32) -> 
         let (x, y) = ((PAD + (k % cols) * (TILE + PAD)) as i64, (head + (k / cols) * tile_h()) as i64);
         let trail: Vec<usize> = (ep.frame_start..f).collect();
         let label = format!("#{k} step {}", shard.env_step[f]);
-        frame_tile(&mut img, ds, shard, f, &trail, &label, x, y)?;
+        frame_tile(&mut img, ds, shard, f, &trail, &label, (x, y))?;
     }
     Ok(img)
 }
@@ -142,7 +141,8 @@ pub fn window_sheet(ds: &Dataset, shards: &[(usize, Shard)], windows: &[Window])
                 }
                 Some(f) => {
                     let trail: Vec<usize> = win.frames[..t].iter().flatten().copied().collect();
-                    frame_tile(&mut img, ds, shard, *f, &trail, &format!("t={t} step {}", shard.env_step[*f]), x, ty)?;
+                    let label = format!("t={t} step {}", shard.env_step[*f]);
+                    frame_tile(&mut img, ds, shard, *f, &trail, &label, (x, ty))?;
                 }
             }
         }
