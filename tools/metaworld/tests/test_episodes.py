@@ -20,7 +20,7 @@ def runners():
         r.close()
 
 
-@pytest.mark.parametrize("task", ["pick-place", "door-open", "peg-insert-side", "window-close"])
+@pytest.mark.parametrize("task", [t.name for t in TASKS])
 def test_box_holds_the_gripper_segmentation(runners, task):
     """The projected box holds >= 90% of the gripper's segmentation pixels."""
     r = runners(task)
