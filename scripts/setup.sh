@@ -38,14 +38,15 @@ if ! rustup target list --installed 2>/dev/null | grep -qx wasm32-unknown-unknow
   rustup target add wasm32-unknown-unknown >/dev/null
 fi
 
-# Python venv for tools/metaworld, rebuilt only when its requirements change.
+# One Python venv for tools/metaworld and train/, updated only when their
+# requirements change.
 VENV=$EGOPM_CACHE/venv
-REQ=$ROOT/tools/metaworld/requirements.txt
-want=$(sha256sum "$REQ" | cut -d' ' -f1)
+REQS=("$ROOT/tools/metaworld/requirements.txt" "$ROOT/train/requirements.txt")
+want=$(cat "${REQS[@]}" | sha256sum | cut -d' ' -f1)
 if [ ! -x "$VENV/bin/python" ] || [ "$(cat "$VENV/.requirements.sha256" 2>/dev/null)" != "$want" ]; then
-  say "creating the Python venv in $VENV (metaworld, mujoco, numpy, safetensors, pillow, pytest)"
+  say "setting up the Python venv in $VENV (${REQS[*]#$ROOT/})"
   python3 -m venv "$VENV"
-  "$VENV/bin/pip" install -q --disable-pip-version-check -r "$REQ"
+  "$VENV/bin/pip" install -q --disable-pip-version-check "${REQS[@]/#/-r}"
   echo "$want" > "$VENV/.requirements.sha256"
 fi
 export EGOPM_PY=$VENV/bin/python

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Sets up everything and runs every test: the Rust crate (unit, integration,
-# CLI) and the Python data tools (projection vs segmentation, determinism,
-# generator end to end).
+# CLI, tokenizer and windows against their Python mirrors), the wasm32 build,
+# the training-side Python (train/) and the data tools (tools/metaworld).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 . scripts/setup.sh
@@ -12,6 +12,9 @@ cargo test --workspace --locked
 echo "== cargo check --target wasm32-unknown-unknown (the library builds for the browser)"
 cargo check --lib --locked --target wasm32-unknown-unknown
 
-echo "== pytest tools/metaworld"
+echo "== pytest train (tokenizer, windows: the Python mirrors)"
+"$EGOPM_PY" -m pytest -q -p no:cacheprovider train/tests
+
+echo "== pytest tools/metaworld (projection vs segmentation, determinism, generator)"
 export LP_NUM_THREADS=1
 "$EGOPM_PY" -m pytest -q -p no:cacheprovider tools/metaworld/tests

@@ -10,5 +10,6 @@
 pub mod data;
 pub mod draw;
 pub mod error;
+pub mod tokenizer;
 
 pub use error::{Error, Result};

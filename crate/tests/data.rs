@@ -342,3 +342,29 @@ fn episodes_are_found_by_id() {
     assert!(msg.contains("split/task/seed"), "{msg}");
     assert!(ds.find_episode("nonsense").is_err());
 }
+
+#[test]
+fn windows_match_the_python_mirror() {
+    // crate/tests/fixtures/subset_windows.json: `python -m train.data` on assets/episodes
+    let fx: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/subset_windows.json")).unwrap(),
+    )
+    .unwrap();
+    let ds = open();
+    for (key, spec) in [
+        ("stride8_when_missing", WindowSpec { stride_steps: 8, mask: MaskPolicy::WhenMissing }),
+        ("stride16_when_missing", WindowSpec { stride_steps: 16, mask: MaskPolicy::WhenMissing }),
+        ("stride8_always", WindowSpec { stride_steps: 8, mask: MaskPolicy::Always }),
+    ] {
+        let mut ours = Vec::new();
+        for i in 0..ds.manifest.shards.len() {
+            for w in spec.windows_of(&ds.shard_episodes(i).unwrap(), i, 4).unwrap() {
+                let f = |x: Option<usize>| x.map_or(-1, |v| v as i64);
+                ours.push(vec![w.shard as i64, w.episode as i64, f(w.frames[0]), f(w.frames[1]), f(w.frames[2]), f(w.frames[3])]);
+            }
+        }
+        let theirs: Vec<Vec<i64>> = serde_json::from_value(fx[key].clone()).unwrap();
+        assert!(!theirs.is_empty());
+        assert_eq!(ours, theirs, "{key}");
+    }
+}
