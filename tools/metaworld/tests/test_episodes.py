@@ -2,10 +2,10 @@
 
 import hashlib
 
-import mujoco
 import numpy as np
 import pytest
 
+from check_boxes import coverage
 from mwgen.episode import EpisodeConfig, TaskRunner
 from mwgen.render import downsample
 from mwgen.shards import shard_bytes
@@ -25,23 +25,15 @@ def test_box_holds_the_gripper_segmentation(runners, task):
     """The projected box holds >= 90% of the gripper's segmentation pixels."""
     r = runners(task)
     obs = r.reset(200_001)
-    geoms = set(int(g) for g in r.geoms)
     checked = 0
     for step in range(120):
         if step % 15 == 0:
-            seg = r.frames.segmentation(r.env.data)
-            mask = (seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)) & np.isin(seg[..., 0], list(geoms))
-            box = r.box()
-            if mask.sum() >= 4:
-                assert box is not None, f"{task} step {step}: gripper visible but no box"
-                ys, xs = np.nonzero(mask)
-                # pixel centres, normalized like the box
-                u, v = (xs + 0.5) / mask.shape[1], (ys + 0.5) / mask.shape[0]
-                inside = (u >= box[0]) & (u <= box[2]) & (v >= box[1]) & (v <= box[3])
-                assert inside.mean() >= 0.9, f"{task} step {step}: {inside.mean():.2f} of pixels in box"
+            c = coverage(r)
+            if c is not None:
+                share, area_ratio = c
+                assert share >= 0.9, f"{task} step {step}: {share:.2f} of pixels in box"
                 # and the box is not absurdly larger than what is seen
-                area = (box[2] - box[0]) * (box[3] - box[1]) * mask.size
-                assert area <= 6 * mask.sum(), f"{task} step {step}: box area {area:.0f} vs {mask.sum()} px"
+                assert area_ratio <= 6, f"{task} step {step}: box area {area_ratio:.1f}x the gripper pixels"
                 checked += 1
         obs, *_ = r.env.step(np.clip(r.policy.get_action(obs), -1, 1))
     assert checked >= 6
