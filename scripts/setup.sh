@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Sets up what egopm's tools and tests need, reusing whatever is already there.
-# Source it (`. scripts/setup.sh`) to get these variables:
+# The other scripts source it (it sets `set -euo pipefail`); it exports:
 #   EGOPM_CACHE       persistent cache outside the clone (default ~/.cache/egopm)
 #   CARGO_TARGET_DIR  persistent cargo target dir (default $EGOPM_CACHE/target)
 #   EGOPM_PY          the Python of the data-tooling venv ($EGOPM_CACHE/venv)
@@ -14,12 +14,14 @@ mkdir -p "$EGOPM_CACHE"
 
 say() { printf '[setup] %s\n' "$*" >&2; }
 
-# Debian libraries MuJoCo needs to render headless (EGL / OSMesa).
+# Debian packages: the libraries MuJoCo needs to render headless (EGL /
+# OSMesa), and python3-venv where Debian's python3 lacks venv.
 APT_PKGS=(libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6)
 missing=()
 for p in "${APT_PKGS[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
 done
+python3 -m venv --help >/dev/null 2>&1 || missing+=(python3-venv)
 if [ ${#missing[@]} -gt 0 ]; then
   say "installing Debian packages: ${missing[*]}"
   SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
@@ -27,15 +29,14 @@ if [ ${#missing[@]} -gt 0 ]; then
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -q "${missing[@]}" >/dev/null
 fi
 
-# Rust: the machine's toolchain (rustup's downloads are not reachable here).
-if ! command -v cargo >/dev/null 2>&1; then
-  say "cargo not found: install a Rust toolchain (1.85 or newer) first"; exit 1
+# Rust: the machine's rustup toolchain, plus the wasm32 target (the crate must
+# keep building for the browser).
+if ! command -v cargo >/dev/null 2>&1 || ! command -v rustup >/dev/null 2>&1; then
+  say "cargo and rustup not found: install a rustup Rust toolchain (1.85 or newer) first"; exit 1
 fi
-
-# The wasm32 target: the crate must keep building for the browser.
-if ! rustup target list --installed 2>/dev/null | grep -qx wasm32-unknown-unknown; then
+if ! rustup target list --installed | grep -qx wasm32-unknown-unknown; then
   say "adding the Rust target wasm32-unknown-unknown"
-  rustup target add wasm32-unknown-unknown >/dev/null
+  rustup target add wasm32-unknown-unknown >/dev/null || { say "rustup could not add wasm32-unknown-unknown"; exit 1; }
 fi
 
 # One Python venv for tools/metaworld and train/, updated only when their

@@ -29,6 +29,9 @@ pub enum Error {
     /// An argument is out of range or inconsistent.
     #[error("{0}")]
     Invalid(String),
+    /// A tensor operation failed (a shape that does not fit, a missing weight).
+    #[error("model: {0}")]
+    Candle(#[from] candle_core::Error),
     /// An image could not be encoded or decoded.
     #[error("image: {0}")]
     Image(#[from] image::ImageError),

@@ -7,9 +7,13 @@
 //! as they land, the Stage I and Stage II models; the same code runs natively
 //! (CLI, evaluation, tests) and in WebAssembly.
 
+pub mod clip;
 pub mod data;
 pub mod draw;
 pub mod error;
+pub mod eval;
+pub mod nn;
 pub mod tokenizer;
+pub mod weights;
 
 pub use error::{Error, Result};

@@ -85,10 +85,28 @@ fn bad_input_fails_with_a_message() {
         (&["data", "sheet", "--data", d, "--episode", "test/push/1", "--out", "/tmp/x.png"], "no episode"),
         (&["data", "sheet", "--data", d, "--out", "/tmp/x.png"], "--episode"),
         (&["data", "sheet", "--data", d, "--windows", "2", "--task", "juggle", "--out", "/tmp/x.png"], "no task"),
+        (&["data", "sheet", "--data", d, "--windows", "5000", "--out", "/tmp/x.png"], "--windows must be"),
+        (&["eval", "clip", "--data", d, "--weights", "/nonexistent/clip.safetensors"], "no such file"),
+        (&["eval", "clip", "--data", d, "--split", "train"], "no split \"train\""),
     ];
     for (args, want) in cases {
         let o = egopm(args);
         assert!(!o.status.success(), "{args:?} succeeded");
         assert!(text(&o).contains(want), "{args:?}: {}", text(&o));
     }
+}
+
+#[test]
+fn eval_clip_runs_through_candle() {
+    // the tiny parity weights are untrained: the run must work, the accuracy is near chance
+    let w = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/clip_tiny.safetensors");
+    let tok = Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/tokenizer.json");
+    let o = egopm(&[
+        "eval", "clip", "--data", subset().to_str().unwrap(), "--weights", w.to_str().unwrap(), "--tokenizer",
+        tok.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let out = String::from_utf8_lossy(&o.stdout);
+    let all = out.lines().find(|l| l.starts_with("all ")).unwrap();
+    assert!(all.contains(" 442 "), "{all}");
 }

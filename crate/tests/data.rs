@@ -87,7 +87,7 @@ fn subset_loads_and_matches_its_manifest() {
 fn shard_round_trips_byte_for_byte() {
     let ds = open();
     for i in [0, 4, 9] {
-        let bytes = std::fs::read(ds.shard_path(i)).unwrap();
+        let bytes = std::fs::read(ds.shard_path(i).unwrap()).unwrap();
         let s = ds.load_shard(i).unwrap();
         let again = s.to_bytes().unwrap();
         let back = Shard::from_bytes(&again, "again", &ds.manifest.resolutions, ds.manifest.max_boxes).unwrap();
@@ -195,7 +195,7 @@ fn rewrite_shard0(
     edit: impl FnOnce(&mut HashMap<String, (safetensors::Dtype, Vec<usize>, Vec<u8>)>, &mut serde_json::Value),
 ) -> PathBuf {
     let ds = Dataset::open(dir).unwrap();
-    let path = ds.shard_path(0);
+    let path = ds.shard_path(0).unwrap();
     let bytes = std::fs::read(&path).unwrap();
     let st = SafeTensors::deserialize(&bytes).unwrap();
     let mut tensors: HashMap<String, (safetensors::Dtype, Vec<usize>, Vec<u8>)> = st
@@ -225,7 +225,7 @@ fn load0(dir: &Path) -> Error {
 fn missing_shard_is_named() {
     let dir = copy_subset();
     let ds = Dataset::open(dir.path()).unwrap();
-    std::fs::remove_file(ds.shard_path(3)).unwrap();
+    std::fs::remove_file(ds.shard_path(3).unwrap()).unwrap();
     let err = ds.load_shard(3).unwrap_err();
     assert!(matches!(err, Error::Missing { .. }), "{err:?}");
     assert!(err.to_string().contains("door-open-000.safetensors") && err.to_string().contains("missing"), "{err}");
@@ -235,7 +235,7 @@ fn missing_shard_is_named() {
 fn truncated_shard_is_named() {
     let dir = copy_subset();
     let ds = Dataset::open(dir.path()).unwrap();
-    let p = ds.shard_path(1);
+    let p = ds.shard_path(1).unwrap();
     let bytes = std::fs::read(&p).unwrap();
     std::fs::write(&p, &bytes[..bytes.len() / 2]).unwrap();
     let msg = ds.load_shard(1).unwrap_err().to_string();

@@ -70,8 +70,10 @@ def parse_args(argv=None) -> argparse.Namespace:
             p.error(f"unknown task {t!r}; MT10 tasks: {', '.join(TASK_BY_NAME)}")
     if 64 not in a.resolutions or not set(a.resolutions) <= {64, 128}:
         p.error("--resolutions must include 64 and may add 128")
-    if a.episodes_per_shard < 1 or a.frame_skip < 1 or a.workers < 1:
-        p.error("--episodes-per-shard, --frame-skip and --workers must be >= 1")
+    if a.episodes_per_shard < 1 or a.frame_skip < 1 or a.workers < 1 or a.post_success_frames < 1:
+        p.error("--episodes-per-shard, --frame-skip, --post-success-frames and --workers must be >= 1")
+    if not 1 <= a.max_env_steps <= 500:
+        p.error("--max-env-steps must be in 1..500 (Meta-World's episode limit)")
     return a
 
 
@@ -101,12 +103,15 @@ def episode_config(a: argparse.Namespace) -> EpisodeConfig:
 
 
 def generation_settings(a: argparse.Namespace) -> dict:
-    """What must agree for a resumed run to reuse existing shards."""
+    """What must agree for a resumed run to reuse existing shards (and for the
+    manifest, written from this run's plan, to list every shard in the dir)."""
     return {
         "generator_version": GENERATOR_VERSION,
         "episode": asdict(episode_config(a)),
         "resolutions": a.resolutions,
         "episodes_per_shard": a.episodes_per_shard,
+        "splits": {s: getattr(a, s) for s in SPLITS if s in a.splits},
+        "tasks": a.tasks,
     }
 
 

@@ -21,6 +21,28 @@ enum Command {
     /// Inspect the episode dataset.
     #[command(subcommand)]
     Data(DataCommand),
+    /// Evaluate models on a split of the dataset.
+    #[command(subcommand)]
+    Eval(EvalCommand),
+}
+
+#[derive(Subcommand)]
+enum EvalCommand {
+    /// Zero-shot task accuracy of the CLIP (Φ_V, ψ): for each frame, which
+    /// task's canonical instruction scores highest.
+    Clip {
+        #[command(flatten)]
+        data: DataArgs,
+        /// Split to evaluate on.
+        #[arg(long, default_value = "test")]
+        split: String,
+        /// CLIP weights (safetensors from `python -m train.clip_train`).
+        #[arg(long, default_value = "assets/clip.safetensors")]
+        weights: PathBuf,
+        /// Tokenizer.
+        #[arg(long, default_value = "assets/tokenizer.json")]
+        tokenizer: PathBuf,
+    },
 }
 
 #[derive(Subcommand)]
@@ -92,6 +114,9 @@ impl WindowArgs {
     }
 }
 
+/// Rows a window sheet may have (each is about 1 MB of image).
+const MAX_SHEET_WINDOWS: usize = 64;
+
 fn bar(len: usize, what: &str) -> ProgressBar {
     let pb = ProgressBar::new(len as u64);
     pb.set_style(
@@ -113,8 +138,28 @@ fn check_splits(ds: &Dataset, splits: &[String]) -> Result<()> {
     Ok(())
 }
 
+fn read(path: &std::path::Path) -> Result<Vec<u8>> {
+    std::fs::read(path).map_err(|e| match e.kind() {
+        std::io::ErrorKind::NotFound => Error::Invalid(format!("{}: no such file", path.display())),
+        _ => Error::Io { path: path.into(), source: e },
+    })
+}
+
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
+        Command::Eval(EvalCommand::Clip { data, split, weights, tokenizer }) => {
+            let ds = Dataset::open(&data.data)?;
+            check_splits(&ds, std::slice::from_ref(&split))?;
+            let model = egopm::clip::Clip::from_bytes(&read(&weights)?, &weights.display().to_string())?;
+            let tok = egopm::tokenizer::TextTokenizer::from_file(&tokenizer)?;
+            let n = ds.manifest.shards_of(&split).count();
+            let pb = bar(n, "evaluating");
+            let zs = egopm::eval::clip_zero_shot(&model, &tok, &ds, &split, |d, _| pb.set_position(d as u64))?;
+            pb.finish_and_clear();
+            println!("CLIP zero-shot task accuracy, {} split of {} ({})", split, data.data.display(), weights.display());
+            print!("{zs}");
+            Ok(())
+        }
         Command::Data(DataCommand::Stats { data, splits, window }) => {
             let ds = Dataset::open(&data.data)?;
             check_splits(&ds, &splits)?;
@@ -136,6 +181,9 @@ fn run(cli: Cli) -> Result<()> {
                     sheet::episode_sheet(&ds, &shard, ei, cols)?
                 }
                 (None, Some(n)) => {
+                    if !(1..=MAX_SHEET_WINDOWS).contains(&n) {
+                        return Err(Error::Invalid(format!("--windows must be 1..={MAX_SHEET_WINDOWS}")));
+                    }
                     let spec = window.spec();
                     let m = &ds.manifest;
                     if let Some(t) = &task {

@@ -32,18 +32,19 @@ impl Dataset {
     }
 
     /// Path of shard `i`.
-    pub fn shard_path(&self, i: usize) -> PathBuf {
-        self.dir.join(&self.manifest.shards[i].file)
-    }
-
-    /// Reads and validates shard `i` against its manifest entry.
-    pub fn load_shard(&self, i: usize) -> Result<Shard> {
+    pub fn shard_path(&self, i: usize) -> Result<PathBuf> {
         let info = self
             .manifest
             .shards
             .get(i)
             .ok_or_else(|| Error::Invalid(format!("shard {i} out of range ({} shards)", self.manifest.shards.len())))?;
-        let path = self.shard_path(i);
+        Ok(self.dir.join(&info.file))
+    }
+
+    /// Reads and validates shard `i` against its manifest entry.
+    pub fn load_shard(&self, i: usize) -> Result<Shard> {
+        let path = self.shard_path(i)?;
+        let info = &self.manifest.shards[i];
         let bytes = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
         let name = path.display().to_string();
         if bytes.len() as u64 != info.bytes {
@@ -67,7 +68,7 @@ impl Dataset {
     /// The episodes of shard `i`, reading only the file's header.
     pub fn shard_episodes(&self, i: usize) -> Result<Vec<crate::data::EpisodeMeta>> {
         use std::io::Read;
-        let path = self.shard_path(i);
+        let path = self.shard_path(i)?;
         let name = path.display().to_string();
         let mut f = std::fs::File::open(&path).map_err(|e| Error::io(&path, e))?;
         let mut head = vec![0u8; 8];

@@ -154,6 +154,9 @@ impl Manifest {
         if self.phases.len() > 256 {
             return bad(format!("{} phases do not fit the u8 phase tensor", self.phases.len()));
         }
+        if let Some(t) = self.tasks.iter().find(|t| t.instructions.is_empty() || t.instructions.iter().any(|i| i.trim().is_empty())) {
+            return bad(format!("task {} needs at least one non-empty instruction", t.name));
+        }
         let mut counts: BTreeMap<String, Counts> = BTreeMap::new();
         for s in &self.shards {
             if self.task(&s.task).is_none() {

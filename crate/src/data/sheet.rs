@@ -154,7 +154,7 @@ fn ds_stride(windows: &[Window], shards: &[(usize, Shard)]) -> String {
     let Some(w) = windows.first() else { return "?".into() };
     let Some((_, s)) = shards.iter().find(|(i, _)| *i == w.shard) else { return "?".into() };
     match (w.frames[1], w.frames[2]) {
-        (Some(a), Some(b)) => (s.env_step[b] - s.env_step[a]).to_string(),
+        (Some(a), Some(b)) => (s.env_step[b] as i64 - s.env_step[a] as i64).to_string(),
         _ => "?".into(),
     }
 }

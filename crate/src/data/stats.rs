@@ -114,7 +114,7 @@ pub fn dataset_stats(
             st.episodes += 1;
             st.frames += ep.n_frames as u64;
             st.successes += ep.success as u64;
-            st.env_steps += ep.env_steps;
+            st.env_steps = st.env_steps.saturating_add(ep.env_steps);
             let centre = |f: usize| {
                 shard.frame_boxes(f).first().map(|b| (0.5 * (b[0] + b[2]) as f64, 0.5 * (b[1] + b[3]) as f64))
             };

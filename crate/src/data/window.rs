@@ -5,9 +5,10 @@
 //! environment steps. Stage I predicts `t = 2` from `(t = 0, t = 1)`, then
 //! `t = 3` from `(t = 1, t̂ = 2)`. Where `t = 0` would fall before the
 //! episode starts, it is the paper's `[MASK]` state: a zero-initialized
-//! frame with no boxes and zero robot state ([`State::mask`]). The windows
-//! whose `t = 1` is an episode's first state are exactly these; with
-//! [`MaskPolicy::Always`] every window masks `t = 0`, as Algorithm 1 writes it.
+//! frame with no boxes and zero robot state ([`State::mask`]): the windows
+//! whose `t = 1` is among an episode's first `stride / frame_skip` frames
+//! (two at the defaults). With [`MaskPolicy::Always`] every window masks
+//! `t = 0`, as Algorithm 1 writes it.
 
 use crate::data::shard::{BBox, EpisodeMeta, Shard};
 use crate::error::{Error, Result};

@@ -12,4 +12,4 @@ FORMAT_VERSION = 1
 
 #: Version of this generator. Episodes with the same seed and the same
 #: generator version are byte-identical.
-GENERATOR_VERSION = "mwgen-1.0.0"
+GENERATOR_VERSION = "mwgen-1.1.0"

@@ -82,6 +82,8 @@ class TaskRunner:
 
     def run(self, seed: int, cfg: EpisodeConfig) -> Episode:
         env, spec = self.env, self.spec
+        if cfg.post_success_frames < 1 or not 1 <= cfg.max_env_steps <= env.max_path_length:
+            raise ValueError(f"post_success_frames must be >= 1 and max_env_steps in 1..{env.max_path_length}")
         obs = self.reset(seed)
         n_instr = len(spec.instructions)
         rows: dict[str, list] = {k: [] for k in ("rgb", "box", "ee", "grip", "act", "phase", "step")}
@@ -89,10 +91,14 @@ class TaskRunner:
         done_frames = 0
         step = 0
         while True:
-            action = np.clip(self.policy.get_action(obs), -1.0, 1.0).astype(np.float32)
-            if step % cfg.frame_skip == 0:
+            # The phase is read before the expert acts: some experts (door-open)
+            # edit their parsed observation in place, which is a view of `obs`.
+            store = step % cfg.frame_skip == 0
+            if store:
                 done_phase = first_success >= 0
-                phase = "done" if done_phase else spec.phase_of(self.policy._parse_obs(obs))
+                phase = "done" if done_phase else spec.phase_of(self.policy._parse_obs(obs.copy()))
+            action = np.clip(self.policy.get_action(obs.copy()), -1.0, 1.0).astype(np.float32)
+            if store:
                 rows["rgb"].append(self.frames.rgb(env.data))
                 rows["box"].append(self.box())
                 rows["ee"].append(np.asarray(env.tcp_center, dtype=np.float32))
@@ -103,14 +109,12 @@ class TaskRunner:
                 done_frames += done_phase
                 if done_phase and done_frames >= cfg.post_success_frames:
                     break
-            if step >= cfg.max_env_steps - 1:
+            if step >= cfg.max_env_steps:
                 break
-            obs, _, _, truncated, info = env.step(action)
+            obs, _, _, _, info = env.step(action)
             step += 1
             if first_success < 0 and info.get("success", 0.0) > 0.5:
                 first_success = step
-            if truncated:
-                break
 
         n = len(rows["rgb"])
         rgb128 = np.stack(rows["rgb"])

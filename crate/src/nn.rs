@@ -1,0 +1,109 @@
+//! Transformer building blocks shared by the encoders and the autoregressive
+//! model (mirror: `train/nn.py`, same names and math).
+//!
+//! Pre-LayerNorm blocks: `x + attn(ln1(x))`, then `x + mlp(ln2(x))`, with a
+//! SiLU MLP and LayerNorm eps 1e-5.
+
+use candle_core::{DType, Device, Module, Result, Tensor, D};
+use candle_nn::{layer_norm, linear, LayerNorm, Linear, VarBuilder};
+
+/// LayerNorm epsilon on both sides.
+pub const LN_EPS: f64 = 1e-5;
+
+/// Multi-head self-attention (`qkv`, `out`).
+#[derive(Debug, Clone)]
+pub struct Attention {
+    qkv: Linear,
+    out: Linear,
+    heads: usize,
+}
+
+impl Attention {
+    pub fn new(width: usize, heads: usize, vb: VarBuilder) -> Result<Self> {
+        if heads == 0 || width % heads != 0 {
+            candle_core::bail!("width {width} is not divisible by {heads} heads");
+        }
+        Ok(Attention { qkv: linear(width, 3 * width, vb.pp("qkv"))?, out: linear(width, width, vb.pp("out"))?, heads })
+    }
+
+    /// # Shapes
+    /// `x`: (b, t, c) -> (b, t, c). With `causal`, position i sees 0..=i.
+    pub fn forward(&self, x: &Tensor, causal: bool) -> Result<Tensor> {
+        let (b, t, c) = x.dims3()?;
+        let (h, d) = (self.heads, c / self.heads);
+        let qkv = self.qkv.forward(x)?.reshape((b, t, 3, h, d))?.permute((2, 0, 3, 1, 4))?; // (3, b, h, t, d)
+        let q = qkv.get(0)?.contiguous()?;
+        let k = qkv.get(1)?.contiguous()?;
+        let v = qkv.get(2)?.contiguous()?;
+        let mut att = (q.matmul(&k.t()?.contiguous()?)? / (d as f64).sqrt())?; // (b, h, t, t)
+        if causal {
+            att = att.broadcast_add(&causal_mask(t, x.device())?)?;
+        }
+        let y = candle_nn::ops::softmax_last_dim(&att)?.matmul(&v)?; // (b, h, t, d)
+        self.out.forward(&y.transpose(1, 2)?.reshape((b, t, c))?)
+    }
+}
+
+/// (t, t) additive mask: 0 on and below the diagonal, -inf above.
+pub fn causal_mask(t: usize, device: &Device) -> Result<Tensor> {
+    let v: Vec<f32> = (0..t * t).map(|i| if i % t > i / t { f32::NEG_INFINITY } else { 0.0 }).collect();
+    Tensor::from_vec(v, (t, t), device)
+}
+
+/// Two linear layers with SiLU between them (`fc1`, `fc2`).
+#[derive(Debug, Clone)]
+pub struct Mlp {
+    fc1: Linear,
+    fc2: Linear,
+}
+
+impl Mlp {
+    pub fn new(width: usize, hidden: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Mlp { fc1: linear(width, hidden, vb.pp("fc1"))?, fc2: linear(hidden, width, vb.pp("fc2"))? })
+    }
+}
+
+impl Module for Mlp {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.fc2.forward(&self.fc1.forward(x)?.silu()?)
+    }
+}
+
+/// One pre-LN transformer block (`ln1`, `attn`, `ln2`, `mlp`).
+#[derive(Debug, Clone)]
+pub struct Block {
+    ln1: LayerNorm,
+    attn: Attention,
+    ln2: LayerNorm,
+    mlp: Mlp,
+}
+
+impl Block {
+    pub fn new(width: usize, heads: usize, mlp_ratio: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Block {
+            ln1: layer_norm(width, LN_EPS, vb.pp("ln1"))?,
+            attn: Attention::new(width, heads, vb.pp("attn"))?,
+            ln2: layer_norm(width, LN_EPS, vb.pp("ln2"))?,
+            mlp: Mlp::new(width, mlp_ratio * width, vb.pp("mlp"))?,
+        })
+    }
+
+    /// # Shapes
+    /// `x`: (b, t, c) -> (b, t, c).
+    pub fn forward(&self, x: &Tensor, causal: bool) -> Result<Tensor> {
+        let x = (x + self.attn.forward(&self.ln1.forward(x)?, causal)?)?;
+        &x + self.mlp.forward(&self.ln2.forward(&x)?)?
+    }
+}
+
+/// L2-normalizes the last dimension.
+pub fn l2_normalize(x: &Tensor) -> Result<Tensor> {
+    let n = x.sqr()?.sum_keepdim(D::Minus1)?.sqrt()?.clamp(1e-12, f64::MAX)?;
+    x.broadcast_div(&n)
+}
+
+/// Loads safetensors bytes as a VarBuilder on the CPU in f32.
+pub fn var_builder(bytes: &[u8]) -> Result<VarBuilder<'static>> {
+    let tensors = candle_core::safetensors::load_buffer(bytes, &Device::Cpu)?;
+    Ok(VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu))
+}
