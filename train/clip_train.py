@@ -106,7 +106,7 @@ def main(argv=None) -> int:
     p.add_argument("--data", type=Path, default=None, help="dataset dir (default $EGOPM_DATA or ~/.cache/egopm/data)")
     p.add_argument("--train-split", default="train")
     p.add_argument("--eval-split", default="test")
-    p.add_argument("--steps", type=int, default=2500)
+    p.add_argument("--steps", type=int, default=1500)
     p.add_argument("--batch", type=int, default=128)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)

@@ -82,3 +82,16 @@ fn damaged_weight_files_are_refused() {
     let err = Clip::from_bytes(&fixture("clip_tiny_io.safetensors"), "io.safetensors").unwrap_err().to_string();
     assert!(err.contains("not an egopm weight file"), "{err}");
 }
+
+#[test]
+fn shipped_clip_recognizes_the_tasks_of_the_subset() {
+    // assets/clip.safetensors from `python -m train.clip_train --config base`; docs/RESULTS.md has its
+    // accuracy on the full test split. On the committed subset (its first two test episodes per task)
+    // it must recognize the task from a single frame far above chance (10%).
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let model = Clip::from_bytes(&std::fs::read(root.join("assets/clip.safetensors")).unwrap(), "clip.safetensors").unwrap();
+    let tok = egopm::tokenizer::TextTokenizer::from_file(root.join("assets/tokenizer.json")).unwrap();
+    let ds = egopm::data::Dataset::open(root.join("assets/episodes")).unwrap();
+    let zs = egopm::eval::clip_zero_shot(&model, &tok, &ds, "test", |_, _| {}).unwrap();
+    assert!(zs.accuracy() > 0.8, "zero-shot accuracy {:.3}\n{zs}", zs.accuracy());
+}
