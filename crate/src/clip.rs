@@ -15,7 +15,7 @@ use candle_nn::{embedding, layer_norm, linear, linear_no_bias, Embedding, LayerN
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::nn::{l2_normalize, Block, LN_EPS};
+use crate::nn::{l2_normalize, Blocks, LN_EPS};
 use crate::weights::WeightFile;
 
 /// The CLIP's configuration; the same JSON schema as `train/clip.py`'s `ClipConfig`.
@@ -94,7 +94,7 @@ pub struct VisionEncoder {
     patch_embed: Linear,
     cls: Tensor,
     pos_embed: Tensor,
-    blocks: Vec<Block>,
+    blocks: Blocks,
     ln_post: LayerNorm,
     proj: Linear,
     cfg: ClipConfig,
@@ -107,9 +107,7 @@ impl VisionEncoder {
             patch_embed: linear(3 * cfg.patch_size * cfg.patch_size, w, vb.pp("patch_embed"))?,
             cls: vb.get(w, "cls")?,
             pos_embed: vb.get((cfg.n_patches() + 1, w), "pos_embed")?,
-            blocks: (0..cfg.vision_layers)
-                .map(|i| Block::new(w, cfg.vision_heads, cfg.mlp_ratio, vb.pp(format!("blocks.{i}"))))
-                .collect::<candle_core::Result<_>>()?,
+            blocks: Blocks::new(cfg.vision_layers, w, cfg.vision_heads, cfg.mlp_ratio, vb.clone())?,
             ln_post: layer_norm(w, LN_EPS, vb.pp("ln_post"))?,
             proj: linear_no_bias(w, cfg.embed_dim, vb.pp("proj"))?,
             cfg: cfg.clone(),
@@ -122,11 +120,8 @@ impl VisionEncoder {
         let x = self.patch_embed.forward(&patchify(&images.affine(2.0, -1.0)?, self.cfg.patch_size)?)?; // (b, n, w)
         let b = x.dim(0)?;
         let cls = self.cls.reshape((1, 1, self.cfg.vision_width))?.repeat((b, 1, 1))?;
-        let mut x = Tensor::cat(&[&cls, &x], 1)?.broadcast_add(&self.pos_embed)?;
-        for blk in &self.blocks {
-            x = blk.forward(&x, false)?;
-        }
-        self.ln_post.forward(&x)
+        let x = Tensor::cat(&[&cls, &x], 1)?.broadcast_add(&self.pos_embed)?;
+        self.ln_post.forward(&self.blocks.forward(&x, false)?)
     }
 
     /// # Shapes
@@ -141,7 +136,7 @@ impl VisionEncoder {
 pub struct TextEncoder {
     token_embed: Embedding,
     pos_embed: Tensor,
-    blocks: Vec<Block>,
+    blocks: Blocks,
     ln_final: LayerNorm,
     proj: Linear,
     cfg: ClipConfig,
@@ -153,9 +148,7 @@ impl TextEncoder {
         Ok(TextEncoder {
             token_embed: embedding(cfg.vocab_size, w, vb.pp("token_embed"))?,
             pos_embed: vb.get((cfg.max_text_len, w), "pos_embed")?,
-            blocks: (0..cfg.text_layers)
-                .map(|i| Block::new(w, cfg.text_heads, cfg.mlp_ratio, vb.pp(format!("blocks.{i}"))))
-                .collect::<candle_core::Result<_>>()?,
+            blocks: Blocks::new(cfg.text_layers, w, cfg.text_heads, cfg.mlp_ratio, vb.clone())?,
             ln_final: layer_norm(w, LN_EPS, vb.pp("ln_final"))?,
             proj: linear_no_bias(w, cfg.embed_dim, vb.pp("proj"))?,
             cfg: cfg.clone(),
@@ -166,11 +159,8 @@ impl TextEncoder {
     /// `ids`: (b, t) u32 -> (b, t, text_width), causal.
     pub fn tokens(&self, ids: &Tensor) -> candle_core::Result<Tensor> {
         let t = ids.dim(1)?;
-        let mut x = self.token_embed.forward(ids)?.broadcast_add(&self.pos_embed.narrow(0, 0, t)?)?;
-        for blk in &self.blocks {
-            x = blk.forward(&x, true)?;
-        }
-        self.ln_final.forward(&x)
+        let x = self.token_embed.forward(ids)?.broadcast_add(&self.pos_embed.narrow(0, 0, t)?)?;
+        self.ln_final.forward(&self.blocks.forward(&x, true)?)
     }
 
     /// # Shapes

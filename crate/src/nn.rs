@@ -96,6 +96,24 @@ impl Block {
     }
 }
 
+/// `n` blocks applied in order, named `blocks.{i}` under the caller's path
+/// (`nn.ModuleList` named `blocks` on the Python side).
+#[derive(Debug, Clone)]
+pub struct Blocks(Vec<Block>);
+
+impl Blocks {
+    pub fn new(n: usize, width: usize, heads: usize, mlp_ratio: usize, vb: VarBuilder) -> Result<Self> {
+        let vb = vb.pp("blocks");
+        (0..n).map(|i| Block::new(width, heads, mlp_ratio, vb.pp(i))).collect::<Result<_>>().map(Blocks)
+    }
+
+    /// # Shapes
+    /// `x`: (b, t, c) -> (b, t, c).
+    pub fn forward(&self, x: &Tensor, causal: bool) -> Result<Tensor> {
+        self.0.iter().try_fold(x.clone(), |x, blk| blk.forward(&x, causal))
+    }
+}
+
 /// L2-normalizes the last dimension.
 pub fn l2_normalize(x: &Tensor) -> Result<Tensor> {
     let n = x.sqr()?.sum_keepdim(D::Minus1)?.sqrt()?.clamp(1e-12, f64::MAX)?;
