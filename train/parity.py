@@ -48,9 +48,84 @@ def clip_fixture(out: Path = FIXTURES) -> None:
     save_file({k: v.contiguous() for k, v in io.items()}, str(out / "clip_tiny_io.safetensors"))
 
 
+def perturb(model: torch.nn.Module) -> None:
+    """Non-trivial LayerNorm and bias values, so a wrong name or layout shows."""
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if name.endswith("bias") or ".ln" in name or "ln_" in name:
+                p.add_(torch.randn_like(p) * 0.1)
+
+
+def stage1_fixture(out: Path = FIXTURES) -> None:
+    """Stage I at the tiny config: the teacher-forced forward (logits, hidden
+    states, action decoder) and the end-to-end greedy rollout, for CoSMo and
+    the two ablations (predict only)."""
+    from .stage1 import PRESETS as S1, StageOne, StageOneConfig, predict
+    from .stage1_train import tail_and_targets
+    from .stage1 import prefix_ids, ACTION_DIM
+
+    io = {}
+    for name, extra in [("cosmo", {}), ("text", {"action_mode": "text"}), ("single", {"states": 1})]:
+        torch.manual_seed(0)
+        cfg = StageOneConfig(clip=PRESETS["tiny"], **{**S1["tiny"], **extra}).validate()
+        model = StageOne(cfg).eval()
+        perturb(model)
+        save_weights(out / f"stage1_tiny_{name}.safetensors", model, "stage1", cfg.to_json())
+        g = torch.Generator().manual_seed(2)
+        s = cfg.clip.image_size
+        images = torch.rand(2, 2, 3, s, s, generator=g)
+        with torch.no_grad():
+            feats = model.features(images.flatten(0, 1)).unflatten(0, (2, 2))
+        prompts = [[int(x) for x in torch.randint(11, cfg.vocab_size, (n,), generator=g)] for n in (3, cfg.max_prompt_tokens + 2)]
+        boxes = torch.rand(2, 2, 2, generator=g) * 0.5
+        boxes = torch.cat([boxes, boxes + 0.1 + torch.rand(2, 2, 2, generator=g) * 0.3], -1)  # (b, 2, 4) xyxy
+        pb, narr = predict(model, feats, torch.tensor([True, False]), boxes, prompts)
+        nb, nnarr = predict(model, feats, torch.tensor([False, False]), None, prompts)
+        pad = lambda rows: torch.tensor([[r + [-1] * (cfg.max_narration_tokens - len(r)) for r in step] for step in rows]).transpose(0, 1)
+        io.update({f"{name}.images": images, f"{name}.feats": feats, f"{name}.boxes": boxes,
+                   f"{name}.prompt0": torch.tensor(prompts[0]), f"{name}.prompt1": torch.tensor(prompts[1]),
+                   f"{name}.pred_boxes": pb, f"{name}.pred_narr": pad(narr),
+                   f"{name}.nobox_pred_boxes": nb, f"{name}.nobox_pred_narr": pad(nnarr)})
+        if name == "cosmo":
+            vm = torch.tensor([[True, False], [False, False]])
+            am = torch.tensor([[True, False], [False, True]])
+            acts = torch.rand(2, 2, ACTION_DIM, generator=g)
+            narr_ids = [[int(x) for x in torch.randint(11, cfg.vocab_size, (n,), generator=g)] for n in (2, cfg.max_narration_tokens)]
+            ids, _, act_pos = tail_and_targets(cfg, prefix_ids(cfg, prompts, None, am), narr_ids, None)
+            with torch.no_grad():
+                logits, h = model(ids, feats, vm, acts, am)
+                raw = model.decode(h[torch.arange(2), act_pos])
+            io.update({"cosmo.ids": ids, "cosmo.vis_masked": vm.to(torch.uint8), "cosmo.act_masked": am.to(torch.uint8),
+                       "cosmo.actions": acts, "cosmo.logits": logits, "cosmo.hidden": h, "cosmo.act_pos": act_pos,
+                       "cosmo.raw": raw})
+    save_file({k: v.contiguous() for k, v in io.items()}, str(out / "stage1_tiny_io.safetensors"))
+
+
+def blind_fixture(out: Path = FIXTURES) -> None:
+    from .blind import Blind, BlindConfig
+
+    torch.manual_seed(0)
+    cfg = BlindConfig(n_tasks=10, hidden=16)
+    model = Blind(cfg).eval()
+    perturb(model)
+    save_weights(out / "blind_tiny.safetensors", model, "blind", cfg.to_json())
+    g = torch.Generator().manual_seed(3)
+    box0 = torch.rand(3, 4, generator=g) * 0.5
+    box1 = torch.rand(3, 4, generator=g) * 0.5 + 0.2
+    has0 = torch.tensor([True, False, True])
+    task = torch.tensor([0, 4, 9])
+    ti = torch.tensor([0, 7, 40])
+    with torch.no_grad():
+        y = model(model.inputs(box0, has0, box1, task, ti), box1)
+    save_file({"box0": box0, "box1": box1, "has0": has0.to(torch.uint8), "task": task, "time": ti, "out": y.contiguous()},
+              str(out / "blind_tiny_io.safetensors"))
+
+
 def main() -> int:
     FIXTURES.mkdir(parents=True, exist_ok=True)
     clip_fixture()
+    stage1_fixture()
+    blind_fixture()
     print(f"wrote parity fixtures to {FIXTURES}")
     return 0
 

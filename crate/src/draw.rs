@@ -175,3 +175,47 @@ mod tests {
         assert!(frame_image(&rgb, 3, 1).is_err());
     }
 }
+
+/// The prediction overlay: the last input frame scaled up, the input boxes
+/// (t = 0 gray, t = 1 white), the predicted boxes (t = 2 yellow, t = 3
+/// magenta), the box-centre trajectory through them, and the predicted
+/// narrations under the frame.
+pub fn prediction_overlay(
+    last_frame: &[u8],
+    size: u32,
+    inputs: &[Vec<BBox>; 2],
+    predicted: &[Vec<BBox>],
+    narrations: &[String],
+) -> Result<RgbImage> {
+    const EDGE: u32 = 256;
+    let factor = (EDGE / size).max(1);
+    let s = size * factor;
+    let chars = (s / 8) as usize;
+    let lines: Vec<String> = narrations
+        .iter()
+        .enumerate()
+        .flat_map(|(k, n)| wrap(&format!("t={}: {n}", k + 2), chars))
+        .collect();
+    let mut img = RgbImage::from_pixel(s, s + 6 + LINE_HEIGHT * lines.len() as u32 + 6, BLACK);
+    image::imageops::overlay(&mut img, &frame_image(last_frame, size, factor)?, 0, 0);
+    let centre = |b: &BBox| ((b[0] + b[2]) * 0.5 * s as f32, (b[1] + b[3]) * 0.5 * s as f32);
+    let mut path: Vec<(f32, f32)> = inputs.iter().filter_map(|v| v.first().map(centre)).collect();
+    path.extend(predicted.iter().filter_map(|v| v.first().map(centre)));
+    for w in path.windows(2) {
+        draw_line(&mut img, w[0], w[1], 2, CYAN);
+    }
+    for (boxes, c) in inputs.iter().zip([GRAY, WHITE]) {
+        for b in boxes {
+            draw_box(&mut img, b, 0, 0, s, 2, c);
+        }
+    }
+    for (boxes, c) in predicted.iter().zip([YELLOW, MAGENTA]) {
+        for b in boxes {
+            draw_box(&mut img, b, 0, 0, s, 2, c);
+        }
+    }
+    for (i, l) in lines.iter().enumerate() {
+        draw_text(&mut img, 0, (s + 6 + LINE_HEIGHT * i as u32) as i64, l, 1, WHITE);
+    }
+    Ok(img)
+}

@@ -7,12 +7,15 @@
 //! as they land, the Stage I and Stage II models; the same code runs natively
 //! (CLI, evaluation, tests) and in WebAssembly.
 
+pub mod blind;
 pub mod clip;
 pub mod data;
 pub mod draw;
 pub mod error;
 pub mod eval;
+pub mod frames;
 pub mod nn;
+pub mod stage1;
 pub mod tokenizer;
 pub mod weights;
 

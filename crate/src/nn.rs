@@ -42,12 +42,63 @@ impl Attention {
         let y = candle_nn::ops::softmax_last_dim(&att)?.matmul(&v)?; // (b, h, t, d)
         self.out.forward(&y.transpose(1, 2)?.reshape((b, t, c))?)
     }
+
+    /// Causal attention of `t` new positions over the cached ones and
+    /// themselves; appends their keys and values to `cache`. Equal to
+    /// [`Attention::forward`] with `causal` over the whole sequence.
+    ///
+    /// # Shapes
+    /// `x`: (b, t, c) -> (b, t, c).
+    pub fn forward_cached(&self, x: &Tensor, cache: &mut KvCache) -> Result<Tensor> {
+        let (b, t, c) = x.dims3()?;
+        let (h, d) = (self.heads, c / self.heads);
+        let qkv = self.qkv.forward(x)?.reshape((b, t, 3, h, d))?.permute((2, 0, 3, 1, 4))?;
+        let q = qkv.get(0)?.contiguous()?;
+        let (mut k, mut v) = (qkv.get(1)?.contiguous()?, qkv.get(2)?.contiguous()?);
+        let past = cache.len();
+        if let Some((pk, pv)) = &cache.kv {
+            k = Tensor::cat(&[pk, &k], 2)?;
+            v = Tensor::cat(&[pv, &v], 2)?;
+        }
+        let mut att = (q.matmul(&k.t()?.contiguous()?)? / (d as f64).sqrt())?; // (b, h, t, past + t)
+        if t > 1 {
+            att = att.broadcast_add(&causal_mask_after(t, past, x.device())?)?;
+        }
+        let y = candle_nn::ops::softmax_last_dim(&att)?.matmul(&v)?;
+        cache.kv = Some((k, v));
+        self.out.forward(&y.transpose(1, 2)?.reshape((b, t, c))?)
+    }
 }
 
 /// (t, t) additive mask: 0 on and below the diagonal, -inf above.
 pub fn causal_mask(t: usize, device: &Device) -> Result<Tensor> {
-    let v: Vec<f32> = (0..t * t).map(|i| if i % t > i / t { f32::NEG_INFINITY } else { 0.0 }).collect();
-    Tensor::from_vec(v, (t, t), device)
+    causal_mask_after(t, 0, device)
+}
+
+/// (t, past + t) additive mask for `t` new positions after `past` cached
+/// ones: new position i sees 0..=past + i.
+pub fn causal_mask_after(t: usize, past: usize, device: &Device) -> Result<Tensor> {
+    let n = past + t;
+    let v: Vec<f32> = (0..t * n).map(|k| if k % n > past + k / n { f32::NEG_INFINITY } else { 0.0 }).collect();
+    Tensor::from_vec(v, (t, n), device)
+}
+
+/// Keys and values of the positions seen so far, for incremental causal
+/// decoding (one per attention layer).
+#[derive(Debug, Clone, Default)]
+pub struct KvCache {
+    kv: Option<(Tensor, Tensor)>,
+}
+
+impl KvCache {
+    /// Positions held.
+    pub fn len(&self) -> usize {
+        self.kv.as_ref().map_or(0, |(k, _)| k.dim(2).unwrap_or(0))
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
 }
 
 /// Two linear layers with SiLU between them (`fc1`, `fc2`).
@@ -94,6 +145,12 @@ impl Block {
         let x = (x + self.attn.forward(&self.ln1.forward(x)?, causal)?)?;
         &x + self.mlp.forward(&self.ln2.forward(&x)?)?
     }
+
+    /// [`Block::forward`], causal, with a key/value cache.
+    pub fn forward_cached(&self, x: &Tensor, cache: &mut KvCache) -> Result<Tensor> {
+        let x = (x + self.attn.forward_cached(&self.ln1.forward(x)?, cache)?)?;
+        &x + self.mlp.forward(&self.ln2.forward(&x)?)?
+    }
 }
 
 /// `n` blocks applied in order, named `blocks.{i}` under the caller's path
@@ -111,6 +168,20 @@ impl Blocks {
     /// `x`: (b, t, c) -> (b, t, c).
     pub fn forward(&self, x: &Tensor, causal: bool) -> Result<Tensor> {
         self.0.iter().try_fold(x.clone(), |x, blk| blk.forward(&x, causal))
+    }
+
+    /// Causal forward of new positions with one cache per block (`caches`
+    /// starts empty, see [`Blocks::new_caches`]).
+    pub fn forward_cached(&self, x: &Tensor, caches: &mut [KvCache]) -> Result<Tensor> {
+        if caches.len() != self.0.len() {
+            candle_core::bail!("{} caches for {} blocks", caches.len(), self.0.len());
+        }
+        self.0.iter().zip(caches.iter_mut()).try_fold(x.clone(), |x, (blk, c)| blk.forward_cached(&x, c))
+    }
+
+    /// Empty caches, one per block.
+    pub fn new_caches(&self) -> Vec<KvCache> {
+        vec![KvCache::default(); self.0.len()]
     }
 }
 

@@ -102,6 +102,11 @@ impl TextTokenizer {
     }
 
     /// Number of ids (special tokens included).
+    /// The id of a token of the vocabulary, if it has one.
+    pub fn token_id(&self, token: &str) -> Option<u32> {
+        self.inner.token_to_id(token)
+    }
+
     pub fn vocab_size(&self) -> usize {
         self.inner.get_vocab_size(true)
     }

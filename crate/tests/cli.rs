@@ -110,3 +110,99 @@ fn eval_clip_runs_through_candle() {
     let all = out.lines().find(|l| l.starts_with("all ")).unwrap();
     assert!(all.contains(" 442 "), "{all}");
 }
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// `egopm predict` on a committed example with the tiny parity weights (fast;
+/// the shipped weights are checked in `tests/stage1.rs` and by `scripts/demo.sh`).
+fn predict(extra: &[&str], out: &Path) -> Output {
+    let ex = root().join("assets/examples");
+    let w = root().join("crate/tests/fixtures/stage1_tiny_cosmo.safetensors");
+    let tok = root().join("assets/tokenizer.json");
+    let (a, b) = (ex.join("push-t0.png"), ex.join("push-t1.png"));
+    let mut args = vec![
+        "predict", "--frames", a.to_str().unwrap(), b.to_str().unwrap(), "--prompt", "push the puck to the goal",
+        "--weights", w.to_str().unwrap(), "--tokenizer", tok.to_str().unwrap(), "--out", out.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    egopm(&args)
+}
+
+#[test]
+fn predict_writes_json_and_overlay() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = predict(&["--boxes", "0.40,0.40,0.50,0.55;0.42,0.40,0.52,0.55", "--seed", "3"], dir.path());
+    assert!(o.status.success(), "{}", text(&o));
+    let j: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.path().join("prediction.json")).unwrap()).unwrap();
+    let boxes = j["boxes"].as_array().unwrap();
+    assert_eq!(boxes.len(), 2);
+    for b in boxes {
+        let v: Vec<f64> = b.as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+        assert_eq!(v.len(), 4);
+        assert!(v.iter().all(|x| (0.0..=1.0).contains(x)) && v[0] <= v[2] && v[1] <= v[3], "{v:?}");
+    }
+    assert_eq!(j["narration"].as_array().unwrap().len(), 2);
+    assert_eq!(j["seed"], 3);
+    assert!(j["timings_ms"]["total"].as_f64().unwrap() > 0.0);
+    let img = image::open(dir.path().join("overlay.png")).unwrap();
+    assert_eq!(img.width(), 256);
+    // without boxes it still predicts
+    let o = predict(&[], dir.path());
+    assert!(o.status.success(), "{}", text(&o));
+}
+
+#[test]
+fn predict_resizes_other_sizes_and_converts_gray() {
+    let dir = tempfile::tempdir().unwrap();
+    let big = dir.path().join("big.png");
+    image::GrayImage::from_pixel(100, 80, image::Luma([90])).save(&big).unwrap();
+    let w = root().join("crate/tests/fixtures/stage1_tiny_cosmo.safetensors");
+    let tok = root().join("assets/tokenizer.json");
+    let o = egopm(&[
+        "predict", "--frames", big.to_str().unwrap(), big.to_str().unwrap(), "--prompt", "open the drawer",
+        "--weights", w.to_str().unwrap(), "--tokenizer", tok.to_str().unwrap(), "--out", dir.path().to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o));
+    let t = text(&o);
+    assert!(t.contains("resized from 100x80 to 64x64") && t.contains("grayscale"), "{t}");
+}
+
+#[test]
+fn predict_bad_input_fails_with_a_clear_message() {
+    let dir = tempfile::tempdir().unwrap();
+    let not_image = dir.path().join("notes.png");
+    std::fs::write(&not_image, b"this is text").unwrap();
+    let cases: Vec<(Vec<String>, &str)> = vec![
+        (vec!["--boxes".into(), "0.1,0.1,0.2;0.1,0.1,0.2,0.2".into()], "4 per box"),
+        (vec!["--boxes".into(), "0.1,0.1,0.2,0.2".into()], "separated by ';'"),
+        (vec!["--boxes".into(), "a,b,c,d;0.1,0.1,0.2,0.2".into()], "not a list of numbers"),
+        (vec!["--boxes".into(), "0.1,0.1,1.2,0.2;0.1,0.1,0.2,0.2".into()], "normalized"),
+    ];
+    for (extra, want) in cases {
+        let extra: Vec<&str> = extra.iter().map(|s| s.as_str()).collect();
+        let o = predict(&extra, dir.path());
+        assert!(!o.status.success(), "{extra:?} succeeded");
+        assert!(text(&o).contains(want), "{extra:?}: {}", text(&o));
+    }
+    let w = root().join("crate/tests/fixtures/stage1_tiny_cosmo.safetensors");
+    let run_with = |a: &Path, b: &Path, prompt: &str| {
+        egopm(&["predict", "--frames", a.to_str().unwrap(), b.to_str().unwrap(), "--prompt", prompt, "--weights",
+            w.to_str().unwrap(), "--tokenizer", root().join("assets/tokenizer.json").to_str().unwrap(), "--out",
+            dir.path().to_str().unwrap()])
+    };
+    let run = |a: &Path, b: &Path| run_with(a, b, "x");
+    let good = root().join("assets/examples/push-t0.png");
+    let o = run_with(&good, &good, "  ");
+    assert!(!o.status.success() && text(&o).contains("prompt is empty"), "{}", text(&o));
+    let o = run(&not_image, &good);
+    assert!(!o.status.success() && text(&o).contains("not an image"), "{}", text(&o));
+    let o = run(&dir.path().join("missing.png"), &good);
+    assert!(!o.status.success() && text(&o).contains("no such file"), "{}", text(&o));
+    let corrupt = dir.path().join("corrupt.png");
+    let bytes = std::fs::read(&good).unwrap();
+    std::fs::write(&corrupt, &bytes[..bytes.len() / 2]).unwrap();
+    let o = run(&corrupt, &good);
+    assert!(!o.status.success() && text(&o).contains("corrupt"), "{}", text(&o));
+}

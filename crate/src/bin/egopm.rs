@@ -24,10 +24,74 @@ enum Command {
     /// Evaluate models on a split of the dataset.
     #[command(subcommand)]
     Eval(EvalCommand),
+    /// Predict the next two states (t=2, t=3) from two frames, a prompt and
+    /// the frames' hand boxes: boxes and narrations to DIR/prediction.json,
+    /// an overlay to DIR/overlay.png.
+    ///
+    /// Frames (PNG or JPEG, at most 20 megapixels) of any size are converted
+    /// to RGB (grayscale expanded, alpha composited on black) and resized to
+    /// the model's square resolution (64x64) with a bilinear filter, ignoring
+    /// the aspect ratio.
+    Predict(PredictArgs),
+}
+
+#[derive(Args)]
+struct PredictArgs {
+    /// The two past frames, oldest first (t=0, t=1).
+    #[arg(long, num_args = 2, value_names = ["PREV", "LAST"], required = true)]
+    frames: Vec<PathBuf>,
+    /// What the hand is doing, e.g. "push the puck to the goal". Longer than
+    /// the model reads (16 tokens) is cut with a warning.
+    #[arg(long)]
+    prompt: String,
+    /// The two frames' hand boxes, normalized xyxy in [0,1]:
+    /// "x0,y0,x1,y1;x0,y0,x1,y1" (a frame with two hands: 8 numbers). Omitted:
+    /// no action history.
+    #[arg(long)]
+    boxes: Option<String>,
+    /// Seed for sampling (and, with Stage II, the noise).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Sampling temperature for the narration; 0 is greedy.
+    #[arg(long, default_value_t = 0.0)]
+    temperature: f32,
+    /// Stage I weights.
+    #[arg(long, default_value = "assets/stage1.safetensors")]
+    weights: PathBuf,
+    /// Tokenizer.
+    #[arg(long, default_value = "assets/tokenizer.json")]
+    tokenizer: PathBuf,
+    /// Output directory.
+    #[arg(long)]
+    out: PathBuf,
 }
 
 #[derive(Subcommand)]
 enum EvalCommand {
+    /// Stage I on the windows of a split: Hand IoU and GIoU at t=2 and t=3,
+    /// narration exact match and token accuracy, against copy-last-box,
+    /// constant-velocity extrapolation and the blind box-only model.
+    Stage1 {
+        #[command(flatten)]
+        data: DataArgs,
+        /// Split to evaluate on.
+        #[arg(long, default_value = "test")]
+        split: String,
+        /// Stage I weights (repeatable: one row each; `NAME=FILE` names the row).
+        #[arg(long = "weights", default_values = ["assets/stage1.safetensors"])]
+        weights: Vec<String>,
+        /// The blind baseline's weights (`python -m train.blind`); "none" skips it.
+        #[arg(long, default_value = "assets/blind.safetensors")]
+        blind: String,
+        /// Tokenizer.
+        #[arg(long, default_value = "assets/tokenizer.json")]
+        tokenizer: PathBuf,
+        /// Evaluate a seeded sample of this many windows (default: all).
+        #[arg(long)]
+        max_windows: Option<usize>,
+        #[command(flatten)]
+        window: WindowArgs,
+    },
     /// Zero-shot task accuracy of the CLIP (Φ_V, ψ): for each frame, which
     /// task's canonical instruction scores highest.
     Clip {
@@ -145,8 +209,127 @@ fn read(path: &std::path::Path) -> Result<Vec<u8>> {
     })
 }
 
+/// Parses `--boxes`: two groups separated by `;`, each 4 or 8 numbers.
+fn parse_boxes(s: &str) -> Result<[Vec<[f32; 4]>; 2]> {
+    let groups: Vec<&str> = s.split(';').collect();
+    if groups.len() != 2 {
+        return Err(Error::Invalid(format!(
+            "--boxes needs the two frames' boxes separated by ';' (\"x0,y0,x1,y1;x0,y0,x1,y1\"), got {} group(s)",
+            groups.len()
+        )));
+    }
+    let mut out: [Vec<[f32; 4]>; 2] = [Vec::new(), Vec::new()];
+    for (k, g) in groups.iter().enumerate() {
+        let v: Vec<f32> = g
+            .split(',')
+            .map(|x| x.trim().parse::<f32>())
+            .collect::<std::result::Result<_, _>>()
+            .map_err(|_| Error::Invalid(format!("--boxes: {g:?} is not a list of numbers")))?;
+        if v.is_empty() || v.len() % 4 != 0 || v.len() > 8 {
+            return Err(Error::Invalid(format!("--boxes: frame {} has {} numbers; give 4 per box (x0,y0,x1,y1), at most 2 boxes", k + 1, v.len())));
+        }
+        out[k] = v.chunks(4).map(|c| [c[0], c[1], c[2], c[3]]).collect();
+        for b in &out[k] {
+            egopm::stage1::Action { boxes: vec![*b], robot_state: None }
+                .validate()
+                .map_err(|e| Error::Invalid(format!("--boxes: frame {}: {e}", k + 1)))?;
+        }
+    }
+    Ok(out)
+}
+
+fn predict(a: PredictArgs) -> Result<()> {
+    use egopm::stage1::{Sampling, StageOne};
+    use std::time::Instant;
+    let t_all = Instant::now();
+    let boxes = a.boxes.as_deref().map(parse_boxes).transpose()?;
+    let tok = egopm::tokenizer::TextTokenizer::from_file(&a.tokenizer)?;
+    let model = StageOne::from_bytes(&read(&a.weights)?, &a.weights.display().to_string())?;
+    let load_ms = t_all.elapsed().as_secs_f64() * 1e3;
+    let size = model.cfg.clip.image_size as u32;
+    let bytes: Vec<Vec<u8>> = a.frames.iter().map(|p| read(p)).collect::<Result<_>>()?;
+    let names: Vec<String> = a.frames.iter().map(|p| p.display().to_string()).collect();
+    let frames = egopm::frames::decode_pair((&bytes[0], &names[0]), (&bytes[1], &names[1]), size)?;
+    for (f, n) in frames.iter().zip(&names) {
+        for note in &f.notes {
+            eprintln!("note: {n}: {note}");
+        }
+    }
+    let sampling = if a.temperature > 0.0 {
+        Sampling::Seeded { seed: a.seed, temperature: a.temperature }
+    } else {
+        Sampling::Greedy
+    };
+    let t = Instant::now();
+    let pred = model.predict(&tok, [&frames[0].rgb, &frames[1].rgb], boxes.clone(), &a.prompt, sampling)?;
+    let stage1_ms = t.elapsed().as_secs_f64() * 1e3;
+    if pred.prompt_truncated {
+        eprintln!("warning: the prompt is longer than the model reads ({} tokens); it was cut", model.cfg.max_prompt_tokens);
+    }
+    std::fs::create_dir_all(&a.out).map_err(|e| Error::Io { path: a.out.clone(), source: e })?;
+    let first = |s: &egopm::stage1::StatePrediction| s.boxes[0];
+    let inputs = boxes.clone().unwrap_or_default();
+    let predicted: Vec<Vec<[f32; 4]>> = pred.states.iter().map(|s| s.boxes.clone()).collect();
+    let narr: Vec<String> = pred.states.iter().map(|s| s.narration.clone()).collect();
+    let img = egopm::draw::prediction_overlay(&frames[1].rgb, size, &inputs, &predicted, &narr)?;
+    let overlay = a.out.join("overlay.png");
+    img.save(&overlay)?;
+    let json = serde_json::json!({
+        "boxes": pred.states.iter().map(first).collect::<Vec<_>>(),
+        "hands": predicted,
+        "narration": narr,
+        "seed": a.seed,
+        "temperature": a.temperature,
+        "prompt": a.prompt,
+        "prompt_truncated": pred.prompt_truncated,
+        "input_boxes": boxes,
+        "robot_state": pred.states.iter().map(|s| s.robot_state).collect::<Vec<_>>(),
+        "resolution": size,
+        "weights": a.weights.display().to_string(),
+        "timings_ms": {"load": load_ms, "stage1": stage1_ms, "total": t_all.elapsed().as_secs_f64() * 1e3},
+    });
+    let path = a.out.join("prediction.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&json).unwrap_or_default() + "\n")
+        .map_err(|e| Error::Io { path: path.clone(), source: e })?;
+    for (k, s) in pred.states.iter().enumerate() {
+        let b = first(s);
+        println!("t={}: box [{:.3}, {:.3}, {:.3}, {:.3}]  \"{}\"", k + 2, b[0], b[1], b[2], b[3], s.narration);
+    }
+    println!("wrote {} and {}", path.display(), overlay.display());
+    Ok(())
+}
+
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
+        Command::Predict(a) => predict(a),
+        Command::Eval(EvalCommand::Stage1 { data, split, weights, blind, tokenizer, max_windows, window }) => {
+            let ds = Dataset::open(&data.data)?;
+            check_splits(&ds, std::slice::from_ref(&split))?;
+            let tok = egopm::tokenizer::TextTokenizer::from_file(&tokenizer)?;
+            let mut models = Vec::new();
+            for w in &weights {
+                let (name, file) = match w.split_once('=') {
+                    Some((n, f)) => (n.to_string(), PathBuf::from(f)),
+                    None => (format!("stage1 ({w})"), PathBuf::from(w)),
+                };
+                models.push((name, egopm::stage1::StageOne::from_bytes(&read(&file)?, &file.display().to_string())?));
+            }
+            let blind_model = if blind == "none" {
+                None
+            } else {
+                let p = PathBuf::from(&blind);
+                Some(egopm::blind::Blind::from_bytes(&read(&p)?, &blind)?)
+            };
+            let n = ds.manifest.shards_of(&split).count();
+            let pb = bar(n, "evaluating");
+            let ev = egopm::eval::stage1_eval(&models, blind_model.as_ref(), &tok, &ds, &split, window.spec(), max_windows, |d, _| {
+                pb.set_position(d as u64)
+            })?;
+            pb.finish_and_clear();
+            println!("Stage I on the {} split of {} (first hand box; t=2 from t=0,1; t=3 from t=1 and predicted t=2)", split, data.data.display());
+            print!("{ev}");
+            Ok(())
+        }
         Command::Eval(EvalCommand::Clip { data, split, weights, tokenizer }) => {
             let ds = Dataset::open(&data.data)?;
             check_splits(&ds, std::slice::from_ref(&split))?;

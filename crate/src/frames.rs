@@ -1,0 +1,104 @@
+//! Input frames from image files: decoded from bytes (PNG or JPEG), checked,
+//! converted to RGB and resized to the model's resolution. Shared by the CLI
+//! and the browser bindings.
+
+use std::io::Cursor;
+
+use image::imageops::FilterType;
+use image::{DynamicImage, ImageReader};
+
+use crate::error::{Error, Result};
+
+/// Images above this many pixels are refused before their pixels are decoded.
+pub const MAX_PIXELS: u64 = 20_000_000;
+
+/// A frame ready for the model: (size, size, 3) RGB bytes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    pub rgb: Vec<u8>,
+    pub size: u32,
+    /// Width and height of the file.
+    pub original: (u32, u32),
+    /// What was changed on the way (resize, colour conversion), for the user.
+    pub notes: Vec<String>,
+}
+
+/// Decodes an image file's bytes to a `size` x `size` RGB frame: grayscale
+/// is expanded to RGB, alpha is dropped (composited on black), and the
+/// image is resized to the square with a triangle (bilinear) filter,
+/// ignoring its aspect ratio (frames of other aspect ratios are stretched).
+pub fn decode_frame(bytes: &[u8], name: &str, size: u32) -> Result<Frame> {
+    if bytes.is_empty() {
+        return Err(Error::Invalid(format!("{name}: the file is empty")));
+    }
+    let reader = ImageReader::new(Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| Error::Invalid(format!("{name}: cannot read: {e}")))?;
+    if reader.format().is_none() {
+        return Err(Error::Invalid(format!("{name}: not an image this tool reads (PNG or JPEG)")));
+    }
+    let (w, h) = reader
+        .into_dimensions()
+        .map_err(|e| Error::Invalid(format!("{name}: not a readable image ({e})")))?;
+    if w as u64 * h as u64 > MAX_PIXELS {
+        return Err(Error::Invalid(format!(
+            "{name}: {w}x{h} is {:.1} megapixels; images over {} megapixels are refused",
+            w as f64 * h as f64 / 1e6,
+            MAX_PIXELS / 1_000_000
+        )));
+    }
+    if w == 0 || h == 0 {
+        return Err(Error::Invalid(format!("{name}: the image has no pixels")));
+    }
+    let img = ImageReader::new(Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| Error::Invalid(format!("{name}: cannot read: {e}")))?
+        .decode()
+        .map_err(|e| Error::Invalid(format!("{name}: corrupt or unsupported image ({e})")))?;
+    Ok(from_image(img, size))
+}
+
+/// A decoded image to a model frame (see [`decode_frame`]).
+pub fn from_image(img: DynamicImage, size: u32) -> Frame {
+    let mut notes = Vec::new();
+    let (w, h) = (img.width(), img.height());
+    let color = img.color();
+    if !color.has_color() {
+        notes.push("grayscale converted to RGB".to_string());
+    }
+    if color.has_alpha() {
+        notes.push("alpha channel dropped".to_string());
+    }
+    let rgb = if color.has_alpha() {
+        // composite on black, so transparent pixels do not keep hidden colours
+        let rgba = img.to_rgba8();
+        let mut out = image::RgbImage::new(w, h);
+        for (p, q) in rgba.pixels().zip(out.pixels_mut()) {
+            let a = p[3] as u32;
+            *q = image::Rgb([0, 1, 2].map(|c| ((p[c] as u32 * a + 127) / 255) as u8));
+        }
+        out
+    } else {
+        img.to_rgb8()
+    };
+    let rgb = if (w, h) != (size, size) {
+        notes.push(format!("resized from {w}x{h} to {size}x{size}"));
+        image::imageops::resize(&rgb, size, size, FilterType::Triangle)
+    } else {
+        rgb
+    };
+    Frame { rgb: rgb.into_raw(), size, original: (w, h), notes }
+}
+
+/// Decodes the two input frames; notes when their sizes differ.
+pub fn decode_pair(a: (&[u8], &str), b: (&[u8], &str), size: u32) -> Result<[Frame; 2]> {
+    let fa = decode_frame(a.0, a.1, size)?;
+    let mut fb = decode_frame(b.0, b.1, size)?;
+    if fa.original != fb.original {
+        fb.notes.push(format!(
+            "the two frames differ in size ({}x{} and {}x{}); both were resized to {size}x{size}",
+            fa.original.0, fa.original.1, fb.original.0, fb.original.1
+        ));
+    }
+    Ok([fa, fb])
+}

@@ -1,0 +1,755 @@
+//! Stage I: explicit action modeling with Consecutive State Modeling (paper,
+//! Method, "Stage I", "Consecutive State Modeling", Appendix Algorithm 1).
+//! Mirror: `train/stage1.py`; the module tree is the weight names.
+//!
+//! A state is a frame and the hand action at that frame. The decoder-only
+//! transformer reads a fixed layout:
+//!
+//! ```text
+//! [BOS]
+//! per input state:  <STATE> <IMG> F(v) x K </IMG> <ACT>+Φ_A(a) </STATE>
+//! <PROMPT> prompt ids, [PAD] up to max_prompt_tokens
+//! <NARR> narration of the next action ... <ACT>
+//! ```
+//!
+//! - Φ_V (`vision`) is the frozen CLIP vision encoder; its tokens are
+//!   reduced to K = 1 + (grid / vision_pool)² (class token + average-pooled
+//!   patch grid) and projected by F (`proj`).
+//! - Φ_A (`act_enc`) embeds an action (hand boxes, presence, robot state)
+//!   into a state's `<ACT>` slot; the decoder (`act_dec`) reads the hidden
+//!   state at the generated `<ACT>` that closes the narration and returns the
+//!   next state's action.
+//! - `[MASK]`: a state with no frame (t = 0 without history, or the
+//!   predicted t = 2 before Stage II draws it) has the `[MASK]` embedding in
+//!   its vision slots; a state without boxes has it in its action slot.
+//! - CoSMo (`states = 2`): t = 2 from (t = 0, t = 1), then t = 3 from
+//!   (t = 1, t̂ = 2) with the predicted action re-embedded. `states = 1` is the
+//!   no-CoSMo ablation. `action_mode = text` is the action-as-text ablation:
+//!   the first box as eight digit tokens instead of Φ_A.
+
+use candle_core::{Device, IndexOp, Module, Tensor};
+use candle_nn::{embedding, layer_norm, linear, linear_no_bias, Embedding, LayerNorm, Linear, VarBuilder};
+use serde::{Deserialize, Serialize};
+
+use crate::clip::{frames_to_tensor, ClipConfig, VisionEncoder};
+use crate::error::{Error, Result};
+use crate::nn::{Blocks, KvCache, LN_EPS};
+use crate::tokenizer::TextTokenizer;
+use crate::weights::WeightFile;
+
+/// Hand boxes per state (human video has up to two hands).
+pub const N_BOXES: usize = 2;
+/// Robot state: end-effector xyz and gripper opening.
+pub const STATE_DIM: usize = 4;
+/// An action vector: boxes, their presence, robot state and a has-state flag.
+pub const ACTION_DIM: usize = N_BOXES * 4 + N_BOXES + STATE_DIM + 1;
+/// Digit tokens of a box in the text ablation (two per coordinate, 00..99).
+pub const TEXT_DIGITS: usize = 8;
+
+/// How an action enters the sequence.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ActionMode {
+    /// Φ_A embedding in the `<ACT>` slot, decoded by the action decoder.
+    Embedding,
+    /// The first box written as digit tokens (ablation).
+    Text,
+}
+
+/// Stage I configuration; the same JSON schema as `train/stage1.py`'s `StageOneConfig`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StageOneConfig {
+    /// The frozen vision encoder's config (its weights are under `vision.`).
+    pub clip: ClipConfig,
+    pub width: usize,
+    pub layers: usize,
+    pub heads: usize,
+    pub mlp_ratio: usize,
+    /// Average-pooling factor of the patch grid.
+    pub vision_pool: usize,
+    /// Hidden width of the action encoder and decoder.
+    pub action_hidden: usize,
+    /// Decoded boxes are the last input box plus this times the decoder
+    /// output (0: absolute boxes).
+    pub anchor_step: f32,
+    /// Input states: 2 (CoSMo) or 1 (ablation).
+    pub states: usize,
+    pub action_mode: ActionMode,
+    pub max_prompt_tokens: usize,
+    pub max_narration_tokens: usize,
+    pub vocab_size: usize,
+    /// Robot state normalization: (x - mean) / scale.
+    pub state_mean: Vec<f32>,
+    pub state_scale: Vec<f32>,
+    pub pad_id: u32,
+    pub bos_id: u32,
+    pub eos_id: u32,
+    pub mask_id: u32,
+    pub act_id: u32,
+    pub img_start_id: u32,
+    pub img_end_id: u32,
+    pub state_start_id: u32,
+    pub state_end_id: u32,
+    pub prompt_id: u32,
+    pub narr_id: u32,
+    /// Ids of the tokens '0'..'9'.
+    pub digit_ids: Vec<u32>,
+}
+
+impl StageOneConfig {
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(Error::Invalid(format!("stage1 config: {m}")));
+        self.clip.validate()?;
+        let sizes = [self.width, self.layers, self.heads, self.mlp_ratio, self.action_hidden, self.vocab_size];
+        if sizes.iter().any(|&v| v == 0 || v > 1 << 16) {
+            return bad(format!("sizes must be in 1..=65536: {sizes:?}"));
+        }
+        if self.width % self.heads != 0 {
+            return bad(format!("width {} is not divisible by {} heads", self.width, self.heads));
+        }
+        let g = self.clip.image_size / self.clip.patch_size;
+        if self.vision_pool == 0 || g % self.vision_pool != 0 {
+            return bad(format!("vision_pool {} does not divide the {g}x{g} patch grid", self.vision_pool));
+        }
+        if !(1..=2).contains(&self.states) {
+            return bad(format!("states must be 1 or 2, not {}", self.states));
+        }
+        if self.max_prompt_tokens == 0 || self.max_narration_tokens == 0 || self.max_prompt_tokens > 1024 {
+            return bad("max_prompt_tokens and max_narration_tokens must be positive".into());
+        }
+        if self.state_mean.len() != STATE_DIM || self.state_scale.len() != STATE_DIM {
+            return bad(format!("state_mean and state_scale need {STATE_DIM} values"));
+        }
+        if !(0.0..=1.0).contains(&self.anchor_step) {
+            return bad(format!("anchor_step {} is not in [0, 1]", self.anchor_step));
+        }
+        if self.state_scale.iter().any(|&s| s == 0.0 || !s.is_finite()) {
+            return bad("state_scale must be finite and non-zero".into());
+        }
+        if self.digit_ids.len() != 10 {
+            return bad("digit_ids needs the ids of '0'..'9'".into());
+        }
+        let ids = [self.pad_id, self.bos_id, self.eos_id, self.mask_id, self.act_id, self.img_start_id,
+            self.img_end_id, self.state_start_id, self.state_end_id, self.prompt_id, self.narr_id];
+        if ids.iter().chain(&self.digit_ids).any(|&i| i as usize >= self.vocab_size) {
+            return bad(format!("a special or digit id is outside the vocabulary of {}", self.vocab_size));
+        }
+        Ok(())
+    }
+
+    /// Vision tokens per state.
+    pub fn vision_tokens(&self) -> usize {
+        let g = self.clip.image_size / self.clip.patch_size / self.vision_pool;
+        1 + g * g
+    }
+
+    /// Positions an action takes in a state (`<ACT>`, plus digits in text mode).
+    pub fn action_slots(&self) -> usize {
+        match self.action_mode {
+            ActionMode::Embedding => 1,
+            ActionMode::Text => 1 + TEXT_DIGITS,
+        }
+    }
+
+    pub fn state_len(&self) -> usize {
+        4 + self.vision_tokens() + self.action_slots()
+    }
+
+    /// Position of `<NARR>`.
+    pub fn narr_start(&self) -> usize {
+        1 + self.states * self.state_len() + 1 + self.max_prompt_tokens
+    }
+
+    pub fn max_seq(&self) -> usize {
+        let digits = if self.action_mode == ActionMode::Text { TEXT_DIGITS } else { 0 };
+        self.narr_start() + 1 + self.max_narration_tokens + 1 + digits
+    }
+
+    /// First vision position of state `s`.
+    pub fn vision_slot(&self, s: usize) -> usize {
+        1 + s * self.state_len() + 2
+    }
+
+    /// Position of the `<ACT>` of state `s`.
+    pub fn action_slot(&self, s: usize) -> usize {
+        self.vision_slot(s) + self.vision_tokens() + 1
+    }
+}
+
+/// Three linear layers with SiLU between them (`fc1`, `fc2`, `fc3`).
+#[derive(Debug, Clone)]
+pub struct Mlp3 {
+    fc1: Linear,
+    fc2: Linear,
+    fc3: Linear,
+}
+
+impl Mlp3 {
+    pub fn new(d_in: usize, hidden: usize, d_out: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+        Ok(Mlp3 {
+            fc1: linear(d_in, hidden, vb.pp("fc1"))?,
+            fc2: linear(hidden, hidden, vb.pp("fc2"))?,
+            fc3: linear(hidden, d_out, vb.pp("fc3"))?,
+        })
+    }
+}
+
+impl Module for Mlp3 {
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        self.fc3.forward(&self.fc2.forward(&self.fc1.forward(x)?.silu()?)?.silu()?)
+    }
+}
+
+/// (b, 1 + g², c) CLIP tokens -> (b, K, c): the class token, then the patch
+/// grid average-pooled by `vision_pool` (row-major).
+pub fn pool_tokens(tokens: &Tensor, cfg: &StageOneConfig) -> candle_core::Result<Tensor> {
+    let (b, _, c) = tokens.dims3()?;
+    let g = cfg.clip.image_size / cfg.clip.patch_size;
+    let p = cfg.vision_pool;
+    let grid = tokens
+        .narrow(1, 1, g * g)?
+        .reshape((b, g / p, p, g / p, p, c))?
+        .mean(4)?
+        .mean(2)?
+        .reshape((b, (g / p) * (g / p), c))?;
+    Tensor::cat(&[&tokens.narrow(1, 0, 1)?, &grid], 1)
+}
+
+/// A hand action: up to [`N_BOXES`] boxes (normalized xyxy) and, for robot
+/// data, the end-effector xyz and gripper opening.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Action {
+    pub boxes: Vec<[f32; 4]>,
+    pub robot_state: Option<[f32; 4]>,
+}
+
+impl Action {
+    /// Checks boxes: finite, in [0, 1], x0 <= x1 and y0 <= y1, at most two.
+    pub fn validate(&self) -> Result<()> {
+        if self.boxes.len() > N_BOXES {
+            return Err(Error::Invalid(format!("{} boxes given for one frame; at most {N_BOXES}", self.boxes.len())));
+        }
+        for b in &self.boxes {
+            if b.iter().any(|v| !v.is_finite() || !(0.0..=1.0).contains(v)) {
+                return Err(Error::Invalid(format!("box {b:?} is not normalized xyxy in [0, 1]")));
+            }
+            if b[0] > b[2] || b[1] > b[3] {
+                return Err(Error::Invalid(format!("box {b:?} has x0 > x1 or y0 > y1; boxes are x0,y0,x1,y1")));
+            }
+        }
+        if let Some(s) = &self.robot_state {
+            if s.iter().any(|v| !v.is_finite()) {
+                return Err(Error::Invalid(format!("robot state {s:?} is not finite")));
+            }
+        }
+        Ok(())
+    }
+
+    /// The action vector Φ_A reads (mirror of `action_vector`).
+    pub fn vector(&self, cfg: &StageOneConfig) -> [f32; ACTION_DIM] {
+        let mut v = [0f32; ACTION_DIM];
+        for (i, b) in self.boxes.iter().take(N_BOXES).enumerate() {
+            v[4 * i..4 * i + 4].copy_from_slice(b);
+            v[4 * N_BOXES + i] = 1.0;
+        }
+        if let Some(s) = &self.robot_state {
+            for k in 0..STATE_DIM {
+                v[5 * N_BOXES + k] = (s[k] - cfg.state_mean[k]) / cfg.state_scale[k];
+            }
+            v[ACTION_DIM - 1] = 1.0;
+        }
+        v
+    }
+}
+
+fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + (-x).exp())
+}
+
+/// Decoder output (ACTION_DIM - 1 values) -> the action vector fed back for
+/// the next step (mirror of `decode_action`). A box slot the last input
+/// state has (`anchor`: its action vector, `None` when `[MASK]`ed) is that box
+/// plus `anchor_step` x the output, corners re-ordered (the decoder predicts
+/// the motion); other slots are absolute (sigmoid centre and size).
+pub fn decode_action(raw: &[f32], anchor: Option<&[f32; ACTION_DIM]>, anchor_step: f32) -> [f32; ACTION_DIM] {
+    let mut v = [0f32; ACTION_DIM];
+    for i in 0..N_BOXES {
+        let r = &raw[4 * i..4 * i + 4];
+        let b = match anchor {
+            Some(a) if anchor_step > 0.0 && a[4 * N_BOXES + i] > 0.5 => {
+                let q: Vec<f32> = (0..4).map(|k| (a[4 * i + k] + anchor_step * r[k]).clamp(0.0, 1.0)).collect();
+                [q[0].min(q[2]), q[1].min(q[3]), q[0].max(q[2]), q[1].max(q[3])]
+            }
+            _ => {
+                let s: Vec<f32> = r.iter().map(|&x| sigmoid(x)).collect();
+                let (cx, cy, w, h) = (s[0], s[1], s[2], s[3]);
+                [cx - w * 0.5, cy - h * 0.5, cx + w * 0.5, cy + h * 0.5].map(|x| x.clamp(0.0, 1.0))
+            }
+        };
+        v[4 * i..4 * i + 4].copy_from_slice(&b);
+        v[4 * N_BOXES + i] = sigmoid(raw[4 * N_BOXES + i]);
+    }
+    v[5 * N_BOXES..5 * N_BOXES + STATE_DIM].copy_from_slice(&raw[5 * N_BOXES..5 * N_BOXES + STATE_DIM]);
+    v[ACTION_DIM - 1] = 1.0;
+    v
+}
+
+/// Box (xyxy) -> eight digits, two per coordinate (mirror of `box_digits`).
+pub fn box_digits(b: &[f32; 4]) -> [u32; TEXT_DIGITS] {
+    let mut d = [0u32; TEXT_DIGITS];
+    for k in 0..4 {
+        let q = (b[k].clamp(0.0, 1.0) * 99.0).round_ties_even() as u32;
+        d[2 * k] = q / 10;
+        d[2 * k + 1] = q % 10;
+    }
+    d
+}
+
+/// Eight digits -> box (mirror of `digits_box`).
+pub fn digits_box(d: &[u32; TEXT_DIGITS]) -> [f32; 4] {
+    let v: Vec<f32> = (0..4).map(|k| (d[2 * k] * 10 + d[2 * k + 1]) as f32 / 99.0).collect();
+    [v[0].min(v[2]), v[1].min(v[3]), v[0].max(v[2]), v[1].max(v[3])]
+}
+
+/// One input state of a step.
+#[derive(Debug, Clone)]
+pub struct StateInput {
+    /// Pooled Φ_V features (K, vision_width), or `None` for a `[MASK]` frame.
+    pub features: Option<Tensor>,
+    /// The action vector, or `None` for a `[MASK]` action.
+    pub action: Option<[f32; ACTION_DIM]>,
+    /// The action as digits (text mode).
+    pub digits: Option<[u32; TEXT_DIGITS]>,
+}
+
+/// How the next token is chosen.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Sampling {
+    /// The most likely token (the evaluation setting).
+    Greedy,
+    /// A draw from softmax(logits / temperature) with a seeded generator.
+    Seeded { seed: u64, temperature: f32 },
+}
+
+/// The output of one rollout step.
+#[derive(Debug, Clone)]
+pub struct StepOutput {
+    pub narration_ids: Vec<u32>,
+    /// The predicted action vector (decoded; in text mode built from the digits).
+    pub action: [f32; ACTION_DIM],
+    pub digits: Option<[u32; TEXT_DIGITS]>,
+    /// Hidden state at the generated `<ACT>` (width).
+    pub action_embedding: Vec<f32>,
+    /// Hidden states at the narration positions (n, width).
+    pub text_embedding: Vec<Vec<f32>>,
+}
+
+/// One predicted state.
+#[derive(Debug, Clone, Serialize)]
+pub struct StatePrediction {
+    /// Predicted hand boxes (normalized xyxy), those with presence > 0.5.
+    pub boxes: Vec<[f32; 4]>,
+    /// Presence probability of each box slot.
+    pub box_presence: Vec<f32>,
+    /// Predicted end-effector xyz and gripper (robot data).
+    pub robot_state: [f32; 4],
+    pub narration: String,
+    #[serde(skip)]
+    pub narration_ids: Vec<u32>,
+    /// Stage II's action condition: hidden state at the predicted `<ACT>`.
+    #[serde(skip)]
+    pub action_embedding: Vec<f32>,
+    /// Stage II's T_A condition: hidden states of the narration tokens.
+    #[serde(skip)]
+    pub text_embedding: Vec<Vec<f32>>,
+}
+
+/// Predictions for t = 2 and t = 3.
+#[derive(Debug, Clone, Serialize)]
+pub struct Prediction {
+    pub states: Vec<StatePrediction>,
+    /// The prompt was longer than the model reads and was cut.
+    pub prompt_truncated: bool,
+}
+
+/// Stage I: Φ_V, F, the autoregressive model, Φ_A and the action decoder.
+#[derive(Debug, Clone)]
+pub struct StageOne {
+    pub vision: VisionEncoder,
+    proj: Linear,
+    token_embed: Embedding,
+    pos_embed: Tensor,
+    blocks: Blocks,
+    ln_final: LayerNorm,
+    lm_head: Linear,
+    act_enc: Option<Mlp3>,
+    act_dec: Option<Mlp3>,
+    pub cfg: StageOneConfig,
+}
+
+/// A tiny deterministic generator (splitmix64) for seeded sampling.
+struct SplitMix(u64);
+
+impl SplitMix {
+    fn next_f32(&mut self) -> f32 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        ((z ^ (z >> 31)) >> 40) as f32 / (1u64 << 24) as f32
+    }
+}
+
+fn choose(logits: &[f32], allowed: Option<&[u32]>, sampling: Sampling, rng: &mut SplitMix) -> u32 {
+    let cand: Vec<(u32, f32)> = match allowed {
+        Some(ids) => ids.iter().map(|&i| (i, logits[i as usize])).collect(),
+        None => logits.iter().enumerate().map(|(i, &l)| (i as u32, l)).collect(),
+    };
+    // first maximum, as torch.argmax
+    let best = cand.iter().fold(cand[0], |b, &c| if c.1 > b.1 { c } else { b });
+    match sampling {
+        Sampling::Greedy => best.0,
+        Sampling::Seeded { temperature, .. } if temperature <= 0.0 => best.0,
+        Sampling::Seeded { temperature, .. } => {
+            let w: Vec<f32> = cand.iter().map(|c| ((c.1 - best.1) / temperature).exp()).collect();
+            let total: f32 = w.iter().sum();
+            let mut u = rng.next_f32() * total;
+            for (c, wi) in cand.iter().zip(&w) {
+                if u < *wi {
+                    return c.0;
+                }
+                u -= wi;
+            }
+            best.0
+        }
+    }
+}
+
+impl StageOne {
+    /// Weight-file kind written by `train/stage1_train.py`.
+    pub const KIND: &'static str = "stage1";
+
+    pub fn new(cfg: &StageOneConfig, vb: VarBuilder) -> Result<Self> {
+        cfg.validate()?;
+        let w = cfg.width;
+        let (act_enc, act_dec) = match cfg.action_mode {
+            ActionMode::Embedding => (
+                Some(Mlp3::new(ACTION_DIM, cfg.action_hidden, w, vb.pp("act_enc"))?),
+                Some(Mlp3::new(w, cfg.action_hidden, ACTION_DIM - 1, vb.pp("act_dec"))?),
+            ),
+            ActionMode::Text => (None, None),
+        };
+        Ok(StageOne {
+            vision: VisionEncoder::new(&cfg.clip, vb.pp("vision"))?,
+            proj: linear(cfg.clip.vision_width, w, vb.pp("proj"))?,
+            token_embed: embedding(cfg.vocab_size, w, vb.pp("token_embed"))?,
+            pos_embed: vb.get((cfg.max_seq(), w), "pos_embed")?,
+            blocks: Blocks::new(cfg.layers, w, cfg.heads, cfg.mlp_ratio, vb.clone())?,
+            ln_final: layer_norm(w, LN_EPS, vb.pp("ln_final"))?,
+            lm_head: linear_no_bias(w, cfg.vocab_size, vb.pp("lm_head"))?,
+            act_enc,
+            act_dec,
+            cfg: cfg.clone(),
+        })
+    }
+
+    /// Loads a Stage I weight file from its bytes (config and checksum checked).
+    pub fn from_bytes(bytes: &[u8], name: &str) -> Result<Self> {
+        let wf = WeightFile::parse(bytes, name, Self::KIND)?;
+        let cfg: StageOneConfig = wf.config(name)?;
+        StageOne::new(&cfg, wf.var_builder(&Device::Cpu)?)
+    }
+
+    /// Checks that `tok` is the tokenizer these weights were trained with.
+    pub fn check_tokenizer(&self, tok: &TextTokenizer) -> Result<()> {
+        let (c, s) = (&self.cfg, tok.special());
+        let ours = [c.pad_id, c.bos_id, c.eos_id, c.mask_id, c.act_id, c.img_start_id, c.img_end_id,
+            c.state_start_id, c.state_end_id, c.prompt_id, c.narr_id];
+        let theirs = [s.pad, s.bos, s.eos, s.mask, s.act, s.img_start, s.img_end, s.state_start, s.state_end,
+            s.prompt, s.narr];
+        let digits: Vec<u32> = (0..10).filter_map(|d| tok.token_id(&d.to_string())).collect();
+        if tok.vocab_size() != c.vocab_size || ours != theirs || digits != c.digit_ids {
+            return Err(Error::Invalid(format!(
+                "the tokenizer ({} ids) is not the one this Stage I model was trained with ({} ids); \
+                 use the tokenizer.json shipped with the weights",
+                tok.vocab_size(), c.vocab_size
+            )));
+        }
+        Ok(())
+    }
+
+    /// Pooled Φ_V features of frames.
+    ///
+    /// # Shapes
+    /// `images`: (b, 3, S, S) in [0, 1] -> (b, K, vision_width).
+    pub fn features(&self, images: &Tensor) -> Result<Tensor> {
+        Ok(pool_tokens(&self.vision.tokens(images)?, &self.cfg)?)
+    }
+
+    /// Φ_A of an action vector -> (width).
+    fn embed_action(&self, a: &[f32; ACTION_DIM]) -> Result<Tensor> {
+        let enc = self.act_enc.as_ref().ok_or_else(|| Error::Invalid("this model has no action encoder".into()))?;
+        let x = Tensor::from_slice(a, (1, ACTION_DIM), &Device::Cpu)?;
+        Ok(enc.forward(&x)?.squeeze(0)?)
+    }
+
+    /// Prefix ids up to and including `<NARR>` (mirror of `prefix_ids`).
+    pub fn prefix_ids(&self, states: &[StateInput], prompt: &[u32]) -> Result<Vec<u32>> {
+        let c = &self.cfg;
+        if states.len() != c.states {
+            return Err(Error::Invalid(format!("{} states given, the model reads {}", states.len(), c.states)));
+        }
+        let mut ids = vec![c.pad_id; c.narr_start() + 1];
+        ids[0] = c.bos_id;
+        for (s, st) in states.iter().enumerate() {
+            let p = 1 + s * c.state_len();
+            ids[p] = c.state_start_id;
+            ids[p + 1] = c.img_start_id;
+            ids[c.vision_slot(s) + c.vision_tokens()] = c.img_end_id;
+            let a0 = c.action_slot(s);
+            ids[a0] = c.act_id;
+            if c.action_mode == ActionMode::Text {
+                for k in 0..TEXT_DIGITS {
+                    ids[a0 + 1 + k] = match (&st.digits, &st.action) {
+                        (Some(d), Some(_)) => c.digit_ids[d[k] as usize],
+                        _ => c.mask_id,
+                    };
+                }
+            }
+            ids[p + c.state_len() - 1] = c.state_end_id;
+        }
+        let p0 = 1 + c.states * c.state_len();
+        ids[p0] = c.prompt_id;
+        for (k, &t) in prompt.iter().take(c.max_prompt_tokens).enumerate() {
+            ids[p0 + 1 + k] = t;
+        }
+        ids[c.narr_start()] = c.narr_id;
+        Ok(ids)
+    }
+
+    /// Input embeddings of the prefix (1, L, width), positions added.
+    fn embed_prefix(&self, states: &[StateInput], prompt: &[u32]) -> Result<Tensor> {
+        let c = &self.cfg;
+        let ids = self.prefix_ids(states, prompt)?;
+        let n = ids.len();
+        let x = self.token_embed.forward(&Tensor::new(ids, &Device::Cpu)?)?; // (L, w)
+        let mask_e = self.token_embed.forward(&Tensor::new(&[c.mask_id], &Device::Cpu)?)?; // (1, w)
+        let k = c.vision_tokens();
+        let mut parts = Vec::new();
+        let mut pos = 0;
+        for (s, st) in states.iter().enumerate() {
+            let v0 = c.vision_slot(s);
+            parts.push(x.narrow(0, pos, v0 - pos)?);
+            parts.push(match &st.features {
+                Some(f) => {
+                    let (fk, fc) = f.dims2()?;
+                    if (fk, fc) != (k, c.clip.vision_width) {
+                        return Err(Error::Invalid(format!("state {s}: features {fk}x{fc}, expected {k}x{}", c.clip.vision_width)));
+                    }
+                    self.proj.forward(f)?
+                }
+                None => mask_e.repeat((k, 1))?,
+            });
+            if c.action_mode == ActionMode::Embedding {
+                let a0 = c.action_slot(s);
+                parts.push(x.narrow(0, v0 + k, a0 - v0 - k)?);
+                parts.push(match &st.action {
+                    Some(a) => (x.i(a0)? + self.embed_action(a)?)?.unsqueeze(0)?,
+                    None => mask_e.clone(),
+                });
+                pos = a0 + 1;
+            } else {
+                pos = v0 + k;
+            }
+        }
+        parts.push(x.narrow(0, pos, n - pos)?);
+        let x = Tensor::cat(&parts, 0)?;
+        Ok((x + self.pos_embed.narrow(0, 0, n)?)?.unsqueeze(0)?)
+    }
+
+    /// Hidden states and logits of a whole sequence at once (no cache), for
+    /// tests against the PyTorch forward: `ids` is the full row (prefix +
+    /// tail), `states` fill the vision and action slots.
+    ///
+    /// # Shapes
+    /// -> (logits (L, vocab), hidden (L, width)).
+    pub fn forward_full(&self, states: &[StateInput], prompt: &[u32], tail: &[u32]) -> Result<(Tensor, Tensor)> {
+        let pre = self.embed_prefix(states, prompt)?;
+        let n = pre.dim(1)?;
+        if n + tail.len() > self.cfg.max_seq() {
+            return Err(Error::Invalid(format!("sequence of {} is longer than {}", n + tail.len(), self.cfg.max_seq())));
+        }
+        let x = if tail.is_empty() {
+            pre
+        } else {
+            let t = self.token_embed.forward(&Tensor::new(tail, &Device::Cpu)?)?;
+            let t = (t + self.pos_embed.narrow(0, n, tail.len())?)?.unsqueeze(0)?;
+            Tensor::cat(&[&pre, &t], 1)?
+        };
+        let h = self.ln_final.forward(&self.blocks.forward(&x, true)?)?.squeeze(0)?;
+        Ok((self.lm_head.forward(&h)?, h))
+    }
+
+    /// Feeds one token at position `pos` through the cached model -> hidden (width).
+    fn feed(&self, id: u32, pos: usize, caches: &mut [KvCache]) -> Result<Tensor> {
+        let x = self.token_embed.forward(&Tensor::new(&[id], &Device::Cpu)?)?;
+        let x = (x + self.pos_embed.narrow(0, pos, 1)?)?.unsqueeze(0)?;
+        Ok(self.ln_final.forward(&self.blocks.forward_cached(&x, caches)?)?.i((0, 0))?)
+    }
+
+    fn logits(&self, h: &Tensor) -> Result<Vec<f32>> {
+        Ok(self.lm_head.forward(&h.unsqueeze(0)?)?.squeeze(0)?.to_vec1::<f32>()?)
+    }
+
+    /// One rollout step: generates the narration of the next action, then
+    /// `<ACT>`, and decodes the next state's action (mirror of `generate`).
+    pub fn step(&self, states: &[StateInput], prompt: &[u32], sampling: Sampling) -> Result<StepOutput> {
+        let c = &self.cfg;
+        let x = self.embed_prefix(states, prompt)?;
+        let mut caches = self.blocks.new_caches();
+        let h = self.ln_final.forward(&self.blocks.forward_cached(&x, &mut caches)?)?;
+        let mut pos = x.dim(1)?;
+        let mut h_last = h.i((0, pos - 1))?;
+        let seed = match sampling {
+            Sampling::Seeded { seed, .. } => seed,
+            Sampling::Greedy => 0,
+        };
+        let mut rng = SplitMix(seed);
+        let mut narration_ids = Vec::new();
+        let mut text_embedding = Vec::new();
+        loop {
+            let next = if narration_ids.len() == c.max_narration_tokens {
+                c.act_id
+            } else {
+                choose(&self.logits(&h_last)?, None, sampling, &mut rng)
+            };
+            h_last = self.feed(next, pos, &mut caches)?;
+            pos += 1;
+            if next == c.act_id {
+                break;
+            }
+            narration_ids.push(next);
+            text_embedding.push(h_last.to_vec1::<f32>()?);
+        }
+        let action_embedding = h_last.to_vec1::<f32>()?;
+        let (action, digits) = match c.action_mode {
+            ActionMode::Embedding => {
+                let dec = self.act_dec.as_ref().ok_or_else(|| Error::Invalid("this model has no action decoder".into()))?;
+                let raw = dec.forward(&h_last.unsqueeze(0)?)?.squeeze(0)?.to_vec1::<f32>()?;
+                let anchor = states.last().and_then(|s| s.action.as_ref());
+                (decode_action(&raw, anchor, c.anchor_step), None)
+            }
+            ActionMode::Text => {
+                let mut d = [0u32; TEXT_DIGITS];
+                for k in 0..TEXT_DIGITS {
+                    let id = choose(&self.logits(&h_last)?, Some(&c.digit_ids), Sampling::Greedy, &mut rng);
+                    d[k] = c.digit_ids.iter().position(|&x| x == id).unwrap_or(0) as u32;
+                    if k + 1 < TEXT_DIGITS {
+                        h_last = self.feed(id, pos, &mut caches)?;
+                        pos += 1;
+                    }
+                }
+                let a = Action { boxes: vec![digits_box(&d)], robot_state: None };
+                (a.vector(c), Some(d))
+            }
+        };
+        Ok(StepOutput { narration_ids, action, digits, action_embedding, text_embedding })
+    }
+
+    /// The two-step CoSMo rollout from pooled features of the two input
+    /// frames (t = 0 may be `None`: the `[MASK]` state) and their actions
+    /// (`None`: no action history). The predicted t = 2 enters step 2 with
+    /// its predicted action and `frame2` (Stage II's predicted frame
+    /// features) or a `[MASK]` frame.
+    pub fn rollout(&self, feats: [Option<Tensor>; 2], actions: Option<[Action; 2]>, prompt: &[u32],
+                   frame2: Option<Tensor>, sampling: Sampling) -> Result<[StepOutput; 2]> {
+        let c = &self.cfg;
+        let [f0, f1] = feats;
+        let first_masked = f0.is_none();
+        let (a0, a1) = match &actions {
+            Some([a, b]) => {
+                a.validate()?;
+                b.validate()?;
+                (Some(a.clone()), Some(b.clone()))
+            }
+            None => (None, None),
+        };
+        let input = |f: Option<Tensor>, a: &Option<Action>, masked: bool| StateInput {
+            features: f,
+            action: if masked { None } else { a.as_ref().map(|a| a.vector(c)) },
+            digits: a.as_ref().and_then(|a| a.boxes.first()).map(box_digits),
+        };
+        let s1 = input(f1.clone(), &a1, false);
+        let first: Vec<StateInput> = if c.states == 2 {
+            vec![input(f0, &a0, first_masked), s1.clone()]
+        } else {
+            vec![s1.clone()]
+        };
+        let out1 = self.step(&first, prompt, sampling)?;
+        let hat = StateInput { features: frame2, action: Some(out1.action), digits: out1.digits };
+        let second = if c.states == 2 { vec![s1, hat] } else { vec![hat] };
+        let sampling2 = match sampling {
+            Sampling::Seeded { seed, temperature } => Sampling::Seeded { seed: seed.wrapping_add(1), temperature },
+            g => g,
+        };
+        let out2 = self.step(&second, prompt, sampling2)?;
+        Ok([out1, out2])
+    }
+
+    /// Predicts t = 2 and t = 3 from two frames ((S, S, 3) u8 at the model's
+    /// resolution, oldest first), their hand boxes (or none) and a prompt.
+    /// An empty prompt is refused; one longer than `max_prompt_tokens` is cut
+    /// (`prompt_truncated` says so).
+    pub fn predict(&self, tok: &TextTokenizer, frames: [&[u8]; 2], boxes: Option<[Vec<[f32; 4]>; 2]>, prompt: &str,
+                   sampling: Sampling) -> Result<Prediction> {
+        self.check_tokenizer(tok)?;
+        if prompt.trim().is_empty() {
+            return Err(Error::Invalid("the prompt is empty; say what the hand should do".into()));
+        }
+        let enc = tok.encode_prompt(prompt, self.cfg.max_prompt_tokens)?;
+        let s = self.cfg.clip.image_size;
+        let images = frames_to_tensor(&frames, s)?;
+        let feats = self.features(&images)?;
+        let actions = boxes.map(|[a, b]| [Action { boxes: a, robot_state: None }, Action { boxes: b, robot_state: None }]);
+        let out = self.rollout([Some(feats.i(0)?), Some(feats.i(1)?)], actions, &enc.ids, None, sampling)?;
+        let states = out
+            .into_iter()
+            .map(|o| self.state_prediction(tok, o))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Prediction { states, prompt_truncated: enc.truncated })
+    }
+
+    /// Readable form of a step's output.
+    pub fn state_prediction(&self, tok: &TextTokenizer, o: StepOutput) -> Result<StatePrediction> {
+        let c = &self.cfg;
+        let a = &o.action;
+        let presence: Vec<f32> = (0..N_BOXES).map(|i| a[4 * N_BOXES + i]).collect();
+        let mut boxes: Vec<[f32; 4]> = (0..N_BOXES)
+            .filter(|&i| presence[i] > 0.5)
+            .map(|i| [a[4 * i], a[4 * i + 1], a[4 * i + 2], a[4 * i + 3]])
+            .collect();
+        if boxes.is_empty() {
+            // the decoder always places a first box; report it when no slot is confident
+            boxes.push([a[0], a[1], a[2], a[3]]);
+        }
+        let mut robot_state = [0f32; 4];
+        for k in 0..STATE_DIM {
+            robot_state[k] = a[5 * N_BOXES + k] * c.state_scale[k] + c.state_mean[k];
+        }
+        Ok(StatePrediction {
+            boxes,
+            box_presence: presence,
+            robot_state,
+            narration: tok.decode(&o.narration_ids)?,
+            narration_ids: o.narration_ids,
+            action_embedding: o.action_embedding,
+            text_embedding: o.text_embedding,
+        })
+    }
+}
+
+/// The first box of an action vector.
+pub fn first_box(a: &[f32; ACTION_DIM]) -> [f32; 4] {
+    [a[0], a[1], a[2], a[3]]
+}

@@ -1,0 +1,64 @@
+//! Input frames from image files: sizes, colour conversion and refusals.
+
+use egopm::frames::{decode_frame, decode_pair, MAX_PIXELS};
+
+fn png(img: &image::DynamicImage) -> Vec<u8> {
+    let mut out = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut out, image::ImageFormat::Png).unwrap();
+    out.into_inner()
+}
+
+#[test]
+fn frames_of_any_size_and_colour_become_rgb_squares() {
+    let rgb = image::DynamicImage::ImageRgb8(image::RgbImage::from_pixel(64, 64, image::Rgb([10, 20, 30])));
+    let f = decode_frame(&png(&rgb), "a.png", 64).unwrap();
+    assert_eq!(f.rgb.len(), 64 * 64 * 3);
+    assert_eq!(&f.rgb[..3], &[10, 20, 30]);
+    assert!(f.notes.is_empty(), "{:?}", f.notes);
+    let gray = image::DynamicImage::ImageLuma8(image::GrayImage::from_pixel(30, 50, image::Luma([77])));
+    let f = decode_frame(&png(&gray), "g.png", 64).unwrap();
+    assert_eq!(&f.rgb[..3], &[77, 77, 77]);
+    assert!(f.notes.iter().any(|n| n.contains("grayscale")) && f.notes.iter().any(|n| n.contains("resized from 30x50")));
+    // alpha is composited on black
+    let rgba = image::DynamicImage::ImageRgba8(image::RgbaImage::from_pixel(64, 64, image::Rgba([200, 100, 50, 0])));
+    let f = decode_frame(&png(&rgba), "t.png", 64).unwrap();
+    assert_eq!(&f.rgb[..3], &[0, 0, 0]);
+    assert!(f.notes.iter().any(|n| n.contains("alpha")));
+    let [_, b] = decode_pair((&png(&rgb), "a"), (&png(&gray), "g"), 64).unwrap();
+    assert!(b.notes.iter().any(|n| n.contains("differ in size")), "{:?}", b.notes);
+}
+
+#[test]
+fn huge_images_are_refused_before_decoding() {
+    // a PNG header claiming 5000x5000 with no pixel data: refused from the header alone
+    let mut bytes = png(&image::DynamicImage::ImageRgb8(image::RgbImage::new(1, 1)));
+    bytes[16..20].copy_from_slice(&5000u32.to_be_bytes());
+    bytes[20..24].copy_from_slice(&5000u32.to_be_bytes());
+    // fix the IHDR CRC so the header reads as valid
+    let crc = crc32(&bytes[12..29]);
+    bytes[29..33].copy_from_slice(&crc.to_be_bytes());
+    let e = decode_frame(&bytes, "huge.png", 64).unwrap_err().to_string();
+    assert!(e.contains("25.0 megapixels") && e.contains(&(MAX_PIXELS / 1_000_000).to_string()), "{e}");
+}
+
+#[test]
+fn not_images_and_corrupt_images_are_clear_errors() {
+    let e = decode_frame(b"hello", "x.png", 64).unwrap_err().to_string();
+    assert!(e.contains("x.png") && e.contains("not an image"), "{e}");
+    let e = decode_frame(b"", "empty.png", 64).unwrap_err().to_string();
+    assert!(e.contains("empty"), "{e}");
+    let good = png(&image::DynamicImage::ImageRgb8(image::RgbImage::from_pixel(64, 64, image::Rgb([1, 2, 3]))));
+    let e = decode_frame(&good[..good.len() - 20], "cut.png", 64).unwrap_err().to_string();
+    assert!(e.contains("cut.png") && e.contains("corrupt"), "{e}");
+}
+
+fn crc32(data: &[u8]) -> u32 {
+    let mut c = !0u32;
+    for &b in data {
+        c ^= b as u32;
+        for _ in 0..8 {
+            c = if c & 1 != 0 { 0xEDB8_8320 ^ (c >> 1) } else { c >> 1 };
+        }
+    }
+    !c
+}

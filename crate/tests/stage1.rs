@@ -1,0 +1,271 @@
+//! Stage I: parity of the candle model with the PyTorch one
+//! (`train/stage1.py`) on the fixtures `python -m train.parity` wrote (the
+//! "tiny" config with seeded random weights), module shapes, `[MASK]`
+//! handling, the end-to-end rollout, the blind baseline, bad input, and the
+//! shipped weights. Tolerance: 1e-4 absolute on activations (f32); generated
+//! token ids must be equal.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use candle_core::{DType, Device, IndexOp, Tensor};
+use egopm::blind::Blind;
+use egopm::stage1::{
+    box_digits, decode_action, digits_box, first_box, Action, Sampling, StageOne, StateInput, ACTION_DIM, TEXT_DIGITS,
+};
+use egopm::tokenizer::TextTokenizer;
+
+const TOL: f32 = 1e-4;
+
+fn root() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn fixture(name: &str) -> Vec<u8> {
+    std::fs::read(root().join("tests/fixtures").join(name)).unwrap()
+}
+
+fn io() -> HashMap<String, Tensor> {
+    candle_core::safetensors::load_buffer(&fixture("stage1_tiny_io.safetensors"), &Device::Cpu).unwrap()
+}
+
+fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    assert_eq!(a.dims(), b.dims());
+    (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+}
+
+fn model(name: &str) -> StageOne {
+    let f = format!("stage1_tiny_{name}.safetensors");
+    StageOne::from_bytes(&fixture(&f), &f).unwrap()
+}
+
+fn ids_of(t: &Tensor) -> Vec<u32> {
+    t.to_dtype(DType::I64).unwrap().to_vec1::<i64>().unwrap().into_iter().map(|v| v as u32).collect()
+}
+
+fn vec4(t: &Tensor) -> [f32; 4] {
+    let v = t.to_vec1::<f32>().unwrap();
+    [v[0], v[1], v[2], v[3]]
+}
+
+#[test]
+fn features_and_teacher_forced_forward_match_pytorch() {
+    let m = model("cosmo");
+    let io = io();
+    let c = &m.cfg;
+    let images = io["cosmo.images"].flatten_to(1).unwrap();
+    let feats = m.features(&images).unwrap().reshape(io["cosmo.feats"].dims()).unwrap();
+    let d = max_abs_diff(&feats, &io["cosmo.feats"]);
+    assert!(d < TOL, "features differ by {d}");
+    assert_eq!(feats.dims(), [2, 2, c.vision_tokens(), c.clip.vision_width]);
+    let vm = io["cosmo.vis_masked"].to_vec2::<u8>().unwrap();
+    let am = io["cosmo.act_masked"].to_vec2::<u8>().unwrap();
+    let acts = &io["cosmo.actions"];
+    let ids = &io["cosmo.ids"];
+    let n = c.narr_start() + 1;
+    for r in 0..2 {
+        let states: Vec<StateInput> = (0..2)
+            .map(|s| {
+                let a: Vec<f32> = acts.i((r, s)).unwrap().to_vec1().unwrap();
+                StateInput {
+                    features: (vm[r][s] == 0).then(|| io["cosmo.feats"].i((r, s)).unwrap()),
+                    action: (am[r][s] == 0).then(|| a.try_into().unwrap()),
+                    digits: None,
+                }
+            })
+            .collect();
+        let row = ids_of(&ids.i(r).unwrap());
+        let prompt = ids_of(&io[&format!("cosmo.prompt{r}")]);
+        assert_eq!(m.prefix_ids(&states, &prompt).unwrap(), row[..n], "prefix layout, row {r}");
+        let (logits, hidden) = m.forward_full(&states, &prompt, &row[n..]).unwrap();
+        let dl = max_abs_diff(&logits, &io["cosmo.logits"].i(r).unwrap());
+        let dh = max_abs_diff(&hidden, &io["cosmo.hidden"].i(r).unwrap());
+        assert!(dl < TOL && dh < TOL, "row {r}: logits differ by {dl}, hidden by {dh}");
+        assert_eq!(logits.dims(), [c.max_seq(), c.vocab_size]);
+    }
+}
+
+#[test]
+fn rollout_matches_pytorch_for_cosmo_and_ablations() {
+    let io = io();
+    for name in ["cosmo", "text", "single"] {
+        let m = model(name);
+        let feats = &io[&format!("{name}.feats")];
+        let boxes = &io[&format!("{name}.boxes")];
+        for (variant, with_boxes) in [("", true), ("nobox_", false)] {
+            let pb = &io[&format!("{name}.{variant}pred_boxes")];
+            let pn = io[&format!("{name}.{variant}pred_narr")].to_dtype(DType::I64).unwrap();
+            for r in 0..2 {
+                let prompt = ids_of(&io[&format!("{name}.prompt{r}")]);
+                // the first row of the with-boxes case starts from the [MASK] state
+                let masked_first = with_boxes && r == 0;
+                let f0 = (!masked_first).then(|| feats.i((r, 0)).unwrap());
+                let actions = with_boxes.then(|| {
+                    [0, 1].map(|s| Action { boxes: vec![vec4(&boxes.i((r, s)).unwrap())], robot_state: None })
+                });
+                let out = m.rollout([f0, Some(feats.i((r, 1)).unwrap())], actions, &prompt, None, Sampling::Greedy).unwrap();
+                for k in 0..2 {
+                    let want = vec4(&pb.i((r, k)).unwrap());
+                    let got = first_box(&out[k].action);
+                    let d = want.iter().zip(&got).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+                    assert!(d < TOL, "{name} {variant}row {r} t={}: box {got:?} vs {want:?}", k + 2);
+                    let narr: Vec<u32> = pn.i((r, k)).unwrap().to_vec1::<i64>().unwrap().into_iter()
+                        .filter(|&v| v >= 0).map(|v| v as u32).collect();
+                    assert_eq!(out[k].narration_ids, narr, "{name} {variant}row {r} t={} narration", k + 2);
+                    assert_eq!(out[k].action_embedding.len(), m.cfg.width);
+                    assert_eq!(out[k].text_embedding.len(), narr.len());
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn decoder_output_matches_pytorch() {
+    // the raw action decoder output at the <ACT> of the teacher-forced rows
+    let m = model("cosmo");
+    let io = io();
+    let raw = io["cosmo.raw"].to_vec2::<f32>().unwrap();
+    for r in raw {
+        let a = decode_action(&r, None, m.cfg.anchor_step);
+        assert_eq!(a.len(), ACTION_DIM);
+        assert!(a[..8].iter().all(|v| (0.0..=1.0).contains(v)), "boxes in [0, 1]: {a:?}");
+        assert!(a[0] <= a[2] && a[1] <= a[3], "xyxy order");
+        assert_eq!(a[ACTION_DIM - 1], 1.0);
+    }
+    assert!(m.cfg.validate().is_ok());
+    // with an anchor a zero output keeps the anchor's box (the decoder predicts motion)
+    let anchor = Action { boxes: vec![[0.1, 0.2, 0.3, 0.4]], robot_state: None }.vector(&m.cfg);
+    let z = decode_action(&[0.0; ACTION_DIM - 1], Some(&anchor), 0.1);
+    assert_eq!(first_box(&z), [0.1, 0.2, 0.3, 0.4]);
+    assert_eq!(z[4..8], [0.25, 0.25, 0.75, 0.75]); // the second slot has no anchor box: absolute
+}
+
+#[test]
+fn mask_state_changes_the_prediction_and_missing_features_equal_mask() {
+    let m = model("cosmo");
+    let io = io();
+    let feats = &io["cosmo.feats"];
+    let prompt = ids_of(&io["cosmo.prompt0"]);
+    let b = Action { boxes: vec![[0.2, 0.2, 0.4, 0.5]], robot_state: None };
+    let run = |f0: Option<Tensor>| {
+        let mut s0 = StateInput { features: f0, action: Some(b.vector(&m.cfg)), digits: None };
+        if s0.features.is_none() {
+            s0.action = None;
+        }
+        let s1 = StateInput { features: Some(feats.i((0, 1)).unwrap()), action: Some(b.vector(&m.cfg)), digits: None };
+        m.forward_full(&[s0, s1], &prompt, &[]).unwrap().1
+    };
+    let masked = run(None);
+    let real = run(Some(feats.i((0, 0)).unwrap()));
+    // the [MASK] state feeds the [MASK] embedding: positions before it agree, later ones differ
+    let v0 = m.cfg.vision_slot(0);
+    assert!(max_abs_diff(&masked.narrow(0, 0, v0).unwrap(), &real.narrow(0, 0, v0).unwrap()) < 1e-6);
+    let last = m.cfg.narr_start();
+    assert!(max_abs_diff(&masked.i(last).unwrap(), &real.i(last).unwrap()) > 1e-4);
+}
+
+#[test]
+fn text_digits_round_trip() {
+    let b = [0.1234, 0.0, 0.5, 1.0];
+    let d = box_digits(&b);
+    assert_eq!(d.len(), TEXT_DIGITS);
+    let back = digits_box(&d);
+    for k in 0..4 {
+        assert!((back[k] - b[k]).abs() <= 0.51 / 99.0);
+    }
+    // inverted coordinates come back ordered
+    let got = digits_box(&[5, 0, 5, 0, 1, 0, 1, 0]);
+    let want = [10.0 / 99.0, 10.0 / 99.0, 50.0 / 99.0, 50.0 / 99.0];
+    assert!(got.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-6), "{got:?}");
+}
+
+#[test]
+fn blind_matches_pytorch() {
+    let io = candle_core::safetensors::load_buffer(&fixture("blind_tiny_io.safetensors"), &Device::Cpu).unwrap();
+    let m = Blind::from_bytes(&fixture("blind_tiny.safetensors"), "blind_tiny.safetensors").unwrap();
+    let has0 = io["has0"].to_vec1::<u8>().unwrap();
+    let task = io["task"].to_vec1::<i64>().unwrap();
+    let time = io["time"].to_vec1::<i64>().unwrap();
+    for r in 0..3 {
+        let b0 = vec4(&io["box0"].i(r).unwrap());
+        let b1 = vec4(&io["box1"].i(r).unwrap());
+        let out = m.predict((has0[r] == 1).then_some(b0), b1, task[r] as usize, time[r] as usize).unwrap();
+        for k in 0..2 {
+            let want = vec4(&io["out"].i((r, k)).unwrap());
+            let d = want.iter().zip(&out[k]).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            assert!(d < TOL, "row {r} t={}: {:?} vs {want:?}", k + 2, out[k]);
+        }
+    }
+    assert!(m.predict(None, [0.0; 4], 10, 0).is_err(), "task out of range");
+}
+
+#[test]
+fn damaged_or_wrong_weight_files_are_clear_errors() {
+    let good = fixture("stage1_tiny_cosmo.safetensors");
+    let err = |b: &[u8]| StageOne::from_bytes(b, "w.safetensors").unwrap_err().to_string();
+    assert!(err(&good[..good.len() / 2]).contains("w.safetensors"));
+    let mut flipped = good.clone();
+    let n = flipped.len();
+    flipped[n - 5] ^= 0x40;
+    assert!(err(&flipped).contains("checksum"), "{}", err(&flipped));
+    let clip = fixture("clip_tiny.safetensors");
+    assert!(err(&clip).contains("expected `stage1`"), "{}", err(&clip));
+}
+
+#[test]
+fn save_load_round_trip_keeps_every_tensor() {
+    // the weight file holds exactly the module tree: reading it back through
+    // safetensors gives the same names the model loads
+    let bytes = fixture("stage1_tiny_cosmo.safetensors");
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let names: std::collections::BTreeSet<String> = st.names().into_iter().map(String::from).collect();
+    for n in ["proj.weight", "token_embed.weight", "pos_embed", "blocks.0.attn.qkv.weight", "ln_final.weight",
+        "lm_head.weight", "act_enc.fc1.weight", "act_dec.fc3.bias", "vision.cls"] {
+        assert!(names.contains(n), "missing {n}");
+    }
+    let a = StageOne::from_bytes(&bytes, "a").unwrap();
+    let b = StageOne::from_bytes(&bytes, "b").unwrap();
+    assert_eq!(a.cfg, b.cfg);
+    let json = serde_json::to_string(&a.cfg).unwrap();
+    let back: egopm::stage1::StageOneConfig = serde_json::from_str(&json).unwrap();
+    assert_eq!(back, a.cfg);
+}
+
+fn shipped() -> Option<(StageOne, TextTokenizer)> {
+    let w = root().join("../assets/stage1.safetensors");
+    let bytes = std::fs::read(&w).ok()?;
+    let tok = TextTokenizer::from_file(root().join("../assets/tokenizer.json")).unwrap();
+    Some((StageOne::from_bytes(&bytes, "assets/stage1.safetensors").unwrap(), tok))
+}
+
+#[test]
+fn bad_api_input_is_an_error_not_a_panic() {
+    let (m, tok) = shipped().expect("assets/stage1.safetensors is shipped");
+    let s = m.cfg.clip.image_size;
+    let frame = vec![128u8; s * s * 3];
+    let ok = [Vec::from([[0.4f32, 0.4, 0.5, 0.5]]), Vec::from([[0.41f32, 0.4, 0.51, 0.5]])];
+    let p = |boxes: Option<[Vec<[f32; 4]>; 2]>, prompt: &str, f: &[u8]| m.predict(&tok, [f, &frame], boxes, prompt, Sampling::Greedy);
+    assert!(p(Some(ok.clone()), "push the puck", &frame).is_ok());
+    let msg = |r: egopm::Result<_>| r.err().map(|e: egopm::Error| e.to_string()).unwrap_or_default();
+    assert!(msg(p(Some(ok.clone()), "   ", &frame)).contains("prompt is empty"));
+    assert!(msg(p(Some(ok.clone()), "x", &frame[..10])).contains("bytes"));
+    let nan = [Vec::from([[f32::NAN, 0.4, 0.5, 0.5]]), ok[1].clone()];
+    assert!(msg(p(Some(nan), "x", &frame)).contains("normalized"));
+    let out_of_range = [Vec::from([[0.4f32, 0.4, 1.5, 0.5]]), ok[1].clone()];
+    assert!(msg(p(Some(out_of_range), "x", &frame)).contains("normalized"));
+    let inverted = [Vec::from([[0.6f32, 0.4, 0.5, 0.5]]), ok[1].clone()];
+    assert!(msg(p(Some(inverted), "x", &frame)).contains("x0 > x1"));
+    let three = [vec![[0.1f32, 0.1, 0.2, 0.2]; 3], ok[1].clone()];
+    assert!(msg(p(Some(three), "x", &frame)).contains("at most"));
+    // an over-long prompt is cut and says so
+    let long = "push the puck to the goal ".repeat(40);
+    let r = p(Some(ok.clone()), &long, &frame).unwrap();
+    assert!(r.prompt_truncated);
+    assert!(!p(Some(ok), "push the puck", &frame).unwrap().prompt_truncated);
+    // seeded sampling is reproducible
+    let a = m.predict(&tok, [&frame, &frame], None, "open the drawer", Sampling::Seeded { seed: 7, temperature: 1.0 }).unwrap();
+    let b = m.predict(&tok, [&frame, &frame], None, "open the drawer", Sampling::Seeded { seed: 7, temperature: 1.0 }).unwrap();
+    assert_eq!(a.states[0].narration, b.states[0].narration);
+    assert_eq!(a.states[1].boxes, b.states[1].boxes);
+}

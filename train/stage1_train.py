@@ -1,0 +1,316 @@
+"""Train Stage I (the autoregressive model with the action intent encoder and
+decoder) with the two-step CoSMo rollout of Algorithm 1, on the frozen CLIP's
+vision features.
+
+    python -m train.stage1_train --config base [--steps N] [--out DIR] [--export FILE]
+    python -m train.stage1_train --config smoke        # under a minute, for CI
+
+Configs: base (the shipped model), no-cosmo and text-action (the ablations),
+tiny/smoke (a small model for tests). Progress lines with loss and ETA;
+checkpoints (resumable: rerun the same command) and loss.csv in --out
+(default $EGOPM_CACHE/runs/stage1-<config>); weights exported as safetensors
+(kind "stage1", config in the header) to --export (default
+assets/stage1.safetensors for base). At the end it evaluates Hand IoU and
+narration accuracy on --eval-windows test windows (the official numbers come
+from `egopm eval stage1`).
+
+L_CoSMo = L_lang,1 + λ1·L_act,1 + L_lang,2 + λ1·L_act,2 with
+L_act = L1 + λ2·(1 - GIoU) on the present boxes + L1 on the normalized robot
+state + BCE on box presence (our addition: the number of hands varies in
+human video; in Meta-World it is always one gripper box).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from .data import Dataset
+from .losses import LAMBDA1, LAMBDA2, action_loss, cosmo_loss, giou
+from .stage1 import (ACTION_DIM, N_BOXES, PRESETS, TEXT_DIGITS, StageOne, StageOneConfig, action_slot,
+                     action_vector, box_digits, decode_action, prefix_ids, predict, presence_logits)
+from .stage1_data import ROOT, Split, cache_dir, default_data, load_vision
+from .tokenizer import load as load_tokenizer
+from .weights import save_weights
+
+P_MASK_T0 = 0.15  # extra [MASK] at t = 0, so the model also works without history
+P_NO_BOXES = 0.1  # no action history: both input actions masked
+P_FRAME_STEP2 = 0.5  # step 2 sees the true frame at t = 2 (else [MASK])
+P_NO_STATE = 0.5  # input actions without the robot state (boxes only, as `egopm predict` gives them)
+
+RUN_PRESETS = {
+    # name: (model preset, steps, batch)
+    "base": ("base", 2400, 32),
+    "no-cosmo": ("no-cosmo", 2400, 32),
+    "text-action": ("text-action", 2400, 32),
+    "smoke": ("tiny", 60, 16),
+}
+
+
+def make_config(preset: str, clip_cfg, vocab_size: int) -> StageOneConfig:
+    return StageOneConfig(clip=clip_cfg, vocab_size=vocab_size, **PRESETS[preset]).validate()
+
+
+def gather_states(sp: Split, frames: np.ndarray, cfg: StageOneConfig, has_state: np.ndarray | None = None):
+    """frames (b, S) global indices (-1 = none) -> feats (b, S, K, Cv) f32,
+    actions (b, S, ACTION_DIM); `has_state` (b,) False drops the robot state."""
+    f = torch.from_numpy(np.maximum(frames, 0))
+    feats = sp.feats[f].float()
+    b, s = frames.shape
+    hs = None if has_state is None else torch.from_numpy(np.repeat(has_state, s))
+    acts = action_vector(sp.boxes[f].reshape(b * s, N_BOXES, 4), sp.present[f].reshape(b * s, N_BOXES),
+                         sp.ee[f].reshape(b * s, 3), sp.grip[f].reshape(b * s), cfg, hs).reshape(b, s, ACTION_DIM)
+    return feats, acts
+
+
+def tail_and_targets(cfg: StageOneConfig, prefix: torch.Tensor, narr: list, digits: torch.Tensor | None):
+    """Full ids (b, max_seq), LM targets (b, max_seq) (-100 = ignored) and the
+    input position of each row's output <ACT>."""
+    b = prefix.shape[0]
+    ids = torch.full((b, cfg.max_seq), cfg.pad_id, dtype=torch.long)
+    ids[:, : prefix.shape[1]] = prefix
+    tgt = torch.full((b, cfg.max_seq), -100, dtype=torch.long)
+    act_pos = torch.zeros(b, dtype=torch.long)
+    s0 = cfg.narr_start + 1
+    digit_ids = torch.tensor(cfg.digit_ids)
+    for r, n_ids in enumerate(narr):
+        n = len(n_ids)
+        ids[r, s0:s0 + n] = torch.tensor(n_ids, dtype=torch.long)
+        ids[r, s0 + n] = cfg.act_id
+        act_pos[r] = s0 + n
+        last = s0 + n
+        if digits is not None:
+            ids[r, s0 + n + 1: s0 + n + 1 + TEXT_DIGITS] = digit_ids[digits[r]]
+            last += TEXT_DIGITS
+        tgt[r, cfg.narr_start:last] = ids[r, cfg.narr_start + 1:last + 1]
+    return ids, tgt, act_pos
+
+
+def step_loss(model: StageOne, sp: Split, cfg, prompts, frames, vis_masked, act_masked, actions_override,
+              digits_override, target_frames, lambda2: float, has_state=None):
+    """One rollout step. Returns (lang loss, act loss, the predicted action
+    vector or None, predicted digits (b, 8) or None)."""
+    feats, acts = gather_states(sp, frames, cfg, has_state)
+    if actions_override is not None:
+        for s, a in actions_override.items():
+            acts[:, s] = a
+    tf = torch.from_numpy(target_frames)
+    text = cfg.action_mode == "text"
+    digits_in = None
+    if text:
+        digits_in = box_digits(sp.boxes[torch.from_numpy(np.maximum(frames, 0))][:, :, 0])  # (b, S, 8)
+        for s, d in (digits_override or {}).items():
+            digits_in[:, s] = d
+    prefix = prefix_ids(cfg, prompts, digits_in, torch.from_numpy(act_masked))
+    narr = [sp.narr_ids[int(t)] for t in target_frames]
+    ids, tgt, act_pos = tail_and_targets(cfg, prefix, narr, box_digits(sp.boxes[tf, 0]) if text else None)
+    logits, h = model(ids, feats, torch.from_numpy(vis_masked), acts, torch.from_numpy(act_masked))
+    lang = F.cross_entropy(logits.flatten(0, 1), tgt.flatten(), ignore_index=-100)
+    b = ids.shape[0]
+    if text:
+        digit_ids = torch.tensor(cfg.digit_ids)
+        pos = act_pos[:, None] + torch.arange(TEXT_DIGITS)[None]
+        dl = logits[torch.arange(b)[:, None], pos][..., digit_ids]  # (b, 8, 10)
+        return lang, torch.zeros(()), None, dl.argmax(-1)
+    raw = model.decode(h[torch.arange(b), act_pos])
+    last = cfg.states - 1
+    pred = decode_action(raw, cfg, acts[:, last], ~torch.from_numpy(act_masked[:, last]))
+    gt = acts_target(sp, tf, cfg)
+    pb = pred[:, : 4 * N_BOXES].reshape(b, N_BOXES, 4)
+    present = sp.present[tf]
+    act = action_loss(pb, sp.boxes[tf], present, pred[:, 5 * N_BOXES: 5 * N_BOXES + 4],
+                      gt[:, 5 * N_BOXES: 5 * N_BOXES + 4], lambda2)
+    act = act + F.binary_cross_entropy_with_logits(presence_logits(raw), present.float())
+    return lang, act, pred, None
+
+
+def acts_target(sp: Split, tf: torch.Tensor, cfg) -> torch.Tensor:
+    return action_vector(sp.boxes[tf], sp.present[tf], sp.ee[tf], sp.grip[tf], cfg)
+
+
+def cosmo_step(model: StageOne, sp: Split, widx: np.ndarray, rng: np.random.Generator, lambda1=LAMBDA1,
+               lambda2=LAMBDA2):
+    """L_CoSMo on a batch of windows (Algorithm 1's Stage I loop)."""
+    cfg = model.cfg
+    W = sp.windows[widx]
+    b = len(W)
+    prompts = [sp.prompt_ids[e] for e in W[:, 0]]
+    no_boxes = rng.random(b) < P_NO_BOXES
+    mask_t0 = (W[:, 1] < 0) | (rng.random(b) < P_MASK_T0)
+    f2_masked = rng.random(b) >= P_FRAME_STEP2
+    has_state = rng.random(b) >= P_NO_STATE
+    no = np.zeros(b, dtype=bool)
+    if cfg.states == 2:
+        fr1, vm1, am1 = np.stack([W[:, 1], W[:, 2]], 1), np.stack([mask_t0, no], 1), np.stack([mask_t0 | no_boxes, no_boxes], 1)
+        fr2, vm2, am2 = np.stack([W[:, 2], W[:, 3]], 1), np.stack([no, f2_masked], 1), np.stack([no_boxes, no], 1)
+        s_hat = 1
+    else:
+        fr1, vm1, am1 = W[:, 2:3], no[:, None], no_boxes[:, None]
+        fr2, vm2, am2 = W[:, 3:4], f2_masked[:, None], no[:, None]
+        s_hat = 0
+    lang1, act1, pred1, dig1 = step_loss(model, sp, cfg, prompts, fr1, vm1, am1, None, None, W[:, 3], lambda2, has_state)
+    over = None if pred1 is None else {s_hat: pred1}
+    dover = None if dig1 is None else {s_hat: dig1}
+    lang2, act2, _, _ = step_loss(model, sp, cfg, prompts, fr2, vm2, am2, over, dover, W[:, 4], lambda2, has_state)
+    loss = cosmo_loss(lang1, act1, lang2, act2, lambda1)
+    return loss, {"lang1": lang1.item(), "act1": act1.item(), "lang2": lang2.item(), "act2": act2.item()}
+
+
+def box_iou(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    ix = (torch.minimum(a[..., 2], b[..., 2]) - torch.maximum(a[..., 0], b[..., 0])).clamp(min=0)
+    iy = (torch.minimum(a[..., 3], b[..., 3]) - torch.maximum(a[..., 1], b[..., 1])).clamp(min=0)
+    inter = ix * iy
+    area = lambda x: (x[..., 2] - x[..., 0]).clamp(min=0) * (x[..., 3] - x[..., 1]).clamp(min=0)
+    return inter / (area(a) + area(b) - inter).clamp(min=1e-9)
+
+
+def predict_windows(model: StageOne, sp: Split, W: np.ndarray):
+    """Greedy two-step prediction (`stage1.predict`) for windows W (rows of
+    sp.windows), from the input frames' first boxes."""
+    f = torch.from_numpy(np.maximum(W[:, 1:3], 0))
+    return predict(model, sp.feats[f].float(), torch.from_numpy(W[:, 1] < 0), sp.boxes[f][:, :, 0],
+                   [sp.prompt_ids[e] for e in W[:, 0]])
+
+
+def evaluate(model: StageOne, sp: Split, n: int | None, seed: int = 0, batch: int = 128) -> dict:
+    model.eval()
+    idx = np.arange(len(sp.windows)) if n is None or n >= len(sp.windows) else \
+        np.sort(np.random.default_rng(seed).permutation(len(sp.windows))[:n])
+    ious, exact, tok_acc = [[], []], [[], []], [[], []]
+    for s in range(0, len(idx), batch):
+        W = sp.windows[idx[s:s + batch]]
+        boxes, narr = predict_windows(model, sp, W)
+        for k in range(2):
+            tf = torch.from_numpy(W[:, 3 + k])
+            ious[k] += box_iou(boxes[:, k], sp.boxes[tf, 0]).tolist()
+            for r, t in enumerate(W[:, 3 + k]):
+                gt = sp.narr_ids[int(t)]
+                p = narr[k][r]
+                exact[k].append(p == gt)
+                tok_acc[k].append(sum(1 for i, g in enumerate(gt) if i < len(p) and p[i] == g) / max(len(gt), 1))
+    model.train()
+    m = lambda v: float(np.mean(v)) if v else float("nan")
+    return {"windows": len(idx), "hand_iou_t2": m(ious[0]), "hand_iou_t3": m(ious[1]),
+            "narr_exact_t2": m(exact[0]), "narr_exact_t3": m(exact[1]),
+            "narr_tok_t2": m(tok_acc[0]), "narr_tok_t3": m(tok_acc[1])}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default="base", choices=sorted(RUN_PRESETS))
+    p.add_argument("--data", type=Path, default=None, help="dataset dir (default $EGOPM_DATA or ~/.cache/egopm/data)")
+    p.add_argument("--clip", type=Path, default=ROOT / "assets/clip.safetensors")
+    p.add_argument("--train-split", default="train")
+    p.add_argument("--eval-split", default="test")
+    p.add_argument("--steps", type=int, default=None)
+    p.add_argument("--batch", type=int, default=None)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--eval-windows", type=int, default=512, help="test windows to evaluate at the end (0 = all)")
+    p.add_argument("--ckpt-every", type=int, default=100)
+    p.add_argument("--threads", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--export", type=Path, default=None)
+    a = p.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    preset, steps, bsz = RUN_PRESETS[a.config]
+    steps = a.steps or steps
+    bsz = a.batch or bsz
+    data = a.data or default_data()
+    out = a.out or cache_dir() / "runs" / f"stage1-{a.config}"
+    export = a.export or (ROOT / "assets/stage1.safetensors" if a.config == "base" else out / "stage1.safetensors")
+    out.mkdir(parents=True, exist_ok=True)
+
+    tok = load_tokenizer()
+    vision, clip_cfg, clip_sha = load_vision(a.clip)
+    cfg = make_config(preset, clip_cfg, tok.get_vocab_size())
+    ds = Dataset(data)
+    t0 = time.time()
+    log = lambda m: print(m, flush=True)
+    train_sp = Split(ds, a.train_split, vision, cfg, tok, clip_sha, log=log)
+    eval_sp = Split(ds, a.eval_split, vision, cfg, tok, clip_sha, log=log)
+    log(f"data {data}: {len(train_sp.windows)} {a.train_split} windows, {len(eval_sp.windows)} {a.eval_split} "
+        f"windows ({time.time() - t0:.1f}s)")
+
+    torch.manual_seed(a.seed)
+    model = StageOne(cfg)
+    model.vision.load_state_dict(vision.state_dict())
+    trainable = [x for x in model.parameters() if x.requires_grad]
+    opt = torch.optim.AdamW(trainable, lr=a.lr, weight_decay=0.01, betas=(0.9, 0.98))
+    warmup = max(steps // 20, 1)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: min(1.0, (s + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * min(s, steps) / steps)))
+    step = 0
+    ckpt = out / "checkpoint.pt"
+    run_args = {"steps": steps, "batch": bsz, "lr": a.lr, "seed": a.seed, "data": str(data),
+                "train_split": a.train_split, "clip_sha256": clip_sha}
+    rng = np.random.default_rng(a.seed)
+    if ckpt.exists():
+        st = torch.load(ckpt, weights_only=False)
+        if st["config"] != cfg.to_json() or st.get("run") != run_args:
+            raise SystemExit(f"{ckpt} was trained with other settings ({st.get('run')}); use another --out")
+        model.load_state_dict(st["model"])
+        opt.load_state_dict(st["opt"])
+        sched.load_state_dict(st["sched"])
+        step = st["step"]
+        rng.bit_generator.state = st["rng"]
+        log(f"resumed from {ckpt} at step {step}")
+    csv_path = out / "loss.csv"
+    cols = ["step", "loss", "lang1", "act1", "lang2", "act2", "lr"]
+    rows = csv_path.read_text().splitlines()[1:] if csv_path.exists() else []
+    rows = [r for r in rows if int(r.split(",")[0]) <= step]
+    csv_path.write_text("\n".join([",".join(cols), *rows]) + "\n")
+    logf = open(csv_path, "a", newline="")
+    w = csv.writer(logf)
+    n_train = sum(x.numel() for x in trainable)
+    log(f"stage1-{a.config}: {n_train / 1e6:.2f}M trainable parameters (+{sum(x.numel() for x in model.vision.parameters()) / 1e6:.2f}M frozen Φ_V), "
+        f"sequence {cfg.max_seq}, {steps} steps of {bsz}")
+    model.train()
+    t_start, s_start, ema = time.time(), step, None
+    while step < steps:
+        loss, parts = cosmo_step(model, train_sp, train_sp.sample(rng, bsz), rng)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(trainable, 1.0)
+        lr = sched.get_last_lr()[0]
+        opt.step()
+        sched.step()
+        step += 1
+        ema = loss.item() if ema is None else 0.95 * ema + 0.05 * loss.item()
+        w.writerow([step, f"{loss.item():.5f}", *(f"{parts[k]:.5f}" for k in cols[2:6]), f"{lr:.6f}"])
+        if step % 10 == 0 or step == steps:
+            el = time.time() - t_start
+            eta = el / (step - s_start) * (steps - step)
+            log(f"step {step}/{steps} loss {ema:.4f} (lang {parts['lang1']:.3f}/{parts['lang2']:.3f} act "
+                f"{parts['act1']:.3f}/{parts['act2']:.3f}) lr {lr:.2e} {el / (step - s_start):.2f}s/step "
+                f"eta {eta / 60:.1f}m")
+        if step % a.ckpt_every == 0 or step == steps:
+            logf.flush()
+            tmp = ckpt.with_suffix(".tmp")
+            torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
+                        "step": step, "config": cfg.to_json(), "run": run_args,
+                        "rng": rng.bit_generator.state}, tmp)
+            os.replace(tmp, ckpt)
+    logf.close()
+    model.eval()
+    save_weights(export, model, "stage1", cfg.to_json())
+    res = evaluate(model, eval_sp, a.eval_windows or None)
+    res["config"] = a.config
+    (out / "eval.json").write_text(json.dumps(res, indent=1) + "\n")
+    log(f"exported {export}; {a.eval_split} ({res['windows']} windows): " +
+        ", ".join(f"{k} {v:.3f}" for k, v in res.items() if isinstance(v, float)))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

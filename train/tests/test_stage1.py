@@ -1,0 +1,166 @@
+import numpy as np
+import pytest
+import torch
+
+from train import blind, parity, stage1_train
+from train import stage1 as S
+from train.clip import PRESETS as CLIP
+from train.data import Dataset
+from train.losses import LAMBDA1
+from train.stage1_data import Split, load_vision
+from train.tokenizer import load as load_tokenizer
+from train.weights import load_weights
+
+SUBSET = parity.ROOT / "assets/episodes"
+
+
+def tiny(**extra) -> S.StageOneConfig:
+    return S.StageOneConfig(clip=CLIP["tiny"], **{**S.PRESETS["tiny"], **extra}).validate()
+
+
+@pytest.fixture(scope="module")
+def subset(tmp_path_factory):
+    import os
+    os.environ["EGOPM_CACHE"] = str(tmp_path_factory.mktemp("cache"))
+    tok = load_tokenizer()
+    vision, cc, sha = load_vision(parity.ROOT / "assets/clip.safetensors")
+    cfg = S.StageOneConfig(clip=cc, vocab_size=tok.get_vocab_size(), **S.PRESETS["tiny"]).validate()
+    return cfg, Split(Dataset(SUBSET), "test", vision, cfg, tok, sha, log=lambda m: None), vision
+
+
+def test_parity_fixtures_are_current(tmp_path):
+    parity.stage1_fixture(tmp_path)
+    parity.blind_fixture(tmp_path)
+    for name, kind in [("stage1_tiny_cosmo", "stage1"), ("stage1_tiny_text", "stage1"),
+                       ("stage1_tiny_single", "stage1"), ("blind_tiny", "blind")]:
+        ours, cfg = load_weights(tmp_path / f"{name}.safetensors", kind)
+        shipped, shipped_cfg = load_weights(parity.FIXTURES / f"{name}.safetensors", kind)
+        assert cfg == shipped_cfg and ours.keys() == shipped.keys(), f"{name}: rerun python -m train.parity"
+        for k in ours:
+            assert torch.allclose(ours[k], shipped[k], atol=1e-6), f"{name} {k}: rerun python -m train.parity"
+
+
+def test_weight_names_are_the_module_tree():
+    names = set(S.StageOne(tiny()).state_dict())
+    assert {"vision.cls", "vision.blocks.0.attn.qkv.weight", "proj.weight", "token_embed.weight", "pos_embed",
+            "blocks.1.mlp.fc2.bias", "ln_final.weight", "lm_head.weight", "act_enc.fc1.weight",
+            "act_enc.fc3.bias", "act_dec.fc2.weight"} <= names
+    text = set(S.StageOne(tiny(action_mode="text")).state_dict())
+    assert not any(n.startswith("act_") for n in text)
+
+
+def test_layout_and_shapes():
+    cfg = tiny()
+    m = S.StageOne(cfg)
+    b = 3
+    feats = torch.randn(b, 2, cfg.vision_tokens, cfg.clip.vision_width)
+    ids = S.prefix_ids(cfg, [[20, 21], [22], list(range(30, 60))], None, torch.zeros(b, 2, dtype=torch.bool))
+    assert ids.shape == (b, cfg.narr_start + 1)
+    assert ids[0, 0] == cfg.bos_id and ids[0, -1] == cfg.narr_id
+    for s in range(2):
+        assert ids[0, S.action_slot(cfg, s)] == cfg.act_id
+        assert ids[0, S.vision_slots(cfg, s) - 1] == cfg.img_start_id
+        assert ids[0, S.vision_slots(cfg, s) + cfg.vision_tokens] == cfg.img_end_id
+    p0 = 1 + 2 * cfg.state_len
+    assert ids[2, p0 + 1: p0 + 1 + cfg.max_prompt_tokens].tolist() == list(range(30, 30 + cfg.max_prompt_tokens))
+    no = torch.zeros(b, 2, dtype=torch.bool)
+    logits, h = m(ids, feats, no, torch.zeros(b, 2, S.ACTION_DIM), no)
+    assert logits.shape == (b, ids.shape[1], cfg.vocab_size) and h.shape == (b, ids.shape[1], cfg.width)
+    assert m.features(torch.rand(2, 3, 64, 64)).shape == (2, cfg.vision_tokens, cfg.clip.vision_width)
+
+
+def test_mask_state_puts_the_mask_embedding_in_its_slots():
+    cfg = tiny()
+    m = S.StageOne(cfg)
+    feats = torch.randn(1, 2, cfg.vision_tokens, cfg.clip.vision_width)
+    ids = S.prefix_ids(cfg, [[20]], None, torch.tensor([[True, False]]))
+    x = m.embed(ids, feats, torch.tensor([[True, False]]), torch.rand(1, 2, S.ACTION_DIM), torch.tensor([[True, False]]))
+    mask = m.token_embed.weight[cfg.mask_id]
+    v0, a0 = S.vision_slots(cfg, 0), S.action_slot(cfg, 0)
+    for pos in [*range(v0, v0 + cfg.vision_tokens), a0]:
+        assert torch.allclose(x[0, pos], mask + m.pos_embed[pos])
+    v1 = S.vision_slots(cfg, 1)
+    assert torch.allclose(x[0, v1], m.proj(feats[0, 1, 0]) + m.pos_embed[v1])
+
+
+def test_actions_and_digits():
+    cfg = tiny()
+    boxes = torch.tensor([[[0.1, 0.2, 0.3, 0.4], [0.0, 0.0, 0.0, 0.0]]])
+    v = S.action_vector(boxes, torch.tensor([[True, False]]), torch.tensor([[0.0, 0.7, 0.15]]), torch.tensor([1.0]),
+                        cfg, torch.tensor([False]))
+    assert v.shape == (1, S.ACTION_DIM)
+    assert v[0, :4].tolist() == pytest.approx([0.1, 0.2, 0.3, 0.4]) and v[0, 8:10].tolist() == [1.0, 0.0]
+    assert v[0, 10:].abs().sum() == 0  # no robot state: zeros and flag 0
+    a = S.decode_action(torch.randn(5, S.ACTION_DIM - 1) * 3)
+    bx = a[:, :8].reshape(5, 2, 4)
+    assert (bx >= 0).all() and (bx <= 1).all() and (bx[..., 0] <= bx[..., 2]).all() and (bx[..., 1] <= bx[..., 3]).all()
+    # with an anchor (the last input state's action) a zero output keeps its box: the decoder predicts motion
+    anchor = S.action_vector(boxes, torch.tensor([[True, False]]), torch.zeros(1, 3), torch.zeros(1), cfg)
+    z = S.decode_action(torch.zeros(1, S.ACTION_DIM - 1), cfg, anchor, torch.tensor([True]))
+    assert z[0, :4].tolist() == pytest.approx([0.1, 0.2, 0.3, 0.4])
+    assert z[0, 4:8].tolist() == pytest.approx([0.25, 0.25, 0.75, 0.75])  # slot 2 has no anchor box: absolute
+    z = S.decode_action(torch.zeros(1, S.ACTION_DIM - 1), cfg, anchor, torch.tensor([False]))  # [MASK]ed: absolute
+    assert z[0, :4].tolist() == pytest.approx([0.25, 0.25, 0.75, 0.75])
+    b = torch.tensor([0.12, 0.0, 0.5, 1.0])
+    assert torch.allclose(S.digits_box(S.box_digits(b)), b, atol=0.51 / 99)
+
+
+def test_cosmo_loss_sums_both_rollout_steps_and_step2_sees_the_prediction(subset):
+    cfg, sp, vision = subset
+    torch.manual_seed(0)
+    m = S.StageOne(cfg)
+    rng = np.random.default_rng(0)
+    loss, parts = stage1_train.cosmo_step(m, sp, sp.sample(rng, 8), rng)
+    want = parts["lang1"] + LAMBDA1 * parts["act1"] + parts["lang2"] + LAMBDA1 * parts["act2"]
+    assert loss.item() == pytest.approx(want, rel=1e-5)
+    # the step-2 losses reach the action decoder through the predicted t=2 action
+    m.zero_grad()
+    rng = np.random.default_rng(1)
+    cfg2 = m.cfg
+    W = sp.windows[sp.sample(rng, 4)]
+    prompts = [sp.prompt_ids[e] for e in W[:, 0]]
+    no = np.zeros(4, dtype=bool)
+    _, _, pred1, _ = stage1_train.step_loss(m, sp, cfg2, prompts, np.stack([W[:, 1], W[:, 2]], 1),
+                                           np.stack([W[:, 1] < 0, no], 1), np.stack([W[:, 1] < 0, no], 1),
+                                           None, None, W[:, 3], 0.01)
+    lang2, act2, _, _ = stage1_train.step_loss(m, sp, cfg2, prompts, np.stack([W[:, 2], W[:, 3]], 1),
+                                               np.stack([no, ~no], 1), np.stack([no, no], 1),
+                                               {1: pred1}, None, W[:, 4], 0.01)
+    (lang2 + act2).backward()
+    assert m.act_dec.fc3.weight.grad is not None and m.act_dec.fc3.weight.grad.abs().sum() > 0
+
+
+def test_smoke_training_learns_resumes_and_exports(tmp_path, subset):
+    out = tmp_path / "run"
+    args = ["--config", "smoke", "--data", str(SUBSET), "--train-split", "test", "--eval-split", "test",
+            "--threads", "1", "--eval-windows", "16", "--out", str(out)]
+    assert stage1_train.main(args) == 0
+    rows = (out / "loss.csv").read_text().splitlines()[1:]
+    losses = [float(r.split(",")[1]) for r in rows]
+    steps = stage1_train.RUN_PRESETS["smoke"][1]
+    assert len(losses) == steps and np.mean(losses[-10:]) < np.mean(losses[:10]) - 1.0
+    assert stage1_train.main(args) == 0  # resuming at the end does nothing more
+    assert len((out / "loss.csv").read_text().splitlines()) == steps + 1
+    state, cfg = load_weights(out / "stage1.safetensors", "stage1")
+    assert S.StageOneConfig.from_dict(cfg).width == 32 and "act_dec.fc3.weight" in state
+
+
+def test_predict_rollout_shapes_for_every_config(subset):
+    cfg, sp, _ = subset
+    for extra in [{}, {"states": 1}, {"action_mode": "text"}]:
+        c = S.StageOneConfig.from_dict({**__import__("json").loads(cfg.to_json()), **extra})
+        m = S.StageOne(c).eval()
+        W = sp.windows[:3]
+        boxes, narr = stage1_train.predict_windows(m, sp, W)
+        assert boxes.shape == (3, 2, 4) and len(narr) == 2 and len(narr[0]) == 3
+        assert all(len(r) <= c.max_narration_tokens for r in narr[0])
+
+
+def test_blind_inputs_and_residual_output():
+    m = blind.Blind(blind.BlindConfig(n_tasks=10, hidden=8))
+    b0, b1 = torch.rand(2, 4), torch.rand(2, 4)
+    x = m.inputs(b0, torch.tensor([True, False]), b1, torch.tensor([3, 4]), torch.tensor([5, 6]))
+    assert x.shape == (2, m.cfg.d_in)
+    assert torch.equal(x[1, :4], b1[1])  # a missing t=0 box is the t=1 box, flagged 0
+    assert x[1, 4] == 0 and x[0, 4] == 1
+    assert m(x, b1).shape == (2, 2, 4)
