@@ -56,6 +56,9 @@ def perturb(model: torch.nn.Module) -> None:
                 p.add_(torch.randn_like(p) * 0.1)
 
 
+ACT_SCALE = 12.0
+
+
 def stage1_fixture(out: Path = FIXTURES) -> None:
     """Stage I at the tiny config: the teacher-forced forward (logits, hidden
     states, action decoder) and the end-to-end greedy rollout, for CoSMo and
@@ -70,6 +73,11 @@ def stage1_fixture(out: Path = FIXTURES) -> None:
         cfg = StageOneConfig(clip=PRESETS["tiny"], **{**S1["tiny"], **extra}).validate()
         model = StageOne(cfg).eval()
         perturb(model)
+        with torch.no_grad():
+            # large <ACT> and digit logits of either sign, so rows stop at different lengths
+            # (the model's own <ACT> as well as the forced one) and digits vary
+            model.lm_head.weight[cfg.act_id] *= ACT_SCALE
+            model.lm_head.weight[cfg.digit_ids] *= 8.0
         save_weights(out / f"stage1_tiny_{name}.safetensors", model, "stage1", cfg.to_json())
         g = torch.Generator().manual_seed(2)
         s = cfg.clip.image_size
@@ -101,6 +109,42 @@ def stage1_fixture(out: Path = FIXTURES) -> None:
     save_file({k: v.contiguous() for k, v in io.items()}, str(out / "stage1_tiny_io.safetensors"))
 
 
+def stage1_eval_fixture(out: Path = FIXTURES) -> None:
+    """`python -m train.stage1_train`'s evaluation and the baselines on every
+    window of the committed subset, with the tiny fixture models and float32
+    features: `egopm eval stage1` must print the same numbers."""
+    import json
+    import os
+    import tempfile
+
+    from .blind import Blind, BlindConfig
+    from .data import Dataset
+    from .stage1 import StageOne, StageOneConfig
+    from .stage1_data import Split
+    from .stage1_train import baselines, evaluate
+    from .tokenizer import load as load_tokenizer
+    from .weights import load_weights
+
+    tensors, cfg = load_weights(out / "stage1_tiny_cosmo.safetensors", "stage1")
+    cfg = StageOneConfig.from_dict(cfg)
+    model = StageOne(cfg).eval()
+    model.load_state_dict(tensors)
+    bt, bcfg = load_weights(out / "blind_tiny.safetensors", "blind")
+    blind = Blind(BlindConfig.from_dict(bcfg)).eval()
+    blind.load_state_dict(bt)
+    old = os.environ.get("EGOPM_CACHE")
+    with tempfile.TemporaryDirectory() as tmp:
+        os.environ["EGOPM_CACHE"] = tmp
+        sp = Split(Dataset(ROOT / "assets/episodes"), "test", model.vision, cfg, load_tokenizer(), "fixture",
+                   log=lambda m: None, half=False)
+    if old is None:
+        os.environ.pop("EGOPM_CACHE")
+    else:
+        os.environ["EGOPM_CACHE"] = old
+    res = {"model": evaluate(model, sp, None), **baselines(sp, sp.windows, blind)}
+    (out / "stage1_eval_subset.json").write_text(json.dumps(res, indent=1, sort_keys=True) + "\n")
+
+
 def blind_fixture(out: Path = FIXTURES) -> None:
     from .blind import Blind, BlindConfig
 
@@ -126,6 +170,7 @@ def main() -> int:
     clip_fixture()
     stage1_fixture()
     blind_fixture()
+    stage1_eval_fixture()
     print(f"wrote parity fixtures to {FIXTURES}")
     return 0
 

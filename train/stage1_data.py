@@ -44,7 +44,9 @@ class Split:
     narration ids per frame, prompt ids and task per episode, windows."""
 
     def __init__(self, ds: Dataset, split: str, vision: VisionEncoder, cfg: StageOneConfig, tok,
-                 clip_sha: str, stride_steps: int = 8, log=print):
+                 clip_sha: str, stride_steps: int = 8, log=print, half: bool = True):
+        """`half`: keep the features in float16 (half the memory; training
+        uses them so) or float32 (as `egopm eval stage1` computes them)."""
         self.task_names = [t["name"] for t in ds.manifest["tasks"]]
         self.instructions = [t["instructions"] for t in ds.manifest["tasks"]]
         boxes, count, ee, grip, feats = [], [], [], [], []
@@ -52,7 +54,7 @@ class Split:
         self.episodes = []  # dicts: task, instruction, start, n
         self.windows = []  # (episode, t0 | -1, t1, t2, t3) global frame indices
         key = hashlib.sha256(f"{clip_sha}:{cfg.vision_pool}:{ds.manifest['generator_version']}:{split}:"
-                             f"{ds.root.resolve()}".encode()).hexdigest()[:16]
+                             f"{ds.root.resolve()}".encode()).hexdigest()[:16] + ("" if half else "-f32")
         fpath = cache_dir() / "features" / f"stage1-{split}-{key}.npy"
         have = fpath.exists()
         offset = 0
@@ -66,9 +68,9 @@ class Split:
             grip.append(t["gripper"])
             if not have:
                 with torch.no_grad():
-                    x = torch.from_numpy(t["rgb_64"]).permute(0, 3, 1, 2).float() / 255.0
+                    x = torch.from_numpy(t[f"rgb_{cfg.clip.image_size}"]).permute(0, 3, 1, 2).float() / 255.0
                     f = torch.cat([pool_tokens(vision.tokens(x[s:s + 256]), cfg) for s in range(0, len(x), 256)])
-                feats.append(f.half().numpy())
+                feats.append((f.half() if half else f).numpy())
                 if n_done % 10 == 0:
                     log(f"  features {split}: shard {n_done + 1}/{len(shards)}")
             for e, ep in enumerate(eps):

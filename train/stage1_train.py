@@ -57,8 +57,18 @@ RUN_PRESETS = {
 }
 
 
-def make_config(preset: str, clip_cfg, vocab_size: int) -> StageOneConfig:
-    return StageOneConfig(clip=clip_cfg, vocab_size=vocab_size, **PRESETS[preset]).validate()
+def make_config(preset: str, clip_cfg, tok) -> StageOneConfig:
+    """The preset's config with the tokenizer's vocabulary, special and digit ids."""
+    from .tokenizer import SPECIAL_TOKENS
+
+    names = ["pad_id", "bos_id", "eos_id", "mask_id", "act_id", "img_start_id", "img_end_id", "state_start_id",
+             "state_end_id", "prompt_id", "narr_id"]
+    ids = {n: tok.token_to_id(t) for n, t in zip(names, SPECIAL_TOKENS)}
+    digits = [tok.token_to_id(str(d)) for d in range(10)]
+    if None in ids.values() or None in digits:
+        raise SystemExit("the tokenizer lacks a special token or a digit; retrain it with python -m train.tokenizer")
+    return StageOneConfig(clip=clip_cfg, vocab_size=tok.get_vocab_size(), digit_ids=digits, **ids,
+                          **PRESETS[preset]).validate()
 
 
 def gather_states(sp: Split, frames: np.ndarray, cfg: StageOneConfig, has_state: np.ndarray | None = None):
@@ -182,6 +192,40 @@ def predict_windows(model: StageOne, sp: Split, W: np.ndarray):
                    [sp.prompt_ids[e] for e in W[:, 0]])
 
 
+def constant_velocity(b0: torch.Tensor, b1: torch.Tensor, s: float) -> torch.Tensor:
+    """Mirror of `egopm::eval::constant_velocity`: centre and size move on as
+    from b0 to b1, `s` states past b1."""
+    c = lambda b: torch.stack([(b[..., 0] + b[..., 2]) / 2, (b[..., 1] + b[..., 3]) / 2, b[..., 2] - b[..., 0],
+                               b[..., 3] - b[..., 1]], -1)
+    p, q = c(b0), c(b1)
+    r = q + s * (q - p)
+    wh = r[..., 2:].clamp(min=0) / 2
+    return torch.cat([r[..., :2] - wh, r[..., :2] + wh], -1).clamp(0, 1)
+
+
+def baselines(sp: Split, W: np.ndarray, blind_model=None) -> dict:
+    """Mean IoU of copy-last, constant velocity (copy-last without t = 0) and
+    the blind model on windows W, as `egopm eval stage1` computes them."""
+    from .blind import window_inputs
+
+    f = lambda k: torch.from_numpy(np.maximum(W[:, k], 0))
+    b0, b1 = sp.boxes[f(1), 0], sp.boxes[f(2), 0]
+    truth = [sp.boxes[f(3), 0], sp.boxes[f(4), 0]]
+    has0 = torch.from_numpy(W[:, 1] >= 0)[:, None]
+    out = {}
+    preds = {"copy_last": [b1, b1],
+             "constant_velocity": [torch.where(has0, constant_velocity(b0, b1, s), b1) for s in (1.0, 2.0)]}
+    if blind_model is not None:
+        with torch.no_grad():
+            x, bb1 = window_inputs(sp, W, blind_model)
+            y = blind_model(x, bb1)
+        preds["blind"] = [y[:, 0], y[:, 1]]
+    for name, p in preds.items():
+        for k in range(2):
+            out[f"{name}_iou_t{k + 2}"] = float(box_iou(p[k], truth[k]).mean())
+    return out
+
+
 def evaluate(model: StageOne, sp: Split, n: int | None, seed: int = 0, batch: int = 128) -> dict:
     model.eval()
     idx = np.arange(len(sp.windows)) if n is None or n >= len(sp.windows) else \
@@ -233,7 +277,7 @@ def main(argv=None) -> int:
 
     tok = load_tokenizer()
     vision, clip_cfg, clip_sha = load_vision(a.clip)
-    cfg = make_config(preset, clip_cfg, tok.get_vocab_size())
+    cfg = make_config(preset, clip_cfg, tok)
     ds = Dataset(data)
     t0 = time.time()
     log = lambda m: print(m, flush=True)

@@ -104,6 +104,16 @@ pub fn box_giou(a: &[f32; 4], b: &[f32; 4]) -> f32 {
     inter / (union + 1e-7) - (hull - union) / (hull + 1e-7)
 }
 
+/// Constant-velocity extrapolation `s` states past `b1`: the centre and the
+/// size move on as they did from `b0` to `b1` (size kept >= 0, box clamped).
+pub fn constant_velocity(b0: &[f32; 4], b1: &[f32; 4], s: f32) -> [f32; 4] {
+    let c = |b: &[f32; 4]| [(b[0] + b[2]) * 0.5, (b[1] + b[3]) * 0.5, b[2] - b[0], b[3] - b[1]];
+    let (p, q) = (c(b0), c(b1));
+    let r: Vec<f32> = (0..4).map(|k| q[k] + s * (q[k] - p[k])).collect();
+    let (w, h) = (r[2].max(0.0) * 0.5, r[3].max(0.0) * 0.5);
+    [r[0] - w, r[1] - h, r[0] + w, r[1] + h].map(|v| v.clamp(0.0, 1.0))
+}
+
 /// Sums of one method's scores over windows.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Stage1Scores {
@@ -227,6 +237,10 @@ pub fn stage1_eval(
     rows.extend(models.iter().map(|(n, _)| (n.clone(), Stage1Scores::default())));
     let mut copy_narr = Stage1Scores::default();
     for (done, &si) in shards.iter().enumerate() {
+        if !chosen.iter().any(|c| c.0 == si) {
+            progress(done + 1, shards.len());
+            continue;
+        }
         let shard = ds.load_shard(si)?;
         let windows: Vec<_> = spec
             .windows_of(&shard.episodes, si, m.episode.frame_skip)?
@@ -252,25 +266,16 @@ pub fn stage1_eval(
         for w in &windows {
             let [f0, f1, f2, f3] = w.frames;
             let (Some(f1), Some(f2), Some(f3)) = (f1, f2, f3) else { continue };
-            let first = |f: usize| shard.frame_boxes(f).first().copied();
+            // boxes as stored may overshoot [0, 1] by rounding (the loader allows 1e-4)
+            let first = |f: usize| shard.frame_boxes(f).first().map(|b| b.map(|v| v.clamp(0.0, 1.0)));
             let (Some(b1), Some(b2), Some(b3)) = (first(f1), first(f2), first(f3)) else { continue };
             let b0 = f0.and_then(first);
             let ep = &shard.episodes[w.episode];
             let truth = [b2, b3];
             rows[0].1.add([b1, b1], truth, None);
             let cv = match b0 {
-                Some(b0) => {
-                    let d: Vec<f32> = (0..4).map(|k| b1[k] - b0[k]).collect();
-                    let at = |s: f32| {
-                        let mut b = [0f32; 4];
-                        for k in 0..4 {
-                            b[k] = (b1[k] + s * d[k]).clamp(0.0, 1.0);
-                        }
-                        b
-                    };
-                    [at(1.0), at(2.0)]
-                }
-                None => [b1, b1],
+                Some(b0) => [constant_velocity(&b0, &b1, 1.0), constant_velocity(&b0, &b1, 2.0)],
+                None => [b1, b1], // no history: copy the last box
             };
             rows[1].1.add(cv, truth, None);
             if let Some(bl) = blind {

@@ -272,7 +272,7 @@ fn sigmoid(x: f32) -> f32 {
 /// state has (`anchor`: its action vector, `None` when `[MASK]`ed) is that box
 /// plus `anchor_step` x the output, corners re-ordered (the decoder predicts
 /// the motion); other slots are absolute (sigmoid centre and size).
-pub fn decode_action(raw: &[f32], anchor: Option<&[f32; ACTION_DIM]>, anchor_step: f32) -> [f32; ACTION_DIM] {
+pub fn decode_action(raw: &[f32; ACTION_DIM - 1], anchor: Option<&[f32; ACTION_DIM]>, anchor_step: f32) -> [f32; ACTION_DIM] {
     let mut v = [0f32; ACTION_DIM];
     for i in 0..N_BOXES {
         let r = &raw[4 * i..4 * i + 4];
@@ -348,7 +348,8 @@ pub struct StepOutput {
 /// One predicted state.
 #[derive(Debug, Clone, Serialize)]
 pub struct StatePrediction {
-    /// Predicted hand boxes (normalized xyxy), those with presence > 0.5.
+    /// Predicted hand boxes (normalized xyxy): the first slot (the primary
+    /// hand) always, a second where its presence is > 0.5.
     pub boxes: Vec<[f32; 4]>,
     /// Presence probability of each box slot.
     pub box_presence: Vec<f32>,
@@ -512,7 +513,9 @@ impl StageOne {
             if c.action_mode == ActionMode::Text {
                 for k in 0..TEXT_DIGITS {
                     ids[a0 + 1 + k] = match (&st.digits, &st.action) {
-                        (Some(d), Some(_)) => c.digit_ids[d[k] as usize],
+                        (Some(d), Some(_)) => *c.digit_ids.get(d[k] as usize).ok_or_else(|| {
+                            Error::Invalid(format!("state {s}: digit {} is not 0..9", d[k]))
+                        })?,
                         _ => c.mask_id,
                     };
                 }
@@ -636,7 +639,12 @@ impl StageOne {
         let (action, digits) = match c.action_mode {
             ActionMode::Embedding => {
                 let dec = self.act_dec.as_ref().ok_or_else(|| Error::Invalid("this model has no action decoder".into()))?;
-                let raw = dec.forward(&h_last.unsqueeze(0)?)?.squeeze(0)?.to_vec1::<f32>()?;
+                let raw: [f32; ACTION_DIM - 1] = dec
+                    .forward(&h_last.unsqueeze(0)?)?
+                    .squeeze(0)?
+                    .to_vec1::<f32>()?
+                    .try_into()
+                    .map_err(|_| Error::Invalid("the action decoder's output has the wrong size".into()))?;
                 let anchor = states.last().and_then(|s| s.action.as_ref());
                 (decode_action(&raw, anchor, c.anchor_step), None)
             }
@@ -725,14 +733,11 @@ impl StageOne {
         let c = &self.cfg;
         let a = &o.action;
         let presence: Vec<f32> = (0..N_BOXES).map(|i| a[4 * N_BOXES + i]).collect();
-        let mut boxes: Vec<[f32; 4]> = (0..N_BOXES)
-            .filter(|&i| presence[i] > 0.5)
+        // the first slot (the primary hand, the one evaluated) always, the others where present
+        let boxes: Vec<[f32; 4]> = (0..N_BOXES)
+            .filter(|&i| i == 0 || presence[i] > 0.5)
             .map(|i| [a[4 * i], a[4 * i + 1], a[4 * i + 2], a[4 * i + 3]])
             .collect();
-        if boxes.is_empty() {
-            // the decoder always places a first box; report it when no slot is confident
-            boxes.push([a[0], a[1], a[2], a[3]]);
-        }
         let mut robot_state = [0f32; 4];
         for k in 0..STATE_DIM {
             robot_state[k] = a[5 * N_BOXES + k] * c.state_scale[k] + c.state_mean[k];

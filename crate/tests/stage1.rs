@@ -127,7 +127,7 @@ fn decoder_output_matches_pytorch() {
     let io = io();
     let raw = io["cosmo.raw"].to_vec2::<f32>().unwrap();
     for r in raw {
-        let a = decode_action(&r, None, m.cfg.anchor_step);
+        let a = decode_action(&r.try_into().unwrap(), None, m.cfg.anchor_step);
         assert_eq!(a.len(), ACTION_DIM);
         assert!(a[..8].iter().all(|v| (0.0..=1.0).contains(v)), "boxes in [0, 1]: {a:?}");
         assert!(a[0] <= a[2] && a[1] <= a[3], "xyxy order");
@@ -232,16 +232,93 @@ fn save_load_round_trip_keeps_every_tensor() {
     assert_eq!(back, a.cfg);
 }
 
-fn shipped() -> Option<(StageOne, TextTokenizer)> {
-    let w = root().join("../assets/stage1.safetensors");
-    let bytes = std::fs::read(&w).ok()?;
-    let tok = TextTokenizer::from_file(root().join("../assets/tokenizer.json")).unwrap();
-    Some((StageOne::from_bytes(&bytes, "assets/stage1.safetensors").unwrap(), tok))
+fn tokenizer() -> TextTokenizer {
+    TextTokenizer::from_file(root().join("../assets/tokenizer.json")).unwrap()
+}
+
+#[test]
+fn eval_matches_the_python_evaluation_and_baselines() {
+    let want: serde_json::Value =
+        serde_json::from_slice(&fixture("stage1_eval_subset.json")).unwrap();
+    let ds = egopm::data::Dataset::open(root().join("../assets/episodes")).unwrap();
+    let blind = Blind::from_bytes(&fixture("blind_tiny.safetensors"), "blind").unwrap();
+    let ev = egopm::eval::stage1_eval(&[("tiny".into(), model("cosmo"))], Some(&blind), &tokenizer(), &ds, "test",
+        egopm::data::WindowSpec::default(), None, |_, _| {}).unwrap();
+    let row = |i: usize| &ev.rows[i].1;
+    let close = |got: f64, key: &str, v: &serde_json::Value| {
+        let w = v[key].as_f64().unwrap();
+        assert!((got - w).abs() < 1e-4, "{key}: rust {got} vs python {w}");
+    };
+    assert_eq!(row(3).windows, want["model"]["windows"].as_u64().unwrap());
+    for (i, name) in [(0, "copy_last"), (1, "constant_velocity"), (2, "blind")] {
+        let m = row(i).mean_iou();
+        close(m[0], &format!("{name}_iou_t2"), &want);
+        close(m[1], &format!("{name}_iou_t3"), &want);
+    }
+    let m = row(3).mean_iou();
+    close(m[0], "hand_iou_t2", &want["model"]);
+    close(m[1], "hand_iou_t3", &want["model"]);
+    let n = row(3).windows as f64;
+    close(row(3).narr_exact.unwrap()[0] / n, "narr_exact_t2", &want["model"]);
+    close(row(3).narr_tok.unwrap()[1] / n, "narr_tok_t3", &want["model"]);
+    // a seeded subset evaluates the same windows for every method
+    let small = egopm::eval::stage1_eval(&[("tiny".into(), model("cosmo"))], None, &tokenizer(), &ds, "test",
+        egopm::data::WindowSpec::default(), Some(40), |_, _| {}).unwrap();
+    assert!(small.rows.iter().all(|r| r.1.windows == 40), "{small}");
+}
+
+#[test]
+fn baseline_geometry_by_hand() {
+    use egopm::eval::{box_giou, box_iou, constant_velocity};
+    let a = [0.0, 0.0, 0.2, 0.2];
+    let b = [0.1, 0.1, 0.3, 0.3];
+    assert!((box_iou(&a, &b) - 0.01 / 0.07).abs() < 1e-6);
+    // hull 0.09, union 0.07: giou = 1/7 - 0.02/0.09
+    assert!((box_giou(&a, &b) - (0.01 / 0.07 - 0.02 / 0.09)).abs() < 1e-5);
+    assert!((box_iou(&a, &a) - 1.0).abs() < 1e-6 && (box_giou(&a, &a) - 1.0).abs() < 1e-5);
+    // constant velocity moves the centre on and keeps the size change
+    let cv = constant_velocity(&a, &b, 1.0);
+    assert!(cv.iter().zip([0.2, 0.2, 0.4, 0.4]).all(|(x, y)| (x - y).abs() < 1e-6), "{cv:?}");
+    // a shrinking box never inverts
+    let big = [0.0, 0.0, 0.6, 0.6];
+    let small = [0.25, 0.25, 0.35, 0.35];
+    let cv = constant_velocity(&big, &small, 2.0);
+    assert!(cv[0] <= cv[2] && cv[1] <= cv[3], "{cv:?}");
+}
+
+#[test]
+fn shipped_weights_load_and_predict_the_examples() {
+    let bytes = std::fs::read(root().join("../assets/stage1.safetensors")).expect("assets/stage1.safetensors is shipped");
+    let m = StageOne::from_bytes(&bytes, "assets/stage1.safetensors").unwrap();
+    let tok = tokenizer();
+    let ex: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(root().join("../assets/examples/examples.json")).unwrap()).unwrap();
+    let mut ious = Vec::new();
+    for e in ex["examples"].as_array().unwrap() {
+        let frame = |k: usize| {
+            let p = root().join("../assets/examples").join(e["frames"][k].as_str().unwrap());
+            egopm::frames::decode_frame(&std::fs::read(p).unwrap(), "f", 64).unwrap().rgb
+        };
+        let (f0, f1) = (frame(0), frame(1));
+        let bx = |v: &serde_json::Value| {
+            let v: Vec<f32> = v.as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect();
+            [v[0], v[1], v[2], v[3]]
+        };
+        let boxes = [vec![bx(&e["boxes"][0])], vec![bx(&e["boxes"][1])]];
+        let p = m.predict(&tok, [&f0, &f1], Some(boxes), e["prompt"].as_str().unwrap(), Sampling::Greedy).unwrap();
+        assert_eq!(p.states.len(), 2);
+        for k in 0..2 {
+            ious.push(egopm::eval::box_iou(&p.states[k].boxes[0], &bx(&e["truth"]["boxes"][k])));
+            assert!(!p.states[k].narration.is_empty());
+        }
+    }
+    let mean = ious.iter().sum::<f32>() / ious.len() as f32;
+    assert!(mean > 0.3, "the shipped model's mean IoU on the examples is {mean}");
 }
 
 #[test]
 fn bad_api_input_is_an_error_not_a_panic() {
-    let (m, tok) = shipped().expect("assets/stage1.safetensors is shipped");
+    let (m, tok) = (model("cosmo"), tokenizer());
     let s = m.cfg.clip.image_size;
     let frame = vec![128u8; s * s * 3];
     let ok = [Vec::from([[0.4f32, 0.4, 0.5, 0.5]]), Vec::from([[0.41f32, 0.4, 0.51, 0.5]])];

@@ -242,6 +242,9 @@ fn predict(a: PredictArgs) -> Result<()> {
     use egopm::stage1::{Sampling, StageOne};
     use std::time::Instant;
     let t_all = Instant::now();
+    if a.frames.len() != 2 {
+        return Err(Error::Invalid(format!("--frames takes exactly two images (PREV LAST), got {}", a.frames.len())));
+    }
     let boxes = a.boxes.as_deref().map(parse_boxes).transpose()?;
     let tok = egopm::tokenizer::TextTokenizer::from_file(&a.tokenizer)?;
     let model = StageOne::from_bytes(&read(&a.weights)?, &a.weights.display().to_string())?;
