@@ -145,6 +145,31 @@ def stage1_eval_fixture(out: Path = FIXTURES) -> None:
     (out / "stage1_eval_subset.json").write_text(json.dumps(res, indent=1, sort_keys=True) + "\n")
 
 
+def scheduler_fixture(out: Path = FIXTURES) -> None:
+    """Schedules, DDIM timesteps and one step per prediction type."""
+    from .scheduler import Scheduler, SchedulerConfig
+
+    io = {}
+    g = torch.Generator().manual_seed(4)
+    x = torch.randn(2, 4, 3, 3, generator=g)
+    out_ = torch.randn(2, 4, 3, 3, generator=g)
+    noise = torch.randn(2, 4, 3, 3, generator=g)
+    for pred in ("epsilon", "v"):
+        for sched in ("scaled_linear", "linear"):
+            s = Scheduler(SchedulerConfig(prediction=pred, beta_schedule=sched))
+            k = f"{pred}.{sched}"
+            io[f"{k}.alphas_cumprod"] = s.alphas_cumprod.float()
+            ts = s.set_timesteps(8, strength=0.6)
+            io[f"{k}.timesteps"] = torch.tensor(ts)
+            prev, x0 = s.step(out_, ts[1], x)
+            io[f"{k}.prev"], io[f"{k}.x0"] = prev, x0
+            last, _ = s.step(out_, ts[-1], x)
+            io[f"{k}.last"] = last
+            io[f"{k}.noised"] = s.add_noise(x, noise, torch.tensor([ts[0], ts[0]]))
+    io.update({"x": x, "out": out_, "noise": noise})
+    save_file({k: v.contiguous() for k, v in io.items()}, str(out / "scheduler_io.safetensors"))
+
+
 def blind_fixture(out: Path = FIXTURES) -> None:
     from .blind import Blind, BlindConfig
 
@@ -171,6 +196,7 @@ def main() -> int:
     stage1_fixture()
     blind_fixture()
     stage1_eval_fixture()
+    scheduler_fixture()
     print(f"wrote parity fixtures to {FIXTURES}")
     return 0
 

@@ -15,6 +15,7 @@ pub mod error;
 pub mod eval;
 pub mod frames;
 pub mod nn;
+pub mod scheduler;
 pub mod stage1;
 pub mod tokenizer;
 pub mod weights;

@@ -1,0 +1,153 @@
+//! Diffusion noise schedules for Stage II, as their own small object (never
+//! inside the network): DDPM for training (`add_noise`), DDIM for sampling
+//! (`set_timesteps`, `step`). Mirror: `train/scheduler.py` (same schedule in
+//! f64, same leading timestep spacing, η = 0).
+//!
+//! `strength` < 1 starts from a noised image (image-to-image: the paper
+//! starts from the last observed frame): only the last ⌈n·strength⌉ of the
+//! n steps run.
+
+use candle_core::Tensor;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+
+/// How betas grow over the training timesteps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BetaSchedule {
+    /// Linear in sqrt(beta) (Stable Diffusion's).
+    ScaledLinear,
+    Linear,
+}
+
+/// What the network predicts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Prediction {
+    /// The noise ε (the paper's L_LDM).
+    Epsilon,
+    /// v = sqrt(ᾱ)·ε − sqrt(1 − ᾱ)·x0.
+    V,
+}
+
+/// The same JSON schema as `train/scheduler.py`'s `SchedulerConfig`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SchedulerConfig {
+    pub train_timesteps: usize,
+    pub beta_start: f64,
+    pub beta_end: f64,
+    pub beta_schedule: BetaSchedule,
+    pub prediction: Prediction,
+}
+
+impl Default for SchedulerConfig {
+    fn default() -> Self {
+        SchedulerConfig {
+            train_timesteps: 1000,
+            beta_start: 0.00085,
+            beta_end: 0.012,
+            beta_schedule: BetaSchedule::ScaledLinear,
+            prediction: Prediction::Epsilon,
+        }
+    }
+}
+
+/// DDPM/DDIM schedule state.
+#[derive(Debug, Clone)]
+pub struct Scheduler {
+    pub cfg: SchedulerConfig,
+    alphas_cumprod: Vec<f64>,
+    timesteps: Vec<usize>,
+}
+
+impl Scheduler {
+    pub fn new(cfg: SchedulerConfig) -> Result<Self> {
+        let t = cfg.train_timesteps;
+        if !(2..=100_000).contains(&t) {
+            return Err(Error::Invalid(format!("scheduler: train_timesteps {t} is not in 2..=100000")));
+        }
+        if !(0.0 < cfg.beta_start && cfg.beta_start < cfg.beta_end && cfg.beta_end < 1.0) {
+            return Err(Error::Invalid(format!(
+                "scheduler: need 0 < beta_start < beta_end < 1, got {} and {}",
+                cfg.beta_start, cfg.beta_end
+            )));
+        }
+        let lin = |a: f64, b: f64, i: usize| a + (b - a) * i as f64 / (t - 1) as f64;
+        let mut acc = 1.0;
+        let alphas_cumprod = (0..t)
+            .map(|i| {
+                let beta = match cfg.beta_schedule {
+                    BetaSchedule::ScaledLinear => lin(cfg.beta_start.sqrt(), cfg.beta_end.sqrt(), i).powi(2),
+                    BetaSchedule::Linear => lin(cfg.beta_start, cfg.beta_end, i),
+                };
+                acc *= 1.0 - beta;
+                acc
+            })
+            .collect();
+        Ok(Scheduler { cfg, alphas_cumprod, timesteps: Vec::new() })
+    }
+
+    /// ᾱ_t.
+    pub fn alpha_bar(&self, t: usize) -> Result<f64> {
+        self.alphas_cumprod.get(t).copied().ok_or_else(|| {
+            Error::Invalid(format!("timestep {t} is outside 0..{}", self.cfg.train_timesteps))
+        })
+    }
+
+    /// Chooses `n` DDIM steps with trailing spacing, t_i = ⌊T − i·T/n + ½⌋ − 1
+    /// (one step starts at T − 1); with `strength` < 1 only the
+    /// last ⌈n·strength⌉ of them. Returns them, noisiest first.
+    pub fn set_timesteps(&mut self, n: usize, strength: f64) -> Result<&[usize]> {
+        let t = self.cfg.train_timesteps;
+        if !(1..=t).contains(&n) {
+            return Err(Error::Invalid(format!("steps must be in 1..={t}, got {n}")));
+        }
+        if !(strength > 0.0 && strength <= 1.0) {
+            return Err(Error::Invalid(format!("strength must be in (0, 1], got {strength}")));
+        }
+        let all: Vec<usize> =
+            (0..n).map(|i| (t as f64 - i as f64 * t as f64 / n as f64 + 0.5).floor() as usize - 1).collect();
+        let keep = ((n as f64 * strength).ceil() as usize).clamp(1, n);
+        self.timesteps = all[n - keep..].to_vec();
+        Ok(&self.timesteps)
+    }
+
+    /// The current schedule.
+    pub fn timesteps(&self) -> &[usize] {
+        &self.timesteps
+    }
+
+    /// q(x_t | x0) = sqrt(ᾱ_t)·x0 + sqrt(1 − ᾱ_t)·noise.
+    pub fn add_noise(&self, x0: &Tensor, noise: &Tensor, t: usize) -> Result<Tensor> {
+        let a = self.alpha_bar(t)?;
+        Ok(((x0 * a.sqrt())? + (noise * (1.0 - a).sqrt())?)?)
+    }
+
+    /// (x0, ε) implied by the network output at `t`.
+    pub fn pred_x0(&self, out: &Tensor, t: usize, x_t: &Tensor) -> Result<(Tensor, Tensor)> {
+        let a = self.alpha_bar(t)? as f32 as f64; // PyTorch casts ᾱ to f32 first
+        let (sa, sb) = (a.sqrt(), (1.0 - a).sqrt());
+        Ok(match self.cfg.prediction {
+            Prediction::Epsilon => (((x_t - (out * sb)?)? / sa)?, out.clone()),
+            Prediction::V => (((x_t * sa)? - (out * sb)?)?, ((out * sa)? + (x_t * sb)?)?),
+        })
+    }
+
+    /// One DDIM step (η = 0) from `t` to the next scheduled timestep.
+    /// Returns (x_prev, predicted x0).
+    pub fn step(&self, out: &Tensor, t: usize, x_t: &Tensor) -> Result<(Tensor, Tensor)> {
+        let i = self
+            .timesteps
+            .iter()
+            .position(|&s| s == t)
+            .ok_or_else(|| Error::Invalid(format!("timestep {t} is not in the schedule; call set_timesteps first")))?;
+        let (x0, eps) = self.pred_x0(out, t, x_t)?;
+        let a_prev = match self.timesteps.get(i + 1) {
+            Some(&p) => self.alpha_bar(p)? as f32 as f64,
+            None => 1.0,
+        };
+        Ok((((&x0 * a_prev.sqrt())? + (&eps * (1.0 - a_prev).sqrt())?)?, x0))
+    }
+}

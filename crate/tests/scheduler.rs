@@ -1,0 +1,62 @@
+//! The DDPM/DDIM scheduler against `train/scheduler.py` (fixture written by
+//! `python -m train.parity`): schedules, timesteps, noising and DDIM steps
+//! for ε- and v-prediction. Tolerance 1e-5.
+
+use std::path::Path;
+
+use candle_core::{Device, IndexOp, Tensor};
+use egopm::scheduler::{BetaSchedule, Prediction, Scheduler, SchedulerConfig};
+
+fn io() -> std::collections::HashMap<String, Tensor> {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/scheduler_io.safetensors");
+    candle_core::safetensors::load_buffer(&std::fs::read(p).unwrap(), &Device::Cpu).unwrap()
+}
+
+fn diff(a: &Tensor, b: &Tensor) -> f32 {
+    assert_eq!(a.dims(), b.dims());
+    (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+}
+
+#[test]
+fn matches_pytorch() {
+    let io = io();
+    let (x, out, noise) = (&io["x"], &io["out"], &io["noise"]);
+    for (pred, pn) in [(Prediction::Epsilon, "epsilon"), (Prediction::V, "v")] {
+        for (sched, sn) in [(BetaSchedule::ScaledLinear, "scaled_linear"), (BetaSchedule::Linear, "linear")] {
+            let k = format!("{pn}.{sn}");
+            let mut s = Scheduler::new(SchedulerConfig { prediction: pred, beta_schedule: sched, ..Default::default() }).unwrap();
+            let ac: Vec<f32> = io[&format!("{k}.alphas_cumprod")].to_vec1().unwrap();
+            for t in [0, 1, 500, 999] {
+                assert!((s.alpha_bar(t).unwrap() as f32 - ac[t]).abs() < 1e-6, "{k} ᾱ_{t}");
+            }
+            let ts: Vec<usize> = s.set_timesteps(8, 0.6).unwrap().to_vec();
+            let want: Vec<i64> = io[&format!("{k}.timesteps")].to_vec1().unwrap();
+            assert_eq!(ts.iter().map(|&t| t as i64).collect::<Vec<_>>(), want, "{k} timesteps");
+            let (prev, x0) = s.step(out, ts[1], x).unwrap();
+            assert!(diff(&prev, &io[&format!("{k}.prev")]) < 1e-5, "{k} prev");
+            assert!(diff(&x0, &io[&format!("{k}.x0")]) < 1e-5, "{k} x0");
+            let (last, _) = s.step(out, *ts.last().unwrap(), x).unwrap();
+            assert!(diff(&last, &io[&format!("{k}.last")]) < 1e-5, "{k} last step");
+            let noised = s.add_noise(&x.i(0).unwrap(), &noise.i(0).unwrap(), ts[0]).unwrap();
+            assert!(diff(&noised, &io[&format!("{k}.noised")].i(0).unwrap()) < 1e-5, "{k} add_noise");
+        }
+    }
+}
+
+#[test]
+fn one_step_starts_from_pure_noise_and_bad_calls_are_errors() {
+    let mut s = Scheduler::new(SchedulerConfig::default()).unwrap();
+    assert_eq!(s.set_timesteps(1, 1.0).unwrap(), [999]);
+    assert_eq!(s.set_timesteps(4, 1.0).unwrap(), [999, 749, 499, 249]);
+    assert_eq!(s.set_timesteps(4, 0.5).unwrap(), [499, 249]);
+    assert!(s.set_timesteps(0, 1.0).is_err() && s.set_timesteps(4, 0.0).is_err() && s.set_timesteps(2000, 1.0).is_err());
+    let x = Tensor::zeros(3, candle_core::DType::F32, &Device::Cpu).unwrap();
+    assert!(s.step(&x, 123, &x).unwrap_err().to_string().contains("not in the schedule"));
+    assert!(Scheduler::new(SchedulerConfig { beta_start: 0.5, beta_end: 0.1, ..Default::default() }).is_err());
+    // ε-prediction with the true noise recovers x0 exactly
+    let x0 = Tensor::new(&[0.3f32, -0.7, 1.2], &Device::Cpu).unwrap();
+    let eps = Tensor::new(&[1.0f32, 0.5, -2.0], &Device::Cpu).unwrap();
+    let xt = s.add_noise(&x0, &eps, 499).unwrap();
+    let (_, rec) = s.step(&eps, 499, &xt).unwrap();
+    assert!(diff(&rec, &x0) < 1e-5);
+}

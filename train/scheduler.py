@@ -1,0 +1,119 @@
+"""Diffusion noise schedules for Stage II, as their own small object (never
+inside the network): DDPM for training (`add_noise`, `target`), DDIM for
+sampling (`set_timesteps`, `step`). The PyTorch mirror of
+`crate/src/scheduler.rs`.
+
+- Betas: "scaled_linear" (Stable Diffusion's: linear in sqrt(beta)) or
+  "linear", from `beta_start` to `beta_end` over `train_timesteps`.
+- Prediction: "epsilon" (the paper's L_LDM: the network predicts the noise)
+  or "v" (v = sqrt(ᾱ) ε - sqrt(1 - ᾱ) x0; errors at high noise levels are not
+  amplified when x0 is recovered).
+- DDIM (η = 0, deterministic) over `n` steps with "trailing" spacing
+  (Lin et al. 2024, "Common Diffusion Noise Schedules and Sample Steps are
+  Flawed"): t_i = floor(T - i T / n + 1/2) - 1, so even one step starts at
+  the noisiest timestep T - 1. `strength` < 1 starts from
+  a noised image (image-to-image, the paper's start from the last frame):
+  only the last ceil(n * strength) steps run.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, fields
+
+import torch
+
+
+@dataclass
+class SchedulerConfig:
+    """One schema for both sides (`egopm::scheduler::SchedulerConfig`)."""
+
+    train_timesteps: int = 1000
+    beta_start: float = 0.00085
+    beta_end: float = 0.012
+    beta_schedule: str = "scaled_linear"
+    prediction: str = "epsilon"
+
+    def validate(self) -> "SchedulerConfig":
+        if self.train_timesteps < 2:
+            raise ValueError("train_timesteps must be at least 2")
+        if not 0 < self.beta_start < self.beta_end < 1:
+            raise ValueError(f"need 0 < beta_start < beta_end < 1, got {self.beta_start}, {self.beta_end}")
+        if self.beta_schedule not in ("scaled_linear", "linear"):
+            raise ValueError(f"beta_schedule must be scaled_linear or linear, not {self.beta_schedule!r}")
+        if self.prediction not in ("epsilon", "v"):
+            raise ValueError(f"prediction must be epsilon or v, not {self.prediction!r}")
+        return self
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "SchedulerConfig":
+        unknown = set(d) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown SchedulerConfig keys: {sorted(unknown)}")
+        return cls(**d).validate()
+
+
+class Scheduler:
+    def __init__(self, cfg: SchedulerConfig):
+        self.cfg = cfg.validate()
+        T = cfg.train_timesteps
+        if cfg.beta_schedule == "scaled_linear":
+            betas = torch.linspace(cfg.beta_start ** 0.5, cfg.beta_end ** 0.5, T, dtype=torch.float64) ** 2
+        else:
+            betas = torch.linspace(cfg.beta_start, cfg.beta_end, T, dtype=torch.float64)
+        self.alphas_cumprod = torch.cumprod(1.0 - betas, 0)  # float64, cast at use
+        self.timesteps: list[int] = []
+
+    def abar(self, t: torch.Tensor | int) -> torch.Tensor:
+        return self.alphas_cumprod[t].float()
+
+    def add_noise(self, x0: torch.Tensor, noise: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """q(x_t | x0) for a batch: t (b,) long."""
+        a = self.abar(t).view(-1, *([1] * (x0.dim() - 1)))
+        return a.sqrt() * x0 + (1 - a).sqrt() * noise
+
+    def target(self, x0: torch.Tensor, noise: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """What the network is trained to output."""
+        if self.cfg.prediction == "epsilon":
+            return noise
+        a = self.abar(t).view(-1, *([1] * (x0.dim() - 1)))
+        return a.sqrt() * noise - (1 - a).sqrt() * x0
+
+    def set_timesteps(self, n: int, strength: float = 1.0) -> list[int]:
+        T = self.cfg.train_timesteps
+        if not 1 <= n <= T:
+            raise ValueError(f"steps must be in 1..={T}, got {n}")
+        if not 0 < strength <= 1:
+            raise ValueError(f"strength must be in (0, 1], got {strength}")
+        ts = [math.floor(T - i * T / n + 0.5) - 1 for i in range(n)]
+        keep = max(1, min(n, math.ceil(n * strength)))
+        self.timesteps = ts[n - keep:]
+        return self.timesteps
+
+    def prev_timestep(self, t: int) -> int:
+        """The timestep after t in the current schedule (-1 = the clean end)."""
+        i = self.timesteps.index(t)
+        return self.timesteps[i + 1] if i + 1 < len(self.timesteps) else -1
+
+    def pred_x0(self, out: torch.Tensor, t: int, x_t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(x0, ε) implied by the network output at t."""
+        a = self.abar(t)
+        if self.cfg.prediction == "epsilon":
+            eps = out
+            x0 = (x_t - (1 - a).sqrt() * eps) / a.sqrt()
+        else:
+            x0 = a.sqrt() * x_t - (1 - a).sqrt() * out
+            eps = a.sqrt() * out + (1 - a).sqrt() * x_t
+        return x0, eps
+
+    def step(self, out: torch.Tensor, t: int, x_t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """One DDIM step (η = 0) from t to the next scheduled timestep.
+        Returns (x_prev, predicted x0)."""
+        x0, eps = self.pred_x0(out, t, x_t)
+        p = self.prev_timestep(t)
+        a_prev = self.abar(p) if p >= 0 else torch.tensor(1.0)
+        return a_prev.sqrt() * x0 + (1 - a_prev).sqrt() * eps, x0
