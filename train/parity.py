@@ -170,6 +170,26 @@ def scheduler_fixture(out: Path = FIXTURES) -> None:
     save_file({k: v.contiguous() for k, v in io.items()}, str(out / "scheduler_io.safetensors"))
 
 
+def cca_fixture(out: Path = FIXTURES) -> None:
+    """Block-wise causal cross-attention: 3 action queries (t = 1..3) over 3
+    blocks of 4 visual tokens, plus a query at t = 4 that no token allows."""
+    from .cca import CausalCrossAttention
+
+    torch.manual_seed(0)
+    m = CausalCrossAttention(16, 12, 2).eval()
+    perturb(m)
+    save_weights(out / "cca_tiny.safetensors", m, "cca", '{"width": 16, "kv_width": 12, "heads": 2}')
+    g = torch.Generator().manual_seed(5)
+    queries = torch.randn(2, 4, 16, generator=g)
+    tokens = torch.randn(2, 12, 12, generator=g)
+    q_time = torch.tensor([1, 2, 3, 4])
+    kv_time = torch.tensor([1] * 4 + [2] * 4 + [3] * 4)
+    with torch.no_grad():
+        y = m(queries, tokens, q_time, kv_time)
+    save_file({"queries": queries, "tokens": tokens, "q_time": q_time, "kv_time": kv_time, "out": y.contiguous()},
+              str(out / "cca_tiny_io.safetensors"))
+
+
 def blind_fixture(out: Path = FIXTURES) -> None:
     from .blind import Blind, BlindConfig
 
@@ -197,6 +217,7 @@ def main() -> int:
     blind_fixture()
     stage1_eval_fixture()
     scheduler_fixture()
+    cca_fixture()
     print(f"wrote parity fixtures to {FIXTURES}")
     return 0
 

@@ -8,6 +8,7 @@
 //! (CLI, evaluation, tests) and in WebAssembly.
 
 pub mod blind;
+pub mod cca;
 pub mod clip;
 pub mod data;
 pub mod draw;

@@ -1,0 +1,71 @@
+//! Block-wise causal cross-attention (CCA), Stage II's condition fusion
+//! (paper, Method, "Action-Enhanced Frame Prediction"). Mirror: `train/cca.py`.
+//!
+//! The queries are Stage I's action embeddings, one per time step; the keys
+//! and values are the visual (or text) tokens in blocks of one time step.
+//! The paper: "CCA constrains each query to attend only to key-value pairs
+//! from the same or later time steps". Implemented as written: the query of
+//! time step i sees the token blocks of time steps j >= i and none before
+//! ([`block_mask`]; the tests pin it). A query with no allowed token gets 0
+//! from the attention (then `out`'s bias).
+
+use candle_core::{Device, Module, Result, Tensor, D};
+use candle_nn::{linear, Linear, VarBuilder};
+
+/// (n_q, n_kv) allowed pairs: `true` where the key's time step is the same
+/// as or later than the query's.
+pub fn block_mask(q_time: &[usize], kv_time: &[usize]) -> Vec<Vec<bool>> {
+    q_time.iter().map(|&i| kv_time.iter().map(|&j| j >= i).collect()).collect()
+}
+
+/// Multi-head cross-attention (`q`, `kv`, `out`) under the block mask.
+#[derive(Debug, Clone)]
+pub struct CausalCrossAttention {
+    q: Linear,
+    kv: Linear,
+    out: Linear,
+    heads: usize,
+}
+
+impl CausalCrossAttention {
+    pub fn new(width: usize, kv_width: usize, heads: usize, vb: VarBuilder) -> Result<Self> {
+        if heads == 0 || width % heads != 0 {
+            candle_core::bail!("width {width} is not divisible by {heads} heads");
+        }
+        Ok(CausalCrossAttention {
+            q: linear(width, width, vb.pp("q"))?,
+            kv: linear(kv_width, 2 * width, vb.pp("kv"))?,
+            out: linear(width, width, vb.pp("out"))?,
+            heads,
+        })
+    }
+
+    /// # Shapes
+    /// `queries`: (b, n_q, width), `tokens`: (b, n_kv, kv_width) -> (b, n_q, width);
+    /// `q_time` has n_q entries, `kv_time` n_kv.
+    pub fn forward(&self, queries: &Tensor, tokens: &Tensor, q_time: &[usize], kv_time: &[usize]) -> Result<Tensor> {
+        let (b, nq, c) = queries.dims3()?;
+        let nkv = tokens.dim(1)?;
+        if q_time.len() != nq || kv_time.len() != nkv {
+            candle_core::bail!("{} query times for {nq} queries, {} token times for {nkv} tokens", q_time.len(), kv_time.len());
+        }
+        let (h, d) = (self.heads, c / self.heads);
+        let q = self.q.forward(queries)?.reshape((b, nq, h, d))?.transpose(1, 2)?.contiguous()?;
+        let kv = self.kv.forward(tokens)?.reshape((b, nkv, 2, h, d))?.permute((2, 0, 3, 1, 4))?;
+        let k = kv.get(0)?.contiguous()?;
+        let v = kv.get(1)?.contiguous()?;
+        let att = (q.matmul(&k.t()?.contiguous()?)? / (d as f64).sqrt())?; // (b, h, nq, nkv)
+        let mask = block_mask(q_time, kv_time);
+        let add: Vec<f32> = mask.iter().flatten().map(|&ok| if ok { 0.0 } else { f32::NEG_INFINITY }).collect();
+        let keep: Vec<f32> = mask.iter().map(|r| if r.iter().any(|&x| x) { 1.0 } else { 0.0 }).collect();
+        let att = att.broadcast_add(&Tensor::from_vec(add, (nq, nkv), &Device::Cpu)?.to_device(queries.device())?)?;
+        // softmax that leaves all-masked rows at 0 instead of NaN
+        let max = att.max_keepdim(D::Minus1)?;
+        let max = max.broadcast_maximum(&Tensor::new(-1e30f32, queries.device())?)?;
+        let e = att.broadcast_sub(&max)?.exp()?;
+        let w = e.broadcast_div(&e.sum_keepdim(D::Minus1)?.clamp(1e-30, f64::MAX)?)?;
+        let w = w.broadcast_mul(&Tensor::from_vec(keep, (nq, 1), &Device::Cpu)?.to_device(queries.device())?)?;
+        let y = w.matmul(&v)?.transpose(1, 2)?.reshape((b, nq, c))?;
+        self.out.forward(&y)
+    }
+}

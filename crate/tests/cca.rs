@@ -1,0 +1,55 @@
+//! Block-wise causal cross-attention against `train/cca.py` (fixture by
+//! `python -m train.parity`), and the mask rule as the paper writes it.
+
+use std::path::Path;
+
+use candle_core::{DType, Device, IndexOp, Tensor};
+use egopm::cca::{block_mask, CausalCrossAttention};
+
+fn fixture(name: &str) -> Vec<u8> {
+    std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)).unwrap()
+}
+
+fn times(t: &Tensor) -> Vec<usize> {
+    t.to_dtype(DType::I64).unwrap().to_vec1::<i64>().unwrap().into_iter().map(|v| v as usize).collect()
+}
+
+#[test]
+fn matches_pytorch() {
+    let io = candle_core::safetensors::load_buffer(&fixture("cca_tiny_io.safetensors"), &Device::Cpu).unwrap();
+    let bytes = fixture("cca_tiny.safetensors");
+    let w = egopm::weights::WeightFile::parse(&bytes, "cca_tiny.safetensors", "cca").unwrap();
+    let m = CausalCrossAttention::new(16, 12, 2, w.var_builder(&Device::Cpu).unwrap()).unwrap();
+    let y = m.forward(&io["queries"], &io["tokens"], &times(&io["q_time"]), &times(&io["kv_time"])).unwrap();
+    let d = (&y - &io["out"]).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+    assert!(d < 1e-5, "max |candle - torch| = {d}");
+    // the query at t = 4 has no token at its time or later: only out's bias remains, equal in both rows
+    let last = y.i((.., 3)).unwrap().to_vec2::<f32>().unwrap();
+    assert_eq!(last[0], last[1]);
+}
+
+#[test]
+fn each_query_sees_its_own_and_later_time_steps_only() {
+    let m = block_mask(&[1, 2, 3], &[1, 1, 2, 2, 3, 3]);
+    assert_eq!(m[0], [true; 6]);
+    assert_eq!(m[1], [false, false, true, true, true, true]);
+    assert_eq!(m[2], [false, false, false, false, true, true]);
+}
+
+#[test]
+fn tokens_before_the_query_time_do_not_change_its_output() {
+    let bytes = fixture("cca_tiny.safetensors");
+    let w = egopm::weights::WeightFile::parse(&bytes, "cca_tiny.safetensors", "cca").unwrap();
+    let m = CausalCrossAttention::new(16, 12, 2, w.var_builder(&Device::Cpu).unwrap()).unwrap();
+    let q = Tensor::randn(0f32, 1.0, (1, 3, 16), &Device::Cpu).unwrap();
+    let a = Tensor::randn(0f32, 1.0, (1, 6, 12), &Device::Cpu).unwrap();
+    // change only the t = 1 tokens
+    let b = Tensor::cat(&[&Tensor::randn(0f32, 1.0, (1, 2, 12), &Device::Cpu).unwrap(), &a.narrow(1, 2, 4).unwrap()], 1).unwrap();
+    let t = [1, 1, 2, 2, 3, 3];
+    let ya = m.forward(&q, &a, &[1, 2, 3], &t).unwrap();
+    let yb = m.forward(&q, &b, &[1, 2, 3], &t).unwrap();
+    let diff = |k: usize| (ya.i((0, k)).unwrap() - yb.i((0, k)).unwrap()).unwrap().abs().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+    assert!(diff(0) > 1e-4, "the t=1 query sees the t=1 tokens");
+    assert!(diff(1) < 1e-6 && diff(2) < 1e-6, "later queries do not");
+    assert!(m.forward(&q, &a, &[1, 2], &t).is_err(), "times must match the queries");
+}
