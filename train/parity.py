@@ -190,6 +190,23 @@ def cca_fixture(out: Path = FIXTURES) -> None:
               str(out / "cca_tiny_io.safetensors"))
 
 
+def vae_fixture(out: Path = FIXTURES) -> None:
+    from .vae import Vae, VaeConfig
+
+    torch.manual_seed(0)
+    cfg = VaeConfig(image_size=16, enc_channels=[8, 12, 12], dec_channels=[12, 8, 8], scaling_factor=0.7)
+    m = Vae(cfg).eval()
+    perturb(m)
+    save_weights(out / "vae_tiny.safetensors", m, "vae", cfg.to_json())
+    g = torch.Generator().manual_seed(6)
+    x = torch.rand(2, 3, 16, 16, generator=g)
+    z = torch.randn(2, cfg.latent_channels, 4, 4, generator=g)
+    with torch.no_grad():
+        mean, logvar = m.encoder(x)
+        io = {"x": x, "z": z, "mean": mean, "logvar": logvar, "encoded": m.encode(x), "decoded": m.decode(z)}
+    save_file({k: v.contiguous() for k, v in io.items()}, str(out / "vae_tiny_io.safetensors"))
+
+
 def blind_fixture(out: Path = FIXTURES) -> None:
     from .blind import Blind, BlindConfig
 
@@ -218,6 +235,7 @@ def main() -> int:
     stage1_eval_fixture()
     scheduler_fixture()
     cca_fixture()
+    vae_fixture()
     print(f"wrote parity fixtures to {FIXTURES}")
     return 0
 

@@ -1,0 +1,185 @@
+//! Stage II's autoencoder (encoder E, decoder D). Mirror: `train/vae.py`.
+//!
+//! 64x64 RGB in [0, 1] -> 16x16 x `latent_channels` latents through two
+//! stride-2 convolutions, and back through two nearest-neighbour
+//! upsamplings; residual blocks are conv-SiLU-conv without normalization (as
+//! TAESD), so the decoder can draw a preview at every denoising step.
+//! `encode` returns the scaled latent mean; `decode` undoes the scaling.
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::{conv2d, Conv2d, Conv2dConfig, VarBuilder};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result as EgoResult};
+use crate::weights::WeightFile;
+
+/// The same JSON schema as `train/vae.py`'s `VaeConfig`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VaeConfig {
+    pub image_size: usize,
+    pub latent_channels: usize,
+    /// Widths at full, 1/2 and 1/4 resolution.
+    pub enc_channels: Vec<usize>,
+    pub dec_channels: Vec<usize>,
+    /// Latents are multiplied by this before diffusion.
+    pub scaling_factor: f64,
+}
+
+impl VaeConfig {
+    pub fn validate(&self) -> EgoResult<()> {
+        let bad = |m: String| Err(Error::Invalid(format!("vae config: {m}")));
+        if self.enc_channels.len() != 3 || self.dec_channels.len() != 3 {
+            return bad("enc_channels and dec_channels need three widths".into());
+        }
+        let all = self.enc_channels.iter().chain(&self.dec_channels).chain([&self.latent_channels, &self.image_size]);
+        if all.clone().any(|&c| c == 0 || c > 4096) {
+            return bad("sizes must be in 1..=4096".into());
+        }
+        if self.image_size % 4 != 0 {
+            return bad(format!("image_size {} is not a multiple of 4", self.image_size));
+        }
+        if !(self.scaling_factor > 0.0 && self.scaling_factor.is_finite()) {
+            return bad("scaling_factor must be positive".into());
+        }
+        Ok(())
+    }
+
+    pub fn latent_size(&self) -> usize {
+        self.image_size / 4
+    }
+}
+
+fn conv(cin: usize, cout: usize, stride: usize, vb: VarBuilder) -> Result<Conv2d> {
+    conv2d(cin, cout, 3, Conv2dConfig { padding: 1, stride, ..Default::default() }, vb)
+}
+
+/// x + conv2(silu(conv1(silu(x)))).
+#[derive(Debug, Clone)]
+pub struct ResBlock {
+    conv1: Conv2d,
+    conv2: Conv2d,
+}
+
+impl ResBlock {
+    pub fn new(c: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(ResBlock { conv1: conv(c, c, 1, vb.pp("conv1"))?, conv2: conv(c, c, 1, vb.pp("conv2"))? })
+    }
+}
+
+impl Module for ResBlock {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        x + self.conv2.forward(&self.conv1.forward(&x.silu()?)?.silu()?)?
+    }
+}
+
+/// E.
+#[derive(Debug, Clone)]
+pub struct Encoder {
+    conv_in: Conv2d,
+    block0: ResBlock,
+    down1: Conv2d,
+    block1: ResBlock,
+    down2: Conv2d,
+    block2: ResBlock,
+    conv_out: Conv2d,
+}
+
+impl Encoder {
+    pub fn new(cfg: &VaeConfig, vb: VarBuilder) -> Result<Self> {
+        let c = &cfg.enc_channels;
+        Ok(Encoder {
+            conv_in: conv(3, c[0], 1, vb.pp("conv_in"))?,
+            block0: ResBlock::new(c[0], vb.pp("block0"))?,
+            down1: conv(c[0], c[1], 2, vb.pp("down1"))?,
+            block1: ResBlock::new(c[1], vb.pp("block1"))?,
+            down2: conv(c[1], c[2], 2, vb.pp("down2"))?,
+            block2: ResBlock::new(c[2], vb.pp("block2"))?,
+            conv_out: conv(c[2], 2 * cfg.latent_channels, 1, vb.pp("conv_out"))?,
+        })
+    }
+
+    /// # Shapes
+    /// (b, 3, S, S) in [0, 1] -> (mean, logvar), each (b, C, S/4, S/4).
+    pub fn forward(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
+        let h = self.block0.forward(&self.conv_in.forward(&x.affine(2.0, -1.0)?)?)?;
+        let h = self.block1.forward(&self.down1.forward(&h.silu()?)?)?;
+        let h = self.block2.forward(&self.down2.forward(&h.silu()?)?)?;
+        let out = self.conv_out.forward(&h.silu()?)?;
+        let c = out.dim(1)? / 2;
+        Ok((out.narrow(1, 0, c)?, out.narrow(1, c, c)?.clamp(-30.0, 20.0)?))
+    }
+}
+
+/// D.
+#[derive(Debug, Clone)]
+pub struct Decoder {
+    conv_in: Conv2d,
+    block0: ResBlock,
+    up1: Conv2d,
+    block1: ResBlock,
+    up2: Conv2d,
+    block2: ResBlock,
+    conv_out: Conv2d,
+}
+
+impl Decoder {
+    pub fn new(cfg: &VaeConfig, vb: VarBuilder) -> Result<Self> {
+        let c = &cfg.dec_channels;
+        Ok(Decoder {
+            conv_in: conv(cfg.latent_channels, c[0], 1, vb.pp("conv_in"))?,
+            block0: ResBlock::new(c[0], vb.pp("block0"))?,
+            up1: conv(c[0], c[1], 1, vb.pp("up1"))?,
+            block1: ResBlock::new(c[1], vb.pp("block1"))?,
+            up2: conv(c[1], c[2], 1, vb.pp("up2"))?,
+            block2: ResBlock::new(c[2], vb.pp("block2"))?,
+            conv_out: conv(c[2], 3, 1, vb.pp("conv_out"))?,
+        })
+    }
+
+    /// # Shapes
+    /// (b, C, S/4, S/4) -> (b, 3, S, S) in [0, 1].
+    pub fn forward(&self, z: &Tensor) -> Result<Tensor> {
+        let up = |h: &Tensor| -> Result<Tensor> {
+            let (_, _, hh, ww) = h.dims4()?;
+            h.silu()?.upsample_nearest2d(2 * hh, 2 * ww)
+        };
+        let h = self.block0.forward(&self.conv_in.forward(z)?)?;
+        let h = self.block1.forward(&self.up1.forward(&up(&h)?)?)?;
+        let h = self.block2.forward(&self.up2.forward(&up(&h)?)?)?;
+        (self.conv_out.forward(&h.silu()?)?.clamp(-1.0, 1.0)? + 1.0)? * 0.5
+    }
+}
+
+/// E and D with the latent scaling.
+#[derive(Debug, Clone)]
+pub struct Vae {
+    pub encoder: Encoder,
+    pub decoder: Decoder,
+    pub cfg: VaeConfig,
+}
+
+impl Vae {
+    pub const KIND: &'static str = "vae";
+
+    pub fn new(cfg: &VaeConfig, vb: VarBuilder) -> EgoResult<Self> {
+        cfg.validate()?;
+        Ok(Vae { encoder: Encoder::new(cfg, vb.pp("encoder"))?, decoder: Decoder::new(cfg, vb.pp("decoder"))?, cfg: cfg.clone() })
+    }
+
+    pub fn from_bytes(bytes: &[u8], name: &str) -> EgoResult<Self> {
+        let wf = WeightFile::parse(bytes, name, Self::KIND)?;
+        let cfg: VaeConfig = wf.config(name)?;
+        Vae::new(&cfg, wf.var_builder(&candle_core::Device::Cpu)?)
+    }
+
+    /// Scaled latent means.
+    pub fn encode(&self, x: &Tensor) -> EgoResult<Tensor> {
+        Ok((self.encoder.forward(x)?.0 * self.cfg.scaling_factor)?)
+    }
+
+    /// Images from scaled latents.
+    pub fn decode(&self, z: &Tensor) -> EgoResult<Tensor> {
+        Ok(self.decoder.forward(&(z / self.cfg.scaling_factor)?)?)
+    }
+}

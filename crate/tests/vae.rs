@@ -1,0 +1,39 @@
+//! The VAE against `train/vae.py` (fixture by `python -m train.parity`, a
+//! tiny config at 16x16). Tolerance 1e-4.
+
+use std::path::Path;
+
+use candle_core::{Device, Tensor};
+use egopm::vae::Vae;
+
+fn fixture(name: &str) -> Vec<u8> {
+    std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)).unwrap()
+}
+
+fn diff(a: &Tensor, b: &Tensor) -> f32 {
+    assert_eq!(a.dims(), b.dims());
+    (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+}
+
+#[test]
+fn matches_pytorch() {
+    let m = Vae::from_bytes(&fixture("vae_tiny.safetensors"), "vae_tiny.safetensors").unwrap();
+    let io = candle_core::safetensors::load_buffer(&fixture("vae_tiny_io.safetensors"), &Device::Cpu).unwrap();
+    let (mean, logvar) = m.encoder.forward(&io["x"]).unwrap();
+    for (name, ours) in [("mean", mean), ("logvar", logvar), ("encoded", m.encode(&io["x"]).unwrap()), ("decoded", m.decode(&io["z"]).unwrap())] {
+        let d = diff(&ours, &io[name]);
+        assert!(d < 1e-4, "{name}: max |candle - torch| = {d}");
+    }
+    let c = &m.cfg;
+    assert_eq!(m.encode(&io["x"]).unwrap().dims(), [2, c.latent_channels, c.latent_size(), c.latent_size()]);
+    let img = m.decode(&io["z"]).unwrap();
+    let (lo, hi) = (img.flatten_all().unwrap().min(0).unwrap().to_scalar::<f32>().unwrap(), img.flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap());
+    assert!(lo >= 0.0 && hi <= 1.0);
+}
+
+#[test]
+fn wrong_kind_or_damaged_file_is_an_error() {
+    let good = fixture("vae_tiny.safetensors");
+    assert!(Vae::from_bytes(&fixture("cca_tiny.safetensors"), "x").unwrap_err().to_string().contains("expected `vae`"));
+    assert!(Vae::from_bytes(&good[..100], "x").is_err());
+}

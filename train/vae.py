@@ -1,0 +1,127 @@
+"""Stage II's autoencoder (encoder E, decoder D; paper, Method, "Frame
+Prediction": the LDM runs in the latent space of a VAE). The PyTorch mirror
+of `crate/src/vae.rs`; the module tree is the weight names.
+
+64x64 RGB in [0, 1] -> 16x16 x `latent_channels` latents (two stride-2
+convolutions) and back (two nearest-neighbour upsamplings). Residual blocks
+are conv-SiLU-conv with no normalization (as TAESD, so the decoder is cheap
+enough to decode a preview at every denoising step). The encoder outputs a
+mean and a log-variance (a KL-regularized VAE); latents are multiplied by
+`scaling_factor` (measured on the train split so they have unit variance)
+before diffusion.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, fields
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+
+@dataclass
+class VaeConfig:
+    """One schema for both sides (`egopm::vae::VaeConfig`)."""
+
+    image_size: int = 64
+    latent_channels: int = 4
+    enc_channels: list = field(default_factory=lambda: [32, 64, 64])
+    dec_channels: list = field(default_factory=lambda: [64, 64, 32])
+    scaling_factor: float = 1.0
+
+    def validate(self) -> "VaeConfig":
+        if len(self.enc_channels) != 3 or len(self.dec_channels) != 3:
+            raise ValueError("enc_channels and dec_channels need three widths (full, 1/2 and 1/4 resolution)")
+        if self.image_size % 4:
+            raise ValueError(f"image_size {self.image_size} is not a multiple of 4")
+        if not self.scaling_factor > 0:
+            raise ValueError("scaling_factor must be positive")
+        return self
+
+    @property
+    def latent_size(self) -> int:
+        return self.image_size // 4
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "VaeConfig":
+        unknown = set(d) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown VaeConfig keys: {sorted(unknown)}")
+        return cls(**d).validate()
+
+
+def conv(cin: int, cout: int, stride: int = 1) -> nn.Conv2d:
+    return nn.Conv2d(cin, cout, 3, stride=stride, padding=1)
+
+
+class ResBlock(nn.Module):
+    """x + conv2(silu(conv1(silu(x))))."""
+
+    def __init__(self, c: int):
+        super().__init__()
+        self.conv1 = conv(c, c)
+        self.conv2 = conv(c, c)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.conv2(F.silu(self.conv1(F.silu(x))))
+
+
+class Encoder(nn.Module):
+    def __init__(self, cfg: VaeConfig):
+        super().__init__()
+        c0, c1, c2 = cfg.enc_channels
+        self.conv_in = conv(3, c0)
+        self.block0 = ResBlock(c0)
+        self.down1 = conv(c0, c1, 2)
+        self.block1 = ResBlock(c1)
+        self.down2 = conv(c1, c2, 2)
+        self.block2 = ResBlock(c2)
+        self.conv_out = conv(c2, 2 * cfg.latent_channels)
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(b, 3, S, S) in [0, 1] -> mean, logvar (b, C, S/4, S/4)."""
+        h = self.block0(self.conv_in(x * 2.0 - 1.0))
+        h = self.block1(self.down1(F.silu(h)))
+        h = self.block2(self.down2(F.silu(h)))
+        mean, logvar = self.conv_out(F.silu(h)).chunk(2, 1)
+        return mean, logvar.clamp(-30.0, 20.0)
+
+
+class Decoder(nn.Module):
+    def __init__(self, cfg: VaeConfig):
+        super().__init__()
+        c0, c1, c2 = cfg.dec_channels
+        self.conv_in = conv(cfg.latent_channels, c0)
+        self.block0 = ResBlock(c0)
+        self.up1 = conv(c0, c1)
+        self.block1 = ResBlock(c1)
+        self.up2 = conv(c1, c2)
+        self.block2 = ResBlock(c2)
+        self.conv_out = conv(c2, 3)
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        """(b, C, S/4, S/4) -> (b, 3, S, S) in [0, 1]."""
+        h = self.block0(self.conv_in(z))
+        h = self.block1(self.up1(F.interpolate(F.silu(h), scale_factor=2.0, mode="nearest")))
+        h = self.block2(self.up2(F.interpolate(F.silu(h), scale_factor=2.0, mode="nearest")))
+        return (self.conv_out(F.silu(h)).clamp(-1.0, 1.0) + 1.0) * 0.5
+
+
+class Vae(nn.Module):
+    def __init__(self, cfg: VaeConfig):
+        super().__init__()
+        self.cfg = cfg.validate()
+        self.encoder = Encoder(cfg)
+        self.decoder = Decoder(cfg)
+
+    def encode(self, x: torch.Tensor) -> torch.Tensor:
+        """Scaled latent means (the deterministic encoding used for diffusion)."""
+        return self.encoder(x)[0] * self.cfg.scaling_factor
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        return self.decoder(z / self.cfg.scaling_factor)
