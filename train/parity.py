@@ -207,6 +207,29 @@ def vae_fixture(out: Path = FIXTURES) -> None:
     save_file({k: v.contiguous() for k, v in io.items()}, str(out / "vae_tiny_io.safetensors"))
 
 
+def unet_fixture(out: Path = FIXTURES) -> None:
+    from .unet import Unet, UnetConfig
+
+    torch.manual_seed(0)
+    cfg = UnetConfig(channels=16, cond_width=12, heads=2, groups=4, time_dim=24)
+    m = Unet(cfg).eval()
+    perturb(m)
+    with torch.no_grad():  # GroupNorm weights too, so a wrong name shows
+        for name, p in m.named_parameters():
+            if "norm" in name and name.endswith("weight"):
+                p.add_(torch.randn_like(p) * 0.1)
+    save_weights(out / "unet_tiny.safetensors", m, "unet", cfg.to_json())
+    g = torch.Generator().manual_seed(7)
+    z = torch.randn(2, 4, 8, 8, generator=g)
+    z_last = torch.randn(2, 4, 8, 8, generator=g)
+    cond = torch.randn(2, 5, 12, generator=g)
+    t = torch.tensor([10, 900])
+    with torch.no_grad():
+        y = m(z, t, cond, z_last)
+    save_file({"z": z, "z_last": z_last, "cond": cond, "t": t, "out": y.contiguous()},
+              str(out / "unet_tiny_io.safetensors"))
+
+
 def blind_fixture(out: Path = FIXTURES) -> None:
     from .blind import Blind, BlindConfig
 
@@ -236,6 +259,7 @@ def main() -> int:
     scheduler_fixture()
     cca_fixture()
     vae_fixture()
+    unet_fixture()
     print(f"wrote parity fixtures to {FIXTURES}")
     return 0
 

@@ -19,6 +19,7 @@ pub mod nn;
 pub mod scheduler;
 pub mod stage1;
 pub mod tokenizer;
+pub mod unet;
 pub mod vae;
 pub mod weights;
 

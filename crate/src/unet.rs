@@ -1,0 +1,240 @@
+//! Stage II's denoising UNet ε_θ over VAE latents, conditioned on the fused
+//! conditions C through cross-attention (paper, Method, "Frame Prediction").
+//! Mirror: `train/unet.py`; the module tree is the weight names.
+//!
+//! Input: the noisy latent z_t concatenated with the last observed frame's
+//! latent z_n, the timestep, and C (b, n_c, cond_width). Two resolutions:
+//! residual blocks with GroupNorm and a timestep embedding; at the lower
+//! resolution and the middle, transformer blocks (self-attention,
+//! cross-attention to C, MLP).
+
+use candle_core::{DType, Device, Module, Result, Tensor};
+use candle_nn::{conv2d, group_norm, layer_norm, linear, Conv2d, Conv2dConfig, GroupNorm, LayerNorm, Linear, VarBuilder};
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result as EgoResult};
+use crate::nn::{Attention, Mlp, LN_EPS};
+
+/// GroupNorm epsilon on both sides.
+pub const GN_EPS: f64 = 1e-5;
+
+/// The same JSON schema as `train/unet.py`'s `UnetConfig`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct UnetConfig {
+    pub latent_channels: usize,
+    /// z_n is concatenated to the input.
+    pub concat_last: bool,
+    /// Width at full latent resolution (twice this at half).
+    pub channels: usize,
+    pub cond_width: usize,
+    pub heads: usize,
+    pub groups: usize,
+    pub time_dim: usize,
+}
+
+impl UnetConfig {
+    pub fn validate(&self) -> EgoResult<()> {
+        let c = self.channels;
+        let sizes = [self.latent_channels, c, self.cond_width, self.heads, self.groups, self.time_dim];
+        if sizes.iter().any(|&v| v == 0 || v > 1 << 14) {
+            return Err(Error::Invalid(format!("unet config: sizes must be in 1..=16384: {sizes:?}")));
+        }
+        if c % self.groups != 0 || (2 * c) % self.heads != 0 || c % 2 != 0 {
+            return Err(Error::Invalid(format!(
+                "unet config: channels {c} must be even and divisible by groups {} and 2c by heads {}",
+                self.groups, self.heads
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// (b,) timesteps -> (b, dim): [cos(t f_k), sin(t f_k)], f_k = 10000^(-k/(dim/2)).
+pub fn timestep_embedding(t: &[f32], dim: usize, device: &Device) -> Result<Tensor> {
+    let half = dim / 2;
+    let mut v = Vec::with_capacity(t.len() * dim);
+    for &ti in t {
+        let f = |k: usize| ((-(10000f32.ln()) * k as f32 / half as f32).exp()) * ti;
+        v.extend((0..half).map(|k| f(k).cos()));
+        v.extend((0..half).map(|k| f(k).sin()));
+    }
+    Tensor::from_vec(v, (t.len(), dim), device)
+}
+
+fn conv3(cin: usize, cout: usize, stride: usize, vb: VarBuilder) -> Result<Conv2d> {
+    conv2d(cin, cout, 3, Conv2dConfig { padding: 1, stride, ..Default::default() }, vb)
+}
+
+#[derive(Debug, Clone)]
+pub struct ResBlock {
+    norm1: GroupNorm,
+    conv1: Conv2d,
+    time: Linear,
+    norm2: GroupNorm,
+    conv2: Conv2d,
+    skip: Option<Conv2d>,
+}
+
+impl ResBlock {
+    pub fn new(cin: usize, cout: usize, time_dim: usize, groups: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(ResBlock {
+            norm1: group_norm(groups, cin, GN_EPS, vb.pp("norm1"))?,
+            conv1: conv3(cin, cout, 1, vb.pp("conv1"))?,
+            time: linear(time_dim, cout, vb.pp("time"))?,
+            norm2: group_norm(groups, cout, GN_EPS, vb.pp("norm2"))?,
+            conv2: conv3(cout, cout, 1, vb.pp("conv2"))?,
+            skip: if cin != cout { Some(conv2d(cin, cout, 1, Default::default(), vb.pp("skip"))?) } else { None },
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor, temb: &Tensor) -> Result<Tensor> {
+        let t = self.time.forward(temb)?.unsqueeze(2)?.unsqueeze(3)?;
+        let h = self.conv1.forward(&self.norm1.forward(x)?.silu()?)?.broadcast_add(&t)?;
+        let h = self.conv2.forward(&self.norm2.forward(&h)?.silu()?)?;
+        match &self.skip {
+            Some(s) => s.forward(x)? + h,
+            None => x + h,
+        }
+    }
+}
+
+/// Queries from the latent tokens (`q`), keys and values from C (`kv`).
+#[derive(Debug, Clone)]
+pub struct CrossAttention {
+    q: Linear,
+    kv: Linear,
+    out: Linear,
+    heads: usize,
+}
+
+impl CrossAttention {
+    pub fn new(width: usize, cond_width: usize, heads: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(CrossAttention {
+            q: linear(width, width, vb.pp("q"))?,
+            kv: linear(cond_width, 2 * width, vb.pp("kv"))?,
+            out: linear(width, width, vb.pp("out"))?,
+            heads,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor, cond: &Tensor) -> Result<Tensor> {
+        let (b, n, c) = x.dims3()?;
+        let nc = cond.dim(1)?;
+        let (h, d) = (self.heads, c / self.heads);
+        let q = self.q.forward(x)?.reshape((b, n, h, d))?.transpose(1, 2)?.contiguous()?;
+        let kv = self.kv.forward(cond)?.reshape((b, nc, 2, h, d))?.permute((2, 0, 3, 1, 4))?;
+        let (k, v) = (kv.get(0)?.contiguous()?, kv.get(1)?.contiguous()?);
+        let att = (q.matmul(&k.t()?.contiguous()?)? / (d as f64).sqrt())?;
+        let y = candle_nn::ops::softmax_last_dim(&att)?.matmul(&v)?;
+        self.out.forward(&y.transpose(1, 2)?.reshape((b, n, c))?)
+    }
+}
+
+/// On (b, c, h, w): tokens + SelfAttn(LN) + CrossAttn(LN, C) + MLP(LN).
+#[derive(Debug, Clone)]
+pub struct TransformerBlock {
+    ln1: LayerNorm,
+    attn: Attention,
+    ln2: LayerNorm,
+    cross: CrossAttention,
+    ln3: LayerNorm,
+    mlp: Mlp,
+}
+
+impl TransformerBlock {
+    pub fn new(c: usize, cond_width: usize, heads: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(TransformerBlock {
+            ln1: layer_norm(c, LN_EPS, vb.pp("ln1"))?,
+            attn: Attention::new(c, heads, vb.pp("attn"))?,
+            ln2: layer_norm(c, LN_EPS, vb.pp("ln2"))?,
+            cross: CrossAttention::new(c, cond_width, heads, vb.pp("cross"))?,
+            ln3: layer_norm(c, LN_EPS, vb.pp("ln3"))?,
+            mlp: Mlp::new(c, 4 * c, vb.pp("mlp"))?,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor, cond: &Tensor) -> Result<Tensor> {
+        let (b, c, hh, ww) = x.dims4()?;
+        let t = x.flatten_from(2)?.transpose(1, 2)?.contiguous()?; // (b, hw, c)
+        let t = (&t + self.attn.forward(&self.ln1.forward(&t)?, false)?)?;
+        let t = (&t + self.cross.forward(&self.ln2.forward(&t)?, cond)?)?;
+        let t = (&t + self.mlp.forward(&self.ln3.forward(&t)?)?)?;
+        t.transpose(1, 2)?.reshape((b, c, hh, ww))
+    }
+}
+
+/// ε_θ.
+#[derive(Debug, Clone)]
+pub struct Unet {
+    time_fc1: Linear,
+    time_fc2: Linear,
+    conv_in: Conv2d,
+    down0: ResBlock,
+    downsample: Conv2d,
+    down1: ResBlock,
+    down1_attn: TransformerBlock,
+    mid1: ResBlock,
+    mid_attn: TransformerBlock,
+    mid2: ResBlock,
+    up1: ResBlock,
+    up1_attn: TransformerBlock,
+    upsample: Conv2d,
+    up0: ResBlock,
+    norm_out: GroupNorm,
+    conv_out: Conv2d,
+    pub cfg: UnetConfig,
+}
+
+impl Unet {
+    pub fn new(cfg: &UnetConfig, vb: VarBuilder) -> EgoResult<Self> {
+        cfg.validate()?;
+        let (c, c2, td, g) = (cfg.channels, 2 * cfg.channels, cfg.time_dim, cfg.groups);
+        let cin = cfg.latent_channels * if cfg.concat_last { 2 } else { 1 };
+        let tb = |w: usize, name: &str| TransformerBlock::new(w, cfg.cond_width, cfg.heads, vb.pp(name));
+        Ok(Unet {
+            time_fc1: linear(c, td, vb.pp("time_fc1"))?,
+            time_fc2: linear(td, td, vb.pp("time_fc2"))?,
+            conv_in: conv3(cin, c, 1, vb.pp("conv_in"))?,
+            down0: ResBlock::new(c, c, td, g, vb.pp("down0"))?,
+            downsample: conv3(c, c, 2, vb.pp("downsample"))?,
+            down1: ResBlock::new(c, c2, td, g, vb.pp("down1"))?,
+            down1_attn: tb(c2, "down1_attn")?,
+            mid1: ResBlock::new(c2, c2, td, g, vb.pp("mid1"))?,
+            mid_attn: tb(c2, "mid_attn")?,
+            mid2: ResBlock::new(c2, c2, td, g, vb.pp("mid2"))?,
+            up1: ResBlock::new(2 * c2, c2, td, g, vb.pp("up1"))?,
+            up1_attn: tb(c2, "up1_attn")?,
+            upsample: conv3(c2, c, 1, vb.pp("upsample"))?,
+            up0: ResBlock::new(2 * c, c, td, g, vb.pp("up0"))?,
+            norm_out: group_norm(g, c, GN_EPS, vb.pp("norm_out"))?,
+            conv_out: conv3(c, cfg.latent_channels, 1, vb.pp("conv_out"))?,
+            cfg: cfg.clone(),
+        })
+    }
+
+    /// # Shapes
+    /// `z_t`, `z_last`: (b, C, S, S); `t`: b timesteps; `cond`: (b, n_c,
+    /// cond_width) -> the prediction (ε or v), (b, C, S, S).
+    pub fn forward(&self, z_t: &Tensor, t: &[f32], cond: &Tensor, z_last: Option<&Tensor>) -> EgoResult<Tensor> {
+        let b = z_t.dim(0)?;
+        if t.len() != b {
+            return Err(Error::Invalid(format!("{} timesteps for a batch of {b}", t.len())));
+        }
+        let temb = timestep_embedding(t, self.cfg.channels, z_t.device())?.to_dtype(DType::F32)?;
+        let temb = self.time_fc2.forward(&self.time_fc1.forward(&temb)?.silu()?)?;
+        let x = match (self.cfg.concat_last, z_last) {
+            (true, Some(z)) => Tensor::cat(&[z_t, z], 1)?,
+            (true, None) => return Err(Error::Invalid("this UNet needs the last frame's latent".into())),
+            (false, _) => z_t.clone(),
+        };
+        let h0 = self.down0.forward(&self.conv_in.forward(&x)?, &temb)?;
+        let h1 = self.down1_attn.forward(&self.down1.forward(&self.downsample.forward(&h0)?, &temb)?, cond)?;
+        let m = self.mid2.forward(&self.mid_attn.forward(&self.mid1.forward(&h1, &temb)?, cond)?, &temb)?;
+        let u1 = self.up1_attn.forward(&self.up1.forward(&Tensor::cat(&[&m, &h1], 1)?, &temb)?, cond)?;
+        let (_, _, hh, ww) = u1.dims4()?;
+        let u0 = self.upsample.forward(&u1.upsample_nearest2d(2 * hh, 2 * ww)?)?;
+        let u0 = self.up0.forward(&Tensor::cat(&[&u0, &h0], 1)?, &temb)?;
+        Ok(self.conv_out.forward(&self.norm_out.forward(&u0)?.silu()?)?)
+    }
+}
