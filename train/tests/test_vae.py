@@ -22,3 +22,26 @@ def test_shapes_and_range():
     assert y.shape == x.shape and y.min() >= 0 and y.max() <= 1
     names = set(m.state_dict())
     assert {"encoder.conv_in.weight", "encoder.block1.conv2.bias", "decoder.up2.weight", "decoder.conv_out.bias"} <= names
+
+
+def test_smoke_training_learns_and_exports(tmp_path):
+    from train import vae_train
+    from train.weights import load_weights
+
+    out = tmp_path / "run"
+    args = ["--config", "smoke", "--data", str(parity.ROOT / "assets/episodes"), "--train-split", "test",
+            "--eval-split", "test", "--threads", "1", "--out", str(out)]
+    assert vae_train.main(args) == 0
+    losses = [float(r.split(",")[1]) for r in (out / "loss.csv").read_text().splitlines()[1:]]
+    assert len(losses) == 30 and sum(losses[-5:]) < sum(losses[:5])
+    _, cfg = load_weights(out / "vae.safetensors", "vae")
+    assert cfg["scaling_factor"] > 0 and cfg["scaling_factor"] != 1.0
+
+
+def test_psnr_and_ssim_by_hand():
+    from train.vae_train import psnr, ssim
+
+    a = torch.full((1, 3, 16, 16), 0.5)
+    assert torch.isclose(psnr(a, a + 0.1), torch.tensor(20.0))  # mse 0.01
+    assert torch.isclose(ssim(a, a), torch.tensor(1.0))
+    assert ssim(a, torch.rand(1, 3, 16, 16)) < 0.5

@@ -1,0 +1,182 @@
+"""Train Stage II's VAE (E, D) on dataset frames.
+
+    python -m train.vae_train --config base [--steps N]   # -> assets/vae.safetensors
+    python -m train.vae_train --config smoke               # seconds, for tests
+
+Loss: L1 + MSE on pixels plus a small KL term (weight `--kl`, 1e-6 as in
+latent diffusion's KL-f autoencoders, so the latent stays close to a VAE's
+without blurring). Resumable checkpoints and loss.csv in --out (default
+$EGOPM_CACHE/runs/vae-<config>). At the end the latent scaling factor
+(1 / std of the latent means on train frames) is written into the config,
+and reconstruction PSNR/SSIM on the --eval-split frames are printed and
+saved as eval.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from .data import Dataset
+from .stage1_data import ROOT, cache_dir, default_data
+from .vae import Vae, VaeConfig
+from .weights import save_weights
+
+RUN_PRESETS = {
+    # name: (config, steps, batch)
+    "base": (VaeConfig(), 6000, 32),
+    "smoke": (VaeConfig(enc_channels=[8, 12, 12], dec_channels=[12, 8, 8]), 30, 8),
+}
+
+
+def load_frames(ds: Dataset, split: str, size: int) -> np.ndarray:
+    return np.concatenate([ds.load_shard(i)[f"rgb_{size}"] for i in ds.shards(split)])
+
+
+def images(frames: np.ndarray, idx) -> torch.Tensor:
+    return torch.from_numpy(frames[idx]).permute(0, 3, 1, 2).float() / 255.0
+
+
+def ssim(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Mean SSIM per image (b, 3, H, W) in [0, 1]: 7x7 uniform windows, the
+    usual constants (K1 0.01, K2 0.03), averaged over channels."""
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    pool = lambda x: F.avg_pool2d(x, 7, 1)
+    mu_a, mu_b = pool(a), pool(b)
+    va = pool(a * a) - mu_a ** 2
+    vb = pool(b * b) - mu_b ** 2
+    cov = pool(a * b) - mu_a * mu_b
+    s = ((2 * mu_a * mu_b + c1) * (2 * cov + c2)) / ((mu_a ** 2 + mu_b ** 2 + c1) * (va + vb + c2))
+    return s.flatten(1).mean(1)
+
+
+def psnr(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    mse = ((a - b) ** 2).flatten(1).mean(1).clamp(min=1e-10)
+    return 10 * torch.log10(1.0 / mse)
+
+
+@torch.no_grad()
+def evaluate(model: Vae, frames: np.ndarray, limit: int | None = None) -> dict:
+    model.eval()
+    n = len(frames) if limit is None else min(limit, len(frames))
+    ps, ss = [], []
+    for s in range(0, n, 256):
+        x = images(frames, np.arange(s, min(s + 256, n)))
+        y = model.decode(model.encode(x))
+        ps.append(psnr(y, x))
+        ss.append(ssim(y, x))
+    model.train()
+    return {"frames": n, "psnr": float(torch.cat(ps).mean()), "ssim": float(torch.cat(ss).mean())}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default="base", choices=sorted(RUN_PRESETS))
+    p.add_argument("--data", type=Path, default=None)
+    p.add_argument("--train-split", default="train")
+    p.add_argument("--eval-split", default="test")
+    p.add_argument("--steps", type=int, default=None)
+    p.add_argument("--batch", type=int, default=None)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--kl", type=float, default=1e-6)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--ckpt-every", type=int, default=200)
+    p.add_argument("--threads", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--export", type=Path, default=None)
+    a = p.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    cfg, steps, bsz = RUN_PRESETS[a.config]
+    steps, bsz = a.steps or steps, a.batch or bsz
+    data = a.data or default_data()
+    out = a.out or cache_dir() / "runs" / f"vae-{a.config}"
+    export = a.export or (ROOT / "assets/vae.safetensors" if a.config == "base" else out / "vae.safetensors")
+    out.mkdir(parents=True, exist_ok=True)
+    ds = Dataset(data)
+    train = load_frames(ds, a.train_split, cfg.image_size)
+    test = load_frames(ds, a.eval_split, cfg.image_size)
+    print(f"data {data}: {len(train)} {a.train_split} frames, {len(test)} {a.eval_split} frames", flush=True)
+    torch.manual_seed(a.seed)
+    model = Vae(cfg)
+    opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=0.0, betas=(0.9, 0.99))
+    warmup = max(steps // 50, 1)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: min(1.0, (s + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * min(s, steps) / steps)))
+    step = 0
+    ckpt = out / "checkpoint.pt"
+    run_args = {"steps": steps, "batch": bsz, "lr": a.lr, "kl": a.kl, "seed": a.seed, "data": str(data)}
+    rng = np.random.default_rng(a.seed)
+    if ckpt.exists():
+        st = torch.load(ckpt, weights_only=False)
+        if st["config"] != cfg.to_json() or st.get("run") != run_args:
+            raise SystemExit(f"{ckpt} was trained with other settings ({st.get('run')}); use another --out")
+        model.load_state_dict(st["model"])
+        opt.load_state_dict(st["opt"])
+        sched.load_state_dict(st["sched"])
+        step = st["step"]
+        rng.bit_generator.state = st["rng"]
+        print(f"resumed from {ckpt} at step {step}", flush=True)
+    csv_path = out / "loss.csv"
+    rows = csv_path.read_text().splitlines()[1:] if csv_path.exists() else []
+    rows = [r for r in rows if int(r.split(",")[0]) <= step]
+    csv_path.write_text("\n".join(["step,loss,rec,kl,lr", *rows]) + "\n")
+    logf = open(csv_path, "a", newline="")
+    w = csv.writer(logf)
+    print(f"vae-{a.config}: {sum(x.numel() for x in model.parameters()) / 1e6:.2f}M parameters, {steps} steps of {bsz}",
+          flush=True)
+    t_start, s_start, ema = time.time(), step, None
+    while step < steps:
+        x = images(train, rng.integers(0, len(train), bsz))
+        mean, logvar = model.encoder(x)
+        z = mean + torch.randn_like(mean) * (0.5 * logvar).exp()
+        y = model.decoder(z)
+        rec = (y - x).abs().mean() + ((y - x) ** 2).mean()
+        kl = 0.5 * (mean ** 2 + logvar.exp() - 1 - logvar).sum((1, 2, 3)).mean()
+        loss = rec + a.kl * kl
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        lr = sched.get_last_lr()[0]
+        opt.step()
+        sched.step()
+        step += 1
+        ema = loss.item() if ema is None else 0.95 * ema + 0.05 * loss.item()
+        w.writerow([step, f"{loss.item():.5f}", f"{rec.item():.5f}", f"{kl.item():.2f}", f"{lr:.6f}"])
+        if step % 20 == 0 or step == steps:
+            el = time.time() - t_start
+            print(f"step {step}/{steps} loss {ema:.4f} kl {kl.item():.0f} lr {lr:.2e} "
+                  f"{el / (step - s_start):.2f}s/step eta {el / (step - s_start) * (steps - step) / 60:.1f}m", flush=True)
+        if step % a.ckpt_every == 0 or step == steps:
+            logf.flush()
+            tmp = ckpt.with_suffix(".tmp")
+            torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
+                        "step": step, "config": cfg.to_json(), "run": run_args, "rng": rng.bit_generator.state}, tmp)
+            os.replace(tmp, ckpt)
+    logf.close()
+    model.eval()
+    with torch.no_grad():  # unit-variance latents for diffusion
+        idx = np.random.default_rng(0).integers(0, len(train), min(2048, len(train)))
+        zs = torch.cat([model.encoder(images(train, idx[s:s + 256]))[0] for s in range(0, len(idx), 256)])
+    cfg = VaeConfig.from_dict({**json.loads(cfg.to_json()), "scaling_factor": float(1.0 / zs.std())})
+    model.cfg = cfg
+    save_weights(export, model, "vae", cfg.to_json())
+    res = evaluate(model, test)
+    res["scaling_factor"] = cfg.scaling_factor
+    (out / "eval.json").write_text(json.dumps(res, indent=1) + "\n")
+    print(f"exported {export}; {a.eval_split} reconstruction over {res['frames']} frames: PSNR {res['psnr']:.2f} dB, "
+          f"SSIM {res['ssim']:.4f}; scaling factor {cfg.scaling_factor:.4f}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
