@@ -157,6 +157,8 @@ impl Stage1Scores {
 #[derive(Debug, Clone, Default)]
 pub struct Stage1Eval {
     pub rows: Vec<(String, Stage1Scores)>,
+    /// Per task (manifest order): the scores of each row's method.
+    pub per_task: Vec<(String, Vec<Stage1Scores>)>,
 }
 
 impl fmt::Display for Stage1Eval {
@@ -176,6 +178,22 @@ impl fmt::Display for Stage1Eval {
                 name, s.windows, s.iou[0] / n, s.iou[1] / n, s.giou[0] / n, s.giou[1] / n,
                 pct(s.narr_exact, 0), pct(s.narr_exact, 1), pct(s.narr_tok, 0), pct(s.narr_tok, 1)
             )?;
+        }
+        if self.per_task.len() > 1 {
+            writeln!(f, "\nHand IoU t=2 / t=3 per task (columns: the rows above, in order)")?;
+            write!(f, "{:<22} {:>7}", "task", "windows")?;
+            for k in 0..self.rows.len() {
+                write!(f, " {:>13}", format!("#{}", k + 1))?;
+            }
+            writeln!(f)?;
+            for (task, scores) in &self.per_task {
+                write!(f, "{:<22} {:>7}", task, scores.first().map_or(0, |s| s.windows))?;
+                for s in scores {
+                    let m = s.mean_iou();
+                    write!(f, " {:>13}", format!("{:.3}/{:.3}", m[0], m[1]))?;
+                }
+                writeln!(f)?;
+            }
         }
         Ok(())
     }
@@ -236,6 +254,8 @@ pub fn stage1_eval(
     let base = rows.len();
     rows.extend(models.iter().map(|(n, _)| (n.clone(), Stage1Scores::default())));
     let mut copy_narr = Stage1Scores::default();
+    let mut per_task: Vec<(String, Vec<Stage1Scores>)> =
+        m.tasks.iter().map(|t| (t.name.clone(), vec![Stage1Scores::default(); rows.len()])).collect();
     for (done, &si) in shards.iter().enumerate() {
         if !chosen.iter().any(|c| c.0 == si) {
             progress(done + 1, shards.len());
@@ -272,14 +292,19 @@ pub fn stage1_eval(
             let b0 = f0.and_then(first);
             let ep = &shard.episodes[w.episode];
             let truth = [b2, b3];
+            let pt = &mut per_task[task].1;
+            pt[0].add([b1, b1], truth, None);
             rows[0].1.add([b1, b1], truth, None);
             let cv = match b0 {
                 Some(b0) => [constant_velocity(&b0, &b1, 1.0), constant_velocity(&b0, &b1, 2.0)],
                 None => [b1, b1], // no history: copy the last box
             };
+            pt[1].add(cv, truth, None);
             rows[1].1.add(cv, truth, None);
             if let Some(bl) = blind {
-                rows[2].1.add(bl.predict(b0, b1, task, f1 - ep.frame_start)?, truth, None);
+                let p = bl.predict(b0, b1, task, f1 - ep.frame_start)?;
+                pt[2].add(p, truth, None);
+                rows[2].1.add(p, truth, None);
             }
             let narr_of = |model: &crate::stage1::StageOne, f: usize| -> Result<Vec<u32>> {
                 let mut ids = tok.encode(&ep.narrations[f - ep.frame_start])?;
@@ -302,7 +327,9 @@ pub fn stage1_eval(
                 let f0t = f0.filter(|_| b0.is_some()).map(|f| feats[k].i(f)).transpose()?;
                 let out = model.rollout([f0t, Some(feats[k].i(f1)?)], boxes, &prompt, None, Sampling::Greedy)?;
                 let pred = [first_box(&out[0].action), first_box(&out[1].action)];
-                rows[base + k].1.add(pred, truth, Some(([&out[0].narration_ids, &out[1].narration_ids], [&g2, &g3])));
+                let narr = Some(([&out[0].narration_ids[..], &out[1].narration_ids[..]], [&g2[..], &g3[..]]));
+                per_task[task].1[base + k].add(pred, truth, narr);
+                rows[base + k].1.add(pred, truth, narr);
             }
         }
         progress(done + 1, shards.len());
@@ -310,5 +337,6 @@ pub fn stage1_eval(
     rows[0].1.narr_exact = copy_narr.narr_exact;
     rows[0].1.narr_tok = copy_narr.narr_tok;
     rows[0].0 = "copy-last (box, narration)".into();
-    Ok(Stage1Eval { rows })
+    per_task.retain(|(_, s)| s[0].windows > 0);
+    Ok(Stage1Eval { rows, per_task })
 }

@@ -164,3 +164,22 @@ def test_blind_inputs_and_residual_output():
     assert torch.equal(x[1, :4], b1[1])  # a missing t=0 box is the t=1 box, flagged 0
     assert x[1, 4] == 0 and x[0, 4] == 1
     assert m(x, b1).shape == (2, 2, 4)
+
+
+def test_save_load_round_trip(tmp_path):
+    from train.weights import save_weights
+
+    torch.manual_seed(0)
+    cfg = tiny()
+    m = S.StageOne(cfg).eval()
+    save_weights(tmp_path / "s1.safetensors", m, "stage1", cfg.to_json())
+    tensors, c = load_weights(tmp_path / "s1.safetensors", "stage1")
+    back = S.StageOne(S.StageOneConfig.from_dict(c)).eval()
+    back.load_state_dict(tensors)
+    assert S.StageOneConfig.from_dict(c) == cfg
+    feats = torch.randn(1, 2, cfg.vision_tokens, cfg.clip.vision_width)
+    ids = S.prefix_ids(cfg, [[20, 21]], None, torch.zeros(1, 2, dtype=torch.bool))
+    args = (ids, feats, torch.zeros(1, 2, dtype=torch.bool), torch.rand(1, 2, S.ACTION_DIM), torch.zeros(1, 2, dtype=torch.bool))
+    assert torch.equal(m(*args)[0], back(*args)[0])
+    with pytest.raises(ValueError):
+        load_weights(tmp_path / "s1.safetensors", "clip")
