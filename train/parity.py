@@ -230,6 +230,27 @@ def unet_fixture(out: Path = FIXTURES) -> None:
               str(out / "unet_tiny_io.safetensors"))
 
 
+def stage2_fixture(out: Path = FIXTURES) -> None:
+    """Condition fusion at a tiny config: two rows with different narration lengths."""
+    from .stage2 import ConditionConfig, Conditioner
+
+    torch.manual_seed(0)
+    cfg = ConditionConfig(vision_width=12, text_width=10, stage1_width=14, width=16, heads=2, states=2)
+    m = Conditioner(cfg).eval()
+    perturb(m)
+    save_weights(out / "cond_tiny.safetensors", m, "conditioner", cfg.to_json())
+    g = torch.Generator().manual_seed(8)
+    vis = torch.randn(2, 2, 5, 12, generator=g)
+    text = torch.randn(2, 10, generator=g)
+    narr = torch.randn(2, 4, 14, generator=g)
+    narr_len = torch.tensor([2, 4])
+    actions = torch.randn(2, 3, 14, generator=g)
+    with torch.no_grad():
+        c = m(vis, text, narr, narr_len, actions)
+    save_file({"vis": vis, "text": text, "narr": narr, "narr_len": narr_len, "actions": actions, "out": c.contiguous()},
+              str(out / "cond_tiny_io.safetensors"))
+
+
 def blind_fixture(out: Path = FIXTURES) -> None:
     from .blind import Blind, BlindConfig
 
@@ -260,6 +281,7 @@ def main() -> int:
     cca_fixture()
     vae_fixture()
     unet_fixture()
+    stage2_fixture()
     print(f"wrote parity fixtures to {FIXTURES}")
     return 0
 

@@ -18,6 +18,7 @@ pub mod frames;
 pub mod nn;
 pub mod scheduler;
 pub mod stage1;
+pub mod stage2;
 pub mod tokenizer;
 pub mod unet;
 pub mod vae;
