@@ -251,6 +251,64 @@ def stage2_fixture(out: Path = FIXTURES) -> None:
               str(out / "cond_tiny_io.safetensors"))
 
 
+def pipeline_fixture(out: Path = FIXTURES) -> None:
+    """The whole prediction (Stage I + Stage II, two frames) with the tiny
+    CoSMo Stage I fixture and a tiny random Stage II, fixed noise."""
+    from dataclasses import asdict
+
+    from .clip import Clip
+    from .pipeline import predict
+    from .scheduler import SchedulerConfig
+    from .stage1 import StageOne, StageOneConfig
+    from .stage2 import ConditionConfig, StageTwo, StageTwoConfig
+    from .unet import UnetConfig
+    from .vae import VaeConfig
+    from .weights import load_weights
+
+    tensors, c1 = load_weights(out / "stage1_tiny_cosmo.safetensors", "stage1")
+    s1 = StageOne(StageOneConfig.from_dict(c1)).eval()
+    s1.load_state_dict(tensors)
+    clip = PRESETS["tiny"]
+    torch.manual_seed(0)
+    cfg = StageTwoConfig(
+        clip=asdict(clip), vae=asdict(VaeConfig(enc_channels=[8, 12, 12], dec_channels=[12, 8, 8])),
+        unet=asdict(UnetConfig(channels=16, cond_width=16, heads=2, groups=4, time_dim=24)),
+        cond=asdict(ConditionConfig(vision_width=clip.vision_width, text_width=clip.embed_dim,
+                                    stage1_width=s1.cfg.width, width=16, heads=2)),
+        scheduler=asdict(SchedulerConfig()), steps=3, strength=0.8)
+    s2 = StageTwo(cfg).eval()
+    perturb(s2)
+    s2.text.load_state_dict(Clip(clip).text.state_dict())  # any fixed text tower
+    save_weights(out / "stage2_tiny.safetensors", s2, "stage2", cfg.to_json())
+    io = load_file_io(out / "stage1_tiny_io.safetensors")
+    images = io["cosmo.images"][0]  # (2, 3, 64, 64)
+    boxes = io["cosmo.boxes"][0]
+    prompt = io["cosmo.prompt0"].tolist()
+    g = torch.Generator().manual_seed(9)
+    noise = torch.randn(2, 4, 16, 16, generator=g)
+    text_ids = text_ids_fixed(clip, prompt)
+    previews = []
+    res = predict(s1, s2, images, boxes, prompt, text_ids, noise, cfg.steps, cfg.strength,
+                  callback=lambda s, i, t, x0: previews.append(s2.vae.decode(x0)))
+    pad = lambda r: r + [-1] * (s1.cfg.max_narration_tokens - len(r))
+    save_file({"images": images, "boxes": boxes, "prompt": torch.tensor(prompt), "text_ids": text_ids, "noise": noise,
+               "pred_boxes": res["boxes"], "pred_narr": torch.tensor([pad(r) for r in res["narration"]]),
+               "frames": res["frames"], "previews": torch.cat(previews)},
+              str(out / "pipeline_tiny_io.safetensors"))
+
+
+def load_file_io(path: Path) -> dict:
+    from safetensors.torch import load_file
+
+    return load_file(str(path))
+
+
+def text_ids_fixed(cfg, prompt: list) -> torch.Tensor:
+    """ψ's ids for a prompt given as token ids: [BOS] ids [EOS] [PAD]..."""
+    ids = [cfg.bos_id, *prompt[: cfg.max_text_len - 2], cfg.eos_id]
+    return torch.tensor([ids + [cfg.pad_id] * (cfg.max_text_len - len(ids))])
+
+
 def blind_fixture(out: Path = FIXTURES) -> None:
     from .blind import Blind, BlindConfig
 
@@ -282,6 +340,7 @@ def main() -> int:
     vae_fixture()
     unet_fixture()
     stage2_fixture()
+    pipeline_fixture()
     print(f"wrote parity fixtures to {FIXTURES}")
     return 0
 

@@ -255,6 +255,14 @@ class StageOne(nn.Module):
         x = torch.cat(parts, 1)
         return x + self.pos_embed[: x.shape[1]]
 
+    def slot_embedding(self, actions: torch.Tensor, masked: torch.Tensor) -> torch.Tensor:
+        """What stands at a state's <ACT> slot: <ACT> + Φ_A(a), or the [MASK]
+        embedding. actions (b, ACTION_DIM), masked (b,) -> (b, width). Stage
+        II's action embedding of a time step."""
+        cfg = self.cfg
+        a = self.token_embed.weight[cfg.act_id] + self.act_enc(actions)
+        return torch.where(masked[:, None], self.token_embed.weight[cfg.mask_id].expand_as(a), a)
+
     def hidden(self, x: torch.Tensor) -> torch.Tensor:
         for blk in self.blocks:
             x = blk(x, causal=True)

@@ -110,3 +110,79 @@ class Conditioner(nn.Module):
         c_t = torch.cat(outs, 0)
         c_a = self.act_proj(actions[:, 1:])
         return torch.cat([c_v, c_t, c_a], 1)
+
+
+# --- the whole Stage II model: ψ, the conditioner, the VAE, the UNet, the schedule
+
+
+@dataclass
+class StageTwoConfig:
+    """One schema for both sides (`egopm::stage2::StageTwoConfig`). `clip`
+    configures ψ (its text tower's weights are under `text.`)."""
+
+    clip: dict
+    vae: dict
+    unet: dict
+    cond: dict
+    scheduler: dict
+    steps: int = 8  # default denoising steps
+    strength: float = 1.0  # image-to-image strength: start at this fraction of the schedule from noised z_n
+
+    def parsed(self):
+        from .clip import ClipConfig
+        from .scheduler import SchedulerConfig
+        from .unet import UnetConfig
+        from .vae import VaeConfig
+
+        return (ClipConfig.from_dict(self.clip), VaeConfig.from_dict(self.vae), UnetConfig.from_dict(self.unet),
+                ConditionConfig.from_dict(self.cond), SchedulerConfig.from_dict(self.scheduler))
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "StageTwoConfig":
+        unknown = set(d) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown StageTwoConfig keys: {sorted(unknown)}")
+        cfg = cls(**d)
+        cfg.parsed()
+        return cfg
+
+
+class StageTwo(nn.Module):
+    def __init__(self, cfg: StageTwoConfig):
+        super().__init__()
+        from .clip import TextEncoder
+        from .scheduler import Scheduler
+        from .unet import Unet
+        from .vae import Vae
+
+        clip, vae, unet, cond, sched = cfg.parsed()
+        if unet.cond_width != cond.width or unet.latent_channels != vae.latent_channels:
+            raise ValueError("the UNet's cond_width/latent_channels must match the conditioner's width and the VAE's")
+        self.cfg = cfg
+        self.clip_cfg = clip
+        self.text = TextEncoder(clip)
+        for p in self.text.parameters():
+            p.requires_grad_(False)
+        self.cond = Conditioner(cond)
+        self.vae = Vae(vae)
+        self.unet = Unet(unet)
+        self.scheduler = Scheduler(sched)
+
+    @torch.no_grad()
+    def sample(self, z_last: torch.Tensor, c: torch.Tensor, noise: torch.Tensor, steps: int, strength: float,
+               callback=None) -> torch.Tensor:
+        """DDIM from z_last noised to the first scheduled timestep (the
+        paper's start from the last observed frame), `callback(i, t, x0)`
+        after every step with the predicted clean latent. -> the latent."""
+        ts = self.scheduler.set_timesteps(steps, strength)
+        b = z_last.shape[0]
+        x = self.scheduler.add_noise(z_last, noise, torch.full((b,), ts[0], dtype=torch.long))
+        for i, t in enumerate(ts):
+            out = self.unet(x, torch.full((b,), t, dtype=torch.long), c, z_last)
+            x, x0 = self.scheduler.step(out, t, x)
+            if callback is not None:
+                callback(i, t, x0)
+        return x

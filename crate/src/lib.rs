@@ -16,6 +16,7 @@ pub mod error;
 pub mod eval;
 pub mod frames;
 pub mod nn;
+pub mod pipeline;
 pub mod scheduler;
 pub mod stage1;
 pub mod stage2;

@@ -495,6 +495,21 @@ impl StageOne {
         Ok(enc.forward(&x)?.squeeze(0)?)
     }
 
+    /// What stands at a state's `<ACT>` slot: `<ACT>` + Φ_A(a), or the
+    /// `[MASK]` embedding for `None` (mirror of `slot_embedding`): Stage II's
+    /// action embedding of a time step.
+    ///
+    /// # Shapes
+    /// -> (width).
+    pub fn slot_embedding(&self, action: Option<&[f32; ACTION_DIM]>) -> Result<Tensor> {
+        let id = if action.is_some() { self.cfg.act_id } else { self.cfg.mask_id };
+        let e = self.token_embed.forward(&Tensor::new(&[id], &Device::Cpu)?)?.squeeze(0)?;
+        Ok(match action {
+            Some(a) => (e + self.embed_action(a)?)?,
+            None => e,
+        })
+    }
+
     /// Prefix ids up to and including `<NARR>` (mirror of `prefix_ids`).
     pub fn prefix_ids(&self, states: &[StateInput], prompt: &[u32]) -> Result<Vec<u32>> {
         let c = &self.cfg;

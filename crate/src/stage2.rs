@@ -100,3 +100,78 @@ impl Conditioner {
         Ok(Tensor::cat(&[&c_v, &c_t, &c_a], 1)?.to_device(&Device::Cpu)?)
     }
 }
+
+/// The whole Stage II model's configuration; the same JSON schema as
+/// `train/stage2.py`'s `StageTwoConfig`. `clip` configures ψ.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StageTwoConfig {
+    pub clip: crate::clip::ClipConfig,
+    pub vae: crate::vae::VaeConfig,
+    pub unet: crate::unet::UnetConfig,
+    pub cond: ConditionConfig,
+    pub scheduler: crate::scheduler::SchedulerConfig,
+    /// Default denoising steps.
+    pub steps: usize,
+    /// Image-to-image strength: the fraction of the schedule run from the noised z_n.
+    pub strength: f64,
+}
+
+/// ψ, the conditioner, the VAE and the UNet.
+#[derive(Debug, Clone)]
+pub struct StageTwo {
+    pub text: crate::clip::TextEncoder,
+    pub cond: Conditioner,
+    pub vae: crate::vae::Vae,
+    pub unet: crate::unet::Unet,
+    pub cfg: StageTwoConfig,
+}
+
+impl StageTwo {
+    pub const KIND: &'static str = "stage2";
+
+    pub fn new(cfg: &StageTwoConfig, vb: VarBuilder) -> Result<Self> {
+        cfg.clip.validate()?;
+        if cfg.unet.cond_width != cfg.cond.width || cfg.unet.latent_channels != cfg.vae.latent_channels {
+            return Err(Error::Invalid("stage2 config: the UNet's cond_width/latent_channels must match the conditioner's width and the VAE's".into()));
+        }
+        Ok(StageTwo {
+            text: crate::clip::TextEncoder::new(&cfg.clip, vb.pp("text"))?,
+            cond: Conditioner::new(&cfg.cond, vb.pp("cond"))?,
+            vae: crate::vae::Vae::new(&cfg.vae, vb.pp("vae"))?,
+            unet: crate::unet::Unet::new(&cfg.unet, vb.pp("unet"))?,
+            cfg: cfg.clone(),
+        })
+    }
+
+    pub fn from_bytes(bytes: &[u8], name: &str) -> Result<Self> {
+        let wf = crate::weights::WeightFile::parse(bytes, name, Self::KIND)?;
+        let cfg: StageTwoConfig = wf.config(name)?;
+        StageTwo::new(&cfg, wf.var_builder(&Device::Cpu)?)
+    }
+
+    /// How many steps `sample` runs for `steps` and `strength`.
+    pub fn scheduler_steps(&self, steps: usize, strength: f64) -> usize {
+        ((steps as f64 * strength).ceil() as usize).clamp(1, steps.max(1))
+    }
+
+    /// DDIM from `z_last` noised to the first scheduled timestep (the
+    /// paper's start from the last observed frame); `on_step(i, t, x0)`
+    /// after every step with the predicted clean latent. -> the latent.
+    ///
+    /// # Shapes
+    /// `z_last`, `noise`: (1, C, s, s); `c`: (1, n_c, width).
+    pub fn sample(&self, z_last: &Tensor, c: &Tensor, noise: &Tensor, steps: usize, strength: f64,
+                  mut on_step: impl FnMut(usize, usize, &Tensor) -> Result<()>) -> Result<Tensor> {
+        let mut sched = crate::scheduler::Scheduler::new(self.cfg.scheduler.clone())?;
+        let ts = sched.set_timesteps(steps, strength)?.to_vec();
+        let mut x = sched.add_noise(z_last, noise, ts[0])?;
+        for (i, &t) in ts.iter().enumerate() {
+            let out = self.unet.forward(&x, &[t as f32], c, Some(z_last))?;
+            let (next, x0) = sched.step(&out, t, &x)?;
+            on_step(i, t, &x0)?;
+            x = next;
+        }
+        Ok(x)
+    }
+}

@@ -1,0 +1,53 @@
+//! The whole prediction (Stage I + Stage II) against `train/pipeline.py` on
+//! tiny random models with fixed noise (fixture by `python -m train.parity`):
+//! boxes, narration ids, the frames and every step's preview. Tolerance 1e-3
+//! on pixels (two stages of f32 work, decoded).
+
+use std::path::Path;
+
+use candle_core::{DType, Device, IndexOp, Tensor};
+use egopm::pipeline::rollout_frames;
+use egopm::stage1::{first_box, Action, StageOne};
+use egopm::stage2::StageTwo;
+
+fn fixture(name: &str) -> Vec<u8> {
+    std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)).unwrap()
+}
+
+fn diff(a: &Tensor, b: &Tensor) -> f32 {
+    assert_eq!(a.dims(), b.dims());
+    (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+}
+
+#[test]
+fn matches_pytorch_and_streams_every_step() {
+    let s1 = StageOne::from_bytes(&fixture("stage1_tiny_cosmo.safetensors"), "s1").unwrap();
+    let s2 = StageTwo::from_bytes(&fixture("stage2_tiny.safetensors"), "s2").unwrap();
+    let io = candle_core::safetensors::load_buffer(&fixture("pipeline_tiny_io.safetensors"), &Device::Cpu).unwrap();
+    let b = io["boxes"].to_vec2::<f32>().unwrap();
+    let actions = [0, 1].map(|k| Action { boxes: vec![[b[k][0], b[k][1], b[k][2], b[k][3]]], robot_state: None });
+    let prompt: Vec<u32> = io["prompt"].to_dtype(DType::I64).unwrap().to_vec1::<i64>().unwrap().into_iter().map(|v| v as u32).collect();
+    let text_ids = io["text_ids"].to_dtype(DType::U32).unwrap();
+    let mut previews = Vec::new();
+    let (steps, strength) = (s2.cfg.steps, s2.cfg.strength);
+    let r = rollout_frames(&s1, &s2, &io["images"], Some(actions), false, &prompt, &text_ids, &io["noise"], steps, strength, |s| {
+        previews.push((s.frame, s.index, s.preview.clone()));
+        Ok(())
+    })
+    .unwrap();
+    let want_boxes = io["pred_boxes"].to_vec2::<f32>().unwrap();
+    let want_narr = io["pred_narr"].to_dtype(DType::I64).unwrap().to_vec2::<i64>().unwrap();
+    for k in 0..2 {
+        let got = first_box(&r.steps[k].action);
+        assert!(got.iter().zip(&want_boxes[k]).all(|(a, b)| (a - b).abs() < 1e-4), "t={} box {got:?} vs {:?}", k + 2, want_boxes[k]);
+        let narr: Vec<u32> = want_narr[k].iter().filter(|&&v| v >= 0).map(|&v| v as u32).collect();
+        assert_eq!(r.steps[k].narration_ids, narr);
+    }
+    let d = diff(&r.frames, &io["frames"]);
+    assert!(d < 1e-3, "frames differ by {d}");
+    assert_eq!(previews.len(), 2 * s2.scheduler_steps(steps, strength));
+    for (i, (f, _, p)) in previews.iter().enumerate() {
+        let d = diff(p, &io["previews"].i(i).unwrap().unsqueeze(0).unwrap());
+        assert!(d < 1e-3, "preview {i} (frame {f}) differs by {d}");
+    }
+}
