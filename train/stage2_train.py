@@ -1,0 +1,232 @@
+"""Train Stage II (the conditioner and the UNet; ψ, Φ_V, Stage I and the VAE
+frozen) with the paper's L_LDM on the windows of the train split.
+
+    python -m train.stage2_train --config base --stage1 assets/stage1.safetensors --vae assets/vae.safetensors
+    python -m train.stage2_train --config smoke ...       # seconds, for tests
+
+Each sample draws the frame of t = n+1 from the two states before it, as
+Algorithm 1's Stage II loop: half the batch predicts t = 2 from (t = 0, t = 1)
+(t = 0 the [MASK] state where missing), half t = 3 from (t = 1, t = 2). In
+training the conditions are teacher-forced: the true frame t = 2 stands for
+v̂_2, the true action of the drawn state for Stage I's predicted one (so the
+action condition is what moves the gripper), and T_A is Stage I's hidden
+states over the true narration. The target is ε (or v) for z_{n+1} = E(v_{n+1})
+noised at a uniform timestep; z_n is the UNet's concatenated input.
+Checkpoints (resumable) and loss.csv in --out; the final weights (ψ
+included) go to --export.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import hashlib
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from .clip import Clip, ClipConfig, text_ids
+from .data import Dataset
+from .scheduler import SchedulerConfig
+from .stage1 import N_BOXES, StageOne, StageOneConfig, action_vector, prefix_ids
+from .stage1_data import ROOT, Split, cache_dir, default_data
+from .stage1_train import tail_and_targets
+from .stage2 import ConditionConfig, StageTwo, StageTwoConfig
+from .tokenizer import load as load_tokenizer
+from .unet import UnetConfig
+from .vae import Vae, VaeConfig
+from .weights import load_weights, save_weights
+
+RUN_PRESETS = {
+    # name: (unet config overrides, steps, batch)
+    "base": ({}, 8000, 32),
+    "smoke": ({"channels": 16, "heads": 2, "groups": 4, "time_dim": 32}, 20, 4),
+}
+
+
+def load_module(cls, cfg_cls, path: Path, kind: str):
+    tensors, cfg = load_weights(path, kind)
+    cfg = cfg_cls.from_dict(cfg)
+    m = cls(cfg).eval()
+    m.load_state_dict(tensors)
+    for p in m.parameters():
+        p.requires_grad_(False)
+    return m, hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def latents(ds: Dataset, split: str, vae: Vae, sha: str) -> torch.Tensor:
+    """E(v) of every frame of a split (scaled), cached on disk as float16."""
+    key = hashlib.sha256(f"{sha}:{ds.manifest['generator_version']}:{split}:{ds.root.resolve()}".encode()).hexdigest()[:16]
+    path = cache_dir() / "features" / f"latents-{split}-{key}.npy"
+    if path.exists():
+        return torch.from_numpy(np.load(path))
+    out = []
+    size = vae.cfg.image_size
+    with torch.no_grad():
+        for i in ds.shards(split):
+            x = torch.from_numpy(ds.load_shard(i)[f"rgb_{size}"]).permute(0, 3, 1, 2).float() / 255.0
+            out += [vae.encode(x[s:s + 256]).half() for s in range(0, len(x), 256)]
+    z = torch.cat(out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.save(path.with_suffix(".tmp.npy"), z.numpy())
+    os.replace(path.with_suffix(".tmp.npy"), path)
+    return z
+
+
+def conditions(s1: StageOne, s2: StageTwo, sp: Split, W: np.ndarray, second: np.ndarray, tok, clip_cfg: ClipConfig):
+    """C, z_n and z_{n+1} frame indices for windows W: rows with `second`
+    draw t = 3 from (t = 1, t = 2), the others t = 2 from (t = 0, t = 1)."""
+    cfg = s1.cfg
+    b = len(W)
+    f_prev = np.where(second, W[:, 2], W[:, 1])
+    f_last = np.where(second, W[:, 3], W[:, 2])
+    f_next = np.where(second, W[:, 4], W[:, 3])
+    masked0 = f_prev < 0
+    fp = torch.from_numpy(np.maximum(f_prev, 0))
+    fl, fn = torch.from_numpy(f_last), torch.from_numpy(f_next)
+    feats = torch.stack([sp.feats[fp].float(), sp.feats[fl].float()], 1)
+    no = torch.zeros(b, dtype=torch.bool)
+    act = lambda f: action_vector(sp.boxes[f], sp.present[f], sp.ee[f], sp.grip[f], cfg, no)
+    acts = torch.stack([act(fp), act(fl)], 1)
+    m0 = torch.from_numpy(masked0)
+    vm = torch.stack([m0, no], 1)
+    am = vm.clone()
+    prompts = [sp.prompt_ids[e] for e in W[:, 0]]
+    narr = [sp.narr_ids[int(t)] for t in f_next]
+    ids, _, act_pos = tail_and_targets(cfg, prefix_ids(cfg, prompts, None, am), narr, None)
+    with torch.no_grad():
+        _, h = s1(ids, feats, vm, acts, am)
+        slots = torch.stack([s1.slot_embedding(acts[:, 0], m0), s1.slot_embedding(acts[:, 1], no),
+                             s1.slot_embedding(act(fn), no)], 1)
+        L = cfg.max_narration_tokens + 1
+        t_a = torch.zeros(b, L, cfg.width)
+        lens = torch.tensor([len(n) + 1 for n in narr])
+        s0 = cfg.narr_start + 1
+        for r in range(b):
+            t_a[r, : lens[r]] = h[r, s0: s0 + lens[r]]  # narration positions, then the <ACT>
+        psi = s2.text(text_ids(tok, [sp.episodes[e]["instruction"] for e in W[:, 0]], clip_cfg))
+    vis = torch.where(vm[:, :, None, None], torch.zeros_like(feats), feats)
+    c = s2.cond(vis, psi, t_a, lens, slots)
+    return c, fl, fn
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", default="base", choices=sorted(RUN_PRESETS))
+    p.add_argument("--data", type=Path, default=None)
+    p.add_argument("--stage1", type=Path, default=ROOT / "assets/stage1.safetensors")
+    p.add_argument("--vae", type=Path, default=ROOT / "assets/vae.safetensors")
+    p.add_argument("--clip", type=Path, default=ROOT / "assets/clip.safetensors")
+    p.add_argument("--train-split", default="train")
+    p.add_argument("--steps", type=int, default=None)
+    p.add_argument("--batch", type=int, default=None)
+    p.add_argument("--lr", type=float, default=5e-4)
+    p.add_argument("--prediction", default="epsilon", choices=["epsilon", "v"])
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--ckpt-every", type=int, default=200)
+    p.add_argument("--threads", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--export", type=Path, default=None)
+    a = p.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    overrides, steps, bsz = RUN_PRESETS[a.config]
+    steps, bsz = a.steps or steps, a.batch or bsz
+    data = a.data or default_data()
+    out = a.out or cache_dir() / "runs" / f"stage2-{a.config}"
+    export = a.export or (ROOT / "assets/stage2.safetensors" if a.config == "base" else out / "stage2.safetensors")
+    out.mkdir(parents=True, exist_ok=True)
+    tok = load_tokenizer()
+    s1, s1_sha = load_module(StageOne, StageOneConfig, a.stage1, "stage1")
+    vae, vae_sha = load_module(Vae, VaeConfig, a.vae, "vae")
+    clip_t, clip_cfg = load_weights(a.clip, "clip")
+    clip_cfg = ClipConfig.from_dict(clip_cfg)
+    ds = Dataset(data)
+    sp = Split(ds, a.train_split, s1.vision, s1.cfg, tok, s1_sha, log=lambda m: print(m, flush=True))
+    z_all = latents(ds, a.train_split, vae, vae_sha)
+    unet = UnetConfig(latent_channels=vae.cfg.latent_channels, **overrides)
+    cfg = StageTwoConfig(
+        clip=asdict(clip_cfg), vae=json.loads(vae.cfg.to_json()), unet=asdict(unet),
+        cond=asdict(ConditionConfig(vision_width=clip_cfg.vision_width, text_width=clip_cfg.embed_dim,
+                                    stage1_width=s1.cfg.width, width=unet.cond_width, heads=unet.heads)),
+        scheduler=asdict(SchedulerConfig(prediction=a.prediction)))
+    torch.manual_seed(a.seed)
+    s2 = StageTwo(cfg)
+    s2.text.load_state_dict({k[len("text."):]: v for k, v in clip_t.items() if k.startswith("text.")})
+    s2.vae.load_state_dict(vae.state_dict())
+    for p_ in s2.vae.parameters():
+        p_.requires_grad_(False)
+    trainable = [x for x in s2.parameters() if x.requires_grad]
+    opt = torch.optim.AdamW(trainable, lr=a.lr, weight_decay=0.01)
+    warmup = max(steps // 50, 1)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: min(1.0, (s + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * min(s, steps) / steps)))
+    step = 0
+    ckpt = out / "checkpoint.pt"
+    run_args = {"steps": steps, "batch": bsz, "lr": a.lr, "seed": a.seed, "data": str(data), "stage1": s1_sha,
+                "vae": vae_sha}
+    rng = np.random.default_rng(a.seed)
+    if ckpt.exists():
+        st = torch.load(ckpt, weights_only=False)
+        if st["config"] != cfg.to_json() or st.get("run") != run_args:
+            raise SystemExit(f"{ckpt} was trained with other settings ({st.get('run')}); use another --out")
+        s2.load_state_dict(st["model"])
+        opt.load_state_dict(st["opt"])
+        sched.load_state_dict(st["sched"])
+        step = st["step"]
+        rng.bit_generator.state = st["rng"]
+        print(f"resumed from {ckpt} at step {step}", flush=True)
+    csv_path = out / "loss.csv"
+    rows = csv_path.read_text().splitlines()[1:] if csv_path.exists() else []
+    rows = [r for r in rows if int(r.split(",")[0]) <= step]
+    csv_path.write_text("\n".join(["step,loss,lr", *rows]) + "\n")
+    logf = open(csv_path, "a", newline="")
+    w = csv.writer(logf)
+    print(f"stage2-{a.config}: {sum(x.numel() for x in trainable) / 1e6:.2f}M trainable parameters, {steps} steps of {bsz}",
+          flush=True)
+    T = s2.scheduler.cfg.train_timesteps
+    t_start, s_start, ema = time.time(), step, None
+    while step < steps:
+        W = sp.windows[sp.sample(rng, bsz)]
+        second = rng.random(bsz) < 0.5
+        c, fl, fn = conditions(s1, s2, sp, W, second, tok, clip_cfg)
+        z_last, z0 = z_all[fl].float(), z_all[fn].float()
+        noise = torch.randn_like(z0)
+        t = torch.from_numpy(rng.integers(0, T, bsz))
+        z_t = s2.scheduler.add_noise(z0, noise, t)
+        loss = F.mse_loss(s2.unet(z_t, t, c, z_last), s2.scheduler.target(z0, noise, t))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(trainable, 1.0)
+        lr = sched.get_last_lr()[0]
+        opt.step()
+        sched.step()
+        step += 1
+        ema = loss.item() if ema is None else 0.98 * ema + 0.02 * loss.item()
+        w.writerow([step, f"{loss.item():.5f}", f"{lr:.6f}"])
+        if step % 10 == 0 or step == steps:
+            el = time.time() - t_start
+            print(f"step {step}/{steps} loss {ema:.4f} lr {lr:.2e} {el / (step - s_start):.2f}s/step "
+                  f"eta {el / (step - s_start) * (steps - step) / 60:.1f}m", flush=True)
+        if step % a.ckpt_every == 0 or step == steps:
+            logf.flush()
+            tmp = ckpt.with_suffix(".tmp")
+            torch.save({"model": s2.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(), "step": step,
+                        "config": cfg.to_json(), "run": run_args, "rng": rng.bit_generator.state}, tmp)
+            os.replace(tmp, ckpt)
+    logf.close()
+    s2.eval()
+    save_weights(export, s2, "stage2", cfg.to_json())
+    print(f"exported {export}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
