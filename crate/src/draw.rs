@@ -219,3 +219,48 @@ pub fn prediction_overlay(
     }
     Ok(img)
 }
+
+/// The overlay with drawn frames: the last input frame, then the predicted
+/// frames t = 2 and t = 3 side by side, each with its boxes (inputs gray and
+/// white on the first, the prediction of each time on its frame), and the
+/// narrations underneath.
+pub fn frames_overlay(
+    last_frame: &[u8],
+    predicted_frames: [&[u8]; 2],
+    size: u32,
+    inputs: &[Vec<BBox>; 2],
+    predicted: &[Vec<BBox>],
+    narrations: &[String],
+) -> Result<RgbImage> {
+    const EDGE: u32 = 256;
+    let factor = (EDGE / size).max(1);
+    let s = size * factor;
+    let gap = 6;
+    let w = 3 * s + 2 * gap;
+    let lines: Vec<String> = narrations
+        .iter()
+        .enumerate()
+        .flat_map(|(k, n)| wrap(&format!("t={}: {n}", k + 2), (w / 8) as usize))
+        .collect();
+    let mut img = RgbImage::from_pixel(w, s + 6 + LINE_HEIGHT * (lines.len() as u32 + 1) + 6, BLACK);
+    let panels: [&[u8]; 3] = [last_frame, predicted_frames[0], predicted_frames[1]];
+    for (k, p) in panels.iter().enumerate() {
+        let x = (k as u32 * (s + gap)) as i64;
+        image::imageops::overlay(&mut img, &frame_image(p, size, factor)?, x, 0);
+        draw_text(&mut img, x, (s + 6) as i64, ["t=1 (input)", "t=2", "t=3"][k], 1, GRAY);
+    }
+    for (boxes, c) in inputs.iter().zip([GRAY, WHITE]) {
+        for b in boxes {
+            draw_box(&mut img, b, 0, 0, s, 2, c);
+        }
+    }
+    for (k, (boxes, c)) in predicted.iter().zip([YELLOW, MAGENTA]).enumerate() {
+        for b in boxes {
+            draw_box(&mut img, b, ((k as u32 + 1) * (s + gap)) as i64, 0, s, 2, c);
+        }
+    }
+    for (i, l) in lines.iter().enumerate() {
+        draw_text(&mut img, 0, (s + 6 + LINE_HEIGHT * (i as u32 + 1)) as i64, l, 1, WHITE);
+    }
+    Ok(img)
+}

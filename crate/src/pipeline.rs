@@ -100,3 +100,92 @@ pub fn rollout_frames(
     let steps: [StepOutput; 2] = outs.try_into().map_err(|_| Error::Invalid("two steps expected".into()))?;
     Ok(FrameRollout { steps, frames: Tensor::cat(&frames, 0)? })
 }
+
+/// Standard normal noise from a seed (splitmix64 and Box-Muller), the same
+/// on every platform, so a seed names one prediction natively and in wasm.
+pub fn gaussian_noise(seed: u64, shape: (usize, usize, usize, usize)) -> Result<Tensor> {
+    let n = shape.0 * shape.1 * shape.2 * shape.3;
+    let mut state = seed ^ 0x5DEE_CE66_D1CE_4E5B;
+    let mut uniform = || {
+        state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = state;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        (((z ^ (z >> 31)) >> 11) as f64 + 0.5) / (1u64 << 53) as f64 // in (0, 1)
+    };
+    let mut v = Vec::with_capacity(n + 1);
+    while v.len() < n {
+        let (u1, u2) = (uniform(), uniform());
+        let r = (-2.0 * u1.ln()).sqrt();
+        v.push((r * (std::f64::consts::TAU * u2).cos()) as f32);
+        v.push((r * (std::f64::consts::TAU * u2).sin()) as f32);
+    }
+    v.truncate(n);
+    Ok(Tensor::from_vec(v, shape, &Device::Cpu)?)
+}
+
+/// (1, 3, S, S) in [0, 1] -> (S, S, 3) RGB bytes.
+pub fn tensor_to_rgb(img: &Tensor) -> Result<Vec<u8>> {
+    let t = (img.squeeze(0)?.permute((1, 2, 0))?.clamp(0.0, 1.0)? * 255.0)?.round()?;
+    Ok(t.flatten_all()?.to_vec1::<f32>()?.into_iter().map(|v| v as u8).collect())
+}
+
+/// Stage I's readable predictions and Stage II's frames for t = 2 and t = 3.
+pub struct FramePrediction {
+    pub prediction: crate::stage1::Prediction,
+    /// (S, S, 3) RGB frames for t = 2 and t = 3.
+    pub frames: [Vec<u8>; 2],
+    pub size: usize,
+}
+
+/// [`rollout_frames`] from frame bytes ((S, S, 3) u8 at the model's
+/// resolution), boxes and a prompt, with the starting noise drawn from
+/// `seed`; `on_step(frame, index, timestep, preview RGB)` after every
+/// denoising step.
+#[allow(clippy::too_many_arguments)]
+pub fn predict_frames(
+    s1: &StageOne,
+    s2: &StageTwo,
+    tok: &crate::tokenizer::TextTokenizer,
+    frames: [&[u8]; 2],
+    boxes: Option<[Vec<[f32; 4]>; 2]>,
+    prompt: &str,
+    steps: usize,
+    seed: u64,
+    mut on_step: impl FnMut(usize, usize, usize, &[u8]) -> Result<()>,
+) -> Result<FramePrediction> {
+    s1.check_tokenizer(tok)?;
+    if prompt.trim().is_empty() {
+        return Err(Error::Invalid("the prompt is empty; say what the hand should do".into()));
+    }
+    let size = s1.cfg.clip.image_size;
+    if s2.cfg.vae.image_size != size {
+        return Err(Error::Invalid(format!("Stage II draws {}x{0} frames, Stage I reads {size}x{size}", s2.cfg.vae.image_size)));
+    }
+    let enc = tok.encode_prompt(prompt, s1.cfg.max_prompt_tokens)?;
+    let clip = &s2.cfg.clip;
+    let mut ids = tok.encode(prompt)?;
+    ids.truncate(clip.max_text_len - 2);
+    let mut row = vec![clip.bos_id];
+    row.extend(&ids);
+    row.push(clip.eos_id);
+    row.resize(clip.max_text_len, clip.pad_id);
+    let text_ids = Tensor::from_vec(row, (1, clip.max_text_len), &Device::Cpu)?;
+    let images = crate::clip::frames_to_tensor(&frames, size)?;
+    let actions = boxes.map(|[a, b]| [Action { boxes: a, robot_state: None }, Action { boxes: b, robot_state: None }]);
+    let ls = s2.cfg.vae.latent_size();
+    let noise = gaussian_noise(seed, (2, s2.cfg.vae.latent_channels, ls, ls))?;
+    let strength = s2.cfg.strength;
+    let r = rollout_frames(s1, s2, &images, actions, false, &enc.ids, &text_ids, &noise, steps, strength, |s| {
+        on_step(s.frame, s.index, s.timestep, &tensor_to_rgb(s.preview)?)
+    })?;
+    let [o1, o2] = r.steps;
+    let states = vec![s1.state_prediction(tok, o1)?, s1.state_prediction(tok, o2)?];
+    let f2 = tensor_to_rgb(&r.frames.narrow(0, 0, 1)?)?;
+    let f3 = tensor_to_rgb(&r.frames.narrow(0, 1, 1)?)?;
+    Ok(FramePrediction {
+        prediction: crate::stage1::Prediction { states, prompt_truncated: enc.truncated },
+        frames: [f2, f3],
+        size,
+    })
+}

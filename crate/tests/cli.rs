@@ -206,3 +206,28 @@ fn predict_bad_input_fails_with_a_clear_message() {
     let o = run(&corrupt, &good);
     assert!(!o.status.success() && text(&o).contains("corrupt"), "{}", text(&o));
 }
+
+#[test]
+fn predict_with_stage2_writes_frames_and_every_step() {
+    let dir = tempfile::tempdir().unwrap();
+    let s2 = root().join("crate/tests/fixtures/stage2_tiny.safetensors");
+    let o = predict(&["--stage2", s2.to_str().unwrap(), "--steps", "4", "--seed", "5"], dir.path());
+    assert!(o.status.success(), "{}", text(&o));
+    let j: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.path().join("prediction.json")).unwrap()).unwrap();
+    let n = j["steps"].as_u64().unwrap() as usize;
+    assert!(n >= 1 && n <= 4);
+    for t in ["t2", "t3"] {
+        let img = image::open(dir.path().join(format!("{t}.png"))).unwrap();
+        assert_eq!((img.width(), img.height()), (64, 64));
+        for i in 0..n {
+            assert!(dir.path().join(format!("steps/{t}_{i:02}.png")).exists(), "{t} step {i}");
+        }
+    }
+    let overlay = image::open(dir.path().join("overlay.png")).unwrap();
+    assert!(overlay.width() > 3 * 256);
+    // the same seed draws the same frames
+    let dir2 = tempfile::tempdir().unwrap();
+    let o = predict(&["--stage2", s2.to_str().unwrap(), "--steps", "4", "--seed", "5"], dir2.path());
+    assert!(o.status.success());
+    assert_eq!(std::fs::read(dir.path().join("t3.png")).unwrap(), std::fs::read(dir2.path().join("t3.png")).unwrap());
+}

@@ -51,3 +51,18 @@ fn matches_pytorch_and_streams_every_step() {
         assert!(d < 1e-3, "preview {i} (frame {f}) differs by {d}");
     }
 }
+
+#[test]
+fn seeded_noise_is_standard_normal_and_reproducible() {
+    use egopm::pipeline::gaussian_noise;
+    let a = gaussian_noise(3, (2, 4, 16, 16)).unwrap();
+    let b = gaussian_noise(3, (2, 4, 16, 16)).unwrap();
+    let c = gaussian_noise(4, (2, 4, 16, 16)).unwrap();
+    let v: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
+    assert_eq!(v, b.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+    assert_ne!(v, c.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+    let n = v.len() as f32;
+    let mean = v.iter().sum::<f32>() / n;
+    let var = v.iter().map(|x| (x - mean).powi(2)).sum::<f32>() / n;
+    assert!(mean.abs() < 0.1 && (var - 1.0).abs() < 0.1, "mean {mean} var {var}");
+}

@@ -58,6 +58,13 @@ struct PredictArgs {
     /// Stage I weights.
     #[arg(long, default_value = "assets/stage1.safetensors")]
     weights: PathBuf,
+    /// Stage II weights: also draw the frames t=2 and t=3 (DIR/t2.png,
+    /// DIR/t3.png, every step's preview in DIR/steps/).
+    #[arg(long)]
+    stage2: Option<PathBuf>,
+    /// Denoising steps (default: the Stage II model's own).
+    #[arg(long)]
+    steps: Option<usize>,
     /// Tokenizer.
     #[arg(long, default_value = "assets/tokenizer.json")]
     tokenizer: PathBuf,
@@ -264,17 +271,45 @@ fn predict(a: PredictArgs) -> Result<()> {
         Sampling::Greedy
     };
     let t = Instant::now();
-    let pred = model.predict(&tok, [&frames[0].rgb, &frames[1].rgb], boxes.clone(), &a.prompt, sampling)?;
+    std::fs::create_dir_all(&a.out).map_err(|e| Error::Io { path: a.out.clone(), source: e })?;
+    let mut drawn: Option<[Vec<u8>; 2]> = None;
+    let mut steps_run = None;
+    let pred = match &a.stage2 {
+        None => model.predict(&tok, [&frames[0].rgb, &frames[1].rgb], boxes.clone(), &a.prompt, sampling)?,
+        Some(p) => {
+            if sampling != Sampling::Greedy {
+                return Err(Error::Invalid("--temperature applies to Stage I alone; with --stage2 the narration is greedy".into()));
+            }
+            let s2 = egopm::stage2::StageTwo::from_bytes(&read(p)?, &p.display().to_string())?;
+            let n = a.steps.unwrap_or(s2.cfg.steps);
+            let dir = a.out.join("steps");
+            std::fs::create_dir_all(&dir).map_err(|e| Error::Io { path: dir.clone(), source: e })?;
+            let fp = egopm::pipeline::predict_frames(&model, &s2, &tok, [&frames[0].rgb, &frames[1].rgb], boxes.clone(), &a.prompt, n, a.seed, |f, i, _, rgb| {
+                let img = image::RgbImage::from_raw(size, size, rgb.to_vec()).ok_or_else(|| Error::Invalid("bad preview size".into()))?;
+                img.save(dir.join(format!("t{}_{i:02}.png", f + 2)))?;
+                Ok(())
+            })?;
+            for (k, f) in fp.frames.iter().enumerate() {
+                let img = image::RgbImage::from_raw(size, size, f.clone()).ok_or_else(|| Error::Invalid("bad frame size".into()))?;
+                img.save(a.out.join(format!("t{}.png", k + 2)))?;
+            }
+            steps_run = Some(s2.scheduler_steps(n, s2.cfg.strength));
+            drawn = Some(fp.frames);
+            fp.prediction
+        }
+    };
     let stage1_ms = t.elapsed().as_secs_f64() * 1e3;
     if pred.prompt_truncated {
         eprintln!("warning: the prompt is longer than the model reads ({} tokens); it was cut", model.cfg.max_prompt_tokens);
     }
-    std::fs::create_dir_all(&a.out).map_err(|e| Error::Io { path: a.out.clone(), source: e })?;
     let first = |s: &egopm::stage1::StatePrediction| s.boxes[0];
     let inputs = boxes.clone().unwrap_or_default();
     let predicted: Vec<Vec<[f32; 4]>> = pred.states.iter().map(|s| s.boxes.clone()).collect();
     let narr: Vec<String> = pred.states.iter().map(|s| s.narration.clone()).collect();
-    let img = egopm::draw::prediction_overlay(&frames[1].rgb, size, &inputs, &predicted, &narr)?;
+    let img = match &drawn {
+        None => egopm::draw::prediction_overlay(&frames[1].rgb, size, &inputs, &predicted, &narr)?,
+        Some(d) => egopm::draw::frames_overlay(&frames[1].rgb, [&d[0], &d[1]], size, &inputs, &predicted, &narr)?,
+    };
     let overlay = a.out.join("overlay.png");
     img.save(&overlay)?;
     let json = serde_json::json!({
@@ -289,7 +324,8 @@ fn predict(a: PredictArgs) -> Result<()> {
         "robot_state": pred.states.iter().map(|s| s.robot_state).collect::<Vec<_>>(),
         "resolution": size,
         "weights": a.weights.display().to_string(),
-        "timings_ms": {"load": load_ms, "stage1": stage1_ms, "total": t_all.elapsed().as_secs_f64() * 1e3},
+        "steps": steps_run,
+        "timings_ms": {"load": load_ms, (if drawn.is_some() { "stages" } else { "stage1" }): stage1_ms, "total": t_all.elapsed().as_secs_f64() * 1e3},
     });
     let path = a.out.join("prediction.json");
     std::fs::write(&path, serde_json::to_string_pretty(&json).unwrap_or_default() + "\n")
