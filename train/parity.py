@@ -309,6 +309,21 @@ def text_ids_fixed(cfg, prompt: list) -> torch.Tensor:
     return torch.tensor([ids + [cfg.pad_id] * (cfg.max_text_len - len(ids))])
 
 
+def metrics_fixture(out: Path = FIXTURES) -> None:
+    """PSNR and SSIM of `train/vae_train.py` on two fixed 16x16 frames."""
+    import json
+
+    from .vae_train import psnr, ssim
+
+    g = torch.Generator().manual_seed(10)
+    a = (torch.rand(16, 16, 3, generator=g) * 255).round()
+    b = (a + torch.randn(16, 16, 3, generator=g) * 20).clamp(0, 255).round()
+    to = lambda x: (x / 255.0).permute(2, 0, 1)[None]
+    res = {"a": a.flatten().int().tolist(), "b": b.flatten().int().tolist(),
+           "psnr": float(psnr(to(a), to(b))), "ssim": float(ssim(to(a), to(b)))}
+    (out / "metrics_cases.json").write_text(json.dumps(res) + "\n")
+
+
 def blind_fixture(out: Path = FIXTURES) -> None:
     from .blind import Blind, BlindConfig
 
@@ -341,6 +356,7 @@ def main() -> int:
     unet_fixture()
     stage2_fixture()
     pipeline_fixture()
+    metrics_fixture()
     print(f"wrote parity fixtures to {FIXTURES}")
     return 0
 

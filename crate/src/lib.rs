@@ -15,6 +15,7 @@ pub mod draw;
 pub mod error;
 pub mod eval;
 pub mod frames;
+pub mod metrics;
 pub mod nn;
 pub mod pipeline;
 pub mod scheduler;

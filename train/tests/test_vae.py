@@ -45,3 +45,8 @@ def test_psnr_and_ssim_by_hand():
     assert torch.isclose(psnr(a, a + 0.1), torch.tensor(20.0))  # mse 0.01
     assert torch.isclose(ssim(a, a), torch.tensor(1.0))
     assert ssim(a, torch.rand(1, 3, 16, 16)) < 0.5
+
+
+def test_metrics_fixture_is_current(tmp_path):
+    parity.metrics_fixture(tmp_path)
+    assert (tmp_path / "metrics_cases.json").read_text() == (parity.FIXTURES / "metrics_cases.json").read_text()
