@@ -15,9 +15,7 @@ of the ten canonical instructions scores highest.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
-import math
 import os
 import random
 import sys
@@ -29,6 +27,7 @@ import torch
 
 from .clip import PRESETS, Clip, ClipConfig, text_ids
 from .data import Dataset, shard_episodes
+from .runs import Run
 from .tokenizer import load as load_tokenizer
 from .weights import save_weights
 
@@ -136,66 +135,30 @@ def main(argv=None) -> int:
 
     torch.manual_seed(a.seed)
     model = Clip(cfg)
-    opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=0.05, betas=(0.9, 0.98))
-    warmup = max(a.steps // 20, 1)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: min(1.0, (s + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * min(s, a.steps) / a.steps)))
-    step = 0
-    ckpt = out / "checkpoint.pt"
     run_args = {"steps": a.steps, "batch": a.batch, "lr": a.lr, "seed": a.seed, "data": str(data),
                 "train_split": a.train_split}
-    if ckpt.exists():
-        st = torch.load(ckpt, weights_only=False)
-        if st["config"] != cfg.to_json() or st.get("run") != run_args:
-            raise SystemExit(f"{ckpt} was trained with other settings ({st.get('run')}); use another --out")
-        model.load_state_dict(st["model"])
-        opt.load_state_dict(st["opt"])
-        sched.load_state_dict(st["sched"])
-        step = st["step"]
-        print(f"resumed from {ckpt} at step {step}", flush=True)
     rng = random.Random(a.seed)
-    if step:
-        rng.setstate(st["rng"])
-    # keep the loss log in step with the checkpoint: drop rows written after it
-    csv_path = out / "loss.csv"
-    rows = csv_path.read_text().splitlines()[1:] if csv_path.exists() else []
-    rows = [r for r in rows if int(r.split(",")[0]) <= step]
-    with open(csv_path, "w", newline="") as f:
-        f.write("\n".join(["step,loss,lr,zero_shot_accuracy", *rows]) + "\n")
-    log = open(csv_path, "a", newline="")
-    w = csv.writer(log)
+    log = lambda m: print(m, flush=True)
+    run = Run(out, model, list(model.parameters()), steps=a.steps, lr=a.lr, config_json=cfg.to_json(),
+              run_args=run_args, columns=["step", "loss", "lr", "zero_shot_accuracy"], rng_state=rng.getstate,
+              set_rng_state=rng.setstate, weight_decay=0.05, betas=(0.9, 0.98), log=log)
     params = sum(x.numel() for x in model.parameters())
-    print(f"clip-{a.config}: {params / 1e6:.2f}M parameters, {a.steps} steps of {a.batch}", flush=True)
+    log(f"clip-{a.config}: {params / 1e6:.2f}M parameters, {a.steps} steps of {a.batch}")
     model.train()
-    t_start, s_start, ema = time.time(), step, None
-    while step < a.steps:
+    ema = None
+    while not run.done:
         images, texts, same = batch(train_fr, rng, a.batch)
         loss = model.loss(images, text_ids(tok, texts, cfg), same)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        lr = sched.get_last_lr()[0]  # the rate this step uses
-        opt.step()
-        sched.step()
-        step += 1
+        lr = run.update(loss)
         ema = loss.item() if ema is None else 0.95 * ema + 0.05 * loss.item()
         acc = ""
-        if step % a.eval_every == 0 or step == a.steps:
+        if run.step % a.eval_every == 0 or run.done:
             acc = zero_shot(model, tok, eval_fr, cfg)["accuracy"]
-        w.writerow([step, f"{loss.item():.5f}", f"{lr:.6f}", acc])
-        if step % 10 == 0 or acc != "":
-            el = time.time() - t_start
-            eta = el / (step - s_start) * (a.steps - step)
-            extra = f" zero-shot {acc:.3f}" if acc != "" else ""
-            print(f"step {step}/{a.steps} loss {ema:.4f} lr {lr:.2e} "
-                  f"{el / (step - s_start):.2f}s/step eta {eta / 60:.1f}m{extra}", flush=True)
-        if step % a.ckpt_every == 0 or step == a.steps:
-            log.flush()
-            tmp = ckpt.with_suffix(".tmp")
-            torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
-                        "step": step, "config": cfg.to_json(), "run": run_args, "rng": rng.getstate()}, tmp)
-            os.replace(tmp, ckpt)
-    log.close()
+        run.record(f"{loss.item():.5f}", f"{lr:.6f}", acc)
+        if run.step % 10 == 0 or acc != "":
+            run.progress(f"loss {ema:.4f} lr {lr:.2e}" + (f" zero-shot {acc:.3f}" if acc != "" else ""))
+        run.maybe_save(a.ckpt_every)
+    run.close()
     model.eval()
     save_weights(export, model, "clip", cfg.to_json())
     res = zero_shot(model, tok, eval_fr, cfg)

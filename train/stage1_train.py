@@ -23,9 +23,7 @@ human video; in Meta-World it is always one gripper box).
 from __future__ import annotations
 
 import argparse
-import csv
 import json
-import math
 import os
 import sys
 import time
@@ -40,6 +38,7 @@ from .losses import LAMBDA1, LAMBDA2, action_loss, cosmo_loss, giou
 from .stage1 import (ACTION_DIM, N_BOXES, PRESETS, TEXT_DIGITS, StageOne, StageOneConfig, action_slot,
                      action_vector, box_digits, decode_action, prefix_ids, predict, presence_logits)
 from .stage1_data import ROOT, Split, cache_dir, default_data, load_vision
+from .runs import Run
 from .tokenizer import load as load_tokenizer
 from .weights import save_weights
 
@@ -290,62 +289,28 @@ def main(argv=None) -> int:
     model = StageOne(cfg)
     model.vision.load_state_dict(vision.state_dict())
     trainable = [x for x in model.parameters() if x.requires_grad]
-    opt = torch.optim.AdamW(trainable, lr=a.lr, weight_decay=0.01, betas=(0.9, 0.98))
-    warmup = max(steps // 20, 1)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: min(1.0, (s + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * min(s, steps) / steps)))
-    step = 0
-    ckpt = out / "checkpoint.pt"
     run_args = {"steps": steps, "batch": bsz, "lr": a.lr, "seed": a.seed, "data": str(data),
                 "train_split": a.train_split, "clip_sha256": clip_sha}
     rng = np.random.default_rng(a.seed)
-    if ckpt.exists():
-        st = torch.load(ckpt, weights_only=False)
-        if st["config"] != cfg.to_json() or st.get("run") != run_args:
-            raise SystemExit(f"{ckpt} was trained with other settings ({st.get('run')}); use another --out")
-        model.load_state_dict(st["model"])
-        opt.load_state_dict(st["opt"])
-        sched.load_state_dict(st["sched"])
-        step = st["step"]
-        rng.bit_generator.state = st["rng"]
-        log(f"resumed from {ckpt} at step {step}")
-    csv_path = out / "loss.csv"
     cols = ["step", "loss", "lang1", "act1", "lang2", "act2", "lr"]
-    rows = csv_path.read_text().splitlines()[1:] if csv_path.exists() else []
-    rows = [r for r in rows if int(r.split(",")[0]) <= step]
-    csv_path.write_text("\n".join([",".join(cols), *rows]) + "\n")
-    logf = open(csv_path, "a", newline="")
-    w = csv.writer(logf)
+    run = Run(out, model, trainable, steps=steps, lr=a.lr, config_json=cfg.to_json(), run_args=run_args,
+              columns=cols, rng_state=lambda: rng.bit_generator.state,
+              set_rng_state=lambda st: setattr(rng.bit_generator, "state", st), log=log)
     n_train = sum(x.numel() for x in trainable)
     log(f"stage1-{a.config}: {n_train / 1e6:.2f}M trainable parameters (+{sum(x.numel() for x in model.vision.parameters()) / 1e6:.2f}M frozen Φ_V), "
         f"sequence {cfg.max_seq}, {steps} steps of {bsz}")
     model.train()
-    t_start, s_start, ema = time.time(), step, None
-    while step < steps:
+    ema = None
+    while not run.done:
         loss, parts = cosmo_step(model, train_sp, train_sp.sample(rng, bsz), rng)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(trainable, 1.0)
-        lr = sched.get_last_lr()[0]
-        opt.step()
-        sched.step()
-        step += 1
+        lr = run.update(loss)
         ema = loss.item() if ema is None else 0.95 * ema + 0.05 * loss.item()
-        w.writerow([step, f"{loss.item():.5f}", *(f"{parts[k]:.5f}" for k in cols[2:6]), f"{lr:.6f}"])
-        if step % 10 == 0 or step == steps:
-            el = time.time() - t_start
-            eta = el / (step - s_start) * (steps - step)
-            log(f"step {step}/{steps} loss {ema:.4f} (lang {parts['lang1']:.3f}/{parts['lang2']:.3f} act "
-                f"{parts['act1']:.3f}/{parts['act2']:.3f}) lr {lr:.2e} {el / (step - s_start):.2f}s/step "
-                f"eta {eta / 60:.1f}m")
-        if step % a.ckpt_every == 0 or step == steps:
-            logf.flush()
-            tmp = ckpt.with_suffix(".tmp")
-            torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
-                        "step": step, "config": cfg.to_json(), "run": run_args,
-                        "rng": rng.bit_generator.state}, tmp)
-            os.replace(tmp, ckpt)
-    logf.close()
+        run.record(f"{loss.item():.5f}", *(f"{parts[k]:.5f}" for k in cols[2:6]), f"{lr:.6f}")
+        if run.step % 10 == 0 or run.done:
+            run.progress(f"loss {ema:.4f} (lang {parts['lang1']:.3f}/{parts['lang2']:.3f} act "
+                         f"{parts['act1']:.3f}/{parts['act2']:.3f}) lr {lr:.2e}")
+        run.maybe_save(a.ckpt_every)
+    run.close()
     model.eval()
     save_weights(export, model, "stage1", cfg.to_json())
     res = evaluate(model, eval_sp, a.eval_windows or None)

@@ -19,13 +19,10 @@ included) go to --export.
 from __future__ import annotations
 
 import argparse
-import csv
 import hashlib
 import json
-import math
 import os
 import sys
-import time
 from dataclasses import asdict
 from pathlib import Path
 
@@ -35,6 +32,7 @@ from torch.nn import functional as F
 
 from .clip import Clip, ClipConfig, text_ids
 from .data import Dataset
+from .runs import Run
 from .scheduler import SchedulerConfig
 from .stage1 import N_BOXES, StageOne, StageOneConfig, action_vector, prefix_ids
 from .stage1_data import ROOT, Split, cache_dir, default_data
@@ -164,36 +162,18 @@ def main(argv=None) -> int:
     for p_ in s2.vae.parameters():
         p_.requires_grad_(False)
     trainable = [x for x in s2.parameters() if x.requires_grad]
-    opt = torch.optim.AdamW(trainable, lr=a.lr, weight_decay=0.01)
-    warmup = max(steps // 50, 1)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: min(1.0, (s + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * min(s, steps) / steps)))
-    step = 0
-    ckpt = out / "checkpoint.pt"
     run_args = {"steps": steps, "batch": bsz, "lr": a.lr, "seed": a.seed, "data": str(data), "stage1": s1_sha,
                 "vae": vae_sha}
     rng = np.random.default_rng(a.seed)
-    if ckpt.exists():
-        st = torch.load(ckpt, weights_only=False)
-        if st["config"] != cfg.to_json() or st.get("run") != run_args:
-            raise SystemExit(f"{ckpt} was trained with other settings ({st.get('run')}); use another --out")
-        s2.load_state_dict(st["model"])
-        opt.load_state_dict(st["opt"])
-        sched.load_state_dict(st["sched"])
-        step = st["step"]
-        rng.bit_generator.state = st["rng"]
-        print(f"resumed from {ckpt} at step {step}", flush=True)
-    csv_path = out / "loss.csv"
-    rows = csv_path.read_text().splitlines()[1:] if csv_path.exists() else []
-    rows = [r for r in rows if int(r.split(",")[0]) <= step]
-    csv_path.write_text("\n".join(["step,loss,lr", *rows]) + "\n")
-    logf = open(csv_path, "a", newline="")
-    w = csv.writer(logf)
-    print(f"stage2-{a.config}: {sum(x.numel() for x in trainable) / 1e6:.2f}M trainable parameters, {steps} steps of {bsz}",
-          flush=True)
+    log = lambda m: print(m, flush=True)
+    run = Run(out, s2, trainable, steps=steps, lr=a.lr, config_json=cfg.to_json(), run_args=run_args,
+              columns=["step", "loss", "lr"], rng_state=lambda: rng.bit_generator.state,
+              set_rng_state=lambda st: setattr(rng.bit_generator, "state", st), betas=(0.9, 0.999),
+              warmup=steps // 50, log=log)
+    log(f"stage2-{a.config}: {sum(x.numel() for x in trainable) / 1e6:.2f}M trainable parameters, {steps} steps of {bsz}")
     T = s2.scheduler.cfg.train_timesteps
-    t_start, s_start, ema = time.time(), step, None
-    while step < steps:
+    ema = None
+    while not run.done:
         W = sp.windows[sp.sample(rng, bsz)]
         second = rng.random(bsz) < 0.5
         c, fl, fn = conditions(s1, s2, sp, W, second, tok, clip_cfg)
@@ -202,26 +182,13 @@ def main(argv=None) -> int:
         t = torch.from_numpy(rng.integers(0, T, bsz))
         z_t = s2.scheduler.add_noise(z0, noise, t)
         loss = F.mse_loss(s2.unet(z_t, t, c, z_last), s2.scheduler.target(z0, noise, t))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(trainable, 1.0)
-        lr = sched.get_last_lr()[0]
-        opt.step()
-        sched.step()
-        step += 1
+        lr = run.update(loss)
         ema = loss.item() if ema is None else 0.98 * ema + 0.02 * loss.item()
-        w.writerow([step, f"{loss.item():.5f}", f"{lr:.6f}"])
-        if step % 10 == 0 or step == steps:
-            el = time.time() - t_start
-            print(f"step {step}/{steps} loss {ema:.4f} lr {lr:.2e} {el / (step - s_start):.2f}s/step "
-                  f"eta {el / (step - s_start) * (steps - step) / 60:.1f}m", flush=True)
-        if step % a.ckpt_every == 0 or step == steps:
-            logf.flush()
-            tmp = ckpt.with_suffix(".tmp")
-            torch.save({"model": s2.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(), "step": step,
-                        "config": cfg.to_json(), "run": run_args, "rng": rng.bit_generator.state}, tmp)
-            os.replace(tmp, ckpt)
-    logf.close()
+        run.record(f"{loss.item():.5f}", f"{lr:.6f}")
+        if run.step % 10 == 0 or run.done:
+            run.progress(f"loss {ema:.4f} lr {lr:.2e}")
+        run.maybe_save(a.ckpt_every)
+    run.close()
     s2.eval()
     save_weights(export, s2, "stage2", cfg.to_json())
     print(f"exported {export}", flush=True)

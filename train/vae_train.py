@@ -15,12 +15,9 @@ saved as eval.json.
 from __future__ import annotations
 
 import argparse
-import csv
 import json
-import math
 import os
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +25,7 @@ import torch
 from torch.nn import functional as F
 
 from .data import Dataset
+from .runs import Run
 from .stage1_data import ROOT, cache_dir, default_data
 from .vae import Vae, VaeConfig
 from .weights import save_weights
@@ -108,34 +106,16 @@ def main(argv=None) -> int:
     print(f"data {data}: {len(train)} {a.train_split} frames, {len(test)} {a.eval_split} frames", flush=True)
     torch.manual_seed(a.seed)
     model = Vae(cfg)
-    opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=0.0, betas=(0.9, 0.99))
-    warmup = max(steps // 50, 1)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: min(1.0, (s + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * min(s, steps) / steps)))
-    step = 0
-    ckpt = out / "checkpoint.pt"
     run_args = {"steps": steps, "batch": bsz, "lr": a.lr, "kl": a.kl, "seed": a.seed, "data": str(data)}
     rng = np.random.default_rng(a.seed)
-    if ckpt.exists():
-        st = torch.load(ckpt, weights_only=False)
-        if st["config"] != cfg.to_json() or st.get("run") != run_args:
-            raise SystemExit(f"{ckpt} was trained with other settings ({st.get('run')}); use another --out")
-        model.load_state_dict(st["model"])
-        opt.load_state_dict(st["opt"])
-        sched.load_state_dict(st["sched"])
-        step = st["step"]
-        rng.bit_generator.state = st["rng"]
-        print(f"resumed from {ckpt} at step {step}", flush=True)
-    csv_path = out / "loss.csv"
-    rows = csv_path.read_text().splitlines()[1:] if csv_path.exists() else []
-    rows = [r for r in rows if int(r.split(",")[0]) <= step]
-    csv_path.write_text("\n".join(["step,loss,rec,kl,lr", *rows]) + "\n")
-    logf = open(csv_path, "a", newline="")
-    w = csv.writer(logf)
-    print(f"vae-{a.config}: {sum(x.numel() for x in model.parameters()) / 1e6:.2f}M parameters, {steps} steps of {bsz}",
-          flush=True)
-    t_start, s_start, ema = time.time(), step, None
-    while step < steps:
+    log = lambda m: print(m, flush=True)
+    run = Run(out, model, list(model.parameters()), steps=steps, lr=a.lr, config_json=cfg.to_json(),
+              run_args=run_args, columns=["step", "loss", "rec", "kl", "lr"], rng_state=lambda: rng.bit_generator.state,
+              set_rng_state=lambda st: setattr(rng.bit_generator, "state", st), weight_decay=0.0, betas=(0.9, 0.99),
+              warmup=steps // 50, log=log)
+    log(f"vae-{a.config}: {sum(x.numel() for x in model.parameters()) / 1e6:.2f}M parameters, {steps} steps of {bsz}")
+    ema = None
+    while not run.done:
         x = images(train, rng.integers(0, len(train), bsz))
         mean, logvar = model.encoder(x)
         z = mean + torch.randn_like(mean) * (0.5 * logvar).exp()
@@ -143,26 +123,13 @@ def main(argv=None) -> int:
         rec = (y - x).abs().mean() + ((y - x) ** 2).mean()
         kl = 0.5 * (mean ** 2 + logvar.exp() - 1 - logvar).sum((1, 2, 3)).mean()
         loss = rec + a.kl * kl
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        lr = sched.get_last_lr()[0]
-        opt.step()
-        sched.step()
-        step += 1
+        lr = run.update(loss)
         ema = loss.item() if ema is None else 0.95 * ema + 0.05 * loss.item()
-        w.writerow([step, f"{loss.item():.5f}", f"{rec.item():.5f}", f"{kl.item():.2f}", f"{lr:.6f}"])
-        if step % 20 == 0 or step == steps:
-            el = time.time() - t_start
-            print(f"step {step}/{steps} loss {ema:.4f} kl {kl.item():.0f} lr {lr:.2e} "
-                  f"{el / (step - s_start):.2f}s/step eta {el / (step - s_start) * (steps - step) / 60:.1f}m", flush=True)
-        if step % a.ckpt_every == 0 or step == steps:
-            logf.flush()
-            tmp = ckpt.with_suffix(".tmp")
-            torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "sched": sched.state_dict(),
-                        "step": step, "config": cfg.to_json(), "run": run_args, "rng": rng.bit_generator.state}, tmp)
-            os.replace(tmp, ckpt)
-    logf.close()
+        run.record(f"{loss.item():.5f}", f"{rec.item():.5f}", f"{kl.item():.2f}", f"{lr:.6f}")
+        if run.step % 20 == 0 or run.done:
+            run.progress(f"loss {ema:.4f} kl {kl.item():.0f} lr {lr:.2e}")
+        run.maybe_save(a.ckpt_every)
+    run.close()
     model.eval()
     with torch.no_grad():  # unit-variance latents for diffusion
         idx = np.random.default_rng(0).integers(0, len(train), min(2048, len(train)))

@@ -1,0 +1,83 @@
+"""What every training script shares: AdamW with linear warmup and cosine
+decay, a checkpoint that resumes a run exactly (model, optimizer, schedule,
+step and the data RNG) and refuses other settings, `loss.csv` kept in step
+with the checkpoint, and progress lines with the time per step and an ETA."""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import time
+from pathlib import Path
+from typing import Callable
+
+import torch
+
+
+class Run:
+    def __init__(self, out: Path, model: torch.nn.Module, params: list, *, steps: int, lr: float, config_json: str,
+                 run_args: dict, columns: list[str], rng_state: Callable[[], object],
+                 set_rng_state: Callable[[object], None], weight_decay: float = 0.01, betas=(0.9, 0.98),
+                 warmup: int | None = None, log=print):
+        self.out, self.model, self.params, self.steps, self.log = Path(out), model, params, steps, log
+        self.config_json, self.run_args, self.rng_state = config_json, run_args, rng_state
+        self.opt = torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, betas=betas)
+        w = max(warmup if warmup is not None else steps // 20, 1)
+        self.sched = torch.optim.lr_scheduler.LambdaLR(
+            self.opt, lambda s: min(1.0, (s + 1) / w) * 0.5 * (1 + math.cos(math.pi * min(s, steps) / steps)))
+        self.step = 0
+        self.ckpt = self.out / "checkpoint.pt"
+        if self.ckpt.exists():
+            st = torch.load(self.ckpt, weights_only=False)
+            if st["config"] != config_json or st.get("run") != run_args:
+                raise SystemExit(f"{self.ckpt} was trained with other settings ({st.get('run')}); use another --out")
+            model.load_state_dict(st["model"])
+            self.opt.load_state_dict(st["opt"])
+            self.sched.load_state_dict(st["sched"])
+            self.step = st["step"]
+            set_rng_state(st["rng"])
+            log(f"resumed from {self.ckpt} at step {self.step}")
+        # keep the loss log in step with the checkpoint: drop rows written after it
+        path = self.out / "loss.csv"
+        rows = path.read_text().splitlines()[1:] if path.exists() else []
+        rows = [r for r in rows if int(r.split(",")[0]) <= self.step]
+        path.write_text("\n".join([",".join(columns), *rows]) + "\n")
+        self._file = open(path, "a", newline="")
+        self._csv = csv.writer(self._file)
+        self._t0, self._s0 = time.time(), self.step
+
+    @property
+    def done(self) -> bool:
+        return self.step >= self.steps
+
+    def update(self, loss: torch.Tensor, clip: float = 1.0) -> float:
+        """One optimizer step on `loss`; returns the learning rate it used."""
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.params, clip)
+        lr = self.sched.get_last_lr()[0]
+        self.opt.step()
+        self.sched.step()
+        self.step += 1
+        return lr
+
+    def record(self, *values) -> None:
+        """A loss.csv row for the current step."""
+        self._csv.writerow([self.step, *values])
+
+    def progress(self, msg: str) -> None:
+        per = (time.time() - self._t0) / max(self.step - self._s0, 1)
+        self.log(f"step {self.step}/{self.steps} {msg} {per:.2f}s/step eta {per * (self.steps - self.step) / 60:.1f}m")
+
+    def maybe_save(self, every: int) -> None:
+        if self.step % every == 0 or self.step == self.steps:
+            self._file.flush()
+            tmp = self.ckpt.with_suffix(".tmp")
+            torch.save({"model": self.model.state_dict(), "opt": self.opt.state_dict(), "sched": self.sched.state_dict(),
+                        "step": self.step, "config": self.config_json, "run": self.run_args, "rng": self.rng_state()},
+                       tmp)
+            os.replace(tmp, self.ckpt)
+
+    def close(self) -> None:
+        self._file.close()
