@@ -13,16 +13,16 @@ loss (L1 + λ2·(1 - GIoU)).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from .config import JsonConfig
 from .data import Dataset
 from .losses import LAMBDA2, giou
 from .stage1 import Mlp3
@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 @dataclass
-class BlindConfig:
+class BlindConfig(JsonConfig):
     """One schema for both sides (`egopm::blind::BlindConfig`)."""
 
     n_tasks: int = 10
@@ -41,16 +41,6 @@ class BlindConfig:
     @property
     def d_in(self) -> int:
         return 4 + 1 + 4 + self.n_tasks + 1
-
-    def to_json(self) -> str:
-        return json.dumps(asdict(self), sort_keys=True)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "BlindConfig":
-        unknown = set(d) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown BlindConfig keys: {sorted(unknown)}")
-        return cls(**d)
 
 
 class Blind(torch.nn.Module):
@@ -84,7 +74,7 @@ def window_inputs(sp, W: np.ndarray, model: Blind):
 
 def main(argv=None) -> int:
     from .stage1 import StageOneConfig
-    from .stage1_data import Split, cache_dir, default_data, load_vision
+    from .stage1_data import Split, default_data, load_vision
     from .tokenizer import load as load_tokenizer
     from .weights import save_weights
 

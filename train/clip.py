@@ -16,19 +16,19 @@ PyTorch mirror of `crate/src/clip.rs`: the module tree is the weight names.
 
 from __future__ import annotations
 
-import json
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 
 import torch
 from torch import nn
 from torch.nn import functional as F
 
+from .config import JsonConfig
 from .nn import LN_EPS, Block
 
 
 @dataclass
-class ClipConfig:
+class ClipConfig(JsonConfig):
     """One config schema for both sides (`egopm::clip::ClipConfig`)."""
 
     image_size: int = 64  # frame edge in pixels
@@ -60,17 +60,6 @@ class ClipConfig:
     @property
     def n_patches(self) -> int:
         return (self.image_size // self.patch_size) ** 2
-
-    def to_json(self) -> str:
-        return json.dumps(asdict(self), sort_keys=True)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "ClipConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown ClipConfig keys: {sorted(unknown)}")
-        return cls(**d).validate()
 
 
 PRESETS = {

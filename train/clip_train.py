@@ -43,7 +43,7 @@ class Frames:
     """Every 64x64 frame of some splits in memory, with its texts."""
 
     def __init__(self, ds: Dataset, split: str):
-        frames, instr_task, narrs, tasks = [], [], [], []
+        frames, narrs, tasks = [], [], []
         task_names = [t["name"] for t in ds.manifest["tasks"]]
         for i in ds.shards(split):
             t = ds.load_shard(i)

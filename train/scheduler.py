@@ -18,15 +18,16 @@ sampling (`set_timesteps`, `step`). The PyTorch mirror of
 
 from __future__ import annotations
 
-import json
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 
 import torch
 
+from .config import JsonConfig
+
 
 @dataclass
-class SchedulerConfig:
+class SchedulerConfig(JsonConfig):
     """One schema for both sides (`egopm::scheduler::SchedulerConfig`)."""
 
     train_timesteps: int = 1000
@@ -45,16 +46,6 @@ class SchedulerConfig:
         if self.prediction not in ("epsilon", "v"):
             raise ValueError(f"prediction must be epsilon or v, not {self.prediction!r}")
         return self
-
-    def to_json(self) -> str:
-        return json.dumps(asdict(self), sort_keys=True)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "SchedulerConfig":
-        unknown = set(d) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown SchedulerConfig keys: {sorted(unknown)}")
-        return cls(**d).validate()
 
 
 class Scheduler:

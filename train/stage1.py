@@ -34,13 +34,13 @@ model reads a fixed layout (every row of a batch has the same positions):
 
 from __future__ import annotations
 
-import json
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field
 
 import torch
 from torch import nn
 from torch.nn import functional as F
 
+from .config import JsonConfig
 from .clip import ClipConfig, VisionEncoder
 from .nn import LN_EPS, Block
 
@@ -51,8 +51,10 @@ TEXT_DIGITS = 8  # one box, two digits per coordinate
 
 
 @dataclass
-class StageOneConfig:
+class StageOneConfig(JsonConfig):
     """One schema for both sides (`egopm::stage1::StageOneConfig`)."""
+
+    NESTED = {"clip": ClipConfig}
 
     clip: ClipConfig = field(default_factory=ClipConfig)
     width: int = 192
@@ -127,19 +129,6 @@ class StageOneConfig:
     @property
     def max_seq(self) -> int:
         return self.narr_start + 1 + self.out_len
-
-    def to_json(self) -> str:
-        return json.dumps(asdict(self), sort_keys=True)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "StageOneConfig":
-        known = {f.name for f in fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown StageOneConfig keys: {sorted(unknown)}")
-        d = dict(d)
-        d["clip"] = ClipConfig.from_dict(d["clip"])
-        return cls(**d).validate()
 
 
 def vision_slots(cfg: StageOneConfig, s: int) -> int:

@@ -34,8 +34,8 @@ import torch
 from torch.nn import functional as F
 
 from .data import Dataset
-from .losses import LAMBDA1, LAMBDA2, action_loss, cosmo_loss, giou
-from .stage1 import (ACTION_DIM, N_BOXES, PRESETS, TEXT_DIGITS, StageOne, StageOneConfig, action_slot,
+from .losses import LAMBDA1, LAMBDA2, action_loss, cosmo_loss
+from .stage1 import (ACTION_DIM, N_BOXES, PRESETS, TEXT_DIGITS, StageOne, StageOneConfig,
                      action_vector, box_digits, decode_action, prefix_ids, predict, presence_logits)
 from .stage1_data import ROOT, Split, cache_dir, default_data, load_vision
 from .runs import Run

@@ -27,18 +27,18 @@ draw (n = 1 here: two frames in):
 
 from __future__ import annotations
 
-import json
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 
 import torch
 from torch import nn
 
+from .config import JsonConfig
 from .cca import CausalCrossAttention
 from .nn import Block
 
 
 @dataclass
-class ConditionConfig:
+class ConditionConfig(JsonConfig):
     """One schema for both sides (`egopm::stage2::ConditionConfig`)."""
 
     vision_width: int = 128  # Φ_V token width
@@ -54,16 +54,6 @@ class ConditionConfig:
         if self.states < 1:
             raise ValueError("states must be at least 1")
         return self
-
-    def to_json(self) -> str:
-        return json.dumps(asdict(self), sort_keys=True)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "ConditionConfig":
-        unknown = set(d) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown ConditionConfig keys: {sorted(unknown)}")
-        return cls(**d).validate()
 
 
 class Conditioner(nn.Module):
@@ -89,7 +79,6 @@ class Conditioner(nn.Module):
         narr_len (b,) valid positions (at least 1); actions (b, states + 1,
         stage1_width) the action embeddings of t = 0..n+1.
         -> C (b, 2 (states + 1) + states, width)."""
-        cfg = self.cfg
         b, s, k, _ = vis.shape
         te = self.time_embed
         v = self.vis_proj(vis) + te[:s, None, :]  # (b, s, K, w)
@@ -116,7 +105,7 @@ class Conditioner(nn.Module):
 
 
 @dataclass
-class StageTwoConfig:
+class StageTwoConfig(JsonConfig):
     """One schema for both sides (`egopm::stage2::StageTwoConfig`). `clip`
     configures ψ (its text tower's weights are under `text.`)."""
 
@@ -128,6 +117,10 @@ class StageTwoConfig:
     steps: int = 8  # default denoising steps
     strength: float = 1.0  # image-to-image strength: start at this fraction of the schedule from noised z_n
 
+    def validate(self) -> "StageTwoConfig":
+        self.parsed()
+        return self
+
     def parsed(self):
         from .clip import ClipConfig
         from .scheduler import SchedulerConfig
@@ -136,18 +129,6 @@ class StageTwoConfig:
 
         return (ClipConfig.from_dict(self.clip), VaeConfig.from_dict(self.vae), UnetConfig.from_dict(self.unet),
                 ConditionConfig.from_dict(self.cond), SchedulerConfig.from_dict(self.scheduler))
-
-    def to_json(self) -> str:
-        return json.dumps(asdict(self), sort_keys=True)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "StageTwoConfig":
-        unknown = set(d) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown StageTwoConfig keys: {sorted(unknown)}")
-        cfg = cls(**d)
-        cfg.parsed()
-        return cfg
 
 
 class StageTwo(nn.Module):

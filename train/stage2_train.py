@@ -30,11 +30,11 @@ import numpy as np
 import torch
 from torch.nn import functional as F
 
-from .clip import Clip, ClipConfig, text_ids
+from .clip import ClipConfig, text_ids
 from .data import Dataset
 from .runs import Run
 from .scheduler import SchedulerConfig
-from .stage1 import N_BOXES, StageOne, StageOneConfig, action_vector, prefix_ids
+from .stage1 import StageOne, StageOneConfig, action_vector, prefix_ids
 from .stage1_data import ROOT, Split, cache_dir, default_data
 from .stage1_train import tail_and_targets
 from .stage2 import ConditionConfig, StageTwo, StageTwoConfig

@@ -12,21 +12,21 @@ middle, transformer blocks (self-attention, cross-attention to C, MLP).
 
 from __future__ import annotations
 
-import json
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass
 
 import torch
 from torch import nn
 from torch.nn import functional as F
 
+from .config import JsonConfig
 from .nn import LN_EPS, Attention, Mlp
 
 GN_EPS = 1e-5
 
 
 @dataclass
-class UnetConfig:
+class UnetConfig(JsonConfig):
     """One schema for both sides (`egopm::unet::UnetConfig`)."""
 
     latent_channels: int = 4
@@ -42,16 +42,6 @@ class UnetConfig:
         if c % self.groups or (2 * c) % self.heads:
             raise ValueError(f"channels {c} must be divisible by groups {self.groups} and 2c by heads {self.heads}")
         return self
-
-    def to_json(self) -> str:
-        return json.dumps(asdict(self), sort_keys=True)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "UnetConfig":
-        unknown = set(d) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown UnetConfig keys: {sorted(unknown)}")
-        return cls(**d).validate()
 
 
 def timestep_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:

@@ -13,16 +13,17 @@ before diffusion.
 
 from __future__ import annotations
 
-import json
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field
 
 import torch
 from torch import nn
 from torch.nn import functional as F
 
+from .config import JsonConfig
+
 
 @dataclass
-class VaeConfig:
+class VaeConfig(JsonConfig):
     """One schema for both sides (`egopm::vae::VaeConfig`)."""
 
     image_size: int = 64
@@ -43,16 +44,6 @@ class VaeConfig:
     @property
     def latent_size(self) -> int:
         return self.image_size // 4
-
-    def to_json(self) -> str:
-        return json.dumps(asdict(self), sort_keys=True)
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "VaeConfig":
-        unknown = set(d) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown VaeConfig keys: {sorted(unknown)}")
-        return cls(**d).validate()
 
 
 def conv(cin: int, cout: int, stride: int = 1) -> nn.Conv2d:

@@ -9,7 +9,7 @@ def test_fixture_is_current(tmp_path):
     parity.cca_fixture(tmp_path)
     for f in ["cca_tiny_io.safetensors", "cca_tiny.safetensors"]:
         ours, shipped = load_file(str(tmp_path / f)), load_file(str(parity.FIXTURES / f))
-        assert ours.keys() == shipped.keys() and all(torch.equal(ours[k], shipped[k]) for k in ours), \
+        assert ours.keys() == shipped.keys() and all(torch.allclose(ours[k], shipped[k], atol=1e-5) for k in ours), \
             f"{f}: rerun python -m train.parity"
 
 

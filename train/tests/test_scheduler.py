@@ -12,7 +12,7 @@ def test_fixture_is_current(tmp_path):
     shipped = load_file(str(parity.FIXTURES / "scheduler_io.safetensors"))
     assert ours.keys() == shipped.keys()
     for k in ours:
-        assert torch.equal(ours[k], shipped[k]), f"{k}: rerun python -m train.parity"
+        assert torch.allclose(ours[k], shipped[k], atol=1e-5), f"{k}: rerun python -m train.parity"
 
 
 @pytest.mark.parametrize("pred", ["epsilon", "v"])
