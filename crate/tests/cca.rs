@@ -1,14 +1,12 @@
 //! Block-wise causal cross-attention against `train/cca.py` (fixture by
 //! `python -m train.parity`), and the mask rule as the paper writes it.
 
-use std::path::Path;
+mod common;
+use common::{fixture, max_abs_diff};
+
 
 use candle_core::{DType, Device, IndexOp, Tensor};
 use egopm::cca::{block_mask, CausalCrossAttention};
-
-fn fixture(name: &str) -> Vec<u8> {
-    std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)).unwrap()
-}
 
 fn times(t: &Tensor) -> Vec<usize> {
     t.to_dtype(DType::I64).unwrap().to_vec1::<i64>().unwrap().into_iter().map(|v| v as usize).collect()
@@ -16,12 +14,12 @@ fn times(t: &Tensor) -> Vec<usize> {
 
 #[test]
 fn matches_pytorch() {
-    let io = candle_core::safetensors::load_buffer(&fixture("cca_tiny_io.safetensors"), &Device::Cpu).unwrap();
+    let io = common::tensors("cca_tiny_io.safetensors");
     let bytes = fixture("cca_tiny.safetensors");
     let w = egopm::weights::WeightFile::parse(&bytes, "cca_tiny.safetensors", "cca").unwrap();
     let m = CausalCrossAttention::new(16, 12, 2, w.var_builder(&Device::Cpu).unwrap()).unwrap();
     let y = m.forward(&io["queries"], &io["tokens"], &times(&io["q_time"]), &times(&io["kv_time"])).unwrap();
-    let d = (&y - &io["out"]).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+    let d = max_abs_diff(&y, &io["out"]);
     assert!(d < 1e-5, "max |candle - torch| = {d}");
     // the query at t = 4 has no token at its time or later: only out's bias remains, equal in both rows
     let last = y.i((.., 3)).unwrap().to_vec2::<f32>().unwrap();
@@ -48,7 +46,7 @@ fn tokens_before_the_query_time_do_not_change_its_output() {
     let t = [1, 1, 2, 2, 3, 3];
     let ya = m.forward(&q, &a, &[1, 2, 3], &t).unwrap();
     let yb = m.forward(&q, &b, &[1, 2, 3], &t).unwrap();
-    let diff = |k: usize| (ya.i((0, k)).unwrap() - yb.i((0, k)).unwrap()).unwrap().abs().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+    let diff = |k: usize| max_abs_diff(&ya.i((0, k)).unwrap(), &yb.i((0, k)).unwrap());
     assert!(diff(0) > 1e-4, "the t=1 query sees the t=1 tokens");
     assert!(diff(1) < 1e-6 && diff(2) < 1e-6, "later queries do not");
     assert!(m.forward(&q, &a, &[1, 2], &t).is_err(), "times must match the queries");

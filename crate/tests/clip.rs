@@ -3,21 +3,15 @@
 //! random weights, fixed images and ids, and PyTorch's outputs. Tolerance:
 //! 1e-4 absolute (f32, a few thousand accumulations).
 
+mod common;
+use common::{fixture, max_abs_diff};
+
 use std::path::Path;
 
 use candle_core::{Device, Tensor};
 use egopm::clip::{frames_to_tensor, patchify, Clip};
 
 const TOL: f32 = 1e-4;
-
-fn fixture(name: &str) -> Vec<u8> {
-    std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)).unwrap()
-}
-
-fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-    assert_eq!(a.dims(), b.dims());
-    (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
-}
 
 fn io() -> std::collections::HashMap<String, Tensor> {
     candle_core::safetensors::load_buffer(&fixture("clip_tiny_io.safetensors"), &Device::Cpu).unwrap()

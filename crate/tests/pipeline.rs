@@ -3,27 +3,20 @@
 //! boxes, narration ids, the frames and every step's preview. Tolerance 1e-3
 //! on pixels (two stages of f32 work, decoded).
 
-use std::path::Path;
+mod common;
+use common::{fixture, max_abs_diff};
 
-use candle_core::{DType, Device, IndexOp, Tensor};
+
+use candle_core::{DType, IndexOp};
 use egopm::pipeline::rollout_frames;
 use egopm::stage1::{first_box, Action, StageOne};
 use egopm::stage2::StageTwo;
-
-fn fixture(name: &str) -> Vec<u8> {
-    std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)).unwrap()
-}
-
-fn diff(a: &Tensor, b: &Tensor) -> f32 {
-    assert_eq!(a.dims(), b.dims());
-    (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
-}
 
 #[test]
 fn matches_pytorch_and_streams_every_step() {
     let s1 = StageOne::from_bytes(&fixture("stage1_tiny_cosmo.safetensors"), "s1").unwrap();
     let s2 = StageTwo::from_bytes(&fixture("stage2_tiny.safetensors"), "s2").unwrap();
-    let io = candle_core::safetensors::load_buffer(&fixture("pipeline_tiny_io.safetensors"), &Device::Cpu).unwrap();
+    let io = common::tensors("pipeline_tiny_io.safetensors");
     let b = io["boxes"].to_vec2::<f32>().unwrap();
     let actions = [0, 1].map(|k| Action { boxes: vec![[b[k][0], b[k][1], b[k][2], b[k][3]]], robot_state: None });
     let prompt: Vec<u32> = io["prompt"].to_dtype(DType::I64).unwrap().to_vec1::<i64>().unwrap().into_iter().map(|v| v as u32).collect();
@@ -43,11 +36,11 @@ fn matches_pytorch_and_streams_every_step() {
         let narr: Vec<u32> = want_narr[k].iter().filter(|&&v| v >= 0).map(|&v| v as u32).collect();
         assert_eq!(r.steps[k].narration_ids, narr);
     }
-    let d = diff(&r.frames, &io["frames"]);
+    let d = max_abs_diff(&r.frames, &io["frames"]);
     assert!(d < 1e-3, "frames differ by {d}");
     assert_eq!(previews.len(), 2 * s2.scheduler_steps(steps, strength));
     for (i, (f, _, p)) in previews.iter().enumerate() {
-        let d = diff(p, &io["previews"].i(i).unwrap().unsqueeze(0).unwrap());
+        let d = max_abs_diff(p, &io["previews"].i(i).unwrap().unsqueeze(0).unwrap());
         assert!(d < 1e-3, "preview {i} (frame {f}) differs by {d}");
     }
 }

@@ -2,19 +2,15 @@
 //! `python -m train.parity`): schedules, timesteps, noising and DDIM steps
 //! for ε- and v-prediction. Tolerance 1e-5.
 
-use std::path::Path;
+mod common;
+use common::max_abs_diff;
+
 
 use candle_core::{Device, IndexOp, Tensor};
 use egopm::scheduler::{BetaSchedule, Prediction, Scheduler, SchedulerConfig};
 
 fn io() -> std::collections::HashMap<String, Tensor> {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/scheduler_io.safetensors");
-    candle_core::safetensors::load_buffer(&std::fs::read(p).unwrap(), &Device::Cpu).unwrap()
-}
-
-fn diff(a: &Tensor, b: &Tensor) -> f32 {
-    assert_eq!(a.dims(), b.dims());
-    (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+    common::tensors("scheduler_io.safetensors")
 }
 
 #[test]
@@ -33,12 +29,12 @@ fn matches_pytorch() {
             let want: Vec<i64> = io[&format!("{k}.timesteps")].to_vec1().unwrap();
             assert_eq!(ts.iter().map(|&t| t as i64).collect::<Vec<_>>(), want, "{k} timesteps");
             let (prev, x0) = s.step(out, ts[1], x).unwrap();
-            assert!(diff(&prev, &io[&format!("{k}.prev")]) < 1e-5, "{k} prev");
-            assert!(diff(&x0, &io[&format!("{k}.x0")]) < 1e-5, "{k} x0");
+            assert!(max_abs_diff(&prev, &io[&format!("{k}.prev")]) < 1e-5, "{k} prev");
+            assert!(max_abs_diff(&x0, &io[&format!("{k}.x0")]) < 1e-5, "{k} x0");
             let (last, _) = s.step(out, *ts.last().unwrap(), x).unwrap();
-            assert!(diff(&last, &io[&format!("{k}.last")]) < 1e-5, "{k} last step");
+            assert!(max_abs_diff(&last, &io[&format!("{k}.last")]) < 1e-5, "{k} last step");
             let noised = s.add_noise(&x.i(0).unwrap(), &noise.i(0).unwrap(), ts[0]).unwrap();
-            assert!(diff(&noised, &io[&format!("{k}.noised")].i(0).unwrap()) < 1e-5, "{k} add_noise");
+            assert!(max_abs_diff(&noised, &io[&format!("{k}.noised")].i(0).unwrap()) < 1e-5, "{k} add_noise");
         }
     }
 }
@@ -58,5 +54,5 @@ fn one_step_starts_from_pure_noise_and_bad_calls_are_errors() {
     let eps = Tensor::new(&[1.0f32, 0.5, -2.0], &Device::Cpu).unwrap();
     let xt = s.add_noise(&x0, &eps, 499).unwrap();
     let (_, rec) = s.step(&eps, 499, &xt).unwrap();
-    assert!(diff(&rec, &x0) < 1e-5);
+    assert!(max_abs_diff(&rec, &x0) < 1e-5);
 }

@@ -5,6 +5,9 @@
 //! shipped weights. Tolerance: 1e-4 absolute on activations (f32); generated
 //! token ids must be equal.
 
+mod common;
+use common::{fixture, max_abs_diff};
+
 use std::collections::HashMap;
 use std::path::Path;
 
@@ -21,17 +24,8 @@ fn root() -> &'static Path {
     Path::new(env!("CARGO_MANIFEST_DIR"))
 }
 
-fn fixture(name: &str) -> Vec<u8> {
-    std::fs::read(root().join("tests/fixtures").join(name)).unwrap()
-}
-
 fn io() -> HashMap<String, Tensor> {
     candle_core::safetensors::load_buffer(&fixture("stage1_tiny_io.safetensors"), &Device::Cpu).unwrap()
-}
-
-fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-    assert_eq!(a.dims(), b.dims());
-    (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
 }
 
 fn model(name: &str) -> StageOne {

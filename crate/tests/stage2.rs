@@ -1,7 +1,9 @@
 //! Stage II condition fusion against `train/stage2.py` (fixture by
 //! `python -m train.parity`). Tolerance 1e-4.
 
-use std::path::Path;
+mod common;
+use common::{fixture, max_abs_diff};
+
 
 use candle_core::{DType, Device, IndexOp};
 use egopm::stage2::{ConditionConfig, Conditioner};
@@ -9,18 +11,17 @@ use egopm::weights::WeightFile;
 
 #[test]
 fn matches_pytorch_and_padding_is_ignored() {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
-    let bytes = std::fs::read(dir.join("cond_tiny.safetensors")).unwrap();
+    let bytes = fixture("cond_tiny.safetensors");
     let wf = WeightFile::parse(&bytes, "cond_tiny", "conditioner").unwrap();
     let cfg: ConditionConfig = wf.config("cond_tiny").unwrap();
     let m = Conditioner::new(&cfg, wf.var_builder(&Device::Cpu).unwrap()).unwrap();
-    let io = candle_core::safetensors::load_buffer(&std::fs::read(dir.join("cond_tiny_io.safetensors")).unwrap(), &Device::Cpu).unwrap();
+    let io = common::tensors("cond_tiny_io.safetensors");
     let lens: Vec<i64> = io["narr_len"].to_dtype(DType::I64).unwrap().to_vec1().unwrap();
     for r in 0..2 {
         let narr = io["narr"].i(r).unwrap().narrow(0, 0, lens[r] as usize).unwrap();
         let c = m.forward(&io["vis"].i(r).unwrap(), &io["text"].i(r).unwrap(), &narr, &io["actions"].i(r).unwrap()).unwrap();
         let want = io["out"].i(r).unwrap().unsqueeze(0).unwrap();
-        let d = (&c - &want).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+        let d = max_abs_diff(&c, &want);
         assert!(d < 1e-4, "row {r}: max |candle - torch| = {d}");
         assert_eq!(c.dims(), [1, 2 * (cfg.states + 1) + cfg.states, cfg.width]);
     }

@@ -1,27 +1,19 @@
 //! The VAE against `train/vae.py` (fixture by `python -m train.parity`, a
 //! tiny config at 16x16). Tolerance 1e-4.
 
-use std::path::Path;
+mod common;
+use common::{fixture, max_abs_diff};
 
-use candle_core::{Device, Tensor};
+
 use egopm::vae::Vae;
-
-fn fixture(name: &str) -> Vec<u8> {
-    std::fs::read(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)).unwrap()
-}
-
-fn diff(a: &Tensor, b: &Tensor) -> f32 {
-    assert_eq!(a.dims(), b.dims());
-    (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
-}
 
 #[test]
 fn matches_pytorch() {
     let m = Vae::from_bytes(&fixture("vae_tiny.safetensors"), "vae_tiny.safetensors").unwrap();
-    let io = candle_core::safetensors::load_buffer(&fixture("vae_tiny_io.safetensors"), &Device::Cpu).unwrap();
+    let io = common::tensors("vae_tiny_io.safetensors");
     let (mean, logvar) = m.encoder.forward(&io["x"]).unwrap();
     for (name, ours) in [("mean", mean), ("logvar", logvar), ("encoded", m.encode(&io["x"]).unwrap()), ("decoded", m.decode(&io["z"]).unwrap())] {
-        let d = diff(&ours, &io[name]);
+        let d = max_abs_diff(&ours, &io[name]);
         assert!(d < 1e-4, "{name}: max |candle - torch| = {d}");
     }
     let c = &m.cfg;
