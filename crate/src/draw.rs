@@ -176,6 +176,19 @@ mod tests {
     }
 }
 
+fn draw_boxes(img: &mut RgbImage, boxes: &[BBox], ox: i64, size: u32, c: Rgb<u8>) {
+    for b in boxes {
+        draw_box(img, b, ox, 0, size, 2, c);
+    }
+}
+
+/// The input boxes: t = 0 gray, t = 1 white.
+fn draw_inputs(img: &mut RgbImage, inputs: &[Vec<BBox>; 2], size: u32) {
+    for (boxes, c) in inputs.iter().zip([GRAY, WHITE]) {
+        draw_boxes(img, boxes, 0, size, c);
+    }
+}
+
 /// The prediction overlay: the last input frame scaled up, the input boxes
 /// (t = 0 gray, t = 1 white), the predicted boxes (t = 2 yellow, t = 3
 /// magenta), the box-centre trajectory through them, and the predicted
@@ -204,15 +217,9 @@ pub fn prediction_overlay(
     for w in path.windows(2) {
         draw_line(&mut img, w[0], w[1], 2, CYAN);
     }
-    for (boxes, c) in inputs.iter().zip([GRAY, WHITE]) {
-        for b in boxes {
-            draw_box(&mut img, b, 0, 0, s, 2, c);
-        }
-    }
+    draw_inputs(&mut img, inputs, s);
     for (boxes, c) in predicted.iter().zip([YELLOW, MAGENTA]) {
-        for b in boxes {
-            draw_box(&mut img, b, 0, 0, s, 2, c);
-        }
+        draw_boxes(&mut img, boxes, 0, s, c);
     }
     for (i, l) in lines.iter().enumerate() {
         draw_text(&mut img, 0, (s + 6 + LINE_HEIGHT * i as u32) as i64, l, 1, WHITE);
@@ -249,15 +256,9 @@ pub fn frames_overlay(
         image::imageops::overlay(&mut img, &frame_image(p, size, factor)?, x, 0);
         draw_text(&mut img, x, (s + 6) as i64, ["t=1 (input)", "t=2", "t=3"][k], 1, GRAY);
     }
-    for (boxes, c) in inputs.iter().zip([GRAY, WHITE]) {
-        for b in boxes {
-            draw_box(&mut img, b, 0, 0, s, 2, c);
-        }
-    }
+    draw_inputs(&mut img, inputs, s);
     for (k, (boxes, c)) in predicted.iter().zip([YELLOW, MAGENTA]).enumerate() {
-        for b in boxes {
-            draw_box(&mut img, b, ((k as u32 + 1) * (s + gap)) as i64, 0, s, 2, c);
-        }
+        draw_boxes(&mut img, boxes, ((k as u32 + 1) * (s + gap)) as i64, s, c);
     }
     for (i, l) in lines.iter().enumerate() {
         draw_text(&mut img, 0, (s + 6 + LINE_HEIGHT * (i as u32 + 1)) as i64, l, 1, WHITE);
