@@ -349,7 +349,11 @@ fn run(cli: Cli) -> Result<()> {
             for w in &weights {
                 let (name, file) = match w.split_once('=') {
                     Some((n, f)) => (n.to_string(), PathBuf::from(f)),
-                    None => (format!("stage1 ({w})"), PathBuf::from(w)),
+                    None => {
+                        let f = PathBuf::from(w);
+                        let stem = f.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| w.clone());
+                        (stem, f)
+                    }
                 };
                 models.push((name, egopm::stage1::StageOne::from_bytes(&read(&file)?, &file.display().to_string())?));
             }
