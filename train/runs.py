@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
 import torch
 
 
@@ -81,3 +82,11 @@ class Run:
 
     def close(self) -> None:
         self._file.close()
+
+
+def seeded_run(out: Path, model: torch.nn.Module, params: list, seed: int, **kw) -> tuple[Run, np.random.Generator]:
+    """A `Run` whose data RNG is a numpy Generator seeded with `seed` (restored on resume)."""
+    rng = np.random.default_rng(seed)
+    run = Run(out, model, params, rng_state=lambda: rng.bit_generator.state,
+              set_rng_state=lambda st: setattr(rng.bit_generator, "state", st), **kw)
+    return run, rng

@@ -38,7 +38,7 @@ from .losses import LAMBDA1, LAMBDA2, action_loss, cosmo_loss
 from .stage1 import (ACTION_DIM, N_BOXES, PRESETS, TEXT_DIGITS, StageOne, StageOneConfig,
                      action_vector, box_digits, decode_action, prefix_ids, predict, presence_logits)
 from .stage1_data import ROOT, Split, cache_dir, default_data, load_vision
-from .runs import Run
+from .runs import seeded_run
 from .tokenizer import load as load_tokenizer
 from .weights import save_weights
 
@@ -291,11 +291,9 @@ def main(argv=None) -> int:
     trainable = [x for x in model.parameters() if x.requires_grad]
     run_args = {"steps": steps, "batch": bsz, "lr": a.lr, "seed": a.seed, "data": str(data),
                 "train_split": a.train_split, "clip_sha256": clip_sha}
-    rng = np.random.default_rng(a.seed)
     cols = ["step", "loss", "lang1", "act1", "lang2", "act2", "lr"]
-    run = Run(out, model, trainable, steps=steps, lr=a.lr, config_json=cfg.to_json(), run_args=run_args,
-              columns=cols, rng_state=lambda: rng.bit_generator.state,
-              set_rng_state=lambda st: setattr(rng.bit_generator, "state", st), log=log)
+    run, rng = seeded_run(out, model, trainable, a.seed, steps=steps, lr=a.lr, config_json=cfg.to_json(),
+                          run_args=run_args, columns=cols, log=log)
     n_train = sum(x.numel() for x in trainable)
     log(f"stage1-{a.config}: {n_train / 1e6:.2f}M trainable parameters (+{sum(x.numel() for x in model.vision.parameters()) / 1e6:.2f}M frozen Φ_V), "
         f"sequence {cfg.max_seq}, {steps} steps of {bsz}")

@@ -32,7 +32,7 @@ from torch.nn import functional as F
 
 from .clip import ClipConfig, text_ids
 from .data import Dataset
-from .runs import Run
+from .runs import seeded_run
 from .scheduler import SchedulerConfig
 from .stage1 import StageOne, StageOneConfig, action_vector, prefix_ids
 from .stage1_data import ROOT, Split, cache_dir, default_data
@@ -164,12 +164,10 @@ def main(argv=None) -> int:
     trainable = [x for x in s2.parameters() if x.requires_grad]
     run_args = {"steps": steps, "batch": bsz, "lr": a.lr, "seed": a.seed, "data": str(data), "stage1": s1_sha,
                 "vae": vae_sha}
-    rng = np.random.default_rng(a.seed)
     log = lambda m: print(m, flush=True)
-    run = Run(out, s2, trainable, steps=steps, lr=a.lr, config_json=cfg.to_json(), run_args=run_args,
-              columns=["step", "loss", "lr"], rng_state=lambda: rng.bit_generator.state,
-              set_rng_state=lambda st: setattr(rng.bit_generator, "state", st), betas=(0.9, 0.999),
-              warmup=steps // 50, log=log)
+    run, rng = seeded_run(out, s2, trainable, a.seed, steps=steps, lr=a.lr, config_json=cfg.to_json(),
+                          run_args=run_args, columns=["step", "loss", "lr"], betas=(0.9, 0.999), warmup=steps // 50,
+                          log=log)
     log(f"stage2-{a.config}: {sum(x.numel() for x in trainable) / 1e6:.2f}M trainable parameters, {steps} steps of {bsz}")
     T = s2.scheduler.cfg.train_timesteps
     ema = None

@@ -25,7 +25,7 @@ import torch
 from torch.nn import functional as F
 
 from .data import Dataset
-from .runs import Run
+from .runs import seeded_run
 from .stage1_data import ROOT, cache_dir, default_data
 from .vae import Vae, VaeConfig
 from .weights import save_weights
@@ -107,12 +107,10 @@ def main(argv=None) -> int:
     torch.manual_seed(a.seed)
     model = Vae(cfg)
     run_args = {"steps": steps, "batch": bsz, "lr": a.lr, "kl": a.kl, "seed": a.seed, "data": str(data)}
-    rng = np.random.default_rng(a.seed)
     log = lambda m: print(m, flush=True)
-    run = Run(out, model, list(model.parameters()), steps=steps, lr=a.lr, config_json=cfg.to_json(),
-              run_args=run_args, columns=["step", "loss", "rec", "kl", "lr"], rng_state=lambda: rng.bit_generator.state,
-              set_rng_state=lambda st: setattr(rng.bit_generator, "state", st), weight_decay=0.0, betas=(0.9, 0.99),
-              warmup=steps // 50, log=log)
+    run, rng = seeded_run(out, model, list(model.parameters()), a.seed, steps=steps, lr=a.lr,
+                          config_json=cfg.to_json(), run_args=run_args, columns=["step", "loss", "rec", "kl", "lr"],
+                          weight_decay=0.0, betas=(0.9, 0.99), warmup=steps // 50, log=log)
     log(f"vae-{a.config}: {sum(x.numel() for x in model.parameters()) / 1e6:.2f}M parameters, {steps} steps of {bsz}")
     ema = None
     while not run.done:
