@@ -27,7 +27,7 @@ import torch
 
 from .clip import PRESETS, Clip, ClipConfig, text_ids
 from .data import Dataset, shard_episodes
-from .runs import Run
+from .runs import Run, add_run_args
 from .tokenizer import load as load_tokenizer
 from .weights import save_weights
 
@@ -105,15 +105,9 @@ def main(argv=None) -> int:
     p.add_argument("--data", type=Path, default=None, help="dataset dir (default $EGOPM_DATA or ~/.cache/egopm/data)")
     p.add_argument("--train-split", default="train")
     p.add_argument("--eval-split", default="test")
-    p.add_argument("--steps", type=int, default=1500)
-    p.add_argument("--batch", type=int, default=128)
+    add_run_args(p, steps=1500, batch=128, ckpt_every=100)
     p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--eval-every", type=int, default=500)
-    p.add_argument("--ckpt-every", type=int, default=100)
-    p.add_argument("--threads", type=int, default=os.cpu_count() or 1)
-    p.add_argument("--out", type=Path, default=None)
-    p.add_argument("--export", type=Path, default=None)
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     data = a.data or default_data()

@@ -84,6 +84,18 @@ class Run:
         self._file.close()
 
 
+def add_run_args(p, *, steps: int | None = None, batch: int | None = None, ckpt_every: int = 100) -> None:
+    """The options every training script takes: --steps, --batch (None: the
+    config's), --seed, --ckpt-every, --threads, --out, --export."""
+    p.add_argument("--steps", type=int, default=steps)
+    p.add_argument("--batch", type=int, default=batch)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--ckpt-every", type=int, default=ckpt_every)
+    p.add_argument("--threads", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--export", type=Path, default=None)
+
+
 def seeded_run(out: Path, model: torch.nn.Module, params: list, seed: int, **kw) -> tuple[Run, np.random.Generator]:
     """A `Run` whose data RNG is a numpy Generator seeded with `seed` (restored on resume)."""
     rng = np.random.default_rng(seed)

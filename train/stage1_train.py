@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -38,7 +37,7 @@ from .losses import LAMBDA1, LAMBDA2, action_loss, cosmo_loss
 from .stage1 import (ACTION_DIM, N_BOXES, PRESETS, TEXT_DIGITS, StageOne, StageOneConfig,
                      action_vector, box_digits, decode_action, prefix_ids, predict, presence_logits)
 from .stage1_data import ROOT, Split, cache_dir, default_data, load_vision
-from .runs import seeded_run
+from .runs import add_run_args, seeded_run
 from .tokenizer import load as load_tokenizer
 from .weights import save_weights
 
@@ -255,15 +254,9 @@ def main(argv=None) -> int:
     p.add_argument("--clip", type=Path, default=ROOT / "assets/clip.safetensors")
     p.add_argument("--train-split", default="train")
     p.add_argument("--eval-split", default="test")
-    p.add_argument("--steps", type=int, default=None)
-    p.add_argument("--batch", type=int, default=None)
+    add_run_args(p, ckpt_every=100)
     p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--eval-windows", type=int, default=512, help="test windows to evaluate at the end (0 = all)")
-    p.add_argument("--ckpt-every", type=int, default=100)
-    p.add_argument("--threads", type=int, default=os.cpu_count() or 1)
-    p.add_argument("--out", type=Path, default=None)
-    p.add_argument("--export", type=Path, default=None)
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     preset, steps, bsz = RUN_PRESETS[a.config]

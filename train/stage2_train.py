@@ -32,7 +32,7 @@ from torch.nn import functional as F
 
 from .clip import ClipConfig, text_ids
 from .data import Dataset
-from .runs import seeded_run
+from .runs import add_run_args, seeded_run
 from .scheduler import SchedulerConfig
 from .stage1 import StageOne, StageOneConfig, action_vector, prefix_ids
 from .stage1_data import ROOT, Split, cache_dir, default_data
@@ -124,15 +124,9 @@ def main(argv=None) -> int:
     p.add_argument("--vae", type=Path, default=ROOT / "assets/vae.safetensors")
     p.add_argument("--clip", type=Path, default=ROOT / "assets/clip.safetensors")
     p.add_argument("--train-split", default="train")
-    p.add_argument("--steps", type=int, default=None)
-    p.add_argument("--batch", type=int, default=None)
+    add_run_args(p, ckpt_every=200)
     p.add_argument("--lr", type=float, default=5e-4)
     p.add_argument("--prediction", default="epsilon", choices=["epsilon", "v"])
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--ckpt-every", type=int, default=200)
-    p.add_argument("--threads", type=int, default=os.cpu_count() or 1)
-    p.add_argument("--out", type=Path, default=None)
-    p.add_argument("--export", type=Path, default=None)
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     overrides, steps, bsz = RUN_PRESETS[a.config]

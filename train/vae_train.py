@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -25,7 +24,7 @@ import torch
 from torch.nn import functional as F
 
 from .data import Dataset
-from .runs import seeded_run
+from .runs import add_run_args, seeded_run
 from .stage1_data import ROOT, cache_dir, default_data
 from .vae import Vae, VaeConfig
 from .weights import save_weights
@@ -83,15 +82,9 @@ def main(argv=None) -> int:
     p.add_argument("--data", type=Path, default=None)
     p.add_argument("--train-split", default="train")
     p.add_argument("--eval-split", default="test")
-    p.add_argument("--steps", type=int, default=None)
-    p.add_argument("--batch", type=int, default=None)
+    add_run_args(p, ckpt_every=200)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--kl", type=float, default=1e-6)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--ckpt-every", type=int, default=200)
-    p.add_argument("--threads", type=int, default=os.cpu_count() or 1)
-    p.add_argument("--out", type=Path, default=None)
-    p.add_argument("--export", type=Path, default=None)
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     cfg, steps, bsz = RUN_PRESETS[a.config]
