@@ -176,6 +176,17 @@ mod tests {
     }
 }
 
+/// The integer scale-up of a `size` frame to about 256 pixels, and the result.
+fn panel_scale(size: u32) -> (u32, u32) {
+    let factor = (256 / size).max(1);
+    (factor, size * factor)
+}
+
+/// "t=2: …", "t=3: …" wrapped to `width` pixels of the 8x8 font.
+fn narration_lines(narrations: &[String], width: u32) -> Vec<String> {
+    narrations.iter().enumerate().flat_map(|(k, n)| wrap(&format!("t={}: {n}", k + 2), (width / 8) as usize)).collect()
+}
+
 fn draw_boxes(img: &mut RgbImage, boxes: &[BBox], ox: i64, size: u32, c: Rgb<u8>) {
     for b in boxes {
         draw_box(img, b, ox, 0, size, 2, c);
@@ -200,15 +211,8 @@ pub fn prediction_overlay(
     predicted: &[Vec<BBox>],
     narrations: &[String],
 ) -> Result<RgbImage> {
-    const EDGE: u32 = 256;
-    let factor = (EDGE / size).max(1);
-    let s = size * factor;
-    let chars = (s / 8) as usize;
-    let lines: Vec<String> = narrations
-        .iter()
-        .enumerate()
-        .flat_map(|(k, n)| wrap(&format!("t={}: {n}", k + 2), chars))
-        .collect();
+    let (factor, s) = panel_scale(size);
+    let lines = narration_lines(narrations, s);
     let mut img = RgbImage::from_pixel(s, s + 6 + LINE_HEIGHT * lines.len() as u32 + 6, BLACK);
     image::imageops::overlay(&mut img, &frame_image(last_frame, size, factor)?, 0, 0);
     let centre = |b: &BBox| ((b[0] + b[2]) * 0.5 * s as f32, (b[1] + b[3]) * 0.5 * s as f32);
@@ -239,16 +243,10 @@ pub fn frames_overlay(
     predicted: &[Vec<BBox>],
     narrations: &[String],
 ) -> Result<RgbImage> {
-    const EDGE: u32 = 256;
-    let factor = (EDGE / size).max(1);
-    let s = size * factor;
+    let (factor, s) = panel_scale(size);
     let gap = 6;
     let w = 3 * s + 2 * gap;
-    let lines: Vec<String> = narrations
-        .iter()
-        .enumerate()
-        .flat_map(|(k, n)| wrap(&format!("t={}: {n}", k + 2), (w / 8) as usize))
-        .collect();
+    let lines = narration_lines(narrations, w);
     let mut img = RgbImage::from_pixel(w, s + 6 + LINE_HEIGHT * (lines.len() as u32 + 1) + 6, BLACK);
     let panels: [&[u8]; 3] = [last_frame, predicted_frames[0], predicted_frames[1]];
     for (k, p) in panels.iter().enumerate() {
