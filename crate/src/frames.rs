@@ -90,15 +90,52 @@ pub fn from_image(img: DynamicImage, size: u32) -> Frame {
     Frame { rgb: rgb.into_raw(), size, original: (w, h), notes }
 }
 
-/// Decodes the two input frames; notes when their sizes differ.
-pub fn decode_pair(a: (&[u8], &str), b: (&[u8], &str), size: u32) -> Result<[Frame; 2]> {
-    let fa = decode_frame(a.0, a.1, size)?;
-    let mut fb = decode_frame(b.0, b.1, size)?;
-    if fa.original != fb.original {
-        fb.notes.push(format!(
+/// A frame from raw RGBA pixels (a canvas's `ImageData`): the same checks
+/// and conversion as [`decode_frame`]; fully opaque pixels are taken as RGB.
+pub fn from_rgba(data: Vec<u8>, width: u32, height: u32, name: &str, size: u32) -> Result<Frame> {
+    if width == 0 || height == 0 {
+        return Err(Error::Invalid(format!("{name}: the image has no pixels")));
+    }
+    if width as u64 * height as u64 > MAX_PIXELS {
+        return Err(Error::Invalid(format!(
+            "{name}: {width}x{height} is {:.1} megapixels; images over {} megapixels are refused",
+            width as f64 * height as f64 / 1e6,
+            MAX_PIXELS / 1_000_000
+        )));
+    }
+    if data.len() as u64 != width as u64 * height as u64 * 4 {
+        return Err(Error::Invalid(format!(
+            "{name}: {} bytes of pixels for a {width}x{height} RGBA image (expected {})",
+            data.len(),
+            width as u64 * height as u64 * 4
+        )));
+    }
+    let opaque = data.chunks_exact(4).all(|p| p[3] == 255);
+    let rgba = image::RgbaImage::from_raw(width, height, data)
+        .ok_or_else(|| Error::Invalid(format!("{name}: the pixel buffer does not fit {width}x{height}")))?;
+    let img = if opaque {
+        DynamicImage::ImageRgb8(DynamicImage::ImageRgba8(rgba).to_rgb8())
+    } else {
+        DynamicImage::ImageRgba8(rgba)
+    };
+    Ok(from_image(img, size))
+}
+
+/// Adds a note to the second frame when the two frames' sizes differ.
+pub fn note_sizes(frames: &mut [Frame; 2]) {
+    let (a, b) = (frames[0].original, frames[1].original);
+    if a != b {
+        let size = frames[1].size;
+        frames[1].notes.push(format!(
             "the two frames differ in size ({}x{} and {}x{}); both were resized to {size}x{size}",
-            fa.original.0, fa.original.1, fb.original.0, fb.original.1
+            a.0, a.1, b.0, b.1
         ));
     }
-    Ok([fa, fb])
+}
+
+/// Decodes the two input frames; notes when their sizes differ.
+pub fn decode_pair(a: (&[u8], &str), b: (&[u8], &str), size: u32) -> Result<[Frame; 2]> {
+    let mut frames = [decode_frame(a.0, a.1, size)?, decode_frame(b.0, b.1, size)?];
+    note_sizes(&mut frames);
+    Ok(frames)
 }

@@ -25,5 +25,6 @@ pub mod tokenizer;
 pub mod unet;
 pub mod vae;
 pub mod weights;
+pub mod web;
 
 pub use error::{Error, Result};

@@ -29,6 +29,192 @@ pub struct FrameRollout {
     pub frames: Tensor,
 }
 
+/// What one [`FrameRun::next`] call did.
+#[derive(Debug, Clone)]
+pub enum RunEvent {
+    /// Stage I predicted the action and narration of frame `frame`
+    /// (0: t = 2, 1: t = 3); [`FrameRun::outputs`] holds it.
+    Action { frame: usize },
+    /// One denoising step of frame `frame`: `index` of `total`, at diffusion
+    /// timestep `timestep`, with the predicted clean latent `x0` (1, C, s, s).
+    Step { frame: usize, index: usize, total: usize, timestep: usize, x0: Tensor },
+    /// Frame `frame` is drawn; [`FrameRun::frames`] holds it.
+    Frame { frame: usize },
+}
+
+struct Denoise {
+    sched: crate::scheduler::Scheduler,
+    ts: Vec<usize>,
+    i: usize,
+    x: Tensor,
+    z_last: Tensor,
+    cond: Tensor,
+}
+
+enum Phase {
+    Stage1,
+    Denoise(Box<Denoise>),
+    Decode(Tensor),
+    Done,
+}
+
+/// Algorithm 1 at inference as a state machine: each [`FrameRun::next`]
+/// does one unit of work (Stage I for a frame, one denoising step, one
+/// decode), so a caller can stream every step and stop between any two
+/// (the browser worker yields to its message loop there, which is how a
+/// cancel gets through). [`rollout_frames`] drives it to the end.
+pub struct FrameRun {
+    prompt_ids: Vec<u32>,
+    psi: Tensor,
+    noise: Tensor,
+    steps: usize,
+    strength: f64,
+    state_feats: [Option<Tensor>; 2],
+    acts: [Option<[f32; crate::stage1::ACTION_DIM]>; 2],
+    zeros: Tensor,
+    last: Tensor,
+    frame: usize,
+    phase: Phase,
+    outs: Vec<StepOutput>,
+    frames: Vec<Tensor>,
+}
+
+impl FrameRun {
+    /// Starts a run; the arguments are those of [`rollout_frames`].
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        s1: &StageOne,
+        s2: &StageTwo,
+        images: &Tensor,
+        actions: Option<[Action; 2]>,
+        first_masked: bool,
+        prompt_ids: &[u32],
+        text_ids: &Tensor,
+        noise: &Tensor,
+        steps: usize,
+        strength: f64,
+    ) -> Result<Self> {
+        let c = &s1.cfg;
+        if c.states != 2 || c.action_mode != ActionMode::Embedding {
+            return Err(Error::Invalid("frame prediction needs the CoSMo Stage I with action embeddings".into()));
+        }
+        if steps == 0 {
+            return Err(Error::Invalid("the number of denoising steps must be at least 1".into()));
+        }
+        let feats = s1.features(images)?; // (2, K, Cv)
+        let psi = s2.text.forward(text_ids)?.squeeze(0)?;
+        let acts = match &actions {
+            Some(a) => {
+                a[0].validate()?;
+                a[1].validate()?;
+                [(!first_masked).then(|| a[0].vector(c)), Some(a[1].vector(c))]
+            }
+            None => [None, None],
+        };
+        Ok(FrameRun {
+            prompt_ids: prompt_ids.to_vec(),
+            psi,
+            noise: noise.clone(),
+            steps,
+            strength,
+            state_feats: [(!first_masked).then(|| feats.get(0)).transpose()?, Some(feats.get(1)?)],
+            acts,
+            zeros: feats.get(1)?.zeros_like()?,
+            last: images.narrow(0, 1, 1)?,
+            frame: 0,
+            phase: Phase::Stage1,
+            outs: Vec::new(),
+            frames: Vec::new(),
+        })
+    }
+
+    /// Denoising steps per frame.
+    pub fn steps_per_frame(&self, s2: &StageTwo) -> usize {
+        s2.scheduler_steps(self.steps, self.strength)
+    }
+
+    /// Stage I's outputs so far (t = 2, then t = 3).
+    pub fn outputs(&self) -> &[StepOutput] {
+        &self.outs
+    }
+
+    /// The frames drawn so far, each (1, 3, S, S) in [0, 1].
+    pub fn frames(&self) -> &[Tensor] {
+        &self.frames
+    }
+
+    /// Does the next unit of work; `None` once both frames are drawn.
+    pub fn next(&mut self, s1: &StageOne, s2: &StageTwo) -> Result<Option<RunEvent>> {
+        let f = self.frame;
+        match std::mem::replace(&mut self.phase, Phase::Done) {
+            Phase::Done => Ok(None),
+            Phase::Stage1 => {
+                let states: Vec<StateInput> = (0..2)
+                    .map(|s| StateInput { features: self.state_feats[s].clone(), action: self.acts[s], digits: None })
+                    .collect();
+                let out = s1.step(&states, &self.prompt_ids, crate::stage1::Sampling::Greedy)?;
+                let mut slots = Vec::new();
+                for a in &self.acts {
+                    slots.push(s1.slot_embedding(a.as_ref())?);
+                }
+                slots.push(s1.slot_embedding(Some(&out.action))?);
+                let width = s1.cfg.width;
+                let mut ta: Vec<f32> = out.text_embedding.iter().flatten().copied().collect();
+                ta.extend(&out.action_embedding);
+                let ta = Tensor::from_vec(ta, (out.text_embedding.len() + 1, width), &Device::Cpu)?;
+                let vis = Tensor::stack(
+                    &[
+                        self.state_feats[0].clone().unwrap_or(self.zeros.clone()),
+                        self.state_feats[1].clone().unwrap_or(self.zeros.clone()),
+                    ],
+                    0,
+                )?;
+                let cond = s2.cond.forward(&vis, &self.psi, &ta, &Tensor::stack(&slots, 0)?)?;
+                let z_last = s2.vae.encode(&self.last)?;
+                let mut sched = crate::scheduler::Scheduler::new(s2.cfg.scheduler.clone())?;
+                let ts = sched.set_timesteps(self.steps, self.strength)?.to_vec();
+                let x = sched.add_noise(&z_last, &self.noise.narrow(0, f, 1)?, ts[0])?;
+                self.outs.push(out);
+                self.phase = Phase::Denoise(Box::new(Denoise { sched, ts, i: 0, x, z_last, cond }));
+                Ok(Some(RunEvent::Action { frame: f }))
+            }
+            Phase::Denoise(mut d) => {
+                let (i, t) = (d.i, d.ts[d.i]);
+                let out = s2.unet.forward(&d.x, &[t as f32], &d.cond, Some(&d.z_last))?;
+                let (next, x0) = d.sched.step(&out, t, &d.x)?;
+                let total = d.ts.len();
+                d.i += 1;
+                self.phase = if d.i == total { Phase::Decode(next) } else {
+                    d.x = next;
+                    Phase::Denoise(d)
+                };
+                Ok(Some(RunEvent::Step { frame: f, index: i, total, timestep: t, x0 }))
+            }
+            Phase::Decode(z) => {
+                let frame = s2.vae.decode(&z)?;
+                let f2 = s1.features(&frame)?.get(0)?;
+                let out = self.outs.last().ok_or_else(|| Error::Invalid("Stage I has not run".into()))?;
+                self.state_feats = [self.state_feats[1].take(), Some(f2)];
+                self.acts = [self.acts[1], Some(out.action)];
+                self.last = frame.clone();
+                self.frames.push(frame);
+                self.frame += 1;
+                self.phase = if self.frame == 2 { Phase::Done } else { Phase::Stage1 };
+                Ok(Some(RunEvent::Frame { frame: f }))
+            }
+        }
+    }
+
+    /// The finished rollout (an error before both frames are drawn).
+    pub fn finish(self) -> Result<FrameRollout> {
+        if self.frames.len() != 2 {
+            return Err(Error::Invalid("the run has not finished both frames".into()));
+        }
+        let steps: [StepOutput; 2] = self.outs.try_into().map_err(|_| Error::Invalid("two steps expected".into()))?;
+        Ok(FrameRollout { steps, frames: Tensor::cat(&self.frames, 0)? })
+    }
+}
+
 /// Predicts t = 2 and t = 3 with both stages.
 ///
 /// `images`: (2, 3, S, S) in [0, 1], oldest first; `actions`: the two input
@@ -49,56 +235,14 @@ pub fn rollout_frames(
     strength: f64,
     mut on_step: impl FnMut(FrameStep) -> Result<()>,
 ) -> Result<FrameRollout> {
-    let c = &s1.cfg;
-    if c.states != 2 || c.action_mode != ActionMode::Embedding {
-        return Err(Error::Invalid("frame prediction needs the CoSMo Stage I with action embeddings".into()));
-    }
-    let feats = s1.features(images)?; // (2, K, Cv)
-    let psi = s2.text.forward(text_ids)?.squeeze(0)?;
-    let vecs: [Option<[f32; crate::stage1::ACTION_DIM]>; 2] = match &actions {
-        Some(a) => {
-            a[0].validate()?;
-            a[1].validate()?;
-            [(!first_masked).then(|| a[0].vector(c)), Some(a[1].vector(c))]
+    let mut run = FrameRun::new(s1, s2, images, actions, first_masked, prompt_ids, text_ids, noise, steps, strength)?;
+    while let Some(ev) = run.next(s1, s2)? {
+        if let RunEvent::Step { frame, index, timestep, x0, .. } = ev {
+            let preview = s2.vae.decode(&x0)?;
+            on_step(FrameStep { frame, index, timestep, preview: &preview })?;
         }
-        None => [None, None],
-    };
-    let mut state_feats = [(!first_masked).then(|| feats.get(0)).transpose()?, Some(feats.get(1)?)];
-    let mut acts = vecs;
-    let mut last = images.narrow(0, 1, 1)?;
-    let mut outs = Vec::new();
-    let mut frames = Vec::new();
-    for f in 0..2 {
-        let states: Vec<StateInput> = (0..2)
-            .map(|s| StateInput { features: state_feats[s].clone(), action: acts[s], digits: None })
-            .collect();
-        let out = s1.step(&states, prompt_ids, crate::stage1::Sampling::Greedy)?;
-        let mut slots = Vec::new();
-        for a in &acts {
-            slots.push(s1.slot_embedding(a.as_ref())?);
-        }
-        slots.push(s1.slot_embedding(Some(&out.action))?);
-        let mut ta: Vec<f32> = out.text_embedding.iter().flatten().copied().collect();
-        ta.extend(&out.action_embedding);
-        let ta = Tensor::from_vec(ta, (out.text_embedding.len() + 1, c.width), &Device::Cpu)?;
-        let zeros = feats.get(1)?.zeros_like()?;
-        let vis = Tensor::stack(&[state_feats[0].clone().unwrap_or(zeros.clone()), state_feats[1].clone().unwrap_or(zeros)], 0)?;
-        let cond = s2.cond.forward(&vis, &psi, &ta, &Tensor::stack(&slots, 0)?)?;
-        let z_last = s2.vae.encode(&last)?;
-        let z = s2.sample(&z_last, &cond, &noise.narrow(0, f, 1)?, steps, strength, |i, t, x0| {
-            let preview = s2.vae.decode(x0)?;
-            on_step(FrameStep { frame: f, index: i, timestep: t, preview: &preview })
-        })?;
-        let frame = s2.vae.decode(&z)?;
-        let f2 = s1.features(&frame)?.get(0)?;
-        state_feats = [state_feats[1].take(), Some(f2)];
-        acts = [acts[1], Some(out.action)];
-        last = frame.clone();
-        frames.push(frame);
-        outs.push(out);
     }
-    let steps: [StepOutput; 2] = outs.try_into().map_err(|_| Error::Invalid("two steps expected".into()))?;
-    Ok(FrameRollout { steps, frames: Tensor::cat(&frames, 0)? })
+    run.finish()
 }
 
 /// Standard normal noise from a seed (splitmix64 and Box-Muller), the same
@@ -138,10 +282,80 @@ pub struct FramePrediction {
     pub size: usize,
 }
 
-/// [`rollout_frames`] from frame bytes ((S, S, 3) u8 at the model's
+/// A whole prediction from frame bytes ((S, S, 3) u8 at the model's
 /// resolution), boxes and a prompt, with the starting noise drawn from
-/// `seed`; `on_step(frame, index, timestep, preview RGB)` after every
-/// denoising step.
+/// `seed`, run one unit of work at a time ([`FrameRun`]); the CLI and the
+/// browser worker both drive it.
+pub struct PredictRun {
+    pub run: FrameRun,
+    prompt_truncated: bool,
+    size: usize,
+}
+
+impl PredictRun {
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        s1: &StageOne,
+        s2: &StageTwo,
+        tok: &crate::tokenizer::TextTokenizer,
+        frames: [&[u8]; 2],
+        boxes: Option<[Vec<[f32; 4]>; 2]>,
+        prompt: &str,
+        steps: usize,
+        seed: u64,
+    ) -> Result<Self> {
+        s1.check_tokenizer(tok)?;
+        if prompt.trim().is_empty() {
+            return Err(Error::Invalid("the prompt is empty; say what the hand should do".into()));
+        }
+        let size = s1.cfg.clip.image_size;
+        if s2.cfg.vae.image_size != size {
+            return Err(Error::Invalid(format!("Stage II draws {}x{0} frames, Stage I reads {size}x{size}", s2.cfg.vae.image_size)));
+        }
+        let enc = tok.encode_prompt(prompt, s1.cfg.max_prompt_tokens)?;
+        let clip = &s2.cfg.clip;
+        let mut ids = tok.encode(prompt)?;
+        ids.truncate(clip.max_text_len - 2);
+        let mut row = vec![clip.bos_id];
+        row.extend(&ids);
+        row.push(clip.eos_id);
+        row.resize(clip.max_text_len, clip.pad_id);
+        let text_ids = Tensor::from_vec(row, (1, clip.max_text_len), &Device::Cpu)?;
+        let images = crate::clip::frames_to_tensor(&frames, size)?;
+        let actions = boxes.map(|[a, b]| [Action { boxes: a, robot_state: None }, Action { boxes: b, robot_state: None }]);
+        let ls = s2.cfg.vae.latent_size();
+        let noise = gaussian_noise(seed, (2, s2.cfg.vae.latent_channels, ls, ls))?;
+        let run = FrameRun::new(s1, s2, &images, actions, false, &enc.ids, &text_ids, &noise, steps, s2.cfg.strength)?;
+        Ok(PredictRun { run, prompt_truncated: enc.truncated, size })
+    }
+
+    /// See [`FrameRun::next`].
+    pub fn next(&mut self, s1: &StageOne, s2: &StageTwo) -> Result<Option<RunEvent>> {
+        self.run.next(s1, s2)
+    }
+
+    /// Stage I's readable prediction of a frame Stage I has run for.
+    pub fn state(&self, s1: &StageOne, tok: &crate::tokenizer::TextTokenizer, frame: usize) -> Result<crate::stage1::StatePrediction> {
+        let o = self.run.outputs().get(frame).ok_or_else(|| Error::Invalid(format!("Stage I has not run for frame {frame}")))?;
+        s1.state_prediction(tok, o.clone())
+    }
+
+    pub fn finish(self, s1: &StageOne, tok: &crate::tokenizer::TextTokenizer) -> Result<FramePrediction> {
+        let r = self.run.finish()?;
+        let [o1, o2] = r.steps;
+        let states = vec![s1.state_prediction(tok, o1)?, s1.state_prediction(tok, o2)?];
+        let f2 = tensor_to_rgb(&r.frames.narrow(0, 0, 1)?)?;
+        let f3 = tensor_to_rgb(&r.frames.narrow(0, 1, 1)?)?;
+        Ok(FramePrediction {
+            prediction: crate::stage1::Prediction { states, prompt_truncated: self.prompt_truncated },
+            frames: [f2, f3],
+            size: self.size,
+        })
+    }
+}
+
+/// [`PredictRun`] to the end; `on_step(frame, index, timestep, preview RGB)`
+/// after every denoising step.
 #[allow(clippy::too_many_arguments)]
 pub fn predict_frames(
     s1: &StageOne,
@@ -154,38 +368,11 @@ pub fn predict_frames(
     seed: u64,
     mut on_step: impl FnMut(usize, usize, usize, &[u8]) -> Result<()>,
 ) -> Result<FramePrediction> {
-    s1.check_tokenizer(tok)?;
-    if prompt.trim().is_empty() {
-        return Err(Error::Invalid("the prompt is empty; say what the hand should do".into()));
+    let mut run = PredictRun::new(s1, s2, tok, frames, boxes, prompt, steps, seed)?;
+    while let Some(ev) = run.next(s1, s2)? {
+        if let RunEvent::Step { frame, index, timestep, x0, .. } = ev {
+            on_step(frame, index, timestep, &tensor_to_rgb(&s2.vae.decode(&x0)?)?)?;
+        }
     }
-    let size = s1.cfg.clip.image_size;
-    if s2.cfg.vae.image_size != size {
-        return Err(Error::Invalid(format!("Stage II draws {}x{0} frames, Stage I reads {size}x{size}", s2.cfg.vae.image_size)));
-    }
-    let enc = tok.encode_prompt(prompt, s1.cfg.max_prompt_tokens)?;
-    let clip = &s2.cfg.clip;
-    let mut ids = tok.encode(prompt)?;
-    ids.truncate(clip.max_text_len - 2);
-    let mut row = vec![clip.bos_id];
-    row.extend(&ids);
-    row.push(clip.eos_id);
-    row.resize(clip.max_text_len, clip.pad_id);
-    let text_ids = Tensor::from_vec(row, (1, clip.max_text_len), &Device::Cpu)?;
-    let images = crate::clip::frames_to_tensor(&frames, size)?;
-    let actions = boxes.map(|[a, b]| [Action { boxes: a, robot_state: None }, Action { boxes: b, robot_state: None }]);
-    let ls = s2.cfg.vae.latent_size();
-    let noise = gaussian_noise(seed, (2, s2.cfg.vae.latent_channels, ls, ls))?;
-    let strength = s2.cfg.strength;
-    let r = rollout_frames(s1, s2, &images, actions, false, &enc.ids, &text_ids, &noise, steps, strength, |s| {
-        on_step(s.frame, s.index, s.timestep, &tensor_to_rgb(s.preview)?)
-    })?;
-    let [o1, o2] = r.steps;
-    let states = vec![s1.state_prediction(tok, o1)?, s1.state_prediction(tok, o2)?];
-    let f2 = tensor_to_rgb(&r.frames.narrow(0, 0, 1)?)?;
-    let f3 = tensor_to_rgb(&r.frames.narrow(0, 1, 1)?)?;
-    Ok(FramePrediction {
-        prediction: crate::stage1::Prediction { states, prompt_truncated: enc.truncated },
-        frames: [f2, f3],
-        size,
-    })
+    run.finish(s1, tok)
 }

@@ -346,7 +346,7 @@ pub struct StepOutput {
 }
 
 /// One predicted state.
-#[derive(Debug, Clone, Serialize)]
+#[derive(Debug, Clone, Serialize, PartialEq)]
 pub struct StatePrediction {
     /// Predicted hand boxes (normalized xyxy): the first slot (the primary
     /// hand) always, a second where its presence is > 0.5.

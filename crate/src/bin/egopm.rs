@@ -33,6 +33,48 @@ enum Command {
     /// the model's square resolution (64x64) with a bilinear filter, ignoring
     /// the aspect ratio.
     Predict(PredictArgs),
+    /// Write the model manifest the browser loads (each file's path relative
+    /// to the manifest, size and SHA-256): `egopm manifest` rewrites
+    /// assets/model.json from the shipped files.
+    Manifest(ManifestArgs),
+}
+
+#[derive(Args)]
+struct ManifestArgs {
+    #[arg(long, default_value = "assets/stage1.safetensors")]
+    stage1: PathBuf,
+    #[arg(long, default_value = "assets/tokenizer.json")]
+    tokenizer: PathBuf,
+    /// Stage II's weights; by default assets/stage2.safetensors when it exists.
+    #[arg(long)]
+    stage2: Option<PathBuf>,
+    #[arg(long, default_value = "assets/model.json")]
+    out: PathBuf,
+}
+
+fn write_manifest(a: ManifestArgs) -> Result<()> {
+    let stage2 = a.stage2.or_else(|| Some(PathBuf::from("assets/stage2.safetensors")).filter(|p| p.exists()));
+    let dir = a.out.parent().map(|p| p.to_path_buf()).unwrap_or_default();
+    let mut named = vec![("stage1", a.stage1), ("tokenizer", a.tokenizer)];
+    if let Some(p) = stage2 {
+        named.push(("stage2", p));
+    }
+    let mut files = Vec::new();
+    for (name, p) in &named {
+        let rel = pathdiff(p, &dir);
+        files.push((*name, rel, read(p)?));
+    }
+    let refs: Vec<(&str, &str, &[u8])> = files.iter().map(|(n, r, b)| (*n, r.as_str(), b.as_slice())).collect();
+    let json = egopm::web::session::manifest(&refs);
+    let text = serde_json::to_string_pretty(&json).map_err(|e| Error::Invalid(e.to_string()))? + "\n";
+    std::fs::write(&a.out, text).map_err(|e| Error::Io { path: a.out.clone(), source: e })?;
+    println!("wrote {} ({} files)", a.out.display(), files.len());
+    Ok(())
+}
+
+/// `p` relative to `dir` when it lies under it, else as given.
+fn pathdiff(p: &std::path::Path, dir: &std::path::Path) -> String {
+    p.strip_prefix(dir).unwrap_or(p).to_string_lossy().replace('\\', "/")
 }
 
 #[derive(Args)]
@@ -340,6 +382,7 @@ fn predict(a: PredictArgs) -> Result<()> {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
+        Command::Manifest(a) => write_manifest(a),
         Command::Predict(a) => predict(a),
         Command::Eval(EvalCommand::Stage1 { data, split, weights, blind, tokenizer, max_windows, window }) => {
             let ds = Dataset::open(&data.data)?;

@@ -1,0 +1,75 @@
+//! wasm-bindgen glue for the worker (`web/worker.js`): JS values in and out
+//! of [`super::protocol`]'s types, the clock, and nothing else.
+
+use wasm_bindgen::prelude::*;
+use wasm_bindgen::JsCast;
+
+use super::protocol::{ErrorKind, Request, Response};
+
+fn now_ms() -> f64 {
+    js_sys::Reflect::get(&js_sys::global(), &JsValue::from_str("performance"))
+        .ok()
+        .and_then(|p| p.dyn_into::<web_sys::Performance>().ok())
+        .map(|p| p.now())
+        .unwrap_or_else(js_sys::Date::now)
+}
+
+fn to_js(responses: Vec<Response>) -> Result<js_sys::Array, JsError> {
+    // byte buffers become Uint8Arrays, maps plain objects
+    let ser = serde_wasm_bindgen::Serializer::new().serialize_maps_as_objects(true);
+    let out = js_sys::Array::new();
+    for r in responses {
+        out.push(&serde::Serialize::serialize(&r, &ser).map_err(|e| JsError::new(&e.to_string()))?);
+    }
+    Ok(out)
+}
+
+/// The model session a worker holds (see `egopm::web::session::Session`).
+#[wasm_bindgen]
+pub struct Session {
+    inner: super::session::Session<fn() -> f64>,
+}
+
+#[wasm_bindgen]
+impl Session {
+    #[wasm_bindgen(constructor)]
+    pub fn new() -> Session {
+        console_error_panic_hook::set_once();
+        Session { inner: super::session::Session::new(now_ms as fn() -> f64) }
+    }
+
+    /// Loads the models from bytes -> `[load]` or `[error]`.
+    pub fn load(&mut self, stage1: &[u8], tokenizer: &[u8], stage2: Option<Vec<u8>>) -> Result<js_sys::Array, JsError> {
+        to_js(vec![self.inner.load(stage1, tokenizer, stage2.as_deref())])
+    }
+
+    /// Handles a `predict` or `cancel` message -> the responses.
+    pub fn handle(&mut self, message: JsValue) -> Result<js_sys::Array, JsError> {
+        let r = match serde_wasm_bindgen::from_value::<Request>(message) {
+            Ok(req) => self.inner.handle(req),
+            Err(e) => vec![Response::Error { id: None, kind: ErrorKind::Protocol, message: format!("not a message of the egopm protocol: {e}") }],
+        };
+        to_js(r)
+    }
+
+    /// One unit of work of the running prediction -> the responses.
+    pub fn next(&mut self) -> Result<js_sys::Array, JsError> {
+        to_js(self.inner.next())
+    }
+
+    pub fn busy(&self) -> bool {
+        self.inner.busy()
+    }
+}
+
+impl Default for Session {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+/// Hex SHA-256 of bytes, to check downloads against the model manifest.
+#[wasm_bindgen(js_name = sha256Hex)]
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    super::session::sha256_hex(bytes)
+}

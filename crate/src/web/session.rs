@@ -1,0 +1,296 @@
+//! What the model's Web Worker runs: loaded models and at most one running
+//! prediction, driven one unit of work at a time ([`Session::next`]) so the
+//! worker can post every step and take a `cancel` between any two. Plain
+//! Rust: the native tests drive it exactly as the worker does.
+
+use sha2::{Digest, Sha256};
+
+use super::protocol::{ErrorKind, FrameInput, ModelInfo, ProgressPhase, Request, Response, Timings};
+use crate::error::{Error, Result};
+use crate::frames::{self, Frame};
+use crate::pipeline::{PredictRun, RunEvent};
+use crate::stage1::{Sampling, StageOne};
+use crate::stage2::StageTwo;
+use crate::tokenizer::TextTokenizer;
+
+/// Hex SHA-256 of bytes (what the model manifest lists for each file).
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
+}
+
+/// Stage I, its tokenizer and (optionally) Stage II, loaded from bytes.
+pub struct Models {
+    pub stage1: StageOne,
+    pub tokenizer: TextTokenizer,
+    pub stage2: Option<StageTwo>,
+    info: (ModelInfo, Option<ModelInfo>),
+}
+
+impl Models {
+    pub fn from_bytes(stage1: &[u8], tokenizer: &[u8], stage2: Option<&[u8]>) -> Result<Self> {
+        let s1 = StageOne::from_bytes(stage1, "stage1")?;
+        let tok = TextTokenizer::from_bytes(tokenizer)?;
+        s1.check_tokenizer(&tok)?;
+        let s2 = stage2.map(|b| StageTwo::from_bytes(b, "stage2")).transpose()?;
+        if let Some(s2) = &s2 {
+            if s2.cfg.vae.image_size != s1.cfg.clip.image_size {
+                return Err(Error::Invalid(format!(
+                    "stage2 draws {}x{0} frames but stage1 reads {}x{1}: the two files are not one model",
+                    s2.cfg.vae.image_size, s1.cfg.clip.image_size
+                )));
+            }
+        }
+        let info = |b: &[u8]| ModelInfo { bytes: b.len(), sha256: sha256_hex(b) };
+        Ok(Models { stage1: s1, tokenizer: tok, stage2: s2, info: (info(stage1), stage2.map(info)) })
+    }
+
+    pub fn resolution(&self) -> u32 {
+        self.stage1.cfg.clip.image_size as u32
+    }
+}
+
+struct Active {
+    id: u32,
+    run: PredictRun,
+    seed: u32,
+    notes: Vec<String>,
+    timings: Timings,
+    start: f64,
+    done_steps: u64,
+    total_steps: u64,
+}
+
+/// The worker's state. `clock` returns milliseconds (`performance.now()`
+/// in the browser, a monotonic clock natively).
+pub struct Session<C: Fn() -> f64> {
+    models: Option<Models>,
+    active: Option<Active>,
+    clock: C,
+}
+
+fn error(id: Option<u32>, kind: ErrorKind, e: impl std::fmt::Display) -> Response {
+    Response::Error { id, kind, message: e.to_string() }
+}
+
+fn rgba(rgb: &[u8]) -> Vec<u8> {
+    rgb.chunks_exact(3).flat_map(|p| [p[0], p[1], p[2], 255]).collect()
+}
+
+fn decode_inputs(inputs: &[FrameInput; 2], size: u32) -> Result<[Frame; 2]> {
+    let one = |f: &FrameInput| match f {
+        FrameInput::Encoded { name, bytes } => frames::decode_frame(bytes, name, size),
+        FrameInput::Rgba { name, width, height, data } => frames::from_rgba(data.to_vec(), *width, *height, name, size),
+    };
+    let mut out = [one(&inputs[0])?, one(&inputs[1])?];
+    frames::note_sizes(&mut out);
+    Ok(out)
+}
+
+impl<C: Fn() -> f64> Session<C> {
+    pub fn new(clock: C) -> Self {
+        Session { models: None, active: None, clock }
+    }
+
+    pub fn models(&self) -> Option<&Models> {
+        self.models.as_ref()
+    }
+
+    /// A prediction is running.
+    pub fn busy(&self) -> bool {
+        self.active.is_some()
+    }
+
+    /// Loads the models from bytes (a running prediction is cancelled).
+    pub fn load(&mut self, stage1: &[u8], tokenizer: &[u8], stage2: Option<&[u8]>) -> Response {
+        let t = (self.clock)();
+        self.active = None;
+        match Models::from_bytes(stage1, tokenizer, stage2) {
+            Ok(m) => {
+                let default_steps = m.stage2.as_ref().map(|s| s.cfg.steps).unwrap_or(0);
+                let r = Response::Load {
+                    stage1: m.info.0.clone(),
+                    stage2: m.info.1.clone(),
+                    resolution: m.resolution(),
+                    default_steps,
+                    ms: (self.clock)() - t,
+                };
+                self.models = Some(m);
+                r
+            }
+            Err(e) => error(None, ErrorKind::Load, e),
+        }
+    }
+
+    /// Handles a `predict` or `cancel` (a `load` names a manifest, which the
+    /// worker's fetcher turns into [`Session::load`]).
+    pub fn handle(&mut self, req: Request) -> Vec<Response> {
+        match req {
+            Request::Load { manifest } => {
+                vec![error(None, ErrorKind::Protocol, format!("load {manifest:?}: the worker fetches the files and calls Session::load"))]
+            }
+            Request::Cancel { id } => match &self.active {
+                Some(a) if a.id == id => {
+                    self.active = None;
+                    vec![Response::Cancelled { id }]
+                }
+                _ => vec![],
+            },
+            Request::Predict { id, frames, prompt, boxes, steps, seed } => {
+                if let Some(a) = &self.active {
+                    return vec![error(Some(id), ErrorKind::Busy, format!("prediction {} is still running; cancel it or wait for it", a.id))];
+                }
+                let Some(m) = &self.models else {
+                    return vec![error(Some(id), ErrorKind::NotLoaded, "the model is not loaded yet")];
+                };
+                let seed = seed.unwrap_or(0);
+                let start = (self.clock)();
+                match self.start(m, id, &frames, &prompt, boxes, steps, seed, start) {
+                    Ok((None, r)) => vec![r],
+                    Ok((Some(a), r)) => {
+                        self.active = Some(a);
+                        vec![r]
+                    }
+                    Err(e) => vec![error(Some(id), ErrorKind::Input, e)],
+                }
+            }
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn start(&self, m: &Models, id: u32, inputs: &[FrameInput; 2], prompt: &str, boxes: Option<[Vec<[f32; 4]>; 2]>,
+             steps: Option<usize>, seed: u32, start: f64) -> Result<(Option<Active>, Response)> {
+        let size = m.resolution();
+        if prompt.trim().is_empty() {
+            return Err(Error::Invalid("the prompt is empty; say what the hand should do".into()));
+        }
+        let fr = decode_inputs(inputs, size)?;
+        let notes: Vec<String> = fr
+            .iter()
+            .zip(inputs)
+            .flat_map(|(f, i)| {
+                let name = match i {
+                    FrameInput::Encoded { name, .. } | FrameInput::Rgba { name, .. } => name.clone(),
+                };
+                f.notes.iter().map(move |n| format!("{name}: {n}"))
+            })
+            .collect();
+        let mut timings = Timings { input: (self.clock)() - start, ..Timings::default() };
+        let Some(s2) = &m.stage2 else {
+            let t = (self.clock)();
+            let p = m.stage1.predict(&m.tokenizer, [&fr[0].rgb, &fr[1].rgb], boxes, prompt, Sampling::Greedy)?;
+            timings.stage1 = (self.clock)() - t;
+            timings.total = (self.clock)() - start;
+            let r = Response::Prediction {
+                id,
+                states: p.states,
+                frames: None,
+                size,
+                steps: None,
+                seed,
+                prompt_truncated: p.prompt_truncated,
+                notes,
+                timings_ms: timings,
+            };
+            return Ok((None, r));
+        };
+        let n = steps.unwrap_or(s2.cfg.steps);
+        if !(1..=1000).contains(&n) {
+            return Err(Error::Invalid(format!("steps must be between 1 and 1000, got {n}")));
+        }
+        let t = (self.clock)();
+        let run = PredictRun::new(&m.stage1, s2, &m.tokenizer, [&fr[0].rgb, &fr[1].rgb], boxes, prompt, n, seed as u64)?;
+        timings.input += (self.clock)() - t;
+        let total_steps = 2 * run.run.steps_per_frame(s2) as u64;
+        let r = Response::Progress { phase: ProgressPhase::Steps, loaded: 0, total: total_steps, file: None };
+        Ok((Some(Active { id, run, seed, notes, timings, start, done_steps: 0, total_steps }), r))
+    }
+
+    /// Advances the running prediction by one unit of work and returns what
+    /// it produced (nothing when idle). The last call returns `prediction`.
+    pub fn next(&mut self) -> Vec<Response> {
+        let Some(mut a) = self.active.take() else { return vec![] };
+        let Some(m) = &self.models else { return vec![] };
+        let Some(s2) = &m.stage2 else { return vec![] };
+        let id = a.id;
+        let t = (self.clock)();
+        let ev = match a.run.next(&m.stage1, s2) {
+            Ok(ev) => ev,
+            Err(e) => return vec![error(Some(id), ErrorKind::Model, e)],
+        };
+        let out = match ev {
+            Some(RunEvent::Action { frame }) => {
+                let ms = (self.clock)() - t;
+                a.timings.stage1 += ms;
+                match a.run.state(&m.stage1, &m.tokenizer, frame) {
+                    Ok(s) => vec![Response::Action { id, frame, boxes: s.boxes, narration: s.narration, ms }],
+                    Err(e) => return vec![error(Some(id), ErrorKind::Model, e)],
+                }
+            }
+            Some(RunEvent::Step { frame, index, total, timestep, x0 }) => {
+                let ms = (self.clock)() - t;
+                a.timings.denoise += ms;
+                let t2 = (self.clock)();
+                let preview = match s2.vae.decode(&x0).map_err(Error::from).and_then(|p| crate::pipeline::tensor_to_rgb(&p)) {
+                    Ok(p) => p,
+                    Err(e) => return vec![error(Some(id), ErrorKind::Model, e)],
+                };
+                a.timings.decode += (self.clock)() - t2;
+                a.done_steps += 1;
+                vec![
+                    Response::Step { id, frame, index, total, timestep, ms, size: m.resolution(), rgba: rgba(&preview).into() },
+                    Response::Progress { phase: ProgressPhase::Steps, loaded: a.done_steps, total: a.total_steps, file: None },
+                ]
+            }
+            Some(RunEvent::Frame { .. }) => {
+                a.timings.decode += (self.clock)() - t;
+                vec![]
+            }
+            None => {
+                let Active { run, seed, notes, mut timings, start, .. } = a;
+                let steps = Some(run.run.steps_per_frame(s2));
+                return match run.finish(&m.stage1, &m.tokenizer) {
+                    Ok(fp) => {
+                        timings.total = (self.clock)() - start;
+                        vec![Response::Prediction {
+                            id,
+                            states: fp.prediction.states,
+                            frames: Some([rgba(&fp.frames[0]).into(), rgba(&fp.frames[1]).into()]),
+                            size: fp.size as u32,
+                            steps,
+                            seed,
+                            prompt_truncated: fp.prediction.prompt_truncated,
+                            notes,
+                            timings_ms: timings,
+                        }]
+                    }
+                    Err(e) => vec![error(Some(id), ErrorKind::Model, e)],
+                };
+            }
+        };
+        self.active = Some(a);
+        out
+    }
+
+    /// Runs the active prediction to its end (native callers and tests).
+    pub fn run_to_end(&mut self) -> Vec<Response> {
+        let mut out = Vec::new();
+        while self.busy() {
+            out.extend(self.next());
+        }
+        out
+    }
+}
+
+/// The model manifest the worker reads (`assets/model.json`): for each file
+/// (`stage1`, `tokenizer`, optionally `stage2`), its path relative to the
+/// manifest, its size and its SHA-256. `egopm manifest` writes it.
+pub fn manifest(files: &[(&str, &str, &[u8])]) -> serde_json::Value {
+    let mut m = serde_json::Map::new();
+    for (name, path, bytes) in files {
+        m.insert(
+            name.to_string(),
+            serde_json::json!({"path": path, "bytes": bytes.len(), "sha256": sha256_hex(bytes)}),
+        );
+    }
+    serde_json::json!({"format": "egopm-model", "version": 1, "files": m})
+}

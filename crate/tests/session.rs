@@ -1,0 +1,299 @@
+//! The browser worker's session, driven natively exactly as `web/worker.js`
+//! drives it: load from bytes, predict, stream steps, cancel, refuse bad
+//! input; the protocol's JSON shape and its JSDoc mirror in web/protocol.js;
+//! the model manifest the page loads; and the native prediction the wasm
+//! test compares against.
+
+mod common;
+use common::fixture;
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+
+use egopm::web::protocol::{ErrorKind, FrameInput, ModelInfo, ProgressPhase, Request, Response, Timings};
+use egopm::web::session::{manifest, Session};
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+}
+
+fn read(p: &str) -> Vec<u8> {
+    std::fs::read(root().join(p)).unwrap()
+}
+
+fn clock() -> f64 {
+    use std::sync::OnceLock;
+    static START: OnceLock<std::time::Instant> = OnceLock::new();
+    START.get_or_init(std::time::Instant::now).elapsed().as_secs_f64() * 1e3
+}
+
+fn encoded(name: &str) -> FrameInput {
+    FrameInput::Encoded { name: name.into(), bytes: read(&format!("assets/examples/{name}")).into() }
+}
+
+fn push_request(id: u32, steps: Option<usize>) -> Request {
+    Request::Predict {
+        id,
+        frames: [encoded("push-t0.png"), encoded("push-t1.png")],
+        prompt: "push the puck to the goal".into(),
+        boxes: Some([vec![[0.30, 0.40, 0.42, 0.56]], vec![[0.32, 0.40, 0.44, 0.56]]]),
+        steps,
+        seed: Some(5),
+    }
+}
+
+fn tiny_session() -> Session<fn() -> f64> {
+    let mut s = Session::new(clock as fn() -> f64);
+    let r = s.load(&fixture("stage1_tiny_cosmo.safetensors"), &read("assets/tokenizer.json"), Some(&fixture("stage2_tiny.safetensors")));
+    assert!(matches!(r, Response::Load { stage2: Some(_), .. }), "{r:?}");
+    s
+}
+
+fn error_of(r: &[Response]) -> (ErrorKind, String) {
+    match r {
+        [Response::Error { kind, message, .. }] => (*kind, message.clone()),
+        other => panic!("expected one error, got {other:?}"),
+    }
+}
+
+#[test]
+fn streams_every_step_then_the_prediction_matching_the_native_pipeline() {
+    let mut s = tiny_session();
+    let first = s.handle(push_request(1, Some(4)));
+    let total = match first.as_slice() {
+        [Response::Progress { phase: ProgressPhase::Steps, loaded: 0, total, .. }] => *total,
+        other => panic!("{other:?}"),
+    };
+    let out = s.run_to_end();
+    assert!(!s.busy());
+    let steps: Vec<(usize, usize, usize)> = out
+        .iter()
+        .filter_map(|r| match r {
+            Response::Step { frame, index, total, rgba, size, .. } => {
+                assert_eq!(rgba.len(), (*size * *size * 4) as usize);
+                Some((*frame, *index, *total))
+            }
+            _ => None,
+        })
+        .collect();
+    assert_eq!(steps.len() as u64, total, "one step message per denoising step");
+    let n = steps[0].2;
+    let want: Vec<(usize, usize, usize)> = (0..2).flat_map(|f| (0..n).map(move |i| (f, i, n))).collect();
+    assert_eq!(steps, want, "t = 2's steps in order, then t = 3's");
+    let actions: Vec<usize> = out.iter().filter_map(|r| if let Response::Action { frame, .. } = r { Some(*frame) } else { None }).collect();
+    assert_eq!(actions, vec![0, 1]);
+    let Some(Response::Prediction { id, states, frames, steps: Some(k), timings_ms, .. }) = out.last() else { panic!("{:?}", out.last()) };
+    assert_eq!((*id, *k), (1, n));
+    assert!(timings_ms.total >= timings_ms.denoise && timings_ms.denoise > 0.0);
+    // the same as the CLI's path (predict_frames) on the same input
+    let m = s.models().unwrap();
+    let size = m.resolution();
+    let fr = egopm::frames::decode_pair((&read("assets/examples/push-t0.png"), "a"), (&read("assets/examples/push-t1.png"), "b"), size).unwrap();
+    let Request::Predict { boxes, .. } = push_request(1, None) else { unreachable!() };
+    let native = egopm::pipeline::predict_frames(&m.stage1, m.stage2.as_ref().unwrap(), &m.tokenizer, [&fr[0].rgb, &fr[1].rgb], boxes, "push the puck to the goal", 4, 5, |_, _, _, _| Ok(())).unwrap();
+    assert_eq!(states, &native.prediction.states);
+    let frames = frames.as_ref().unwrap();
+    for k in 0..2 {
+        let rgb: Vec<u8> = frames[k].chunks_exact(4).flat_map(|p| [p[0], p[1], p[2]]).collect();
+        assert_eq!(rgb, native.frames[k]);
+    }
+}
+
+#[test]
+fn cancel_stops_between_steps_and_busy_is_refused() {
+    let mut s = tiny_session();
+    s.handle(push_request(7, Some(6)));
+    s.next();
+    s.next();
+    assert!(s.busy());
+    let (kind, msg) = error_of(&s.handle(push_request(8, Some(6))));
+    assert_eq!(kind, ErrorKind::Busy);
+    assert!(msg.contains("still running"), "{msg}");
+    assert!(s.handle(Request::Cancel { id: 99 }).is_empty(), "cancelling another id changes nothing");
+    assert_eq!(s.handle(Request::Cancel { id: 7 }), vec![Response::Cancelled { id: 7 }]);
+    assert!(!s.busy() && s.next().is_empty());
+    // and the session takes the next prediction
+    s.handle(push_request(9, Some(2)));
+    assert!(matches!(s.run_to_end().last(), Some(Response::Prediction { id: 9, .. })));
+}
+
+#[test]
+fn bad_input_is_an_input_error_and_the_session_keeps_working() {
+    let mut s = tiny_session();
+    let with = |frames: [FrameInput; 2], prompt: &str, boxes: Option<[Vec<[f32; 4]>; 2]>| Request::Predict {
+        id: 3, frames, prompt: prompt.into(), boxes, steps: Some(2), seed: None,
+    };
+    let text = FrameInput::Encoded { name: "notes.txt".into(), bytes: b"hello, not an image".to_vec().into() };
+    let (k, m) = error_of(&s.handle(with([text, encoded("push-t1.png")], "push", None)));
+    assert_eq!(k, ErrorKind::Input);
+    assert!(m.contains("notes.txt") && m.contains("not an image"), "{m}");
+    let png = read("assets/examples/push-t1.png");
+    let corrupt = FrameInput::Encoded { name: "half.png".into(), bytes: png[..png.len() / 2].to_vec().into() };
+    let (_, m) = error_of(&s.handle(with([encoded("push-t0.png"), corrupt], "push", None)));
+    assert!(m.contains("half.png") && m.contains("corrupt"), "{m}");
+    // a header claiming 6000x4000 is refused before any pixel is decoded
+    let big = read("tests/fixtures/huge-header.png");
+    let (_, m) = error_of(&s.handle(with([FrameInput::Encoded { name: "big.png".into(), bytes: big.into() }, encoded("push-t1.png")], "push", None)));
+    assert!(m.contains("24.0 megapixels"), "{m}");
+    let (_, m) = error_of(&s.handle(with([encoded("push-t0.png"), encoded("push-t1.png")], "   ", None)));
+    assert!(m.contains("prompt is empty"), "{m}");
+    let rgba = FrameInput::Rgba { name: "canvas".into(), width: 10, height: 10, data: vec![0u8; 399].into() };
+    let (_, m) = error_of(&s.handle(with([rgba, encoded("push-t1.png")], "push", None)));
+    assert!(m.contains("399 bytes"), "{m}");
+    let (_, m) = error_of(&s.handle(with([encoded("push-t0.png"), encoded("push-t1.png")], "push", Some([vec![[0.5, 0.5, 0.2, 0.9]], vec![]]))));
+    assert!(m.contains("x0 > x1"), "{m}");
+    // a very long prompt is cut, not refused; RGBA frames of another size are resized with a note
+    let long = "push the puck to the goal ".repeat(200);
+    let px = FrameInput::Rgba { name: "canvas".into(), width: 100, height: 80, data: vec![200u8; 100 * 80 * 4].into() };
+    s.handle(with([px, encoded("push-t1.png")], &long, None));
+    let out = s.run_to_end();
+    let Some(Response::Prediction { prompt_truncated, notes, .. }) = out.last() else { panic!("{out:?}") };
+    assert!(*prompt_truncated);
+    assert!(notes.iter().any(|n| n.contains("resized from 100x80")), "{notes:?}");
+    assert!(notes.iter().any(|n| n.contains("differ in size")), "{notes:?}");
+}
+
+#[test]
+fn predict_before_load_and_broken_weights_say_so() {
+    let mut s = Session::new(clock as fn() -> f64);
+    let (k, _) = error_of(&s.handle(push_request(1, None)));
+    assert_eq!(k, ErrorKind::NotLoaded);
+    let w = fixture("stage1_tiny_cosmo.safetensors");
+    let r = s.load(&w[..w.len() / 3], &read("assets/tokenizer.json"), None);
+    assert!(matches!(r, Response::Error { kind: ErrorKind::Load, .. }), "{r:?}");
+    assert!(s.models().is_none());
+}
+
+#[test]
+fn shipped_stage1_predicts_in_one_message_without_stage2() {
+    let mut s = Session::new(clock as fn() -> f64);
+    let r = s.load(&read("assets/stage1.safetensors"), &read("assets/tokenizer.json"), None);
+    assert!(matches!(r, Response::Load { stage2: None, resolution: 64, .. }), "{r:?}");
+    let out = s.handle(push_request(2, None));
+    let [Response::Prediction { states, frames: None, .. }] = out.as_slice() else { panic!("{out:?}") };
+    assert_eq!(states.len(), 2);
+    assert!(!s.busy());
+}
+
+/// The native prediction the wasm test (`crate/tests/wasm.rs`) compares
+/// with: the shipped model on the push example. Regenerate with
+/// `EGOPM_REGEN=1 cargo test --test session`.
+#[test]
+fn native_reference_for_the_browser_test_is_current() {
+    let mut s = Session::new(clock as fn() -> f64);
+    let stage2 = std::fs::read(root().join("assets/stage2.safetensors")).ok();
+    s.load(&read("assets/stage1.safetensors"), &read("assets/tokenizer.json"), stage2.as_deref());
+    let mut all = s.handle(push_request(1, None));
+    all.extend(s.run_to_end());
+    let Some(Response::Prediction { states, frames, size, .. }) = all.last() else { panic!("{all:?}") };
+    let got = serde_json::json!({
+        "boxes": states.iter().map(|s| s.boxes.clone()).collect::<Vec<_>>(),
+        "narration": states.iter().map(|s| s.narration.clone()).collect::<Vec<_>>(),
+        "frames_sha256": frames.as_ref().map(|f| f.iter().map(|b| egopm::web::session::sha256_hex(b)).collect::<Vec<_>>()),
+        "size": size,
+    });
+    let path = root().join("crate/tests/fixtures/web_native_push.json");
+    if std::env::var_os("EGOPM_REGEN").is_some() {
+        std::fs::write(&path, serde_json::to_string_pretty(&got).unwrap() + "\n").unwrap();
+    }
+    let want: serde_json::Value = serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+    assert_eq!(got["narration"], want["narration"], "regenerate with EGOPM_REGEN=1 cargo test --test session");
+    assert_eq!(got["frames_sha256"], want["frames_sha256"], "regenerate with EGOPM_REGEN=1 cargo test --test session");
+    let (g, w) = (got["boxes"].to_string(), want["boxes"].to_string());
+    let nums = |s: &str| s.split(|c: char| !(c.is_ascii_digit() || c == '.' || c == '-' || c == 'e')).filter(|t| !t.is_empty()).map(|t| t.parse::<f64>().unwrap()).collect::<Vec<_>>();
+    let (g, w) = (nums(&g), nums(&w));
+    assert_eq!(g.len(), w.len());
+    assert!(g.iter().zip(&w).all(|(a, b)| (a - b).abs() < 1e-6), "{g:?} vs {w:?}: regenerate with EGOPM_REGEN=1");
+}
+
+#[test]
+fn model_manifest_lists_the_shipped_files() {
+    let m: serde_json::Value = serde_json::from_slice(&read("assets/model.json")).unwrap();
+    let mut files: Vec<(&str, String)> = vec![("stage1", "stage1.safetensors".into()), ("tokenizer", "tokenizer.json".into())];
+    if root().join("assets/stage2.safetensors").exists() {
+        files.push(("stage2", "stage2.safetensors".into()));
+    }
+    let bytes: Vec<Vec<u8>> = files.iter().map(|(_, p)| read(&format!("assets/{p}"))).collect();
+    let refs: Vec<(&str, &str, &[u8])> = files.iter().zip(&bytes).map(|((n, p), b)| (*n, p.as_str(), b.as_slice())).collect();
+    assert_eq!(m, manifest(&refs), "assets/model.json is stale: run `egopm manifest`");
+}
+
+#[test]
+fn requests_parse_from_the_json_the_page_sends() {
+    let j = r#"{"type":"predict","id":4,"frames":[{"kind":"encoded","name":"a.png","bytes":[1,2]},
+        {"kind":"rgba","name":"c","width":1,"height":1,"data":[1,2,3,4]}],"prompt":"open the door","boxes":null,"seed":3}"#;
+    let r: Request = serde_json::from_str(j).unwrap();
+    assert!(matches!(r, Request::Predict { id: 4, steps: None, seed: Some(3), .. }));
+    assert!(serde_json::from_str::<Request>(r#"{"type":"predict","id":1}"#).is_err());
+    assert!(serde_json::from_str::<Request>(r#"{"type":"cancel","id":1,"extra":2}"#).is_err(), "unknown fields are refused");
+}
+
+/// Each message type with its field names, from serializing one of each.
+fn rust_messages() -> BTreeMap<String, BTreeSet<String>> {
+    let info = ModelInfo { bytes: 1, sha256: "x".into() };
+    let state = egopm::stage1::StatePrediction {
+        boxes: vec![], box_presence: vec![], robot_state: [0.0; 4], narration: String::new(),
+        narration_ids: vec![], action_embedding: vec![], text_embedding: vec![],
+    };
+    let values: Vec<(&str, serde_json::Value)> = vec![
+        ("request", serde_json::to_value(Request::Load { manifest: "m".into() }).unwrap()),
+        ("request", serde_json::to_value(push_request(1, Some(1))).unwrap()),
+        ("request", serde_json::to_value(Request::Cancel { id: 1 }).unwrap()),
+        ("response", serde_json::to_value(Response::Progress { phase: ProgressPhase::Steps, loaded: 0, total: 1, file: None }).unwrap()),
+        ("response", serde_json::to_value(Response::Load { stage1: info.clone(), stage2: None, resolution: 64, default_steps: 1, ms: 0.0 }).unwrap()),
+        ("response", serde_json::to_value(Response::Action { id: 1, frame: 0, boxes: vec![], narration: String::new(), ms: 0.0 }).unwrap()),
+        ("response", serde_json::to_value(Response::Step { id: 1, frame: 0, index: 0, total: 1, timestep: 1, ms: 0.0, size: 1, rgba: vec![].into() }).unwrap()),
+        ("response", serde_json::to_value(Response::Prediction { id: 1, states: vec![state.clone()], frames: None, size: 64, steps: None, seed: 0, prompt_truncated: false, notes: vec![], timings_ms: Timings::default() }).unwrap()),
+        ("response", serde_json::to_value(Response::Error { id: None, kind: ErrorKind::Input, message: String::new() }).unwrap()),
+        ("response", serde_json::to_value(Response::Cancelled { id: 1 }).unwrap()),
+    ];
+    let mut out = BTreeMap::new();
+    for (side, v) in values {
+        let o = v.as_object().unwrap();
+        let name = format!("{side}:{}", o["type"].as_str().unwrap());
+        out.insert(name, o.keys().cloned().collect());
+    }
+    out.insert("state".into(), serde_json::to_value(&state).unwrap().as_object().unwrap().keys().cloned().collect());
+    out.insert("timings".into(), serde_json::to_value(Timings::default()).unwrap().as_object().unwrap().keys().cloned().collect());
+    out
+}
+
+/// The same from web/protocol.js: each `@typedef {object} XRequest|XResponse`
+/// block's `@property` names.
+fn js_messages() -> BTreeMap<String, BTreeSet<String>> {
+    let text = std::fs::read_to_string(root().join("web/protocol.js")).unwrap();
+    let mut out: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
+    let mut current: Option<String> = None;
+    for line in text.lines() {
+        let l = line.trim_start_matches([' ', '*', '/']).trim();
+        if let Some(rest) = l.strip_prefix("@typedef {object} ") {
+            let name = rest.split_whitespace().next().unwrap();
+            current = if let Some(n) = name.strip_suffix("Request") {
+                Some(format!("request:{}", n.to_lowercase()))
+            } else if let Some(n) = name.strip_suffix("Response") {
+                Some(format!("response:{}", n.to_lowercase()))
+            } else if name == "StatePrediction" {
+                Some("state".into())
+            } else if name == "Timings" {
+                Some("timings".into())
+            } else {
+                None
+            };
+            if let Some(c) = &current {
+                out.entry(c.clone()).or_default();
+            }
+        } else if l.starts_with("@typedef") {
+            current = None;
+        } else if let (Some(c), Some(rest)) = (&current, l.strip_prefix("@property ")) {
+            let after = rest.rsplit_once('}').map(|(_, a)| a).unwrap_or(rest).trim();
+            let name = after.split_whitespace().next().unwrap().trim_matches(['[', ']']);
+            out.get_mut(c).unwrap().insert(name.to_string());
+        }
+    }
+    out
+}
+
+#[test]
+fn protocol_js_mirrors_the_rust_protocol() {
+    assert_eq!(js_messages(), rust_messages(), "web/protocol.js and crate/src/web/protocol.rs disagree");
+}

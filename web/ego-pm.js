@@ -1,0 +1,329 @@
+// @ts-check
+// <ego-pm>: the Ego-PM widget. One script tag embeds it:
+//   <script type="module" src="…/web/ego-pm.js"></script>
+//   <ego-pm controls></ego-pm>
+// Attributes: model (URL of a model manifest; default ../assets/model.json
+// next to this script), steps, seed, controls (show file pickers, prompt,
+// Run / Cancel / Try again). Methods: predict({frames, prompt, boxes?}),
+// cancel(). Events (CustomEvent, detail = the worker's message, see
+// web/protocol.js): progress, load, action, step, prediction, error,
+// cancelled. The model runs in a Web Worker (web/worker.js).
+import { MAX_PIXELS } from './protocol.js';
+import { Viewer } from './viewer.js';
+
+/** @typedef {import('./protocol.js').Response} Response */
+/** @typedef {import('./protocol.js').FrameInput} FrameInput */
+/** @typedef {Blob | ImageBitmap | HTMLImageElement | HTMLCanvasElement | ImageData} FrameSource */
+
+const HERE = new URL('.', import.meta.url);
+
+/** An error the widget reports with a kind, like the worker's. */
+export class EgoPmError extends Error {
+  /** @param {string} kind @param {string} message */
+  constructor(kind, message) {
+    super(message);
+    this.kind = kind;
+  }
+}
+
+/** @param {FrameSource} src @param {string} name @returns {Promise<FrameInput>} */
+export async function frameInput(src, name) {
+  if (src instanceof Blob) {
+    const n = /** @type {File} */ (src).name || name;
+    return { kind: 'encoded', name: n, bytes: new Uint8Array(await src.arrayBuffer()) };
+  }
+  if (typeof ImageData !== 'undefined' && src instanceof ImageData) {
+    return { kind: 'rgba', name, width: src.width, height: src.height, data: new Uint8Array(src.data) };
+  }
+  let w = 0, h = 0;
+  if (typeof HTMLImageElement !== 'undefined' && src instanceof HTMLImageElement) {
+    if (!src.complete) await src.decode();
+    w = src.naturalWidth; h = src.naturalHeight;
+  } else if ((typeof ImageBitmap !== 'undefined' && src instanceof ImageBitmap) ||
+             (typeof HTMLCanvasElement !== 'undefined' && src instanceof HTMLCanvasElement)) {
+    w = src.width; h = src.height;
+  } else {
+    throw new EgoPmError('input', `${name}: give a File/Blob, ImageBitmap, HTMLImageElement, canvas or ImageData`);
+  }
+  if (!w || !h) throw new EgoPmError('input', `${name}: the image has no pixels (not loaded or broken)`);
+  if (w * h > MAX_PIXELS) {
+    throw new EgoPmError('input', `${name}: ${w}x${h} is ${(w * h / 1e6).toFixed(1)} megapixels; images over ${MAX_PIXELS / 1e6} megapixels are refused`);
+  }
+  const c = document.createElement('canvas');
+  c.width = w; c.height = h;
+  const g = /** @type {CanvasRenderingContext2D} */ (c.getContext('2d'));
+  g.drawImage(src, 0, 0);
+  const d = g.getImageData(0, 0, w, h);
+  return { kind: 'rgba', name, width: w, height: h, data: new Uint8Array(d.data.buffer) };
+}
+
+const TEMPLATE = `
+<link rel="stylesheet" href="${new URL('ego-pm.css', HERE)}">
+<div class="egopm">
+  <div class="status" part="status">starting…</div>
+  <progress class="bar" max="1" value="0"></progress>
+  <div class="viewer" part="viewer"></div>
+  <p class="narration" part="narration"></p>
+  <p class="timings" part="timings"></p>
+  <p class="message" role="alert" part="message"></p>
+  <form class="controls" part="controls" hidden>
+    <label>previous frame <input type="file" name="prev" accept="image/*"></label>
+    <label>last frame <input type="file" name="last" accept="image/*"></label>
+    <label class="prompt">prompt <input type="text" name="prompt" placeholder="e.g. push the puck to the goal"></label>
+    <div class="buttons">
+      <button type="submit" name="run">Run</button>
+      <button type="button" name="cancel" disabled>Cancel</button>
+      <button type="button" name="again" disabled title="new seed, same input">Try again</button>
+    </div>
+  </form>
+</div>`;
+
+export class EgoPm extends HTMLElement {
+  static observedAttributes = ['model', 'controls'];
+
+  constructor() {
+    super();
+    const root = this.attachShadow({ mode: 'open' });
+    root.innerHTML = TEMPLATE;
+    /** @param {string} s */
+    const q = (s) => /** @type {HTMLElement} */ (root.querySelector(s));
+    this.ui = {
+      status: q('.status'), bar: /** @type {HTMLProgressElement} */ (q('.bar')), narration: q('.narration'),
+      timings: q('.timings'), message: q('.message'), form: /** @type {HTMLFormElement} */ (q('.controls')),
+    };
+    this.viewer = new Viewer(q('.viewer'));
+    /** @type {Worker | null} */
+    this.worker = null;
+    /** @type {import('./protocol.js').LoadResponse | null} */
+    this.loaded = null;
+    this.nextId = 1;
+    /** @type {{id: number, resolve: (p: any) => void, reject: (e: any) => void, request: any} | null} */
+    this.running = null;
+    /** @type {any} */
+    this.lastRequest = null;
+    /** @type {Promise<void>} */
+    this.ready = new Promise((res) => { this.resolveReady = res; });
+    this.onSubmit = (/** @type {Event} */ e) => { e.preventDefault(); this.runFromControls(); };
+    this.onCancel = () => this.cancel();
+    this.onAgain = () => this.tryAgain();
+  }
+
+  get modelUrl() {
+    return new URL(this.getAttribute('model') || new URL('../assets/model.json', HERE).href, document.baseURI).href;
+  }
+
+  get steps() {
+    const s = this.getAttribute('steps');
+    return s === null ? null : Number(s);
+  }
+
+  get seed() {
+    return Number(this.getAttribute('seed') || 0) >>> 0;
+  }
+
+  set seed(v) {
+    this.setAttribute('seed', String(v >>> 0));
+  }
+
+  connectedCallback() {
+    const f = this.ui.form;
+    f.hidden = !this.hasAttribute('controls');
+    f.addEventListener('submit', this.onSubmit);
+    f.elements.namedItem('cancel')?.addEventListener('click', this.onCancel);
+    f.elements.namedItem('again')?.addEventListener('click', this.onAgain);
+    this.startWorker();
+  }
+
+  disconnectedCallback() {
+    const f = this.ui.form;
+    f.removeEventListener('submit', this.onSubmit);
+    f.elements.namedItem('cancel')?.removeEventListener('click', this.onCancel);
+    f.elements.namedItem('again')?.removeEventListener('click', this.onAgain);
+    this.worker?.terminate();
+    this.worker = null;
+    if (this.running) this.running.reject(new EgoPmError('cancelled', 'the widget was removed from the page'));
+    this.running = null;
+  }
+
+  /** @param {string} name @param {string | null} old @param {string | null} value */
+  attributeChangedCallback(name, old, value) {
+    if (name === 'controls') this.ui.form.hidden = value === null;
+    if (name === 'model' && old !== null && old !== value && this.worker) {
+      this.worker.terminate();
+      this.startWorker();
+    }
+  }
+
+  startWorker() {
+    this.loaded = null;
+    this.ready = new Promise((res) => { this.resolveReady = res; });
+    this.setStatus('downloading the model…');
+    const w = new Worker(new URL('worker.js', HERE), { type: 'module' });
+    w.onmessage = (e) => this.onMessage(e.data);
+    w.onerror = (e) => this.onMessage({ type: 'error', id: null, kind: 'load', message: `the model worker failed to start: ${e.message || 'see the console'}` });
+    w.postMessage({ type: 'load', manifest: this.modelUrl });
+    this.worker = w;
+  }
+
+  /** @param {string} s */
+  setStatus(s) {
+    this.ui.status.textContent = s;
+  }
+
+  /** @param {string} kind @param {string} message */
+  showError(kind, message) {
+    this.ui.message.textContent = message;
+    this.ui.message.dataset.kind = kind;
+  }
+
+  /** @param {string} type @param {any} detail */
+  emit(type, detail) {
+    this.dispatchEvent(new CustomEvent(type, { detail }));
+  }
+
+  /** @param {Response} m */
+  onMessage(m) {
+    const run = this.running;
+    switch (m.type) {
+      case 'progress':
+        this.ui.bar.max = Math.max(m.total, 1);
+        this.ui.bar.value = m.loaded;
+        if (m.phase === 'download') this.setStatus(`downloading ${m.file}: ${(m.loaded / 1e6).toFixed(1)} / ${(m.total / 1e6).toFixed(1)} MB`);
+        else this.setStatus(`denoising: step ${m.loaded} of ${m.total}`);
+        break;
+      case 'load':
+        this.loaded = m;
+        this.viewer.setResolution(m.resolution, !!m.stage2);
+        this.setStatus(m.stage2 ? `model ready (${m.default_steps} denoising steps)` : 'model ready (boxes and narration; no frame model shipped)');
+        this.resolveReady?.();
+        break;
+      case 'action':
+        this.viewer.action(m.frame, m.boxes);
+        this.ui.narration.textContent = m.narration;
+        break;
+      case 'step':
+        this.viewer.step(m.frame, m.index, m.total, m.size, m.rgba);
+        break;
+      case 'prediction':
+        this.viewer.prediction(m);
+        this.ui.narration.textContent = m.states.map((s, i) => `t=${i + 2}: ${s.narration}`).join('   ');
+        this.ui.timings.textContent = timingText(m.timings_ms);
+        this.setStatus(m.notes.length ? `done (note: ${m.notes.join('; ')})` : 'done');
+        break;
+      case 'error':
+        this.showError(m.kind, m.message);
+        if (m.kind === 'load') this.setStatus('the model did not load');
+        break;
+      case 'cancelled':
+        this.setStatus('cancelled');
+        break;
+    }
+    this.emit(m.type, m);
+    if (run && 'id' in m && m.id === run.id) {
+      if (m.type === 'prediction') this.finish(() => run.resolve(m));
+      else if (m.type === 'error') {
+        const e = Object.assign(new EgoPmError(m.kind, m.message), { reported: true });
+        this.finish(() => run.reject(e));
+      }
+      else if (m.type === 'cancelled') this.finish(() => run.reject(new EgoPmError('cancelled', 'cancelled')));
+    }
+  }
+
+  /** @param {() => void} settle */
+  finish(settle) {
+    this.running = null;
+    this.setBusy(false);
+    settle();
+  }
+
+  /** @param {boolean} busy */
+  setBusy(busy) {
+    const el = this.ui.form.elements;
+    /** @type {HTMLButtonElement} */ (el.namedItem('run')).disabled = busy;
+    /** @type {HTMLButtonElement} */ (el.namedItem('cancel')).disabled = !busy;
+    /** @type {HTMLButtonElement} */ (el.namedItem('again')).disabled = busy || !this.lastRequest;
+  }
+
+  /**
+   * Predicts t = 2 and t = 3. Resolves with the `prediction` message; rejects
+   * with an EgoPmError (kind input, busy, load, model or cancelled).
+   * @param {{frames: [FrameSource, FrameSource], prompt: string, boxes?: number[][][] | null, steps?: number, seed?: number}} input
+   */
+  async predict(input) {
+    try {
+      if (this.running) throw new EgoPmError('busy', 'a prediction is running; cancel it or wait for it');
+      if (!input || !Array.isArray(input.frames) || input.frames.length !== 2 || !input.frames[0] || !input.frames[1]) {
+        throw new EgoPmError('input', 'give two frames (the previous and the last)');
+      }
+      if (typeof input.prompt !== 'string' || !input.prompt.trim()) {
+        throw new EgoPmError('input', 'the prompt is empty; say what the hand should do');
+      }
+      const id = this.nextId++;
+      const p = new Promise((resolve, reject) => { this.running = { id, resolve, reject, request: null }; });
+      this.setBusy(true);
+      this.showError('', '');
+      try {
+        const frames = /** @type {[FrameInput, FrameInput]} */ (await Promise.all([
+          frameInput(input.frames[0], 'previous frame'), frameInput(input.frames[1], 'last frame'),
+        ]));
+        await this.ready;
+        const request = {
+          type: 'predict', id, frames, prompt: input.prompt, boxes: input.boxes ?? null,
+          steps: input.steps ?? this.steps, seed: (input.seed ?? this.seed) >>> 0,
+        };
+        this.lastRequest = { ...input };
+        this.viewer.start(frames[1], input.boxes ?? null);
+        this.ui.narration.textContent = '';
+        this.ui.timings.textContent = '';
+        this.setStatus('predicting…');
+        this.worker?.postMessage(request, [...frames.map((f) => (f.kind === 'encoded' ? f.bytes.buffer : f.data.buffer))]);
+      } catch (err) {
+        const e = err instanceof EgoPmError ? err : new EgoPmError('input', String(/** @type {any} */ (err)?.message ?? err));
+        this.running?.reject(e);
+        this.running = null;
+        this.setBusy(false);
+      }
+      return await p;
+    } catch (err) {
+      const e = /** @type {EgoPmError} */ (err);
+      if (e.kind !== 'cancelled') {
+        this.showError(e.kind ?? 'input', e.message);
+        if (!(err && /** @type {any} */ (err).reported)) this.emit('error', { type: 'error', id: null, kind: e.kind ?? 'input', message: e.message });
+      }
+      throw err;
+    }
+  }
+
+  /** Stops the running prediction between two steps. */
+  cancel() {
+    if (this.running) this.worker?.postMessage({ type: 'cancel', id: this.running.id });
+  }
+
+  /** Runs the last input again with the next seed. */
+  tryAgain() {
+    if (!this.lastRequest || this.running) return;
+    this.seed = this.seed + 1;
+    this.predict({ ...this.lastRequest, seed: undefined }).catch(() => {});
+  }
+
+  runFromControls() {
+    const el = this.ui.form.elements;
+    const file = (/** @type {string} */ n) => /** @type {HTMLInputElement} */ (el.namedItem(n)).files?.[0];
+    const prev = file('prev'), last = file('last');
+    const prompt = /** @type {HTMLInputElement} */ (el.namedItem('prompt')).value;
+    if (!prev || !last) {
+      this.showError('input', 'choose two frames: the previous and the last');
+      this.emit('error', { type: 'error', id: null, kind: 'input', message: 'choose two frames: the previous and the last' });
+      return;
+    }
+    this.predict({ frames: [prev, last], prompt }).catch(() => {});
+  }
+}
+
+/** @param {import('./protocol.js').Timings} t */
+export function timingText(t) {
+  const f = (/** @type {number} */ x) => `${x.toFixed(0)} ms`;
+  return `input ${f(t.input)} · Stage I ${f(t.stage1)} · denoising ${f(t.denoise)} · decoding ${f(t.decode)} · total ${f(t.total)}`;
+}
+
+if (!customElements.get('ego-pm')) customElements.define('ego-pm', EgoPm);
