@@ -51,3 +51,53 @@ if [ ! -x "$VENV/bin/python" ] || [ "$(cat "$VENV/.requirements.sha256" 2>/dev/n
   echo "$want" > "$VENV/.requirements.sha256"
 fi
 export EGOPM_PY=$VENV/bin/python
+
+# The browser side, on demand: `setup_web` for building the wasm package
+# (wasm-pack and the wasm-bindgen CLI of the version Cargo.lock pins; both
+# from crates.io, since neither may be downloaded prebuilt here),
+# `setup_browser_tests` for the tests (Debian chromium + chromium-driver,
+# node/npm and tests/e2e's npm packages).
+apt_install() {
+  local missing=()
+  for p in "$@"; do
+    dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+  done
+  if [ ${#missing[@]} -gt 0 ]; then
+    say "installing Debian packages: ${missing[*]}"
+    local SUDO=""; [ "$(id -u)" -eq 0 ] || SUDO="sudo"
+    $SUDO apt-get update -q >/dev/null
+    DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -q "${missing[@]}" >/dev/null
+  fi
+}
+
+setup_web() {
+  export PATH="$HOME/.cargo/bin:$PATH"
+  local want
+  want=$(awk '/^name = "wasm-bindgen"$/ {getline; gsub(/"/, "", $3); print $3; exit}' "$ROOT/Cargo.lock")
+  if [ "$(wasm-bindgen --version 2>/dev/null | awk '{print $2}')" != "$want" ]; then
+    say "installing wasm-bindgen-cli $want (matches Cargo.lock; ~7 min the first time)"
+    cargo install -q wasm-bindgen-cli --version "$want"
+  fi
+  if ! command -v wasm-pack >/dev/null 2>&1; then
+    say "installing wasm-pack (~3 min the first time)"
+    cargo install -q wasm-pack --version 0.15.1
+  fi
+}
+
+# Builds pkg/ (the wasm package the page and the worker import).
+build_wasm() {
+  setup_web
+  say "building the wasm package into pkg/ (release, simd128)"
+  (cd "$ROOT" && wasm-pack --quiet build --release --target web --no-pack crate --out-dir ../pkg)
+}
+
+setup_browser_tests() {
+  setup_web
+  apt_install chromium chromium-driver nodejs npm
+  local lock="$ROOT/tests/e2e/package-lock.json" stamp="$ROOT/tests/e2e/node_modules/.lock.sha256"
+  if [ ! -d "$ROOT/tests/e2e/node_modules" ] || [ "$(cat "$stamp" 2>/dev/null)" != "$(sha256sum "$lock" | cut -d' ' -f1)" ]; then
+    say "installing the end-to-end test's npm packages (tests/e2e/package-lock.json)"
+    (cd "$ROOT/tests/e2e" && npm ci --no-audit --no-fund --loglevel=error >/dev/null)
+    sha256sum "$lock" | cut -d' ' -f1 > "$stamp"
+  fi
+}

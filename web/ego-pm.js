@@ -158,7 +158,11 @@ export class EgoPm extends HTMLElement {
     this.loaded = null;
     this.ready = new Promise((res) => { this.resolveReady = res; });
     this.setStatus('downloading the model…');
-    const w = new Worker(new URL('worker.js', HERE), { type: 'module' });
+    const url = new URL('worker.js', HERE);
+    // a worker must come from the page's origin: from another one (with CORS), start it from a blob that imports it
+    const w = url.origin === location.origin
+      ? new Worker(url, { type: 'module' })
+      : new Worker(URL.createObjectURL(new Blob([`import ${JSON.stringify(url.href)};`], { type: 'text/javascript' })), { type: 'module' });
     w.onmessage = (e) => this.onMessage(e.data);
     w.onerror = (e) => this.onMessage({ type: 'error', id: null, kind: 'load', message: `the model worker failed to start: ${e.message || 'see the console'}` });
     w.postMessage({ type: 'load', manifest: this.modelUrl });

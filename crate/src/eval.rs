@@ -340,3 +340,186 @@ pub fn stage1_eval(
     per_task.retain(|(_, s)| s[0].windows > 0);
     Ok(Stage1Eval { rows, per_task })
 }
+
+/// Frame-prediction scores of one model (or baseline) at t = 2 and t = 3.
+#[derive(Debug, Clone, Default)]
+pub struct FrameScores {
+    pub windows: u64,
+    /// Sums over windows: [t2, t3] of PSNR and SSIM over the whole frame and
+    /// over the moving region, and the moving region's sharpness ratio.
+    pub psnr: [f64; 2],
+    pub psnr_moving: [f64; 2],
+    pub ssim: [f64; 2],
+    pub ssim_moving: [f64; 2],
+    pub sharpness: [f64; 2],
+    /// CLIP score (cosine of Φ_V(frame) and ψ(prompt)), summed over both frames.
+    pub clip_score: f64,
+    /// Hand IoU (Stage I's boxes; none for baselines without boxes).
+    pub iou: Option<[f64; 2]>,
+    /// Φ_V embeddings of the predicted frames, for the Fréchet distance.
+    pub embeddings: Vec<Vec<f32>>,
+}
+
+impl FrameScores {
+    fn mean(&self, v: f64) -> f64 {
+        v / self.windows.max(1) as f64
+    }
+}
+
+/// `egopm eval stage2`: rows of [`FrameScores`] plus the ground truth's own
+/// CLIP score and embeddings (the Fréchet reference).
+#[derive(Debug, Clone)]
+pub struct Stage2Eval {
+    pub rows: Vec<(String, FrameScores)>,
+    pub truth_clip_score: f64,
+    pub truth_embeddings: Vec<Vec<f32>>,
+}
+
+impl Stage2Eval {
+    pub fn frechet(&self, row: usize) -> Result<f64> {
+        crate::metrics::frechet_distance(&self.rows[row].1.embeddings, &self.truth_embeddings)
+    }
+}
+
+impl fmt::Display for Stage2Eval {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let n = self.rows.first().map(|r| r.1.windows).unwrap_or(0);
+        writeln!(f, "{n} windows; PSNR in dB (whole / moving region), SSIM (whole / moving), sharpness = moving-region gradient ratio (1 = real)")?;
+        writeln!(
+            f,
+            "{:<26} {:>15} {:>15} {:>13} {:>13} {:>11} {:>6} {:>9} {:>13}",
+            "model", "PSNR t=2", "PSNR t=3", "SSIM t=2", "SSIM t=3", "sharp 2/3", "CLIP", "Fréchet", "Hand IoU 2/3"
+        )?;
+        for (i, (name, s)) in self.rows.iter().enumerate() {
+            let fd = self.frechet(i).map(|v| format!("{v:.3}")).unwrap_or_else(|_| "-".into());
+            let iou = s.iou.map(|v| format!("{:.3}/{:.3}", s.mean(v[0]), s.mean(v[1]))).unwrap_or_else(|| "-".into());
+            writeln!(
+                f,
+                "{:<26} {:>7.2}/{:<7.2} {:>7.2}/{:<7.2} {:>6.3}/{:<6.3} {:>6.3}/{:<6.3} {:>5.2}/{:<5.2} {:>6.3} {:>9} {:>13}",
+                name,
+                s.mean(s.psnr[0]), s.mean(s.psnr_moving[0]), s.mean(s.psnr[1]), s.mean(s.psnr_moving[1]),
+                s.mean(s.ssim[0]), s.mean(s.ssim_moving[0]), s.mean(s.ssim[1]), s.mean(s.ssim_moving[1]),
+                s.mean(s.sharpness[0]), s.mean(s.sharpness[1]),
+                s.clip_score / (2 * s.windows.max(1)) as f64, fd, iou
+            )?;
+        }
+        writeln!(f, "{:<26} {:>83.3}", "ground truth (CLIP score)", self.truth_clip_score / (2 * n.max(1)) as f64)
+    }
+}
+
+/// Stage II on the test windows: each model draws t = 2 and t = 3 from the
+/// two true input frames, their true boxes and the episode's instruction
+/// (Stage I predicts the actions, Algorithm 1), with seeded noise per
+/// window; copy-last-frame is the baseline on the same windows. The moving
+/// region is the union of the last and the next true gripper boxes, grown by
+/// 2 pixels.
+#[allow(clippy::too_many_arguments)]
+pub fn stage2_eval(
+    s1: &crate::stage1::StageOne,
+    models: &[(String, crate::stage2::StageTwo, usize)],
+    clip: &Clip,
+    tok: &TextTokenizer,
+    ds: &Dataset,
+    split: &str,
+    spec: crate::data::WindowSpec,
+    max_windows: Option<usize>,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<Stage2Eval> {
+    use crate::metrics::{box_mask, psnr, sharpness_ratio, ssim};
+    use crate::pipeline::{gaussian_noise, tensor_to_rgb, text_ids, FrameRun};
+    use crate::stage1::{first_box, Action};
+
+    let m = &ds.manifest;
+    let size = s1.cfg.clip.image_size;
+    for (name, s2, _) in models {
+        if s2.cfg.vae.image_size != size {
+            return Err(Error::Invalid(format!("{name}: draws {}x{0} frames, Stage I reads {size}x{size}", s2.cfg.vae.image_size)));
+        }
+    }
+    let shards: Vec<usize> = m.shards_of(split).map(|(i, _)| i).collect();
+    let mut all = Vec::new();
+    for &i in &shards {
+        all.extend(spec.windows_of(&ds.shard_episodes(i)?, i, m.episode.frame_skip)?);
+    }
+    let chosen: std::collections::BTreeSet<(usize, usize, usize)> = match max_windows {
+        Some(n) if n < all.len() => crate::data::window::sample(&all, n, 0),
+        _ => all.clone(),
+    }
+    .iter()
+    .map(|w| (w.shard, w.episode, w.frames[1].unwrap_or(0)))
+    .collect();
+    let mut rows: Vec<(String, FrameScores)> = vec![("copy last frame".into(), FrameScores::default())];
+    rows.extend(models.iter().map(|(n, _, k)| (format!("{n} ({k} steps)"), FrameScores { iou: Some([0.0; 2]), ..Default::default() })));
+    let (mut truth_clip, mut truth_emb) = (0.0, Vec::new());
+    let embed = |rgb: &[&[u8]]| -> Result<(Vec<Vec<f32>>, Tensor)> {
+        let e = l2_normalize(&clip.vision.forward(&frames_to_tensor(rgb, size)?)?)?;
+        Ok((e.to_vec2::<f32>()?, e))
+    };
+    use candle_core::Tensor;
+    let mut idx = 0u64;
+    for (done, &si) in shards.iter().enumerate() {
+        if !chosen.iter().any(|c| c.0 == si) {
+            progress(done + 1, shards.len());
+            continue;
+        }
+        let shard = ds.load_shard(si)?;
+        for w in spec.windows_of(&shard.episodes, si, m.episode.frame_skip)? {
+            if !chosen.contains(&(w.shard, w.episode, w.frames[1].unwrap_or(0))) {
+                continue;
+            }
+            let [f0, f1, f2, f3] = w.frames;
+            let (Some(f1), Some(f2), Some(f3)) = (f1, f2, f3) else { continue };
+            let first = |f: usize| shard.frame_boxes(f).first().map(|b| b.map(|v| v.clamp(0.0, 1.0)));
+            let (Some(b1), Some(b2), Some(b3)) = (first(f1), first(f2), first(f3)) else { continue };
+            let b0 = f0.and_then(first);
+            let ep = &shard.episodes[w.episode];
+            let truth = [shard.frame(size as u32, f2)?, shard.frame(size as u32, f3)?];
+            let last = shard.frame(size as u32, f1)?;
+            let masks = [box_mask(&[b1, b2], size, 2.0), box_mask(&[b2, b3], size, 2.0)];
+            let ids = clip.text_ids(tok, &[ep.instruction.as_str()])?;
+            let text = l2_normalize(&clip.text.forward(&ids)?)?; // (1, d)
+            let (te, tt) = embed(&truth)?;
+            truth_clip += tt.matmul(&text.t()?)?.sum_all()?.to_scalar::<f32>()? as f64;
+            truth_emb.extend(te);
+            let score = |s: &mut FrameScores, pred: [&[u8]; 2], boxes: Option<[[f32; 4]; 2]>| -> Result<()> {
+                s.windows += 1;
+                for k in 0..2 {
+                    s.psnr[k] += psnr(pred[k], truth[k], size, None)?;
+                    s.psnr_moving[k] += psnr(pred[k], truth[k], size, Some(&masks[k]))?;
+                    s.ssim[k] += ssim(pred[k], truth[k], size, None)?;
+                    s.ssim_moving[k] += ssim(pred[k], truth[k], size, Some(&masks[k]))?;
+                    s.sharpness[k] += sharpness_ratio(pred[k], truth[k], size, Some(&masks[k]))?;
+                }
+                let (pe, pt) = embed(&pred)?;
+                s.clip_score += pt.matmul(&text.t()?)?.sum_all()?.to_scalar::<f32>()? as f64;
+                s.embeddings.extend(pe);
+                if let (Some(iou), Some(b)) = (s.iou.as_mut(), boxes) {
+                    iou[0] += box_iou(&b[0], &b2) as f64;
+                    iou[1] += box_iou(&b[1], &b3) as f64;
+                }
+                Ok(())
+            };
+            score(&mut rows[0].1, [last, last], None)?;
+            let prev = f0.filter(|_| b0.is_some()).map(|f| shard.frame(size as u32, f)).transpose()?;
+            let images = frames_to_tensor(&[prev.unwrap_or(last), last], size)?;
+            let actions = [Action { boxes: vec![b0.unwrap_or(b1)], robot_state: None }, Action { boxes: vec![b1], robot_state: None }];
+            let mut prompt = tok.encode(&ep.instruction)?;
+            prompt.truncate(s1.cfg.max_prompt_tokens);
+            for (k, (_, s2, steps)) in models.iter().enumerate() {
+                let ls = s2.cfg.vae.latent_size();
+                let noise = gaussian_noise(idx, (2, s2.cfg.vae.latent_channels, ls, ls))?;
+                let tid = text_ids(s2, tok, &ep.instruction)?;
+                let mut run = FrameRun::new(s1, s2, &images, Some(actions.clone()), prev.is_none(), &prompt, &tid, &noise, *steps, s2.cfg.strength)?;
+                while run.next(s1, s2)?.is_some() {}
+                let r = run.finish()?;
+                let p2 = tensor_to_rgb(&r.frames.narrow(0, 0, 1)?)?;
+                let p3 = tensor_to_rgb(&r.frames.narrow(0, 1, 1)?)?;
+                let boxes = [first_box(&r.steps[0].action), first_box(&r.steps[1].action)];
+                score(&mut rows[1 + k].1, [&p2, &p3], Some(boxes))?;
+            }
+            idx += 1;
+        }
+        progress(done + 1, shards.len());
+    }
+    Ok(Stage2Eval { rows, truth_clip_score: truth_clip, truth_embeddings: truth_emb })
+}

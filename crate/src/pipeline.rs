@@ -282,6 +282,18 @@ pub struct FramePrediction {
     pub size: usize,
 }
 
+/// ψ's input ids of a prompt (1, L): `[BOS]` ids `[EOS]`, padded, cut to fit.
+pub fn text_ids(s2: &StageTwo, tok: &crate::tokenizer::TextTokenizer, prompt: &str) -> Result<Tensor> {
+    let clip = &s2.cfg.clip;
+    let mut ids = tok.encode(prompt)?;
+    ids.truncate(clip.max_text_len - 2);
+    let mut row = vec![clip.bos_id];
+    row.extend(&ids);
+    row.push(clip.eos_id);
+    row.resize(clip.max_text_len, clip.pad_id);
+    Ok(Tensor::from_vec(row, (1, clip.max_text_len), &Device::Cpu)?)
+}
+
 /// A whole prediction from frame bytes ((S, S, 3) u8 at the model's
 /// resolution), boxes and a prompt, with the starting noise drawn from
 /// `seed`, run one unit of work at a time ([`FrameRun`]); the CLI and the
@@ -313,14 +325,7 @@ impl PredictRun {
             return Err(Error::Invalid(format!("Stage II draws {}x{0} frames, Stage I reads {size}x{size}", s2.cfg.vae.image_size)));
         }
         let enc = tok.encode_prompt(prompt, s1.cfg.max_prompt_tokens)?;
-        let clip = &s2.cfg.clip;
-        let mut ids = tok.encode(prompt)?;
-        ids.truncate(clip.max_text_len - 2);
-        let mut row = vec![clip.bos_id];
-        row.extend(&ids);
-        row.push(clip.eos_id);
-        row.resize(clip.max_text_len, clip.pad_id);
-        let text_ids = Tensor::from_vec(row, (1, clip.max_text_len), &Device::Cpu)?;
+        let text_ids = text_ids(s2, tok, prompt)?;
         let images = crate::clip::frames_to_tensor(&frames, size)?;
         let actions = boxes.map(|[a, b]| [Action { boxes: a, robot_state: None }, Action { boxes: b, robot_state: None }]);
         let ls = s2.cfg.vae.latent_size();

@@ -141,6 +141,31 @@ enum EvalCommand {
         #[command(flatten)]
         window: WindowArgs,
     },
+    /// Stage II on the windows of a split: PSNR and SSIM of t=2 and t=3
+    /// (whole frame and moving region), sharpness ratio, CLIP score, Fréchet
+    /// distance on Φ_V embeddings and Hand IoU, against copy-last-frame.
+    Stage2 {
+        #[command(flatten)]
+        data: DataArgs,
+        #[arg(long, default_value = "test")]
+        split: String,
+        /// Stage I weights (predicts the actions Stage II draws).
+        #[arg(long, default_value = "assets/stage1.safetensors")]
+        stage1: PathBuf,
+        /// Stage II weights (repeatable: one row each; `NAME=FILE[@STEPS]`).
+        #[arg(long = "weights", default_values = ["assets/stage2.safetensors"])]
+        weights: Vec<String>,
+        /// The CLIP scoring the frames (CLIP score, Fréchet embeddings).
+        #[arg(long, default_value = "assets/clip.safetensors")]
+        clip: PathBuf,
+        #[arg(long, default_value = "assets/tokenizer.json")]
+        tokenizer: PathBuf,
+        /// Evaluate a seeded sample of this many windows (default: all).
+        #[arg(long)]
+        max_windows: Option<usize>,
+        #[command(flatten)]
+        window: WindowArgs,
+    },
     /// Zero-shot task accuracy of the CLIP (Φ_V, ψ): for each frame, which
     /// task's canonical instruction scores highest.
     Clip {
@@ -413,6 +438,38 @@ fn run(cli: Cli) -> Result<()> {
             })?;
             pb.finish_and_clear();
             println!("Stage I on the {} split of {} (first hand box; t=2 from t=0,1; t=3 from t=1 and predicted t=2)", split, data.data.display());
+            print!("{ev}");
+            Ok(())
+        }
+        Command::Eval(EvalCommand::Stage2 { data, split, stage1, weights, clip, tokenizer, max_windows, window }) => {
+            let ds = Dataset::open(&data.data)?;
+            check_splits(&ds, std::slice::from_ref(&split))?;
+            let tok = egopm::tokenizer::TextTokenizer::from_file(&tokenizer)?;
+            let s1 = egopm::stage1::StageOne::from_bytes(&read(&stage1)?, &stage1.display().to_string())?;
+            s1.check_tokenizer(&tok)?;
+            let clip_m = egopm::clip::Clip::from_bytes(&read(&clip)?, &clip.display().to_string())?;
+            let mut models = Vec::new();
+            for w in &weights {
+                let (name, rest) = match w.split_once('=') {
+                    Some((n, f)) => (Some(n.to_string()), f.to_string()),
+                    None => (None, w.clone()),
+                };
+                let (file, steps) = match rest.rsplit_once('@') {
+                    Some((f, k)) => (PathBuf::from(f), Some(k.parse::<usize>().map_err(|_| Error::Invalid(format!("--weights {w}: STEPS after @ must be a number")))?)),
+                    None => (PathBuf::from(&rest), None),
+                };
+                let s2 = egopm::stage2::StageTwo::from_bytes(&read(&file)?, &file.display().to_string())?;
+                let steps = steps.unwrap_or(s2.cfg.steps);
+                let name = name.unwrap_or_else(|| file.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default());
+                let k = s2.scheduler_steps(steps, s2.cfg.strength);
+                models.push((name, s2, steps, k));
+            }
+            let rows: Vec<(String, egopm::stage2::StageTwo, usize)> = models.into_iter().map(|(n, s, steps, _)| (n, s, steps)).collect();
+            let n = ds.manifest.shards_of(&split).count();
+            let pb = bar(n, "evaluating");
+            let ev = egopm::eval::stage2_eval(&s1, &rows, &clip_m, &tok, &ds, &split, window.spec(), max_windows, |d, _| pb.set_position(d as u64))?;
+            pb.finish_and_clear();
+            println!("Stage II on the {} split of {} (t=2 from t=0,1; t=3 from t=1 and the drawn t=2; steps = the schedule's, strength as configured)", split, data.data.display());
             print!("{ev}");
             Ok(())
         }

@@ -1,0 +1,164 @@
+// End-to-end: the demo page and the embed snippet in headless Chromium
+// (Debian's, driven by playwright-core). Waits on the widget's events,
+// never on a fixed sleep; records every network request and fails on any
+// outside the page's origin. Screenshots go to $EGOPM_ARTIFACTS (default
+// out/e2e/). Run: node --test tests/e2e/
+import { test, before, after } from 'node:test';
+import assert from 'node:assert/strict';
+import fs from 'node:fs/promises';
+import path from 'node:path';
+import { fileURLToPath } from 'node:url';
+import { chromium } from 'playwright-core';
+import { serve } from './serve.mjs';
+
+const ROOT = path.resolve(path.dirname(fileURLToPath(import.meta.url)), '../..');
+const ART = process.env.EGOPM_ARTIFACTS ?? path.join(ROOT, 'out/e2e');
+const EX = path.join(ROOT, 'assets/examples');
+/** @type {import('playwright-core').Browser} */
+let browser;
+/** @type {{origin: string, close: () => Promise<void>}} */
+let server;
+
+before(async () => {
+  const embed = await fs.readFile(path.join(ROOT, 'web/embed.html'), 'utf8');
+  const m = embed.match(/<pre id="snippet">([\s\S]*?)<\/pre>/);
+  assert.ok(m, 'web/embed.html has a <pre id="snippet">');
+  const snippet = m[1].replaceAll('&lt;', '<').replaceAll('&gt;', '>').replaceAll('&quot;', '"').replaceAll('&amp;', '&');
+  server = await serve(ROOT, {
+    '/__host.html': `<!doctype html><html><body><h1>another project's page</h1>\n${snippet.replaceAll('https://YOUR-HOST/egopm', '')}\n</body></html>`,
+  });
+  await fs.mkdir(ART, { recursive: true });
+  browser = await chromium.launch({
+    executablePath: process.env.CHROMIUM ?? '/usr/bin/chromium',
+    args: ['--no-sandbox', '--disable-gpu', '--disable-background-networking', '--disable-component-update',
+      '--no-first-run', '--disable-sync', '--enable-unsafe-webgpu'],
+  });
+});
+
+after(async () => {
+  await browser?.close();
+  await server?.close();
+});
+
+/** A page that records every request and page error. */
+async function open(url) {
+  const ctx = await browser.newContext({ viewport: { width: 1000, height: 1100 } });
+  const requests = [];
+  const errors = [];
+  ctx.on('request', (r) => requests.push(r.url()));
+  const page = await ctx.newPage();
+  page.on('pageerror', (e) => errors.push(String(e)));
+  page.on('console', (m) => m.type() === 'error' && errors.push(m.text()));
+  await page.goto(server.origin + url);
+  // the model loads (download, checksum, Cache API, wasm)
+  await page.evaluate(() => new Promise((res, rej) => {
+    const m = /** @type {any} */ (document.querySelector('ego-pm'));
+    if (m.loaded) return res(undefined);
+    m.addEventListener('load', res, { once: true });
+    m.addEventListener('error', (e) => rej(new Error(e.detail.message)), { once: true });
+  }));
+  return { ctx, page, requests, errors };
+}
+
+/** Resolves with the prediction and every step event, rejects on an error event. */
+function collect(page) {
+  return page.evaluate(() => new Promise((res, rej) => {
+    const m = /** @type {any} */ (document.querySelector('ego-pm'));
+    const steps = [];
+    const onStep = (e) => steps.push([e.detail.frame, e.detail.index, e.detail.total]);
+    m.addEventListener('step', onStep);
+    m.addEventListener('prediction', (e) => {
+      m.removeEventListener('step', onStep);
+      const d = e.detail;
+      res({ steps, n: d.steps, states: d.states, frames: !!d.frames, timings: d.timings_ms });
+    }, { once: true });
+    m.addEventListener('error', (e) => rej(new Error(`${e.detail.kind}: ${e.detail.message}`)), { once: true });
+  }));
+}
+
+/** Resolves with the next error event's detail. */
+function nextError(page) {
+  return page.evaluate(() => new Promise((res) => {
+    document.querySelector('ego-pm').addEventListener('error', (e) => res(/** @type {any} */ (e).detail), { once: true });
+  }));
+}
+
+function checkPrediction(r) {
+  assert.equal(r.states.length, 2);
+  for (const s of r.states) {
+    assert.ok(s.boxes.length >= 1 && s.boxes[0].every((v) => v >= 0 && v <= 1), JSON.stringify(s.boxes));
+    assert.ok(s.narration.length > 0);
+  }
+  if (r.frames) {
+    const want = [0, 1].flatMap((f) => Array.from({ length: r.n }, (_, i) => [f, i, r.n]));
+    assert.deepEqual(r.steps, want, 'a step event for every denoising step of t = 2, then t = 3');
+  }
+}
+
+test('demo page: upload two frames, prompt, Run: boxes, narration, every step; bad input; only its origin', async () => {
+  const { ctx, page, requests, errors } = await open('/index.html');
+  await page.setInputFiles('#file0', path.join(EX, 'push-t0.png'));
+  await page.setInputFiles('#file1', path.join(EX, 'push-t1.png'));
+  await page.fill('#prompt', 'push the puck to the goal');
+  let done = collect(page);
+  await page.click('#run');
+  const r = await done;
+  checkPrediction(r);
+  const narration = await page.locator('ego-pm .narration').textContent();
+  assert.ok(narration.includes(r.states[0].narration), narration);
+  assert.match(await page.locator('ego-pm .timings').textContent(), /Stage I \d+ ms/);
+  await page.screenshot({ path: path.join(ART, 'demo.png'), fullPage: true });
+  console.log(`# demo prediction: ${JSON.stringify(r.states.map((s) => s.narration))}; timings ${JSON.stringify(r.timings)}`);
+
+  // bad input: a text file, a header over 20 megapixels, an empty prompt; the page keeps working
+  for (const [file, want] of [['not-an-image.png', /not an image/], ['huge-header.png', /megapixels are refused/]]) {
+    await page.setInputFiles('#file0', path.join(ROOT, 'tests/fixtures', file));
+    const err = nextError(page);
+    await page.click('#run');
+    const e = await err;
+    assert.equal(e.kind, 'input');
+    assert.match(e.message, want);
+    assert.match(await page.locator('ego-pm .message').textContent(), want);
+  }
+  await page.setInputFiles('#file0', path.join(EX, 'push-t0.png'));
+  await page.fill('#prompt', '   ');
+  const err = nextError(page);
+  await page.click('#run');
+  assert.match((await err).message, /prompt is empty/);
+  // a gallery example still runs after the errors
+  done = collect(page);
+  await page.click('#gallery button[data-example="door-open"]');
+  checkPrediction(await done);
+  await page.screenshot({ path: path.join(ART, 'demo-example.png'), fullPage: true });
+
+  const outside = requests.filter((u) => !u.startsWith(server.origin + '/') && !u.startsWith('blob:') && !u.startsWith('data:'));
+  assert.deepEqual(outside, [], 'requests outside the page origin');
+  assert.ok(requests.some((u) => u.endsWith('/assets/stage1.safetensors')), 'the weights came from the page origin');
+  assert.deepEqual(errors.filter((e) => !/Failed to load resource/.test(e)), []);
+  await ctx.close();
+});
+
+test('embed snippet from web/embed.html works in another page; the weights come from the Cache API the second time', async () => {
+  const { ctx, page, requests } = await open('/__host.html');
+  const done = collect(page);
+  await page.evaluate(async () => {
+    const m = /** @type {any} */ (document.querySelector('ego-pm'));
+    const blob = (f) => fetch(`/assets/examples/${f}`).then((r) => r.blob());
+    const frames = await Promise.all([blob('drawer-open-t0.png'), blob('drawer-open-t1.png')]);
+    m.predict({ frames, prompt: 'open the drawer' }).catch(() => {});
+  });
+  checkPrediction(await done);
+  await page.screenshot({ path: path.join(ART, 'embed.png'), fullPage: true });
+  // a reload loads from the cache: no second download of the weights
+  const before = requests.filter((u) => u.endsWith('stage1.safetensors')).length;
+  await page.reload();
+  await page.evaluate(() => new Promise((res, rej) => {
+    const m = /** @type {any} */ (document.querySelector('ego-pm'));
+    if (m.loaded) return res(undefined);
+    m.addEventListener('load', res, { once: true });
+    m.addEventListener('error', (e) => rej(new Error(e.detail.message)), { once: true });
+  }));
+  assert.equal(requests.filter((u) => u.endsWith('stage1.safetensors')).length, before, 'weights fetched again');
+  assert.deepEqual(requests.filter((u) => !u.startsWith(server.origin + '/') && !u.startsWith('blob:')), []);
+  await ctx.close();
+});

@@ -1,0 +1,38 @@
+// A static file server for the browser tests: serves the repository root on
+// 127.0.0.1 (a free port), plus optional extra routes. No dependencies.
+import http from 'node:http';
+import fs from 'node:fs/promises';
+import path from 'node:path';
+
+const TYPES = {
+  '.html': 'text/html; charset=utf-8', '.js': 'text/javascript', '.mjs': 'text/javascript', '.css': 'text/css',
+  '.json': 'application/json', '.wasm': 'application/wasm', '.png': 'image/png', '.jpg': 'image/jpeg',
+  '.safetensors': 'application/octet-stream', '.ts': 'text/plain',
+};
+
+/**
+ * @param {string} root
+ * @param {Record<string, string>} [extra] path -> HTML served at it
+ * @returns {Promise<{origin: string, close: () => Promise<void>}>}
+ */
+export async function serve(root, extra = {}) {
+  const server = http.createServer(async (req, res) => {
+    const url = new URL(req.url ?? '/', 'http://x');
+    if (extra[url.pathname] !== undefined) {
+      res.writeHead(200, { 'content-type': 'text/html; charset=utf-8' });
+      return res.end(extra[url.pathname]);
+    }
+    const file = path.join(root, decodeURIComponent(url.pathname));
+    if (!file.startsWith(root)) return res.writeHead(403).end();
+    try {
+      const body = await fs.readFile(file.endsWith(path.sep) ? path.join(file, 'index.html') : file);
+      res.writeHead(200, { 'content-type': TYPES[path.extname(file)] ?? 'application/octet-stream', 'cache-control': 'no-store' });
+      res.end(body);
+    } catch {
+      res.writeHead(404).end('not found');
+    }
+  });
+  await new Promise((r) => server.listen(0, '127.0.0.1', () => r(undefined)));
+  const addr = /** @type {import('node:net').AddressInfo} */ (server.address());
+  return { origin: `http://127.0.0.1:${addr.port}`, close: () => new Promise((r) => server.close(() => r())) };
+}
