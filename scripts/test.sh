@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
 # Sets up everything and runs every test: the Rust crate (unit, integration,
-# CLI, and every model module against its PyTorch mirror's fixtures), the
-# wasm32 build, the training-side Python (train/: modules, fixtures current,
-# smoke trainings) and the data tools (tools/metaworld).
+# CLI, the worker session, and every model module against its PyTorch
+# mirror's fixtures), the wasm build and its tests in headless Chromium, the
+# end-to-end browser tests of the demo page and the embed snippet, the
+# training-side Python (train/: modules, fixtures current, smoke trainings)
+# and the data tools (tools/metaworld).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 . scripts/setup.sh
@@ -10,8 +12,14 @@ cd "$(dirname "$0")/.."
 echo "== cargo test (target dir: $CARGO_TARGET_DIR)"
 cargo test --workspace --locked
 
-echo "== cargo check --target wasm32-unknown-unknown (the library builds for the browser)"
-cargo check --lib --locked --target wasm32-unknown-unknown
+echo "== wasm-pack test --headless --chrome (the shipped model in the browser vs native)"
+setup_browser_tests
+(cd crate && wasm-pack --quiet test --headless --chrome --release . --locked --test wasm)
+
+echo "== build pkg/ and run the end-to-end browser tests (node --test tests/e2e/)"
+build_wasm
+EGOPM_ARTIFACTS=${EGOPM_ARTIFACTS:-$ROOT/out/e2e} node --test --test-reporter=spec tests/e2e/
+echo "screenshots: ${EGOPM_ARTIFACTS:-$ROOT/out/e2e}"
 
 echo "== pytest train (the PyTorch mirrors, fixtures, smoke trainings)"
 "$EGOPM_PY" -m pytest -q -p no:cacheprovider train/tests

@@ -230,6 +230,10 @@ export class EgoPm extends HTMLElement {
         this.finish(() => run.reject(e));
       }
       else if (m.type === 'cancelled') this.finish(() => run.reject(new EgoPmError('cancelled', 'cancelled')));
+    } else if (run && m.type === 'error' && m.kind === 'load') {
+      // a prediction waiting for the model that will not come
+      const e = Object.assign(new EgoPmError(m.kind, m.message), { reported: true });
+      this.finish(() => run.reject(e));
     }
   }
 

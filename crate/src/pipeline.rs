@@ -77,6 +77,7 @@ pub struct FrameRun {
     phase: Phase,
     outs: Vec<StepOutput>,
     frames: Vec<Tensor>,
+    steer: Option<[f32; 2]>,
 }
 
 impl FrameRun {
@@ -125,7 +126,15 @@ impl FrameRun {
             phase: Phase::Stage1,
             outs: Vec::new(),
             frames: Vec::new(),
+            steer: None,
         })
+    }
+
+    /// Moves Stage I's predicted boxes of t = 2 by `(dx, dy)` (normalized,
+    /// clamped to the frame) before Stage II draws t = 2: the steering test,
+    /// which checks that the drawn gripper follows the action condition.
+    pub fn steer(&mut self, shift: [f32; 2]) {
+        self.steer = Some(shift);
     }
 
     /// Denoising steps per frame.
@@ -152,7 +161,14 @@ impl FrameRun {
                 let states: Vec<StateInput> = (0..2)
                     .map(|s| StateInput { features: self.state_feats[s].clone(), action: self.acts[s], digits: None })
                     .collect();
-                let out = s1.step(&states, &self.prompt_ids, crate::stage1::Sampling::Greedy)?;
+                let mut out = s1.step(&states, &self.prompt_ids, crate::stage1::Sampling::Greedy)?;
+                if let (0, Some([dx, dy])) = (f, self.steer) {
+                    for b in 0..crate::stage1::N_BOXES {
+                        for (k, d) in [dx, dy, dx, dy].into_iter().enumerate() {
+                            out.action[4 * b + k] = (out.action[4 * b + k] + d).clamp(0.0, 1.0);
+                        }
+                    }
+                }
                 let mut slots = Vec::new();
                 for a in &self.acts {
                     slots.push(s1.slot_embedding(a.as_ref())?);

@@ -231,3 +231,27 @@ fn predict_with_stage2_writes_frames_and_every_step() {
     assert!(o.status.success());
     assert_eq!(std::fs::read(dir.path().join("t3.png")).unwrap(), std::fs::read(dir2.path().join("t3.png")).unwrap());
 }
+
+/// `egopm eval stage2` on the committed episodes with the tiny parity
+/// weights: the table (copy-last and the model), the contact sheet and the
+/// steering test run and write what they say.
+#[test]
+fn eval_stage2_writes_table_sheet_and_steering() {
+    let dir = tempfile::tempdir().unwrap();
+    let f = |n: &str| root().join("crate/tests/fixtures").join(n).to_str().unwrap().to_string();
+    let sheet = dir.path().join("sheet.png");
+    let steer = dir.path().join("steer.png");
+    let s2 = format!("tiny={}@2", f("stage2_tiny.safetensors"));
+    let o = egopm(&[
+        "eval", "stage2", "--data", subset().to_str().unwrap(), "--stage1", &f("stage1_tiny_cosmo.safetensors"),
+        "--weights", &s2, "--clip", root().join("assets/clip.safetensors").to_str().unwrap(),
+        "--tokenizer", root().join("assets/tokenizer.json").to_str().unwrap(), "--max-windows", "3",
+        "--sheet", sheet.to_str().unwrap(), "--sheet-windows", "2", "--steer-windows", "2", "--steer-sheet", steer.to_str().unwrap(),
+    ]);
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(t.contains("copy last frame") && t.contains("tiny (2 steps)") && t.contains("3 windows"), "{t}");
+    assert!(t.contains("commanded dx,dy") && t.contains("0.10,0.00"), "{t}");
+    assert!(image::open(&sheet).unwrap().width() > 6 * 192);
+    assert!(image::open(&steer).unwrap().height() > 192);
+}

@@ -163,6 +163,21 @@ enum EvalCommand {
         /// Evaluate a seeded sample of this many windows (default: all).
         #[arg(long)]
         max_windows: Option<usize>,
+        /// Also write a contact sheet of this many windows (first model).
+        #[arg(long)]
+        sheet: Option<PathBuf>,
+        #[arg(long, default_value_t = 10)]
+        sheet_windows: usize,
+        /// Also run the steering test on this many windows (first model):
+        /// t = 2's predicted box moved by ±0.1 in x and y.
+        #[arg(long)]
+        steer_windows: Option<usize>,
+        /// The steering test's contact sheet.
+        #[arg(long)]
+        steer_sheet: Option<PathBuf>,
+        /// Skip the metrics (sheets and steering only).
+        #[arg(long)]
+        no_metrics: bool,
         #[command(flatten)]
         window: WindowArgs,
     },
@@ -441,7 +456,7 @@ fn run(cli: Cli) -> Result<()> {
             print!("{ev}");
             Ok(())
         }
-        Command::Eval(EvalCommand::Stage2 { data, split, stage1, weights, clip, tokenizer, max_windows, window }) => {
+        Command::Eval(EvalCommand::Stage2 { data, split, stage1, weights, clip, tokenizer, max_windows, sheet, sheet_windows, steer_windows, steer_sheet, no_metrics, window }) => {
             let ds = Dataset::open(&data.data)?;
             check_splits(&ds, std::slice::from_ref(&split))?;
             let tok = egopm::tokenizer::TextTokenizer::from_file(&tokenizer)?;
@@ -465,6 +480,25 @@ fn run(cli: Cli) -> Result<()> {
                 models.push((name, s2, steps, k));
             }
             let rows: Vec<(String, egopm::stage2::StageTwo, usize)> = models.into_iter().map(|(n, s, steps, _)| (n, s, steps)).collect();
+            let (_, first, steps0) = rows.first().ok_or_else(|| Error::Invalid("give --weights".into()))?;
+            if let Some(p) = &sheet {
+                let img = egopm::eval::stage2_sheet(&s1, first, *steps0, &tok, &ds, &split, window.spec(), sheet_windows)?;
+                img.save(p)?;
+                println!("wrote {}", p.display());
+            }
+            if let Some(n) = steer_windows {
+                let shifts = [[0.0, 0.0], [0.1, 0.0], [-0.1, 0.0], [0.0, 0.1], [0.0, -0.1]];
+                let st = egopm::eval::steering(&s1, first, *steps0, &tok, &ds, &split, window.spec(), n, &shifts, 6)?;
+                println!("Steering: Stage I's t=2 boxes moved before Stage II draws t=2; the gripper located in the drawn frame by matching its look in t=1");
+                print!("{st}");
+                if let Some(p) = &steer_sheet {
+                    st.sheet.save(p)?;
+                    println!("wrote {}", p.display());
+                }
+            }
+            if no_metrics {
+                return Ok(());
+            }
             let n = ds.manifest.shards_of(&split).count();
             let pb = bar(n, "evaluating");
             let ev = egopm::eval::stage2_eval(&s1, &rows, &clip_m, &tok, &ds, &split, window.spec(), max_windows, |d, _| pb.set_position(d as u64))?;
