@@ -31,7 +31,9 @@ class Run:
         self.ckpt = self.out / "checkpoint.pt"
         if self.ckpt.exists():
             st = torch.load(self.ckpt, weights_only=False)
-            if st["config"] != config_json or st.get("run") != run_args:
+            # --steps may change on resume (the cosine schedule follows the new length)
+            same = lambda a: {k: v for k, v in (a or {}).items() if k != "steps"}
+            if st["config"] != config_json or same(st.get("run")) != same(run_args):
                 raise SystemExit(f"{self.ckpt} was trained with other settings ({st.get('run')}); use another --out")
             model.load_state_dict(st["model"])
             self.opt.load_state_dict(st["opt"])

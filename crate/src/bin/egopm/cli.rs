@@ -1,4 +1,4 @@
-//! The `egopm` command-line tool.
+//! The `egopm` command-line tool (native builds).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -101,9 +101,10 @@ struct PredictArgs {
     #[arg(long, default_value = "assets/stage1.safetensors")]
     weights: PathBuf,
     /// Stage II weights: also draw the frames t=2 and t=3 (DIR/t2.png,
-    /// DIR/t3.png, every step's preview in DIR/steps/).
+    /// DIR/t3.png, every step's preview in DIR/steps/). Default:
+    /// assets/stage2.safetensors when it exists; "none": Stage I only.
     #[arg(long)]
-    stage2: Option<PathBuf>,
+    stage2: Option<String>,
     /// Denoising steps (default: the Stage II model's own).
     #[arg(long)]
     steps: Option<usize>,
@@ -175,6 +176,10 @@ enum EvalCommand {
         /// The steering test's contact sheet.
         #[arg(long)]
         steer_sheet: Option<PathBuf>,
+        /// Image-to-image strength (default: the model's): the fraction of the
+        /// schedule run, starting from the last frame's latent noised to it.
+        #[arg(long)]
+        strength: Option<f64>,
         /// Skip the metrics (sheets and steering only).
         #[arg(long)]
         no_metrics: bool,
@@ -356,7 +361,12 @@ fn predict(a: PredictArgs) -> Result<()> {
     std::fs::create_dir_all(&a.out).map_err(|e| Error::Io { path: a.out.clone(), source: e })?;
     let mut drawn: Option<[Vec<u8>; 2]> = None;
     let mut steps_run = None;
-    let pred = match &a.stage2 {
+    let stage2: Option<PathBuf> = match a.stage2.as_deref() {
+        Some("none") => None,
+        Some(p) => Some(PathBuf::from(p)),
+        None => Some(PathBuf::from("assets/stage2.safetensors")).filter(|p| p.exists() && a.temperature == 0.0),
+    };
+    let pred = match &stage2 {
         None => model.predict(&tok, [&frames[0].rgb, &frames[1].rgb], boxes.clone(), &a.prompt, sampling)?,
         Some(p) => {
             if sampling != Sampling::Greedy {
@@ -406,6 +416,7 @@ fn predict(a: PredictArgs) -> Result<()> {
         "robot_state": pred.states.iter().map(|s| s.robot_state).collect::<Vec<_>>(),
         "resolution": size,
         "weights": a.weights.display().to_string(),
+        "stage2": stage2.as_ref().map(|p| p.display().to_string()),
         "steps": steps_run,
         "timings_ms": {"load": load_ms, (if drawn.is_some() { "stages" } else { "stage1" }): stage1_ms, "total": t_all.elapsed().as_secs_f64() * 1e3},
     });
@@ -456,7 +467,7 @@ fn run(cli: Cli) -> Result<()> {
             print!("{ev}");
             Ok(())
         }
-        Command::Eval(EvalCommand::Stage2 { data, split, stage1, weights, clip, tokenizer, max_windows, sheet, sheet_windows, steer_windows, steer_sheet, no_metrics, window }) => {
+        Command::Eval(EvalCommand::Stage2 { data, split, stage1, weights, clip, tokenizer, max_windows, sheet, sheet_windows, steer_windows, steer_sheet, strength, no_metrics, window }) => {
             let ds = Dataset::open(&data.data)?;
             check_splits(&ds, std::slice::from_ref(&split))?;
             let tok = egopm::tokenizer::TextTokenizer::from_file(&tokenizer)?;
@@ -473,7 +484,13 @@ fn run(cli: Cli) -> Result<()> {
                     Some((f, k)) => (PathBuf::from(f), Some(k.parse::<usize>().map_err(|_| Error::Invalid(format!("--weights {w}: STEPS after @ must be a number")))?)),
                     None => (PathBuf::from(&rest), None),
                 };
-                let s2 = egopm::stage2::StageTwo::from_bytes(&read(&file)?, &file.display().to_string())?;
+                let mut s2 = egopm::stage2::StageTwo::from_bytes(&read(&file)?, &file.display().to_string())?;
+                if let Some(x) = strength {
+                    if !(x > 0.0 && x <= 1.0) {
+                        return Err(Error::Invalid(format!("--strength {x}: give a fraction in (0, 1]")));
+                    }
+                    s2.cfg.strength = x;
+                }
                 let steps = steps.unwrap_or(s2.cfg.steps);
                 let name = name.unwrap_or_else(|| file.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default());
                 let k = s2.scheduler_steps(steps, s2.cfg.strength);
@@ -592,7 +609,7 @@ fn run(cli: Cli) -> Result<()> {
     }
 }
 
-fn main() -> ExitCode {
+pub fn main() -> ExitCode {
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
