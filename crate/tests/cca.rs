@@ -1,5 +1,6 @@
 //! Block-wise causal cross-attention against `train/cca.py` (fixture by
 //! `python -m train.parity`), and the mask rule as the paper writes it.
+#![cfg(not(target_arch = "wasm32"))] // native: files, processes, the dataset
 
 mod common;
 use common::{fixture, max_abs_diff};

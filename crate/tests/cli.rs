@@ -1,4 +1,5 @@
 //! The `egopm` binary on the committed subset.
+#![cfg(not(target_arch = "wasm32"))] // native: files, processes, the dataset
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};

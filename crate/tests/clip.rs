@@ -2,6 +2,7 @@
 //! fixtures `python -m train.parity` wrote: the "tiny" config with seeded
 //! random weights, fixed images and ids, and PyTorch's outputs. Tolerance:
 //! 1e-4 absolute (f32, a few thousand accumulations).
+#![cfg(not(target_arch = "wasm32"))] // native: files, processes, the dataset
 
 mod common;
 use common::{fixture, max_abs_diff};

@@ -1,5 +1,6 @@
 //! The data module on the committed subset (`assets/episodes`, two test-split
 //! episodes per MT10 task written by `tools/metaworld/generate.py`).
+#![cfg(not(target_arch = "wasm32"))] // native: files, processes, the dataset
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};

@@ -1,4 +1,5 @@
 //! Input frames from image files: sizes, colour conversion and refusals.
+#![cfg(not(target_arch = "wasm32"))] // native: files, processes, the dataset
 
 use egopm::frames::{decode_frame, decode_pair, MAX_PIXELS};
 

@@ -1,5 +1,6 @@
 //! Frame metrics: PSNR and SSIM against `train/vae_train.py` (fixture by
 //! `python -m train.parity`), the others by hand.
+#![cfg(not(target_arch = "wasm32"))] // native: files, processes, the dataset
 
 use std::path::Path;
 

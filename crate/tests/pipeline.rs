@@ -2,6 +2,7 @@
 //! tiny random models with fixed noise (fixture by `python -m train.parity`):
 //! boxes, narration ids, the frames and every step's preview. Tolerance 1e-3
 //! on pixels (two stages of f32 work, decoded).
+#![cfg(not(target_arch = "wasm32"))] // native: files, processes, the dataset
 
 mod common;
 use common::{fixture, max_abs_diff};

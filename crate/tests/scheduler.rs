@@ -1,6 +1,7 @@
 //! The DDPM/DDIM scheduler against `train/scheduler.py` (fixture written by
 //! `python -m train.parity`): schedules, timesteps, noising and DDIM steps
 //! for ε- and v-prediction. Tolerance 1e-5.
+#![cfg(not(target_arch = "wasm32"))] // native: files, processes, the dataset
 
 mod common;
 use common::max_abs_diff;

@@ -3,6 +3,7 @@
 //! input; the protocol's JSON shape and its JSDoc mirror in web/protocol.js;
 //! the model manifest the page loads; and the native prediction the wasm
 //! test compares against.
+#![cfg(not(target_arch = "wasm32"))] // native: files, processes, the dataset
 
 mod common;
 use common::fixture;

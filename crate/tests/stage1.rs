@@ -4,6 +4,7 @@
 //! handling, the end-to-end rollout, the blind baseline, bad input, and the
 //! shipped weights. Tolerance: 1e-4 absolute on activations (f32); generated
 //! token ids must be equal.
+#![cfg(not(target_arch = "wasm32"))] // native: files, processes, the dataset
 
 mod common;
 use common::{fixture, max_abs_diff};

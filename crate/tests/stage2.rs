@@ -1,5 +1,6 @@
 //! Stage II condition fusion against `train/stage2.py` (fixture by
 //! `python -m train.parity`). Tolerance 1e-4.
+#![cfg(not(target_arch = "wasm32"))] // native: files, processes, the dataset
 
 mod common;
 use common::{fixture, max_abs_diff};

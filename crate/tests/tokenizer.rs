@@ -1,6 +1,7 @@
 //! The tokenizer against the Python side: `crate/tests/fixtures/tokenizer_cases.json`
 //! holds the ids and decodings that `python -m train.tokenizer` produced with
 //! the `tokenizers` Python package for the same `assets/tokenizer.json`.
+#![cfg(not(target_arch = "wasm32"))] // native: files, processes, the dataset
 
 use std::path::Path;
 

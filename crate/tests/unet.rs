@@ -1,5 +1,6 @@
 //! The UNet against `train/unet.py` (fixture by `python -m train.parity`,
 //! a tiny config on 8x8 latents). Tolerance 1e-4.
+#![cfg(not(target_arch = "wasm32"))] // native: files, processes, the dataset
 
 mod common;
 use common::{fixture, max_abs_diff};
