@@ -199,6 +199,32 @@ impl fmt::Display for Stage1Eval {
     }
 }
 
+/// A window's key: (shard, episode, frame of t = 1).
+type WindowKey = (usize, usize, usize);
+
+/// The shards of `split` and the windows to evaluate: every window, or a
+/// seeded sample of `max_windows` of them.
+fn chosen_windows(ds: &Dataset, split: &str, spec: crate::data::WindowSpec, max_windows: Option<usize>)
+                  -> Result<(Vec<usize>, std::collections::BTreeSet<WindowKey>)> {
+    let m = &ds.manifest;
+    let shards: Vec<usize> = m.shards_of(split).map(|(i, _)| i).collect();
+    if shards.is_empty() {
+        return Err(Error::Invalid(format!("no shards in split {split:?}")));
+    }
+    let mut all = Vec::new();
+    for &i in &shards {
+        all.extend(spec.windows_of(&ds.shard_episodes(i)?, i, m.episode.frame_skip)?);
+    }
+    let chosen = match max_windows {
+        Some(n) if n < all.len() => crate::data::window::sample(&all, n, 0),
+        _ => all,
+    }
+    .iter()
+    .map(|w| (w.shard, w.episode, w.frames[1].unwrap_or(0)))
+    .collect();
+    Ok((shards, chosen))
+}
+
 /// Evaluates Stage I models against copy-last-box, constant-velocity
 /// extrapolation and the blind model on every window of `split` whose four
 /// frames have a hand box at t = 1..3 (or `max_windows` of them, the same
@@ -221,10 +247,7 @@ pub fn stage1_eval(
     use candle_core::IndexOp;
 
     let m = &ds.manifest;
-    let shards: Vec<usize> = m.shards_of(split).map(|(i, _)| i).collect();
-    if shards.is_empty() {
-        return Err(Error::Invalid(format!("no shards in split {split:?}")));
-    }
+    let (shards, chosen) = chosen_windows(ds, split, spec, max_windows)?;
     for (name, model) in models {
         model.check_tokenizer(tok).map_err(|e| Error::Invalid(format!("{name}: {e}")))?;
         let s = model.cfg.clip.image_size as u32;
@@ -232,18 +255,6 @@ pub fn stage1_eval(
             return Err(Error::Invalid(format!("{name}: the dataset has no {s}x{s} frames")));
         }
     }
-    // every window, then the seeded subset
-    let mut all = Vec::new();
-    for &i in &shards {
-        all.extend(spec.windows_of(&ds.shard_episodes(i)?, i, m.episode.frame_skip)?);
-    }
-    let chosen: std::collections::BTreeSet<(usize, usize, usize)> = match max_windows {
-        Some(n) if n < all.len() => crate::data::window::sample(&all, n, 0),
-        _ => all.clone(),
-    }
-    .iter()
-    .map(|w| (w.shard, w.episode, w.frames[1].unwrap_or(0)))
-    .collect();
     let mut rows: Vec<(String, Stage1Scores)> = vec![
         ("copy-last box".into(), Default::default()),
         ("constant velocity".into(), Default::default()),
@@ -436,18 +447,7 @@ pub fn stage2_eval(
             return Err(Error::Invalid(format!("{name}: draws {}x{0} frames, Stage I reads {size}x{size}", s2.cfg.vae.image_size)));
         }
     }
-    let shards: Vec<usize> = m.shards_of(split).map(|(i, _)| i).collect();
-    let mut all = Vec::new();
-    for &i in &shards {
-        all.extend(spec.windows_of(&ds.shard_episodes(i)?, i, m.episode.frame_skip)?);
-    }
-    let chosen: std::collections::BTreeSet<(usize, usize, usize)> = match max_windows {
-        Some(n) if n < all.len() => crate::data::window::sample(&all, n, 0),
-        _ => all.clone(),
-    }
-    .iter()
-    .map(|w| (w.shard, w.episode, w.frames[1].unwrap_or(0)))
-    .collect();
+    let (shards, chosen) = chosen_windows(ds, split, spec, max_windows)?;
     let mut rows: Vec<(String, FrameScores)> = vec![("copy last frame".into(), FrameScores::default())];
     rows.extend(models.iter().map(|(n, _, k)| (format!("{n} ({k} steps)"), FrameScores { iou: Some([0.0; 2]), ..Default::default() })));
     let (mut truth_clip, mut truth_emb) = (0.0, Vec::new());

@@ -37,7 +37,7 @@ fn push_request(id: u32, steps: Option<usize>) -> Request {
         id,
         frames: [encoded("push-t0.png"), encoded("push-t1.png")],
         prompt: "push the puck to the goal".into(),
-        boxes: Some([vec![[0.30, 0.40, 0.42, 0.56]], vec![[0.32, 0.40, 0.44, 0.56]]]),
+        boxes: Some([vec![[0.4989, 0.4456, 0.5957, 0.5816]], vec![[0.5151, 0.457, 0.6116, 0.5885]]]),
         steps,
         seed: Some(5),
     }
@@ -196,6 +196,12 @@ fn native_reference_for_the_browser_test_is_current() {
     let path = root().join("crate/tests/fixtures/web_native_push.json");
     if std::env::var_os("EGOPM_REGEN").is_some() {
         std::fs::write(&path, serde_json::to_string_pretty(&got).unwrap() + "\n").unwrap();
+        // the frames themselves, for the browser test's PSNR
+        for (k, f) in frames.iter().flatten().enumerate() {
+            let rgb: Vec<u8> = f.chunks_exact(4).flat_map(|p| [p[0], p[1], p[2]]).collect();
+            let img = image::RgbImage::from_raw(*size, *size, rgb).unwrap();
+            img.save(root().join(format!("crate/tests/fixtures/web_native_push_t{}.png", k + 2))).unwrap();
+        }
     }
     let want: serde_json::Value = serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
     assert_eq!(got["narration"], want["narration"], "regenerate with EGOPM_REGEN=1 cargo test --test session");

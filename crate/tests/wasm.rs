@@ -2,7 +2,8 @@
 //! the shipped model loads from bytes and predicts, through the same session
 //! the worker runs, what the native build predicts on the same input
 //! (`tests/fixtures/web_native_push.json`, kept current by
-//! `tests/session.rs`): boxes within 1e-3, the same narration. Prints the
+//! `tests/session.rs`): boxes within 1e-3, the same narration, the drawn
+//! frames exact or at least 40 dB PSNR against the native ones. Prints the
 //! per-stage wasm timings.
 #![cfg(target_arch = "wasm32")]
 
@@ -16,7 +17,10 @@ static STAGE1: &[u8] = include_bytes!("../../assets/stage1.safetensors");
 static TOKENIZER: &[u8] = include_bytes!("../../assets/tokenizer.json");
 static PREV: &[u8] = include_bytes!("../../assets/examples/push-t0.png");
 static LAST: &[u8] = include_bytes!("../../assets/examples/push-t1.png");
+static STAGE2: &[u8] = include_bytes!("../../assets/stage2.safetensors");
 static NATIVE: &str = include_str!("fixtures/web_native_push.json");
+static NATIVE_T2: &[u8] = include_bytes!("fixtures/web_native_push_t2.png");
+static NATIVE_T3: &[u8] = include_bytes!("fixtures/web_native_push_t3.png");
 
 fn now() -> f64 {
     js_sys::Date::now()
@@ -30,7 +34,7 @@ fn request(id: u32) -> Request {
             FrameInput::Encoded { name: "push-t1.png".into(), bytes: LAST.to_vec().into() },
         ],
         prompt: "push the puck to the goal".into(),
-        boxes: Some([vec![[0.30, 0.40, 0.42, 0.56]], vec![[0.32, 0.40, 0.44, 0.56]]]),
+        boxes: Some([vec![[0.4989, 0.4456, 0.5957, 0.5816]], vec![[0.5151, 0.457, 0.6116, 0.5885]]]),
         steps: None,
         seed: Some(5),
     }
@@ -40,17 +44,26 @@ fn request(id: u32) -> Request {
 fn shipped_model_in_the_browser_matches_native() {
     let mut s = Session::new(now as fn() -> f64);
     let t = now();
-    let r = s.load(STAGE1, TOKENIZER, None);
+    let r = s.load(STAGE1, TOKENIZER, Some(STAGE2));
     assert!(matches!(r, Response::Load { .. }), "{r:?}");
     let load_ms = now() - t;
     let want: serde_json::Value = serde_json::from_str(NATIVE).unwrap();
     let mut last = None;
-    for id in 0..4 {
+    for id in 0..3 {
         let mut out = s.handle(request(id));
         out.extend(s.run_to_end());
         last = out.pop();
     }
-    let Some(Response::Prediction { states, timings_ms, .. }) = last else { panic!("{last:?}") };
+    let Some(Response::Prediction { states, timings_ms, frames, size, steps, .. }) = last else { panic!("{last:?}") };
+    let frames = frames.expect("Stage II draws the frames");
+    for (k, native) in [NATIVE_T2, NATIVE_T3].iter().enumerate() {
+        let want = image::load_from_memory(native).unwrap().to_rgb8().into_raw();
+        let got: Vec<u8> = frames[k].chunks_exact(4).flat_map(|p| [p[0], p[1], p[2]]).collect();
+        if got != want {
+            let p = egopm::metrics::psnr(&got, &want, size as usize, None).unwrap();
+            assert!(p >= 40.0, "t={}: {p:.1} dB against the native frame", k + 2);
+        }
+    }
     for (k, st) in states.iter().enumerate() {
         assert_eq!(st.narration, want["narration"][k].as_str().unwrap(), "t={}", k + 2);
         for (j, b) in st.boxes.iter().enumerate() {
@@ -60,5 +73,5 @@ fn shipped_model_in_the_browser_matches_native() {
             }
         }
     }
-    web_sys::console::log_1(&format!("wasm timings (ms, 4th run): load {load_ms:.0}, {timings_ms:?}").into());
+    web_sys::console::log_1(&format!("wasm timings (ms, 3rd run, {steps:?} steps a frame): load {load_ms:.0}, {timings_ms:?}").into());
 }

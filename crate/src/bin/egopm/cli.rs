@@ -361,6 +361,7 @@ fn predict(a: PredictArgs) -> Result<()> {
     std::fs::create_dir_all(&a.out).map_err(|e| Error::Io { path: a.out.clone(), source: e })?;
     let mut drawn: Option<[Vec<u8>; 2]> = None;
     let mut steps_run = None;
+    let mut stage_times: Option<[f64; 4]> = None;
     let stage2: Option<PathBuf> = match a.stage2.as_deref() {
         Some("none") => None,
         Some(p) => Some(PathBuf::from(p)),
@@ -376,11 +377,29 @@ fn predict(a: PredictArgs) -> Result<()> {
             let n = a.steps.unwrap_or(s2.cfg.steps);
             let dir = a.out.join("steps");
             std::fs::create_dir_all(&dir).map_err(|e| Error::Io { path: dir.clone(), source: e })?;
-            let fp = egopm::pipeline::predict_frames(&model, &s2, &tok, [&frames[0].rgb, &frames[1].rgb], boxes.clone(), &a.prompt, n, a.seed, |f, i, _, rgb| {
-                let img = image::RgbImage::from_raw(size, size, rgb.to_vec()).ok_or_else(|| Error::Invalid("bad preview size".into()))?;
-                img.save(dir.join(format!("t{}_{i:02}.png", f + 2)))?;
-                Ok(())
-            })?;
+            use egopm::pipeline::{tensor_to_rgb, PredictRun, RunEvent};
+            let ms = |t: Instant| t.elapsed().as_secs_f64() * 1e3;
+            let t_in = Instant::now();
+            let mut run = PredictRun::new(&model, &s2, &tok, [&frames[0].rgb, &frames[1].rgb], boxes.clone(), &a.prompt, n, a.seed)?;
+            let mut times = [ms(t_in), 0.0, 0.0, 0.0]; // input (Φ_V, ψ), Stage I, denoising, decoding
+            loop {
+                let t0 = Instant::now();
+                let Some(ev) = run.next(&model, &s2)? else { break };
+                match ev {
+                    RunEvent::Action { .. } => times[1] += ms(t0),
+                    RunEvent::Frame { .. } => times[3] += ms(t0),
+                    RunEvent::Step { frame, index, x0, .. } => {
+                        times[2] += ms(t0);
+                        let t1 = Instant::now();
+                        let rgb = tensor_to_rgb(&s2.vae.decode(&x0)?)?;
+                        times[3] += ms(t1);
+                        let img = image::RgbImage::from_raw(size, size, rgb).ok_or_else(|| Error::Invalid("bad preview size".into()))?;
+                        img.save(dir.join(format!("t{}_{index:02}.png", frame + 2)))?;
+                    }
+                }
+            }
+            stage_times = Some(times);
+            let fp = run.finish(&model, &tok)?;
             for (k, f) in fp.frames.iter().enumerate() {
                 let img = image::RgbImage::from_raw(size, size, f.clone()).ok_or_else(|| Error::Invalid("bad frame size".into()))?;
                 img.save(a.out.join(format!("t{}.png", k + 2)))?;
@@ -418,7 +437,12 @@ fn predict(a: PredictArgs) -> Result<()> {
         "weights": a.weights.display().to_string(),
         "stage2": stage2.as_ref().map(|p| p.display().to_string()),
         "steps": steps_run,
-        "timings_ms": {"load": load_ms, (if drawn.is_some() { "stages" } else { "stage1" }): stage1_ms, "total": t_all.elapsed().as_secs_f64() * 1e3},
+        "timings_ms": match stage_times {
+            // the per-stage split of the browser's `prediction` message (decoding = every step's preview and the frames)
+            Some([input, s1, denoise, decode]) => serde_json::json!({"load": load_ms, "input": input, "stage1": s1,
+                "denoise": denoise, "decode": decode, "stages": stage1_ms, "total": t_all.elapsed().as_secs_f64() * 1e3}),
+            None => serde_json::json!({"load": load_ms, "stage1": stage1_ms, "total": t_all.elapsed().as_secs_f64() * 1e3}),
+        },
     });
     let path = a.out.join("prediction.json");
     std::fs::write(&path, serde_json::to_string_pretty(&json).unwrap_or_default() + "\n")
