@@ -93,7 +93,11 @@ build_wasm() {
 
 setup_browser_tests() {
   setup_web
-  apt_install chromium chromium-driver nodejs npm
+  apt_install chromium chromium-driver
+  # node and npm: any install will do (Debian's packages where there is none)
+  if ! command -v node >/dev/null 2>&1 || ! command -v npm >/dev/null 2>&1; then
+    apt_install nodejs npm
+  fi
   local lock="$ROOT/tests/e2e/package-lock.json" stamp="$ROOT/tests/e2e/node_modules/.lock.sha256"
   if [ ! -d "$ROOT/tests/e2e/node_modules" ] || [ "$(cat "$stamp" 2>/dev/null)" != "$(sha256sum "$lock" | cut -d' ' -f1)" ]; then
     say "installing the end-to-end test's npm packages (tests/e2e/package-lock.json)"
