@@ -131,6 +131,21 @@ test('demo page: upload two frames, prompt, Run: boxes, narration, every step; b
   checkPrediction(await done);
   await page.screenshot({ path: path.join(ART, 'demo-example.png'), fullPage: true });
 
+  // Cancel between two steps: the run stops with `cancelled`, Run while running is refused, the next run works
+  const cancelled = page.evaluate(() => new Promise((res, rej) => {
+    const m = /** @type {any} */ (document.querySelector('ego-pm'));
+    m.addEventListener('step', () => m.cancel(), { once: true });
+    m.addEventListener('cancelled', (e) => res(e.detail), { once: true });
+    m.addEventListener('prediction', () => rej(new Error('the run was not cancelled')), { once: true });
+  }));
+  await page.click('#run');
+  const busy = await page.evaluate(() => /** @type {any} */ (document.querySelector('ego-pm')).predict({ frames: [new Blob(), new Blob()], prompt: 'x' }).then(() => null, (e) => e.kind));
+  assert.equal(busy, 'busy');
+  assert.equal((await cancelled).type, 'cancelled');
+  done = collect(page);
+  await page.click('#run');
+  checkPrediction(await done);
+
   const outside = requests.filter((u) => !u.startsWith(server.origin + '/') && !u.startsWith('blob:') && !u.startsWith('data:'));
   assert.deepEqual(outside, [], 'requests outside the page origin');
   assert.ok(requests.some((u) => u.endsWith('/assets/stage1.safetensors')), 'the weights came from the page origin');
