@@ -163,6 +163,13 @@ test('embed snippet from web/embed.html works in another page; the weights come 
     m.predict({ frames, prompt: 'open the drawer' }).catch(() => {});
   });
   checkPrediction(await done);
+  // the widget's own controls (the `controls` attribute of the snippet)
+  await page.setInputFiles('ego-pm input[name="prev"]', path.join(EX, 'reach-t0.png'));
+  await page.setInputFiles('ego-pm input[name="last"]', path.join(EX, 'reach-t1.png'));
+  await page.fill('ego-pm input[name="prompt"]', 'reach for the goal position');
+  const viaControls = collect(page);
+  await page.click('ego-pm button[name="run"]');
+  checkPrediction(await viaControls);
   await page.screenshot({ path: path.join(ART, 'embed.png'), fullPage: true });
   // a reload loads from the cache: no second download of the weights
   const before = requests.filter((u) => u.endsWith('stage1.safetensors')).length;
