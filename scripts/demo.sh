@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # Sets up, builds the egopm CLI and runs it on the committed data: dataset
-# statistics and two contact sheets of assets/episodes, then Stage I
-# predictions with the shipped weights on the committed examples
-# (assets/examples), into out/.
+# statistics and two contact sheets of assets/episodes, then predictions
+# (Stage I's boxes and narration, Stage II's frames) with the shipped
+# weights on the committed examples (assets/examples), into out/.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 . scripts/setup.sh
@@ -19,4 +19,4 @@ for task in push pick-place door-open; do
     --boxes "$(echo "$boxes" | sed -n 1p)" --prompt "$(echo "$boxes" | sed -n 2p)" --out "out/predict-$task"
 done
 echo "open out/episode-sheet.png and out/window-sheet.png to check the labels by eye,"
-echo "and out/predict-*/overlay.png for Stage I's predicted boxes (yellow t=2, magenta t=3) and narrations"
+echo "and out/predict-*/overlay.png for the predicted boxes (yellow t=2, magenta t=3), narrations and the frames Stage II drew (t2.png, t3.png, steps/)"
