@@ -352,6 +352,27 @@ pub fn stage1_eval(
     Ok(Stage1Eval { rows, per_task })
 }
 
+/// A two-stage run on one dataset window: the frames of t = 0 (`None`: the
+/// `[MASK]` state) and t = 1 with their first boxes, the episode's
+/// instruction, and starting noise from `seed`.
+#[allow(clippy::too_many_arguments)]
+fn window_run(s1: &crate::stage1::StageOne, s2: &crate::stage2::StageTwo, tok: &TextTokenizer, instruction: &str,
+              prev: Option<(&[u8], [f32; 4])>, last: (&[u8], [f32; 4]), steps: usize, seed: u64)
+              -> Result<crate::pipeline::FrameRun> {
+    use crate::pipeline::{gaussian_noise, text_ids, FrameRun};
+    use crate::stage1::Action;
+    let size = s1.cfg.clip.image_size;
+    let images = frames_to_tensor(&[prev.map(|p| p.0).unwrap_or(last.0), last.0], size)?;
+    let b0 = prev.map(|p| p.1).unwrap_or(last.1);
+    let actions = [Action { boxes: vec![b0], robot_state: None }, Action { boxes: vec![last.1], robot_state: None }];
+    let mut prompt = tok.encode(instruction)?;
+    prompt.truncate(s1.cfg.max_prompt_tokens);
+    let tid = text_ids(s2, tok, instruction)?;
+    let ls = s2.cfg.vae.latent_size();
+    let noise = gaussian_noise(seed, (2, s2.cfg.vae.latent_channels, ls, ls))?;
+    FrameRun::new(s1, s2, &images, Some(actions), prev.is_none(), &prompt, &tid, &noise, steps, s2.cfg.strength)
+}
+
 /// Frame-prediction scores of one model (or baseline) at t = 2 and t = 3.
 #[derive(Debug, Clone, Default)]
 pub struct FrameScores {
@@ -437,8 +458,8 @@ pub fn stage2_eval(
     mut progress: impl FnMut(usize, usize),
 ) -> Result<Stage2Eval> {
     use crate::metrics::{box_mask, psnr, sharpness_ratio, ssim};
-    use crate::pipeline::{gaussian_noise, tensor_to_rgb, text_ids, FrameRun};
-    use crate::stage1::{first_box, Action};
+    use crate::pipeline::tensor_to_rgb;
+    use crate::stage1::first_box;
 
     let m = &ds.manifest;
     let size = s1.cfg.clip.image_size;
@@ -501,15 +522,9 @@ pub fn stage2_eval(
             };
             score(&mut rows[0].1, [last, last], None)?;
             let prev = f0.filter(|_| b0.is_some()).map(|f| shard.frame(size as u32, f)).transpose()?;
-            let images = frames_to_tensor(&[prev.unwrap_or(last), last], size)?;
-            let actions = [Action { boxes: vec![b0.unwrap_or(b1)], robot_state: None }, Action { boxes: vec![b1], robot_state: None }];
-            let mut prompt = tok.encode(&ep.instruction)?;
-            prompt.truncate(s1.cfg.max_prompt_tokens);
+            let prev = prev.zip(b0);
             for (k, (_, s2, steps)) in models.iter().enumerate() {
-                let ls = s2.cfg.vae.latent_size();
-                let noise = gaussian_noise(idx, (2, s2.cfg.vae.latent_channels, ls, ls))?;
-                let tid = text_ids(s2, tok, &ep.instruction)?;
-                let mut run = FrameRun::new(s1, s2, &images, Some(actions.clone()), prev.is_none(), &prompt, &tid, &noise, *steps, s2.cfg.strength)?;
+                let mut run = window_run(s1, s2, tok, &ep.instruction, prev, (last, b1), *steps, idx)?;
                 while run.next(s1, s2)?.is_some() {}
                 let r = run.finish()?;
                 let p2 = tensor_to_rgb(&r.frames.narrow(0, 0, 1)?)?;
@@ -613,8 +628,7 @@ pub fn steering(
     shifts: &[[f32; 2]],
     sheet_rows: usize,
 ) -> Result<Steering> {
-    use crate::pipeline::{gaussian_noise, tensor_to_rgb, text_ids, FrameRun};
-    use crate::stage1::Action;
+    use crate::pipeline::tensor_to_rgb;
     let size = s1.cfg.clip.image_size;
     let windows = full_windows(ds, split, spec, n)?;
     let mut sums = vec![([0f64; 2], 0usize); shifts.len()];
@@ -639,13 +653,6 @@ pub fn steering(
         let (Some(b0), Some(b1), Some(b2)) = (first(f0), first(f1), first(f2)) else { continue };
         let ep = &shard.episodes[w.episode];
         let (prev, last, truth2) = (shard.frame(size as u32, f0)?, shard.frame(size as u32, f1)?, shard.frame(size as u32, f2)?);
-        let images = frames_to_tensor(&[prev, last], size)?;
-        let actions = [Action { boxes: vec![b0], robot_state: None }, Action { boxes: vec![b1], robot_state: None }];
-        let mut prompt = tok.encode(&ep.instruction)?;
-        prompt.truncate(s1.cfg.max_prompt_tokens);
-        let tid = text_ids(s2, tok, &ep.instruction)?;
-        let ls = s2.cfg.vae.latent_size();
-        let noise = gaussian_noise(wi as u64, (2, s2.cfg.vae.latent_channels, ls, ls))?;
         let (gx, gy) = locate(truth2, last, &b1, size, 0.3);
         loc_err += (((gx - (b2[0] + b2[2]) / 2.0).powi(2) + (gy - (b2[1] + b2[3]) / 2.0).powi(2)) as f64).sqrt();
         used += 1;
@@ -657,7 +664,7 @@ pub fn steering(
         }
         let mut base = None;
         for (k, shift) in shifts.iter().enumerate() {
-            let mut run = FrameRun::new(s1, s2, &images, Some(actions.clone()), false, &prompt, &tid, &noise, steps, s2.cfg.strength)?;
+            let mut run = window_run(s1, s2, tok, &ep.instruction, Some((prev, b0)), (last, b1), steps, wi as u64)?;
             run.steer(*shift);
             // Stage I, t = 2's denoising, its decode: stop once t = 2 is drawn
             while run.frames().is_empty() {
@@ -706,8 +713,8 @@ pub fn stage2_sheet(
     n: usize,
 ) -> Result<image::RgbImage> {
     use crate::draw::{draw_box, draw_text, frame_image, BLACK, MAGENTA, WHITE, YELLOW};
-    use crate::pipeline::{gaussian_noise, tensor_to_rgb, text_ids, FrameRun};
-    use crate::stage1::{first_box, Action};
+    use crate::pipeline::tensor_to_rgb;
+    use crate::stage1::first_box;
     let size = s1.cfg.clip.image_size;
     let windows = full_windows(ds, split, spec, n)?;
     let (factor, ps) = (3u32, size as u32 * 3);
@@ -723,14 +730,7 @@ pub fn stage2_sheet(
         let (Some(b0), Some(b1), Some(b2), Some(b3)) = (first(f0), first(f1), first(f2), first(f3)) else { continue };
         let ep = &shard.episodes[w.episode];
         let fr: Vec<&[u8]> = [f0, f1, f2, f3].iter().map(|&f| shard.frame(size as u32, f)).collect::<Result<_>>()?;
-        let images = frames_to_tensor(&[fr[0], fr[1]], size)?;
-        let actions = [Action { boxes: vec![b0], robot_state: None }, Action { boxes: vec![b1], robot_state: None }];
-        let mut prompt = tok.encode(&ep.instruction)?;
-        prompt.truncate(s1.cfg.max_prompt_tokens);
-        let tid = text_ids(s2, tok, &ep.instruction)?;
-        let ls = s2.cfg.vae.latent_size();
-        let noise = gaussian_noise(wi as u64, (2, s2.cfg.vae.latent_channels, ls, ls))?;
-        let mut run = FrameRun::new(s1, s2, &images, Some(actions), false, &prompt, &tid, &noise, steps, s2.cfg.strength)?;
+        let mut run = window_run(s1, s2, tok, &ep.instruction, Some((fr[0], b0)), (fr[1], b1), steps, wi as u64)?;
         while run.next(s1, s2)?.is_some() {}
         let r = run.finish()?;
         let drawn = [tensor_to_rgb(&r.frames.narrow(0, 0, 1)?)?, tensor_to_rgb(&r.frames.narrow(0, 1, 1)?)?];
