@@ -78,6 +78,9 @@ pub struct FrameRun {
     outs: Vec<StepOutput>,
     frames: Vec<Tensor>,
     steer: Option<[f32; 2]>,
+    /// The last step's preview, which is the frame itself (DDIM's last step
+    /// returns x0), kept so the frame is not decoded twice.
+    last_preview: Option<Tensor>,
 }
 
 impl FrameRun {
@@ -127,6 +130,7 @@ impl FrameRun {
             outs: Vec::new(),
             frames: Vec::new(),
             steer: None,
+            last_preview: None,
         })
     }
 
@@ -150,6 +154,17 @@ impl FrameRun {
     /// The frames drawn so far, each (1, 3, S, S) in [0, 1].
     pub fn frames(&self) -> &[Tensor] {
         &self.frames
+    }
+
+    /// A step's predicted clean latent decoded to an image (1, 3, S, S): what
+    /// a viewer streams. After the last step of a frame this is the frame,
+    /// and the run reuses it instead of decoding it again.
+    pub fn preview(&mut self, s2: &StageTwo, x0: &Tensor) -> Result<Tensor> {
+        let img = s2.vae.decode(x0)?;
+        if matches!(self.phase, Phase::Decode(_)) {
+            self.last_preview = Some(img.clone());
+        }
+        Ok(img)
     }
 
     /// Does the next unit of work; `None` once both frames are drawn.
@@ -207,7 +222,10 @@ impl FrameRun {
                 Ok(Some(RunEvent::Step { frame: f, index: i, total, timestep: t, x0 }))
             }
             Phase::Decode(z) => {
-                let frame = s2.vae.decode(&z)?;
+                let frame = match self.last_preview.take() {
+                    Some(img) => img,
+                    None => s2.vae.decode(&z)?,
+                };
                 let f2 = s1.features(&frame)?.get(0)?;
                 let out = self.outs.last().ok_or_else(|| Error::Invalid("Stage I has not run".into()))?;
                 self.state_feats = [self.state_feats[1].take(), Some(f2)];
@@ -254,7 +272,7 @@ pub fn rollout_frames(
     let mut run = FrameRun::new(s1, s2, images, actions, first_masked, prompt_ids, text_ids, noise, steps, strength)?;
     while let Some(ev) = run.next(s1, s2)? {
         if let RunEvent::Step { frame, index, timestep, x0, .. } = ev {
-            let preview = s2.vae.decode(&x0)?;
+            let preview = run.preview(s2, &x0)?;
             on_step(FrameStep { frame, index, timestep, preview: &preview })?;
         }
     }
@@ -392,7 +410,8 @@ pub fn predict_frames(
     let mut run = PredictRun::new(s1, s2, tok, frames, boxes, prompt, steps, seed)?;
     while let Some(ev) = run.next(s1, s2)? {
         if let RunEvent::Step { frame, index, timestep, x0, .. } = ev {
-            on_step(frame, index, timestep, &tensor_to_rgb(&s2.vae.decode(&x0)?)?)?;
+            let preview = run.run.preview(s2, &x0)?;
+            on_step(frame, index, timestep, &tensor_to_rgb(&preview)?)?;
         }
     }
     run.finish(s1, tok)

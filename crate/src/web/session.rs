@@ -230,7 +230,7 @@ impl<C: Fn() -> f64> Session<C> {
                 let ms = (self.clock)() - t;
                 a.timings.denoise += ms;
                 let t2 = (self.clock)();
-                let preview = match s2.vae.decode(&x0).map_err(Error::from).and_then(|p| crate::pipeline::tensor_to_rgb(&p)) {
+                let preview = match a.run.run.preview(s2, &x0).and_then(|p| crate::pipeline::tensor_to_rgb(&p)) {
                     Ok(p) => p,
                     Err(e) => return vec![error(Some(id), ErrorKind::Model, e)],
                 };

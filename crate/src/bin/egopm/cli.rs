@@ -391,7 +391,7 @@ fn predict(a: PredictArgs) -> Result<()> {
                     RunEvent::Step { frame, index, x0, .. } => {
                         times[2] += ms(t0);
                         let t1 = Instant::now();
-                        let rgb = tensor_to_rgb(&s2.vae.decode(&x0)?)?;
+                        let rgb = tensor_to_rgb(&run.run.preview(&s2, &x0)?)?;
                         times[3] += ms(t1);
                         let img = image::RgbImage::from_raw(size, size, rgb).ok_or_else(|| Error::Invalid("bad preview size".into()))?;
                         img.save(dir.join(format!("t{}_{index:02}.png", frame + 2)))?;
