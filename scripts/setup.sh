@@ -11,12 +11,18 @@ export EGOPM_CACHE=${EGOPM_CACHE:-$HOME/.cache/egopm}
 export CARGO_TARGET_DIR=${CARGO_TARGET_DIR:-$EGOPM_CACHE/target}
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 mkdir -p "$EGOPM_CACHE"
+# Mesa's drivers want a private runtime dir (else they warn on every start)
+if [ -z "${XDG_RUNTIME_DIR:-}" ] || [ ! -d "$XDG_RUNTIME_DIR" ]; then
+  export XDG_RUNTIME_DIR=$EGOPM_CACHE/xdg-runtime
+  mkdir -p "$XDG_RUNTIME_DIR" && chmod 700 "$XDG_RUNTIME_DIR"
+fi
 
 say() { printf '[setup] %s\n' "$*" >&2; }
 
 # Debian packages: the libraries MuJoCo needs to render headless (EGL /
-# OSMesa), and python3-venv where Debian's python3 lacks venv.
-APT_PKGS=(libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6)
+# OSMesa), Vulkan's loader and Mesa's CPU driver (lavapipe) for the viewer's
+# native wgpu test, and python3-venv where Debian's python3 lacks venv.
+APT_PKGS=(libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 libvulkan1 mesa-vulkan-drivers)
 missing=()
 for p in "${APT_PKGS[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

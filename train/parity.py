@@ -228,6 +228,28 @@ def unet_fixture(out: Path = FIXTURES) -> None:
         y = m(z, t, cond, z_last)
     save_file({"z": z, "z_last": z_last, "cond": cond, "t": t, "out": y.contiguous()},
               str(out / "unet_tiny_io.safetensors"))
+    # with the two box maps, painted from action vectors (box_map's parity too)
+    from .stage1 import ACTION_DIM, N_BOXES
+    from .unet import box_map
+
+    torch.manual_seed(1)
+    cfg = UnetConfig(channels=16, cond_width=12, heads=2, groups=4, time_dim=24, box_maps=2)
+    m = Unet(cfg).eval()
+    perturb(m)
+    save_weights(out / "unet_maps_tiny.safetensors", m, "unet", cfg.to_json())
+    acts = torch.zeros(4, ACTION_DIM)
+    acts[0, :8] = torch.tensor([0.1, 0.2, 0.45, 0.5, 0.6, 0.6, 0.9, 0.95])
+    acts[0, 8:10] = torch.tensor([1.0, 1.0])
+    acts[1, :4] = torch.tensor([0.3, 0.31, 0.52, 0.7])
+    acts[1, 8:10] = torch.tensor([0.9, 0.2])  # second box absent
+    acts[2, :4] = torch.tensor([-0.2, 0.5, 0.33, 1.3])  # clamped
+    acts[2, 8] = 0.7
+    # acts[3]: nothing present
+    maps = torch.stack([box_map(acts[[0, 2]], 8, N_BOXES), box_map(acts[[1, 3]], 8, N_BOXES)], 1)
+    with torch.no_grad():
+        y = m(z, t, cond, z_last, maps)
+    save_file({"z": z, "z_last": z_last, "cond": cond, "t": t, "actions": acts, "maps": maps.contiguous(),
+               "out": y.contiguous()}, str(out / "unet_maps_tiny_io.safetensors"))
 
 
 def stage2_fixture(out: Path = FIXTURES) -> None:
@@ -272,7 +294,7 @@ def pipeline_fixture(out: Path = FIXTURES) -> None:
     torch.manual_seed(0)
     cfg = StageTwoConfig(
         clip=asdict(clip), vae=asdict(VaeConfig(enc_channels=[8, 12, 12], dec_channels=[12, 8, 8])),
-        unet=asdict(UnetConfig(channels=16, cond_width=16, heads=2, groups=4, time_dim=24)),
+        unet=asdict(UnetConfig(channels=16, cond_width=16, heads=2, groups=4, time_dim=24, box_maps=2)),
         cond=asdict(ConditionConfig(vision_width=clip.vision_width, text_width=clip.embed_dim,
                                     stage1_width=s1.cfg.width, width=16, heads=2)),
         scheduler=asdict(SchedulerConfig()), steps=3, strength=0.8)

@@ -58,7 +58,8 @@ def predict(s1: StageOne, s2: StageTwo, images: torch.Tensor, boxes: torch.Tenso
         last = images[1:2] if step == 0 else frames[-1]
         z_last = s2.vae.encode(last)
         z = s2.sample(z_last, c, noise[step:step + 1], steps, strength,
-                      None if callback is None else (lambda i, t, x0, s=step: callback(s, i, t, x0)))
+                      None if callback is None else (lambda i, t, x0, s=step: callback(s, i, t, x0)),
+                      s2.box_maps(acts[1], nxt))
         frame = s2.vae.decode(z)
         frames.append(frame)
         latents.append(z)

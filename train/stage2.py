@@ -154,7 +154,7 @@ class StageTwo(nn.Module):
 
     @torch.no_grad()
     def sample(self, z_last: torch.Tensor, c: torch.Tensor, noise: torch.Tensor, steps: int, strength: float,
-               callback=None) -> torch.Tensor:
+               callback=None, maps: torch.Tensor | None = None) -> torch.Tensor:
         """DDIM from z_last noised to the first scheduled timestep (the
         paper's start from the last observed frame), `callback(i, t, x0)`
         after every step with the predicted clean latent. -> the latent."""
@@ -162,8 +162,20 @@ class StageTwo(nn.Module):
         b = z_last.shape[0]
         x = self.scheduler.add_noise(z_last, noise, torch.full((b,), ts[0], dtype=torch.long))
         for i, t in enumerate(ts):
-            out = self.unet(x, torch.full((b,), t, dtype=torch.long), c, z_last)
+            out = self.unet(x, torch.full((b,), t, dtype=torch.long), c, z_last, maps)
             x, x0 = self.scheduler.step(out, t, x)
             if callback is not None:
                 callback(i, t, x0)
         return x
+
+    def box_maps(self, last: torch.Tensor | None, nxt: torch.Tensor, b: int = 1) -> torch.Tensor | None:
+        """The UNet's box maps from the last and the next action vectors
+        ((b, ACTION_DIM); `last` None where unknown), or None if it takes none."""
+        from .unet import box_map
+
+        cfg = self.unet.cfg
+        if not cfg.box_maps:
+            return None
+        s = self.vae.cfg.latent_size
+        m_last = torch.zeros(b, s, s) if last is None else box_map(last, s)
+        return torch.stack([m_last, box_map(nxt, s)], 1)

@@ -46,7 +46,10 @@ from .weights import load_weights, save_weights
 RUN_PRESETS = {
     # name: (unet config overrides, steps, batch)
     "base": ({}, 8000, 32),
-    "smoke": ({"channels": 16, "heads": 2, "groups": 4, "time_dim": 32}, 20, 4),
+    # the base UNet with the two box-map inputs (unet.box_map); trained by
+    # fine-tuning a base run (--init), the new input channels starting at zero
+    "maps": ({"box_maps": 2}, 8000, 32),
+    "smoke": ({"channels": 16, "heads": 2, "groups": 4, "time_dim": 32, "box_maps": 2}, 20, 4),
 }
 
 
@@ -79,9 +82,13 @@ def latents(ds: Dataset, split: str, vae: Vae, sha: str) -> torch.Tensor:
     return z
 
 
-def conditions(s1: StageOne, s2: StageTwo, sp: Split, W: np.ndarray, second: np.ndarray, tok, clip_cfg: ClipConfig):
-    """C, z_n and z_{n+1} frame indices for windows W: rows with `second`
-    draw t = 3 from (t = 1, t = 2), the others t = 2 from (t = 0, t = 1)."""
+def conditions(s1: StageOne, s2: StageTwo, sp: Split, W: np.ndarray, second: np.ndarray, tok, clip_cfg: ClipConfig,
+               rng: np.random.Generator | None = None, drop_last_map: float = 0.0):
+    """C, z_n and z_{n+1} frame indices and the UNet's box maps (None if it
+    takes none) for windows W: rows with `second` draw t = 3 from (t = 1,
+    t = 2), the others t = 2 from (t = 0, t = 1). With `rng`, the last
+    frame's map is blanked in a `drop_last_map` share of rows (the CLI and
+    the page may give no input boxes)."""
     cfg = s1.cfg
     b = len(W)
     f_prev = np.where(second, W[:, 2], W[:, 1])
@@ -113,7 +120,32 @@ def conditions(s1: StageOne, s2: StageTwo, sp: Split, W: np.ndarray, second: np.
         psi = s2.text(text_ids(tok, [sp.episodes[e]["instruction"] for e in W[:, 0]], clip_cfg))
     vis = torch.where(vm[:, :, None, None], torch.zeros_like(feats), feats)
     c = s2.cond(vis, psi, t_a, lens, slots)
-    return c, fl, fn
+    maps = s2.box_maps(act(fl), act(fn), b)
+    if maps is not None and rng is not None and drop_last_map > 0:
+        keep = torch.from_numpy(rng.random(b) >= drop_last_map).float()
+        maps[:, 0] *= keep[:, None, None]
+    return c, fl, fn, maps
+
+
+def init_from(s2: StageTwo, run_dir: Path) -> str:
+    """Loads a Stage II checkpoint's weights into s2, except the (frozen) VAE,
+    which stays the one given; a conv_in with fewer input channels fills
+    the first ones and leaves the new ones at zero. -> what was loaded."""
+    st = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    own = s2.state_dict()
+    src = {k: v for k, v in st["model"].items() if not k.startswith("vae.")}
+    w = src.get("unet.conv_in.weight")
+    if w is not None and w.shape != own["unet.conv_in.weight"].shape:
+        new = torch.zeros_like(own["unet.conv_in.weight"])
+        if new.shape[0] != w.shape[0] or new.shape[1] < w.shape[1]:
+            raise SystemExit(f"{run_dir}: its UNet's conv_in {tuple(w.shape)} does not fit {tuple(new.shape)}")
+        new[:, : w.shape[1]] = w
+        src["unet.conv_in.weight"] = new
+    missing = [k for k in own if not k.startswith("vae.") and k not in src]
+    if missing:
+        raise SystemExit(f"{run_dir}: its checkpoint lacks {missing[:5]}…; --init needs the same UNet and conditioner")
+    s2.load_state_dict({**own, **src})
+    return f"{run_dir} @ step {st['step']}"
 
 
 def main(argv=None) -> int:
@@ -127,6 +159,11 @@ def main(argv=None) -> int:
     add_run_args(p, ckpt_every=200)
     p.add_argument("--lr", type=float, default=5e-4)
     p.add_argument("--prediction", default="epsilon", choices=["epsilon", "v"])
+    p.add_argument("--init", type=Path, default=None,
+                   help="a Stage II run directory to start from (its checkpoint's weights; a new VAE and new input "
+                        "channels allowed: those start from the --vae file and from zero)")
+    p.add_argument("--drop-last-map", type=float, default=0.2,
+                   help="share of samples whose last-frame box map is blanked (box-map UNets)")
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     overrides, steps, bsz = RUN_PRESETS[a.config]
@@ -155,9 +192,13 @@ def main(argv=None) -> int:
     s2.vae.load_state_dict(vae.state_dict())
     for p_ in s2.vae.parameters():
         p_.requires_grad_(False)
-    trainable = [x for x in s2.parameters() if x.requires_grad]
     run_args = {"steps": steps, "batch": bsz, "lr": a.lr, "seed": a.seed, "data": str(data), "stage1": s1_sha,
                 "vae": vae_sha}
+    if unet.box_maps:
+        run_args["drop_last_map"] = a.drop_last_map
+    if a.init is not None:
+        run_args["init"] = init_from(s2, a.init)
+    trainable = [x for x in s2.parameters() if x.requires_grad]
     log = lambda m: print(m, flush=True)
     run, rng = seeded_run(out, s2, trainable, a.seed, steps=steps, lr=a.lr, config_json=cfg.to_json(),
                           run_args=run_args, columns=["step", "loss", "lr"], betas=(0.9, 0.999), warmup=steps // 50,
@@ -168,12 +209,12 @@ def main(argv=None) -> int:
     while not run.done:
         W = sp.windows[sp.sample(rng, bsz)]
         second = rng.random(bsz) < 0.5
-        c, fl, fn = conditions(s1, s2, sp, W, second, tok, clip_cfg)
+        c, fl, fn, maps = conditions(s1, s2, sp, W, second, tok, clip_cfg, rng, a.drop_last_map)
         z_last, z0 = z_all[fl].float(), z_all[fn].float()
         noise = torch.randn_like(z0)
         t = torch.from_numpy(rng.integers(0, T, bsz))
         z_t = s2.scheduler.add_noise(z0, noise, t)
-        loss = F.mse_loss(s2.unet(z_t, t, c, z_last), s2.scheduler.target(z0, noise, t))
+        loss = F.mse_loss(s2.unet(z_t, t, c, z_last, maps), s2.scheduler.target(z0, noise, t))
         lr = run.update(loss)
         ema = loss.item() if ema is None else 0.98 * ema + 0.02 * loss.item()
         run.record(f"{loss.item():.5f}", f"{lr:.6f}")

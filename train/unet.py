@@ -5,6 +5,12 @@ The PyTorch mirror of `crate/src/unet.rs`; the module tree is the weight names.
 Input: the noisy latent z_t concatenated with the last observed frame's
 latent z_n (the paper starts generation from z_n; the concatenation lets the
 network see it at every step), the timestep, and C (b, n_c, cond_width).
+With `box_maps` = 2, two more input channels: the gripper boxes of the last
+frame and of the frame to draw (the actions A_n and Â_{n+1}), each painted
+at latent resolution as the fraction of a latent cell it covers
+(`box_map`). The cross-attention tokens carry the same action, but as a map
+it sits where the gripper has to be drawn, which is what lets the action
+steer the frame (docs/RESULTS.md, "steering").
 Two resolutions (S and S/2 for 16x16 latents): residual blocks with
 GroupNorm and a timestep embedding, and at the lower resolution and the
 middle, transformer blocks (self-attention, cross-attention to C, MLP).
@@ -31,6 +37,7 @@ class UnetConfig(JsonConfig):
 
     latent_channels: int = 4
     concat_last: bool = True  # z_n concatenated to the input
+    box_maps: int = 0  # 0, or 2: the last and the next action's boxes as input maps
     channels: int = 64  # at full latent resolution; twice that at half
     cond_width: int = 128
     heads: int = 4
@@ -41,7 +48,27 @@ class UnetConfig(JsonConfig):
         c = self.channels
         if c % self.groups or (2 * c) % self.heads:
             raise ValueError(f"channels {c} must be divisible by groups {self.groups} and 2c by heads {self.heads}")
+        if self.box_maps not in (0, 2):
+            raise ValueError(f"box_maps is 0 or 2, not {self.box_maps}")
         return self
+
+
+def box_map(action: torch.Tensor, size: int, n_boxes: int = 2) -> torch.Tensor:
+    """Action vectors (b, ACTION_DIM) -> (b, size, size): for each latent cell
+    the largest fraction of it that a present box (presence > 0.5) covers.
+    Zeros where the action is unknown (an all-zero vector)."""
+    b = action.shape[0]
+    boxes = action[:, : 4 * n_boxes].reshape(b, n_boxes, 4).clamp(0.0, 1.0)
+    present = action[:, 4 * n_boxes: 5 * n_boxes] > 0.5
+    edges = torch.arange(size + 1, dtype=torch.float32) / size
+    lo, hi = edges[:-1], edges[1:]
+
+    def cover(a0, a1):  # (b, n) -> (b, n, size): overlap of [a0, a1] with each cell, in cells
+        return ((torch.minimum(a1[..., None], hi) - torch.maximum(a0[..., None], lo)).clamp(min=0.0) * size)
+
+    cx, cy = cover(boxes[..., 0], boxes[..., 2]), cover(boxes[..., 1], boxes[..., 3])
+    m = cy[..., :, None] * cx[..., None, :] * present[..., None, None].float()  # (b, n, y, x)
+    return m.amax(1)
 
 
 def timestep_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
@@ -113,7 +140,7 @@ class Unet(nn.Module):
         super().__init__()
         self.cfg = cfg.validate()
         c, c2, td, g = cfg.channels, 2 * cfg.channels, cfg.time_dim, cfg.groups
-        cin = cfg.latent_channels * (2 if cfg.concat_last else 1)
+        cin = cfg.latent_channels * (2 if cfg.concat_last else 1) + cfg.box_maps
         self.time_fc1 = nn.Linear(c, td)
         self.time_fc2 = nn.Linear(td, td)
         self.conv_in = nn.Conv2d(cin, c, 3, padding=1)
@@ -132,11 +159,15 @@ class Unet(nn.Module):
         self.conv_out = nn.Conv2d(c, cfg.latent_channels, 3, padding=1)
 
     def forward(self, z_t: torch.Tensor, t: torch.Tensor, cond: torch.Tensor,
-                z_last: torch.Tensor | None = None) -> torch.Tensor:
-        """z_t (b, C, S, S), t (b,), cond (b, n_c, cond_width), z_last (b, C, S, S)
-        -> the prediction (ε or v), (b, C, S, S)."""
+                z_last: torch.Tensor | None = None, maps: torch.Tensor | None = None) -> torch.Tensor:
+        """z_t (b, C, S, S), t (b,), cond (b, n_c, cond_width), z_last (b, C, S, S),
+        maps (b, box_maps, S, S) -> the prediction (ε or v), (b, C, S, S)."""
         temb = self.time_fc2(F.silu(self.time_fc1(timestep_embedding(t, self.cfg.channels))))
         x = torch.cat([z_t, z_last], 1) if self.cfg.concat_last else z_t
+        if self.cfg.box_maps:
+            if maps is None or maps.shape[1] != self.cfg.box_maps:
+                raise ValueError(f"this UNet takes {self.cfg.box_maps} box maps")
+            x = torch.cat([x, maps], 1)
         h0 = self.down0(self.conv_in(x), temb)
         h1 = self.down1_attn(self.down1(self.downsample(h0), temb), cond)
         m = self.mid2(self.mid_attn(self.mid1(h1, temb), cond), temb)

@@ -5,7 +5,11 @@
 
 Loss: L1 + MSE on pixels plus a small KL term (weight `--kl`, 1e-6 as in
 latent diffusion's KL-f autoencoders, so the latent stays close to a VAE's
-without blurring). Resumable checkpoints and loss.csv in --out (default
+without blurring), plus `--grad` times the L1 distance between the image
+gradients (|∂x|, |∂y| differences) of reconstruction and frame: pixel losses
+alone settle on blurred edges, which caps how sharp Stage II's frames can be
+(see train.vae_sharpness). `--init RUN_DIR` starts from another run's
+checkpoint weights (a fresh optimizer and schedule), to fine-tune. Resumable checkpoints and loss.csv in --out (default
 $EGOPM_CACHE/runs/vae-<config>). At the end the latent scaling factor
 (1 / std of the latent means on train frames) is written into the config,
 and reconstruction PSNR/SSIM on the --eval-split frames are printed and
@@ -42,6 +46,13 @@ def load_frames(ds: Dataset, split: str, size: int) -> np.ndarray:
 
 def images(frames: np.ndarray, idx) -> torch.Tensor:
     return torch.from_numpy(frames[idx]).permute(0, 3, 1, 2).float() / 255.0
+
+
+def gradient_l1(y: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """Mean |∇y - ∇x| over horizontal and vertical finite differences."""
+    dx = lambda a: a[..., :, 1:] - a[..., :, :-1]
+    dy = lambda a: a[..., 1:, :] - a[..., :-1, :]
+    return 0.5 * ((dx(y) - dx(x)).abs().mean() + (dy(y) - dy(x)).abs().mean())
 
 
 def ssim(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -85,6 +96,8 @@ def main(argv=None) -> int:
     add_run_args(p, ckpt_every=200)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--kl", type=float, default=1e-6)
+    p.add_argument("--grad", type=float, default=0.0, help="weight of the image-gradient L1 term")
+    p.add_argument("--init", type=Path, default=None, help="a run directory whose checkpoint weights to start from")
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     cfg, steps, bsz = RUN_PRESETS[a.config]
@@ -100,6 +113,14 @@ def main(argv=None) -> int:
     torch.manual_seed(a.seed)
     model = Vae(cfg)
     run_args = {"steps": steps, "batch": bsz, "lr": a.lr, "kl": a.kl, "seed": a.seed, "data": str(data)}
+    if a.grad:
+        run_args["grad"] = a.grad
+    if a.init is not None:
+        st = torch.load(a.init / "checkpoint.pt", weights_only=False)
+        if st["config"] != cfg.to_json():
+            raise SystemExit(f"{a.init} holds a VAE with another config; --init needs the same --config")
+        model.load_state_dict(st["model"])
+        run_args["init"] = f"{a.init} @ step {st['step']}"
     log = lambda m: print(m, flush=True)
     run, rng = seeded_run(out, model, list(model.parameters()), a.seed, steps=steps, lr=a.lr,
                           config_json=cfg.to_json(), run_args=run_args, columns=["step", "loss", "rec", "kl", "lr"],
@@ -112,6 +133,8 @@ def main(argv=None) -> int:
         z = mean + torch.randn_like(mean) * (0.5 * logvar).exp()
         y = model.decoder(z)
         rec = (y - x).abs().mean() + ((y - x) ** 2).mean()
+        if a.grad:
+            rec = rec + a.grad * gradient_l1(y, x)
         kl = 0.5 * (mean ** 2 + logvar.exp() - 1 - logvar).sum((1, 2, 3)).mean()
         loss = rec + a.kl * kl
         lr = run.update(loss)

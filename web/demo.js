@@ -5,6 +5,9 @@
 
 const $ = (/** @type {string} */ id) => /** @type {any} */ (document.getElementById(id));
 const model = $('model');
+// ?renderer=webgpu|webgl2|2d picks the viewer's renderer (default: the first that starts)
+const renderer = new URLSearchParams(location.search).get('renderer');
+if (renderer) model.setAttribute('renderer', renderer);
 /** @type {(Blob | null)[]} */
 const frames = [null, null];
 /** @type {number[][][]} */

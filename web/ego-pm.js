@@ -4,7 +4,8 @@
 //   <ego-pm controls></ego-pm>
 // Attributes: model (URL of a model manifest; default ../assets/model.json
 // next to this script), steps, seed, controls (show file pickers, prompt,
-// Run / Cancel / Try again). Methods: predict({frames, prompt, boxes?}),
+// Run / Cancel / Try again), renderer (webgpu, webgl2 or 2d; default: the
+// first of them that starts, see web/viewer.js). Methods: predict({frames, prompt, boxes?}),
 // cancel(). Events (CustomEvent, detail = the worker's message, see
 // web/protocol.js): progress, load, action, step, prediction, error,
 // cancelled. The model runs in a Web Worker (web/worker.js).
@@ -91,7 +92,7 @@ export class EgoPm extends HTMLElement {
       status: q('.status'), bar: /** @type {HTMLProgressElement} */ (q('.bar')), narration: q('.narration'),
       timings: q('.timings'), message: q('.message'), form: /** @type {HTMLFormElement} */ (q('.controls')),
     };
-    this.viewer = new Viewer(q('.viewer'));
+    this.viewer = new Viewer(q('.viewer'), () => this.getAttribute('renderer'));
     /** @type {Worker | null} */
     this.worker = null;
     /** @type {import('./protocol.js').LoadResponse | null} */
@@ -211,7 +212,7 @@ export class EgoPm extends HTMLElement {
       case 'prediction':
         this.viewer.prediction(m);
         this.ui.narration.textContent = m.states.map((s, i) => `t=${i + 2}: ${s.narration}`).join('   ');
-        this.ui.timings.textContent = timingText(m.timings_ms);
+        this.ui.timings.textContent = `${timingText(m.timings_ms)} · drawn with ${this.viewer.backend ?? '…'}`;
         this.setStatus(m.notes.length ? `done (note: ${m.notes.join('; ')})` : 'done');
         break;
       case 'error':

@@ -1,146 +1,189 @@
 // @ts-check
-// The widget's viewer on a 2D canvas: the last input frame with the past
-// boxes (cyan), the predicted boxes of t = 2 (yellow) and t = 3 (magenta) and
-// the trajectory through their centres; then t = 2 and t = 3 as they form,
-// one preview per denoising step. Colours and layout follow the native
-// CLI's overlay (crate/src/draw.rs).
-
-const PANEL = 256;
-const GAP = 8;
-const LABEL = 18;
-const COLORS = { past: '#00e5ff', t2: '#ffd400', t3: '#ff3df2' };
+// The widget's viewer: the last input frame with the input boxes (t = 0 gray,
+// t = 1 white), the predicted boxes (t = 2 yellow, t = 3 magenta) and the
+// trajectory through their centres (cyan); then t = 2 and t = 3 as they form,
+// one preview per denoising step.
+//
+// What is shown and where is Rust (egopm::scene::Overlay, the layout the
+// CLI's overlay.png uses too); it is drawn with wgpu on WebGPU if the
+// browser has it, else on WebGL2, else on a plain 2D canvas from the CPU
+// raster of the same scene. The `renderer` option picks one ('webgpu',
+// 'webgl2', '2d'; default 'auto' tries them in that order).
+import init, { GpuViewer, ViewerScene } from '../pkg/egopm.js';
 
 /** @typedef {[number, number, number, number]} Box */
+/** @typedef {'webgpu' | 'webgl2' | '2d'} Backend */
+
+/** @type {Promise<unknown> | null} */
+let wasm = null;
 
 export class Viewer {
-  /** @param {HTMLElement} host */
-  constructor(host) {
-    this.canvas = document.createElement('canvas');
-    this.canvas.width = 3 * PANEL + 2 * GAP;
-    this.canvas.height = PANEL + LABEL;
-    this.canvas.setAttribute('role', 'img');
-    this.canvas.setAttribute('aria-label', 'the last input frame with the predicted hand boxes, and the predicted frames');
-    host.append(this.canvas);
-    this.g = /** @type {CanvasRenderingContext2D} */ (this.canvas.getContext('2d'));
+  /**
+   * @param {HTMLElement} host
+   * @param {() => string | null} [renderer] read once the wasm module is up (so an attribute set right after construction counts)
+   */
+  constructor(host, renderer = () => 'auto') {
+    this.host = host;
+    /** @type {HTMLCanvasElement} */
+    this.canvas = this.newCanvas();
+    /** @type {ViewerScene | null} */
+    this.scene = null;
+    /** @type {GpuViewer | null} */
+    this.gpu = null;
+    /** @type {CanvasRenderingContext2D | null} */
+    this.g = null;
+    /** @type {Backend | null} */
+    this.backend = null;
+    /** why the renderers before the one in use did not start @type {string[]} */
+    this.failures = [];
+    /** calls made before the renderer started @type {(() => void)[]} */
+    this.pending = [];
+    this.generation = 0;
+    /** resolves with the backend in use @type {Promise<Backend>} */
     this.size = 64;
     this.hasFrames = true;
-    this.reset();
-    this.draw();
+    this.ready = this.boot(renderer);
   }
 
-  reset() {
-    /** @type {CanvasImageSource | null} */
-    this.input = null;
-    /** @type {Box[] | null} */
-    this.past = null;
-    /** @type {Box[][]} */
-    this.predicted = [[], []];
-    /** @type {(HTMLCanvasElement | null)[]} */
-    this.previews = [null, null];
-    /** @type {string[]} */
-    this.labels = ['t = 1 (input)', 't = 2', 't = 3'];
+  newCanvas() {
+    const c = document.createElement('canvas');
+    c.setAttribute('role', 'img');
+    c.setAttribute('aria-label', 'the last input frame with the predicted hand boxes, and the predicted frames');
+    if (this.canvas) this.canvas.replaceWith(c);
+    else this.host.append(c);
+    this.canvas = c;
+    return c;
+  }
+
+  /** @param {() => string | null} choose @returns {Promise<Backend>} */
+  async boot(choose) {
+    wasm ??= init();
+    await wasm;
+    const renderer = choose() ?? 'auto';
+    this.scene = new ViewerScene(this.size, this.hasFrames);
+    this.fit();
+    /** @type {Backend[]} */
+    const order = renderer === 'webgpu' || renderer === 'webgl2' || renderer === '2d'
+      ? [renderer] : ['webgpu', 'webgl2'];
+    for (const b of order) {
+      if (b === '2d') break;
+      try {
+        this.gpu = await GpuViewer.create(this.canvas, b);
+        this.backend = b;
+        break;
+      } catch (e) {
+        this.failures.push(`${b}: ${/** @type {Error} */ (e).message ?? e}`);
+        this.newCanvas(); // a canvas keeps the context type it was first asked for
+        this.fit();
+      }
+    }
+    if (!this.gpu) this.use2d();
+    this.canvas.dataset.renderer = /** @type {string} */ (this.backend);
+    for (const f of this.pending.splice(0)) f();
+    this.draw();
+    return /** @type {Backend} */ (this.backend);
+  }
+
+  use2d() {
+    this.gpu?.free();
+    this.gpu = null;
+    if (this.backend) this.newCanvas();
+    this.fit();
+    this.g = /** @type {CanvasRenderingContext2D} */ (this.canvas.getContext('2d'));
+    this.backend = '2d';
+    this.canvas.dataset.renderer = '2d';
+  }
+
+  fit() {
+    if (!this.scene) return;
+    const w = this.scene.width(), h = this.scene.height();
+    if (this.canvas.width !== w) this.canvas.width = w;
+    if (this.canvas.height !== h) this.canvas.height = h;
+  }
+
+  /** Runs `f` on the scene now, or once the renderer has started; then redraws. @param {(s: ViewerScene) => void} f */
+  update(f) {
+    const run = () => { f(/** @type {ViewerScene} */ (this.scene)); this.draw(); };
+    if (this.backend) run();
+    else this.pending.push(run);
   }
 
   /** @param {number} size @param {boolean} hasFrames */
   setResolution(size, hasFrames) {
     this.size = size;
     this.hasFrames = hasFrames;
-    this.draw();
+    this.update((s) => s.reset(size, hasFrames));
   }
 
   /** @param {import('./protocol.js').FrameInput} frame @param {number[][][] | null} boxes */
   start(frame, boxes) {
-    this.reset();
-    this.past = boxes ? boxes.flat().map((b) => /** @type {Box} */ (b)) : null;
-    this.pastCenters = boxes ? boxes.map((bs) => (bs[0] ? center(/** @type {Box} */ (bs[0])) : null)) : [];
-    // copy now: the frame's bytes are transferred to the worker right after
-    if (frame.kind === 'encoded') {
-      createImageBitmap(new Blob([frame.bytes])).then((b) => { this.input = b; this.draw(); }, () => {});
-    } else {
+    // copy the frame now: its bytes are transferred to the worker right after
+    const gen = ++this.generation;
+    /** @type {Promise<CanvasImageSource>} */
+    const src = frame.kind === 'encoded'
+      ? createImageBitmap(new Blob([frame.bytes]))
+      : Promise.resolve(rgbaCanvas(new Uint8ClampedArray(frame.data), frame.width, frame.height));
+    this.update((s) => {
+      s.reset(this.size, this.hasFrames);
+      s.set_inputs(boxes?.[0] ?? null, boxes?.[1] ?? null);
+    });
+    src.then((img) => this.update((s) => {
+      if (gen !== this.generation) return;
+      const side = s.panel();
       const c = document.createElement('canvas');
-      c.width = frame.width; c.height = frame.height;
-      /** @type {CanvasRenderingContext2D} */ (c.getContext('2d')).putImageData(new ImageData(new Uint8ClampedArray(frame.data), frame.width, frame.height), 0, 0);
-      this.input = c;
-    }
-    this.draw();
+      c.width = side; c.height = side;
+      const g = /** @type {CanvasRenderingContext2D} */ (c.getContext('2d'));
+      g.imageSmoothingQuality = 'high';
+      g.drawImage(img, 0, 0, side, side);
+      s.set_input(side, side, new Uint8Array(g.getImageData(0, 0, side, side).data.buffer));
+    }), () => {});
   }
 
   /** @param {number} frame @param {Box[]} boxes */
   action(frame, boxes) {
-    this.predicted[frame] = boxes;
-    this.draw();
+    this.update((s) => s.set_predicted(frame, boxes));
   }
 
   /** @param {number} frame @param {number} index @param {number} total @param {number} size @param {Uint8Array} rgba */
   step(frame, index, total, size, rgba) {
-    this.previews[frame] = toCanvas(rgba, size);
-    this.labels[frame + 1] = `t = ${frame + 2}: step ${index + 1} of ${total}`;
-    this.draw();
+    this.update((s) => s.set_frame(frame, size, rgba, `t=${frame + 2}: step ${index + 1} of ${total}`));
   }
 
   /** @param {import('./protocol.js').PredictionResponse} m */
   prediction(m) {
-    this.predicted = m.states.map((s) => /** @type {Box[]} */ (s.boxes));
-    if (m.frames) {
-      this.previews = m.frames.map((f) => toCanvas(f, m.size));
-      this.labels[1] = `t = 2 (predicted, ${m.steps} steps)`;
-      this.labels[2] = `t = 3 (predicted, ${m.steps} steps)`;
-    }
-    this.draw();
+    this.update((s) => {
+      m.states.forEach((st, i) => s.set_predicted(i, st.boxes));
+      (m.frames ?? []).forEach((f, i) => s.set_frame(i, m.size, f, `t=${i + 2} (${m.steps} steps)`));
+    });
+  }
+
+  /** The CPU raster of what is shown (what the 2D canvas draws; the GPU renderers draw the same pixels). */
+  pixels() {
+    const s = /** @type {ViewerScene} */ (this.scene);
+    return { width: s.width(), height: s.height(), data: s.rasterize() };
   }
 
   draw() {
-    const g = this.g;
-    g.fillStyle = '#111';
-    g.fillRect(0, 0, this.canvas.width, this.canvas.height);
-    g.imageSmoothingEnabled = false;
-    g.font = '12px system-ui, sans-serif';
-    for (let p = 0; p < 3; p++) {
-      const x = p * (PANEL + GAP);
-      g.fillStyle = '#ddd';
-      g.fillText(this.labels[p], x + 2, 13);
-      g.fillStyle = '#222';
-      g.fillRect(x, LABEL, PANEL, PANEL);
-      const img = p === 0 ? this.input : this.previews[p - 1];
-      if (img) g.drawImage(img, x, LABEL, PANEL, PANEL);
-      else if (p > 0 && !this.hasFrames) {
-        g.fillStyle = '#888';
-        g.fillText('no frame model loaded', x + 60, LABEL + PANEL / 2);
+    if (!this.scene || !this.backend) return;
+    this.fit();
+    if (this.gpu) {
+      try {
+        this.gpu.render(this.scene);
+        return;
+      } catch (e) {
+        this.failures.push(`${this.backend} while drawing: ${/** @type {Error} */ (e).message ?? e}`);
+        this.use2d();
       }
     }
-    const box = (/** @type {number} */ p, /** @type {Box} */ b, /** @type {string} */ c, dashed = false) => {
-      const x = p * (PANEL + GAP);
-      g.strokeStyle = c;
-      g.lineWidth = 2;
-      g.setLineDash(dashed ? [5, 4] : []);
-      g.strokeRect(x + b[0] * PANEL, LABEL + b[1] * PANEL, (b[2] - b[0]) * PANEL, (b[3] - b[1]) * PANEL);
-      g.setLineDash([]);
-    };
-    for (const b of this.past ?? []) box(0, b, COLORS.past, true);
-    const cols = [COLORS.t2, COLORS.t3];
-    this.predicted.forEach((bs, f) => bs.forEach((b) => { box(0, b, cols[f]); box(f + 1, b, cols[f]); }));
-    // trajectory: the past centres, then the predicted ones
-    const pts = [...(this.pastCenters ?? []).filter((c) => c), ...this.predicted.filter((bs) => bs[0]).map((bs) => center(bs[0]))];
-    if (pts.length > 1) {
-      g.strokeStyle = '#fff';
-      g.lineWidth = 1.5;
-      g.beginPath();
-      pts.forEach((c, i) => (i ? g.lineTo(c[0] * PANEL, LABEL + c[1] * PANEL) : g.moveTo(c[0] * PANEL, LABEL + c[1] * PANEL)));
-      g.stroke();
-      for (const c of pts) g.fillRect(c[0] * PANEL - 2, LABEL + c[1] * PANEL - 2, 4, 4);
-    }
+    const { width, height, data } = this.pixels();
+    /** @type {CanvasRenderingContext2D} */ (this.g).putImageData(new ImageData(new Uint8ClampedArray(data.buffer, data.byteOffset, data.length), width, height), 0, 0);
   }
 }
 
-/** @param {Box} b @returns {[number, number]} */
-function center(b) {
-  return [(b[0] + b[2]) / 2, (b[1] + b[3]) / 2];
-}
-
-/** @param {Uint8Array} rgba @param {number} size */
-function toCanvas(rgba, size) {
+/** @param {Uint8ClampedArray} data @param {number} w @param {number} h */
+function rgbaCanvas(data, w, h) {
   const c = document.createElement('canvas');
-  c.width = size; c.height = size;
-  /** @type {CanvasRenderingContext2D} */ (c.getContext('2d')).putImageData(new ImageData(new Uint8ClampedArray(rgba), size, size), 0, 0);
+  c.width = w; c.height = h;
+  /** @type {CanvasRenderingContext2D} */ (c.getContext('2d')).putImageData(new ImageData(data, w, h), 0, 0);
   return c;
 }

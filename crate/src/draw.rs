@@ -8,6 +8,7 @@ use image::{Rgb, RgbImage};
 
 use crate::data::shard::BBox;
 use crate::error::{Error, Result};
+use crate::scene::{Image, Overlay};
 
 pub const WHITE: Rgb<u8> = Rgb([255, 255, 255]);
 pub const BLACK: Rgb<u8> = Rgb([0, 0, 0]);
@@ -95,36 +96,7 @@ pub fn draw_text(img: &mut RgbImage, x: i64, y: i64, text: &str, scale: u32, c: 
     }
 }
 
-/// Splits `text` into lines of at most `width` characters at spaces
-/// (words longer than a line are cut).
-pub fn wrap(text: &str, width: usize) -> Vec<String> {
-    let width = width.max(1);
-    let mut lines = Vec::new();
-    let mut cur = String::new();
-    for word in text.split_whitespace() {
-        let mut word = word.to_string();
-        while word.chars().count() > width {
-            if !cur.is_empty() {
-                lines.push(std::mem::take(&mut cur));
-            }
-            let head: String = word.chars().take(width).collect();
-            word = word.chars().skip(width).collect();
-            lines.push(head);
-        }
-        if cur.is_empty() {
-            cur = word;
-        } else if cur.chars().count() + 1 + word.chars().count() <= width {
-            cur.push(' ');
-            cur.push_str(&word);
-        } else {
-            lines.push(std::mem::replace(&mut cur, word));
-        }
-    }
-    if !cur.is_empty() {
-        lines.push(cur);
-    }
-    lines
-}
+pub use crate::scene::wrap;
 
 /// Encodes an image as PNG bytes.
 pub fn png_bytes(img: &RgbImage) -> Result<Vec<u8>> {
@@ -136,13 +108,6 @@ pub fn png_bytes(img: &RgbImage) -> Result<Vec<u8>> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn wrap_breaks_at_spaces_and_cuts_long_words() {
-        assert_eq!(wrap("the gripper lowers onto the red puck", 12), ["the gripper", "lowers onto", "the red puck"]);
-        assert_eq!(wrap("abcdefghij", 4), ["abcd", "efgh", "ij"]);
-        assert!(wrap("   ", 5).is_empty());
-    }
 
     #[test]
     fn box_outline_lands_on_the_right_pixels_and_clips() {
@@ -176,34 +141,36 @@ mod tests {
     }
 }
 
-/// The integer scale-up of a `size` frame to about 256 pixels, and the result.
-fn panel_scale(size: u32) -> (u32, u32) {
-    let factor = (256 / size).max(1);
-    (factor, size * factor)
+/// The scene's RGBA raster as an RGB image.
+fn scene_image(o: &Overlay) -> Result<RgbImage> {
+    let sc = o.scene()?;
+    let rgb: Vec<u8> = sc.rasterize().chunks_exact(4).flat_map(|p| [p[0], p[1], p[2]]).collect();
+    RgbImage::from_raw(sc.width, sc.height, rgb).ok_or_else(|| Error::Invalid("overlay raster has the wrong size".into()))
 }
 
-/// "t=2: …", "t=3: …" wrapped to `width` pixels of the 8x8 font.
-fn narration_lines(narrations: &[String], width: u32) -> Vec<String> {
-    narrations.iter().enumerate().flat_map(|(k, n)| wrap(&format!("t={}: {n}", k + 2), (width / 8) as usize)).collect()
-}
-
-fn draw_boxes(img: &mut RgbImage, boxes: &[BBox], ox: i64, size: u32, c: Rgb<u8>) {
-    for b in boxes {
-        draw_box(img, b, ox, 0, size, 2, c);
+fn overlay(
+    last_frame: &[u8],
+    predicted_frames: Option<[&[u8]; 2]>,
+    size: u32,
+    inputs: &[Vec<BBox>; 2],
+    predicted: &[Vec<BBox>],
+    narrations: &[String],
+) -> Result<Overlay> {
+    let mut o = Overlay::new(size, predicted_frames.is_some())?;
+    o.input = Some(Image::from_rgb(size, size, last_frame)?);
+    if let Some(f) = predicted_frames {
+        o.frames = [Some(Image::from_rgb(size, size, f[0])?), Some(Image::from_rgb(size, size, f[1])?)];
     }
+    o.inputs = inputs.clone();
+    o.predicted = predicted.to_vec();
+    o.narrations = narrations.iter().enumerate().map(|(k, n)| format!("t={}: {n}", k + 2)).collect();
+    Ok(o)
 }
 
-/// The input boxes: t = 0 gray, t = 1 white.
-fn draw_inputs(img: &mut RgbImage, inputs: &[Vec<BBox>; 2], size: u32) {
-    for (boxes, c) in inputs.iter().zip([GRAY, WHITE]) {
-        draw_boxes(img, boxes, 0, size, c);
-    }
-}
-
-/// The prediction overlay: the last input frame scaled up, the input boxes
-/// (t = 0 gray, t = 1 white), the predicted boxes (t = 2 yellow, t = 3
-/// magenta), the box-centre trajectory through them, and the predicted
-/// narrations under the frame.
+/// The prediction overlay (the CLI's `overlay.png` without a frame model):
+/// the last input frame scaled up with the input boxes, the predicted boxes
+/// and the box-centre trajectory, and the narrations under it. Laid out and
+/// drawn by [`crate::scene`], like the browser's viewer.
 pub fn prediction_overlay(
     last_frame: &[u8],
     size: u32,
@@ -211,30 +178,12 @@ pub fn prediction_overlay(
     predicted: &[Vec<BBox>],
     narrations: &[String],
 ) -> Result<RgbImage> {
-    let (factor, s) = panel_scale(size);
-    let lines = narration_lines(narrations, s);
-    let mut img = RgbImage::from_pixel(s, s + 6 + LINE_HEIGHT * lines.len() as u32 + 6, BLACK);
-    image::imageops::overlay(&mut img, &frame_image(last_frame, size, factor)?, 0, 0);
-    let centre = |b: &BBox| ((b[0] + b[2]) * 0.5 * s as f32, (b[1] + b[3]) * 0.5 * s as f32);
-    let mut path: Vec<(f32, f32)> = inputs.iter().filter_map(|v| v.first().map(centre)).collect();
-    path.extend(predicted.iter().filter_map(|v| v.first().map(centre)));
-    for w in path.windows(2) {
-        draw_line(&mut img, w[0], w[1], 2, CYAN);
-    }
-    draw_inputs(&mut img, inputs, s);
-    for (boxes, c) in predicted.iter().zip([YELLOW, MAGENTA]) {
-        draw_boxes(&mut img, boxes, 0, s, c);
-    }
-    for (i, l) in lines.iter().enumerate() {
-        draw_text(&mut img, 0, (s + 6 + LINE_HEIGHT * i as u32) as i64, l, 1, WHITE);
-    }
-    Ok(img)
+    scene_image(&overlay(last_frame, None, size, inputs, predicted, narrations)?)
 }
 
 /// The overlay with drawn frames: the last input frame, then the predicted
-/// frames t = 2 and t = 3 side by side, each with its boxes (inputs gray and
-/// white on the first, the prediction of each time on its frame), and the
-/// narrations underneath.
+/// frames t = 2 and t = 3 side by side, each with its boxes, and the
+/// narrations underneath — the picture the browser's viewer ends on.
 pub fn frames_overlay(
     last_frame: &[u8],
     predicted_frames: [&[u8]; 2],
@@ -243,23 +192,5 @@ pub fn frames_overlay(
     predicted: &[Vec<BBox>],
     narrations: &[String],
 ) -> Result<RgbImage> {
-    let (factor, s) = panel_scale(size);
-    let gap = 6;
-    let w = 3 * s + 2 * gap;
-    let lines = narration_lines(narrations, w);
-    let mut img = RgbImage::from_pixel(w, s + 6 + LINE_HEIGHT * (lines.len() as u32 + 1) + 6, BLACK);
-    let panels: [&[u8]; 3] = [last_frame, predicted_frames[0], predicted_frames[1]];
-    for (k, p) in panels.iter().enumerate() {
-        let x = (k as u32 * (s + gap)) as i64;
-        image::imageops::overlay(&mut img, &frame_image(p, size, factor)?, x, 0);
-        draw_text(&mut img, x, (s + 6) as i64, ["t=1 (input)", "t=2", "t=3"][k], 1, GRAY);
-    }
-    draw_inputs(&mut img, inputs, s);
-    for (k, (boxes, c)) in predicted.iter().zip([YELLOW, MAGENTA]).enumerate() {
-        draw_boxes(&mut img, boxes, ((k as u32 + 1) * (s + gap)) as i64, s, c);
-    }
-    for (i, l) in lines.iter().enumerate() {
-        draw_text(&mut img, 0, (s + 6 + LINE_HEIGHT * (i as u32 + 1)) as i64, l, 1, WHITE);
-    }
-    Ok(img)
+    scene_image(&overlay(last_frame, Some(predicted_frames), size, inputs, predicted, narrations)?)
 }

@@ -49,6 +49,7 @@ struct Denoise {
     x: Tensor,
     z_last: Tensor,
     cond: Tensor,
+    maps: Option<Tensor>,
 }
 
 enum Phase {
@@ -202,16 +203,17 @@ impl FrameRun {
                 )?;
                 let cond = s2.cond.forward(&vis, &self.psi, &ta, &Tensor::stack(&slots, 0)?)?;
                 let z_last = s2.vae.encode(&self.last)?;
+                let maps = s2.box_maps(self.acts[1].as_ref().map(|a| a.as_slice()), &out.action)?;
                 let mut sched = crate::scheduler::Scheduler::new(s2.cfg.scheduler.clone())?;
                 let ts = sched.set_timesteps(self.steps, self.strength)?.to_vec();
                 let x = sched.add_noise(&z_last, &self.noise.narrow(0, f, 1)?, ts[0])?;
                 self.outs.push(out);
-                self.phase = Phase::Denoise(Box::new(Denoise { sched, ts, i: 0, x, z_last, cond }));
+                self.phase = Phase::Denoise(Box::new(Denoise { sched, ts, i: 0, x, z_last, cond, maps }));
                 Ok(Some(RunEvent::Action { frame: f }))
             }
             Phase::Denoise(mut d) => {
                 let (i, t) = (d.i, d.ts[d.i]);
-                let out = s2.unet.forward(&d.x, &[t as f32], &d.cond, Some(&d.z_last))?;
+                let out = s2.unet.forward(&d.x, &[t as f32], &d.cond, Some(&d.z_last), d.maps.as_ref())?;
                 let (next, x0) = d.sched.step(&out, t, &d.x)?;
                 let total = d.ts.len();
                 d.i += 1;

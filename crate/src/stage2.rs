@@ -150,6 +150,19 @@ impl StageTwo {
         StageTwo::new(&cfg, wf.var_builder(&Device::Cpu)?)
     }
 
+    /// The UNet's box maps (1, 2, s, s) from the last and the next action
+    /// vectors (`None`: unknown), or `None` if it takes none.
+    pub fn box_maps(&self, last: Option<&[f32]>, next: &[f32]) -> Result<Option<Tensor>> {
+        if self.unet.cfg.box_maps == 0 {
+            return Ok(None);
+        }
+        let s = self.cfg.vae.latent_size();
+        let n = crate::stage1::N_BOXES;
+        let mut v = crate::unet::box_map(last, s, n);
+        v.extend(crate::unet::box_map(Some(next), s, n));
+        Ok(Some(Tensor::from_vec(v, (1, 2, s, s), &Device::Cpu)?))
+    }
+
     /// How many steps `sample` runs for `steps` and `strength`.
     pub fn scheduler_steps(&self, steps: usize, strength: f64) -> usize {
         ((steps as f64 * strength).ceil() as usize).clamp(1, steps.max(1))
@@ -161,13 +174,14 @@ impl StageTwo {
     ///
     /// # Shapes
     /// `z_last`, `noise`: (1, C, s, s); `c`: (1, n_c, width).
-    pub fn sample(&self, z_last: &Tensor, c: &Tensor, noise: &Tensor, steps: usize, strength: f64,
-                  mut on_step: impl FnMut(usize, usize, &Tensor) -> Result<()>) -> Result<Tensor> {
+    #[allow(clippy::too_many_arguments)]
+    pub fn sample(&self, z_last: &Tensor, c: &Tensor, maps: Option<&Tensor>, noise: &Tensor, steps: usize,
+                  strength: f64, mut on_step: impl FnMut(usize, usize, &Tensor) -> Result<()>) -> Result<Tensor> {
         let mut sched = crate::scheduler::Scheduler::new(self.cfg.scheduler.clone())?;
         let ts = sched.set_timesteps(steps, strength)?.to_vec();
         let mut x = sched.add_noise(z_last, noise, ts[0])?;
         for (i, &t) in ts.iter().enumerate() {
-            let out = self.unet.forward(&x, &[t as f32], c, Some(z_last))?;
+            let out = self.unet.forward(&x, &[t as f32], c, Some(z_last), maps)?;
             let (next, x0) = sched.step(&out, t, &x)?;
             on_step(i, t, &x0)?;
             x = next;

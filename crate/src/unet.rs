@@ -25,6 +25,10 @@ pub struct UnetConfig {
     pub latent_channels: usize,
     /// z_n is concatenated to the input.
     pub concat_last: bool,
+    /// 0, or 2: the last and the next action's boxes as input maps
+    /// ([`box_map`]); absent in files from before the maps (= 0).
+    #[serde(default)]
+    pub box_maps: usize,
     /// Width at full latent resolution (twice this at half).
     pub channels: usize,
     pub cond_width: usize,
@@ -40,6 +44,9 @@ impl UnetConfig {
         if sizes.iter().any(|&v| v == 0 || v > 1 << 14) {
             return Err(Error::Invalid(format!("unet config: sizes must be in 1..=16384: {sizes:?}")));
         }
+        if self.box_maps != 0 && self.box_maps != 2 {
+            return Err(Error::Invalid(format!("unet config: box_maps is 0 or 2, not {}", self.box_maps)));
+        }
         if c % self.groups != 0 || (2 * c) % self.heads != 0 || c % 2 != 0 {
             return Err(Error::Invalid(format!(
                 "unet config: channels {c} must be even and divisible by groups {} and 2c by heads {}",
@@ -48,6 +55,41 @@ impl UnetConfig {
         }
         Ok(())
     }
+}
+
+/// An action vector's boxes painted at `size`²: for each cell the largest
+/// fraction of it that a present box (presence > 0.5) covers (`n_boxes`
+/// boxes, then their presences, as `stage1::action_vector` lays them out;
+/// `None`, an unknown action, paints nothing). Row-major, y then x.
+pub fn box_map(action: Option<&[f32]>, size: usize, n_boxes: usize) -> Vec<f32> {
+    let mut m = vec![0f32; size * size];
+    let Some(a) = action else { return m };
+    if a.len() < 5 * n_boxes || size == 0 {
+        return m;
+    }
+    let cover = |a0: f32, a1: f32, k: usize| {
+        let (lo, hi) = (k as f32 / size as f32, (k + 1) as f32 / size as f32);
+        ((a1.min(hi) - a0.max(lo)).max(0.0)) * size as f32
+    };
+    for b in 0..n_boxes {
+        if a[4 * n_boxes + b] <= 0.5 {
+            continue;
+        }
+        let bx: Vec<f32> = a[4 * b..4 * b + 4].iter().map(|v| if v.is_finite() { v.clamp(0.0, 1.0) } else { 0.0 }).collect();
+        for y in 0..size {
+            let cy = cover(bx[1], bx[3], y);
+            if cy == 0.0 {
+                continue;
+            }
+            for x in 0..size {
+                let v = cy * cover(bx[0], bx[2], x);
+                if v > m[y * size + x] {
+                    m[y * size + x] = v;
+                }
+            }
+        }
+    }
+    m
 }
 
 /// (b,) timesteps -> (b, dim): [cos(t f_k), sin(t f_k)], f_k = 10000^(-k/(dim/2)).
@@ -190,7 +232,7 @@ impl Unet {
     pub fn new(cfg: &UnetConfig, vb: VarBuilder) -> EgoResult<Self> {
         cfg.validate()?;
         let (c, c2, td, g) = (cfg.channels, 2 * cfg.channels, cfg.time_dim, cfg.groups);
-        let cin = cfg.latent_channels * if cfg.concat_last { 2 } else { 1 };
+        let cin = cfg.latent_channels * if cfg.concat_last { 2 } else { 1 } + cfg.box_maps;
         let tb = |w: usize, name: &str| TransformerBlock::new(w, cfg.cond_width, cfg.heads, vb.pp(name));
         Ok(Unet {
             time_fc1: linear(c, td, vb.pp("time_fc1"))?,
@@ -215,8 +257,16 @@ impl Unet {
 
     /// # Shapes
     /// `z_t`, `z_last`: (b, C, S, S); `t`: b timesteps; `cond`: (b, n_c,
-    /// cond_width) -> the prediction (ε or v), (b, C, S, S).
-    pub fn forward(&self, z_t: &Tensor, t: &[f32], cond: &Tensor, z_last: Option<&Tensor>) -> EgoResult<Tensor> {
+    /// cond_width); `maps`: (b, box_maps, S, S) where the config has them
+    /// -> the prediction (ε or v), (b, C, S, S).
+    pub fn forward(
+        &self,
+        z_t: &Tensor,
+        t: &[f32],
+        cond: &Tensor,
+        z_last: Option<&Tensor>,
+        maps: Option<&Tensor>,
+    ) -> EgoResult<Tensor> {
         let b = z_t.dim(0)?;
         if t.len() != b {
             return Err(Error::Invalid(format!("{} timesteps for a batch of {b}", t.len())));
@@ -227,6 +277,11 @@ impl Unet {
             (true, Some(z)) => Tensor::cat(&[z_t, z], 1)?,
             (true, None) => return Err(Error::Invalid("this UNet needs the last frame's latent".into())),
             (false, _) => z_t.clone(),
+        };
+        let x = match (self.cfg.box_maps, maps) {
+            (0, _) => x,
+            (n, Some(m)) if m.dim(1)? == n => Tensor::cat(&[&x, m], 1)?,
+            (n, _) => return Err(Error::Invalid(format!("this UNet takes {n} box maps"))),
         };
         let h0 = self.down0.forward(&self.conv_in.forward(&x)?, &temb)?;
         let h1 = self.down1_attn.forward(&self.down1.forward(&self.downsample.forward(&h0)?, &temb)?, cond)?;

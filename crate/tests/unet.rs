@@ -18,9 +18,38 @@ fn matches_pytorch() {
     let m = Unet::new(&cfg, wf.var_builder(&Device::Cpu).unwrap()).unwrap();
     let io = common::tensors("unet_tiny_io.safetensors");
     let t: Vec<f32> = io["t"].to_dtype(DType::F32).unwrap().to_vec1().unwrap();
-    let y = m.forward(&io["z"], &t, &io["cond"], Some(&io["z_last"])).unwrap();
+    let y = m.forward(&io["z"], &t, &io["cond"], Some(&io["z_last"]), None).unwrap();
     let d = max_abs_diff(&y, &io["out"]);
     assert!(d < 1e-4, "max |candle - torch| = {d}");
-    assert!(m.forward(&io["z"], &t[..1], &io["cond"], Some(&io["z_last"])).is_err(), "timesteps must match the batch");
-    assert!(m.forward(&io["z"], &t, &io["cond"], None).is_err(), "the last latent is required");
+    assert!(m.forward(&io["z"], &t[..1], &io["cond"], Some(&io["z_last"]), None).is_err(), "timesteps must match the batch");
+    assert!(m.forward(&io["z"], &t, &io["cond"], None, None).is_err(), "the last latent is required");
+}
+
+#[test]
+fn box_maps_match_pytorch() {
+    use candle_core::Tensor;
+    use egopm::unet::box_map;
+    let bytes = fixture("unet_maps_tiny.safetensors");
+    let wf = WeightFile::parse(&bytes, "unet_maps_tiny.safetensors", "unet").unwrap();
+    let cfg: UnetConfig = wf.config("unet_maps_tiny").unwrap();
+    assert_eq!(cfg.box_maps, 2);
+    let m = Unet::new(&cfg, wf.var_builder(&Device::Cpu).unwrap()).unwrap();
+    let io = common::tensors("unet_maps_tiny_io.safetensors");
+    let acts: Vec<Vec<f32>> = io["actions"].to_vec2().unwrap();
+    // rows: batch item 0 = (acts 0, acts 1), item 1 = (acts 2, acts 3)
+    let mut v = Vec::new();
+    for (a, b) in [(0, 1), (2, 3)] {
+        v.extend(box_map(Some(&acts[a]), 8, egopm::stage1::N_BOXES));
+        v.extend(box_map(Some(&acts[b]), 8, egopm::stage1::N_BOXES));
+    }
+    let maps = Tensor::from_vec(v, (2, 2, 8, 8), &Device::Cpu).unwrap();
+    let d = max_abs_diff(&maps, &io["maps"]);
+    assert!(d < 1e-6, "box maps: max |rust - torch| = {d}");
+    let t: Vec<f32> = io["t"].to_dtype(DType::F32).unwrap().to_vec1().unwrap();
+    let y = m.forward(&io["z"], &t, &io["cond"], Some(&io["z_last"]), Some(&maps)).unwrap();
+    let d = max_abs_diff(&y, &io["out"]);
+    assert!(d < 1e-4, "max |candle - torch| = {d}");
+    assert!(m.forward(&io["z"], &t, &io["cond"], Some(&io["z_last"]), None).is_err(), "the maps are required");
+    assert_eq!(box_map(None, 4, 2), vec![0.0; 16]);
+    assert_eq!(box_map(Some(&[f32::NAN; 15]), 4, 2), vec![0.0; 16], "NaN presence paints nothing");
 }

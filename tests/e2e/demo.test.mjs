@@ -153,6 +153,44 @@ test('demo page: upload two frames, prompt, Run: boxes, narration, every step; b
   await ctx.close();
 });
 
+test('the viewer draws the same pixels with WebGPU, WebGL2 and a 2D canvas (the CPU raster of the same scene)', async () => {
+  for (const renderer of ['webgpu', 'webgl2', '2d']) {
+    const { ctx, page, errors } = await open(`/index.html?renderer=${renderer}`);
+    const done = collect(page);
+    await page.click('#gallery button[data-example="door-open"]');
+    checkPrediction(await done);
+    const [backend, failures] = await page.evaluate(async () => {
+      const v = /** @type {any} */ (document.querySelector('ego-pm')).viewer;
+      return [await v.ready, v.failures];
+    });
+    assert.equal(backend, renderer, `the ${renderer} renderer did not start: ${failures.join('; ')}`);
+    assert.match(await page.locator('ego-pm .timings').textContent(), new RegExp(`drawn with ${renderer}`));
+    const shot = await page.locator(`ego-pm canvas[data-renderer="${renderer}"]`).screenshot();
+    await fs.writeFile(path.join(ART, `viewer-${renderer}.png`), shot);
+    const diff = await page.evaluate(async (b64) => {
+      const want = /** @type {any} */ (document.querySelector('ego-pm')).viewer.pixels();
+      const png = Uint8Array.from(atob(b64), (c) => c.charCodeAt(0));
+      const bmp = await createImageBitmap(new Blob([png], { type: 'image/png' }));
+      if (bmp.width !== want.width || bmp.height !== want.height) return { size: `${bmp.width}x${bmp.height}, want ${want.width}x${want.height}` };
+      const g = /** @type {OffscreenCanvasRenderingContext2D} */ (new OffscreenCanvas(bmp.width, bmp.height).getContext('2d'));
+      g.drawImage(bmp, 0, 0);
+      const got = g.getImageData(0, 0, bmp.width, bmp.height).data;
+      let max = 0, off = 0, first = -1;
+      for (let i = 0; i < got.length; i++) {
+        const d = Math.abs(got[i] - want.data[i]);
+        if (d > max) max = d;
+        if (d > 1) { off++; if (first < 0) first = i >> 2; }
+      }
+      return { max, off, first: first < 0 ? null : [first % bmp.width, Math.floor(first / bmp.width)], bytes: got.length };
+    }, shot.toString('base64'));
+    assert.equal(diff.size, undefined, diff.size);
+    assert.equal(diff.off, 0, `${renderer}: ${diff.off} of ${diff.bytes} bytes differ by more than 1 from the CPU raster (max ${diff.max}, first at ${diff.first})`);
+    console.log(`# viewer ${renderer}: the canvas matches the CPU raster (max difference ${diff.max})`);
+    assert.deepEqual(errors.filter((e) => !/Failed to load resource/.test(e)), []);
+    await ctx.close();
+  }
+});
+
 test('embed snippet from web/embed.html works in another page; the weights come from the Cache API the second time', async () => {
   const { ctx, page, requests } = await open('/__host.html');
   const done = collect(page);
