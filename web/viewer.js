@@ -38,6 +38,8 @@ export class Viewer {
     this.failures = [];
     /** calls made before the renderer started @type {(() => void)[]} */
     this.pending = [];
+    /** every change since the last reset, to rebuild the scene if a renderer dies mid-call @type {((s: ViewerScene) => void)[]} */
+    this.log = [];
     this.generation = 0;
     /** resolves with the backend in use @type {Promise<Backend>} */
     this.size = 64;
@@ -85,7 +87,7 @@ export class Viewer {
   }
 
   use2d() {
-    this.gpu?.free();
+    try { this.gpu?.free(); } catch { /* already unusable */ }
     this.gpu = null;
     if (this.backend) this.newCanvas();
     this.fit();
@@ -101,9 +103,17 @@ export class Viewer {
     if (this.canvas.height !== h) this.canvas.height = h;
   }
 
-  /** Runs `f` on the scene now, or once the renderer has started; then redraws. @param {(s: ViewerScene) => void} f */
-  update(f) {
-    const run = () => { f(/** @type {ViewerScene} */ (this.scene)); this.draw(); };
+  /**
+   * Runs `f` on the scene now, or once the renderer has started; then redraws.
+   * @param {(s: ViewerScene) => void} f @param {boolean} [reset] f starts the scene afresh
+   */
+  update(f, reset = false) {
+    const run = () => {
+      if (reset) this.log = [];
+      this.log.push(f);
+      f(/** @type {ViewerScene} */ (this.scene));
+      this.draw();
+    };
     if (this.backend) run();
     else this.pending.push(run);
   }
@@ -112,7 +122,7 @@ export class Viewer {
   setResolution(size, hasFrames) {
     this.size = size;
     this.hasFrames = hasFrames;
-    this.update((s) => s.reset(size, hasFrames));
+    this.update((s) => s.reset(size, hasFrames), true);
   }
 
   /** @param {import('./protocol.js').FrameInput} frame @param {number[][][] | null} boxes */
@@ -123,10 +133,11 @@ export class Viewer {
     const src = frame.kind === 'encoded'
       ? createImageBitmap(new Blob([frame.bytes]))
       : Promise.resolve(rgbaCanvas(new Uint8ClampedArray(frame.data), frame.width, frame.height));
+    const [size, hasFrames] = [this.size, this.hasFrames];
     this.update((s) => {
-      s.reset(this.size, this.hasFrames);
+      s.reset(size, hasFrames);
       s.set_inputs(boxes?.[0] ?? null, boxes?.[1] ?? null);
-    });
+    }, true);
     src.then((img) => this.update((s) => {
       if (gen !== this.generation) return;
       const side = s.panel();
@@ -163,6 +174,13 @@ export class Viewer {
     return { width: s.width(), height: s.height(), data: s.rasterize() };
   }
 
+  /** What the GPU renderer draws, read back through it (null on a 2D canvas). @returns {Promise<{width: number, height: number, data: Uint8Array} | null>} */
+  async gpuPixels() {
+    if (!this.gpu || !this.scene) return null;
+    const s = this.scene;
+    return { width: s.width(), height: s.height(), data: await this.gpu.read_back(s) };
+  }
+
   draw() {
     if (!this.scene || !this.backend) return;
     this.fit();
@@ -172,6 +190,10 @@ export class Viewer {
         return;
       } catch (e) {
         this.failures.push(`${this.backend} while drawing: ${/** @type {Error} */ (e).message ?? e}`);
+        // a renderer that failed mid-call may leave the scene object unusable: rebuild it from the log
+        this.gpu = null;
+        this.scene = new ViewerScene(this.size, this.hasFrames);
+        for (const f of this.log) f(this.scene);
         this.use2d();
       }
     }

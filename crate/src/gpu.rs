@@ -10,8 +10,6 @@
 //! so the bytes written are the scene's bytes; on an sRGB-only surface the
 //! fragment shader undoes the encoding (off by at most one level).
 
-use wgpu::util::DeviceExt;
-
 use crate::error::{Error, Result};
 use crate::scene::{Paint, Scene};
 
@@ -249,12 +247,18 @@ impl Renderer {
             wgpu::Color { r: c[0], g: c[1], b: c[2], a: c[3] }
         };
         let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("egopm viewer") });
+        // a plain buffer and write_buffer: some WebGPU implementations refuse
+        // `mappedAtCreation` buffers (SwiftShader in headless Chromium)
+        let bytes = vertex_bytes(&verts);
         let buffer = (!verts.is_empty()).then(|| {
-            self.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
+            let b = self.device.create_buffer(&wgpu::BufferDescriptor {
                 label: Some("egopm viewer quads"),
-                contents: &vertex_bytes(&verts),
-                usage: wgpu::BufferUsages::VERTEX,
-            })
+                size: bytes.len() as u64,
+                usage: wgpu::BufferUsages::VERTEX | wgpu::BufferUsages::COPY_DST,
+                mapped_at_creation: false,
+            });
+            self.queue.write_buffer(&b, 0, &bytes);
+            b
         });
         {
             let mut pass = enc.begin_render_pass(&wgpu::RenderPassDescriptor {
@@ -283,6 +287,53 @@ impl Renderer {
     }
 }
 
+impl Renderer {
+    /// Draws `scene` into an offscreen RGBA8 texture and copies it into a
+    /// mappable buffer. -> the buffer and its padded row length.
+    fn draw_offscreen(&self, scene: &Scene) -> (wgpu::Buffer, u32) {
+        let size = wgpu::Extent3d { width: scene.width, height: scene.height, depth_or_array_layers: 1 };
+        let tex = self.device.create_texture(&wgpu::TextureDescriptor {
+            label: Some("egopm viewer target"),
+            size,
+            mip_level_count: 1,
+            sample_count: 1,
+            dimension: wgpu::TextureDimension::D2,
+            format: self.format,
+            usage: wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC,
+            view_formats: &[],
+        });
+        self.draw(scene, &tex.create_view(&wgpu::TextureViewDescriptor::default()));
+        let row = (4 * scene.width).div_ceil(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT) * wgpu::COPY_BYTES_PER_ROW_ALIGNMENT;
+        let buf = self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some("egopm viewer readback"),
+            size: (row * scene.height) as u64,
+            usage: wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::MAP_READ,
+            mapped_at_creation: false,
+        });
+        let mut enc = self.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
+        enc.copy_texture_to_buffer(
+            wgpu::TexelCopyTextureInfo { texture: &tex, mip_level: 0, origin: wgpu::Origin3d::ZERO, aspect: wgpu::TextureAspect::All },
+            wgpu::TexelCopyBufferInfo {
+                buffer: &buf,
+                layout: wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some(row), rows_per_image: Some(scene.height) },
+            },
+            size,
+        );
+        self.queue.submit([enc.finish()]);
+        (buf, row)
+    }
+}
+
+/// The mapped buffer's rows without their padding.
+fn unpad(buf: &wgpu::Buffer, row: u32, scene: &Scene) -> Result<Vec<u8>> {
+    let view = buf.slice(..).get_mapped_range().map_err(|e| gpu_err("reading the picture back", e))?;
+    let mut out = Vec::with_capacity((4 * scene.width * scene.height) as usize);
+    for y in 0..scene.height as usize {
+        out.extend_from_slice(&view[y * row as usize..][..4 * scene.width as usize]);
+    }
+    Ok(out)
+}
+
 /// Draws `scene` natively into an offscreen texture and reads it back:
 /// `width * height * 4` RGBA bytes, like [`Scene::rasterize`]. Uses any
 /// adapter wgpu finds (Vulkan or GL; lavapipe/llvmpipe on a machine without
@@ -300,57 +351,24 @@ pub fn render_offscreen(scene: &Scene) -> Result<(Vec<u8>, String)> {
         ..Default::default()
     }))
     .map_err(|e| gpu_err("the GPU device did not start", e))?;
-    let format = wgpu::TextureFormat::Rgba8Unorm;
-    let r = Renderer::new(device, queue, format);
-    let size = wgpu::Extent3d { width: scene.width, height: scene.height, depth_or_array_layers: 1 };
-    let tex = r.device.create_texture(&wgpu::TextureDescriptor {
-        label: Some("egopm viewer target"),
-        size,
-        mip_level_count: 1,
-        sample_count: 1,
-        dimension: wgpu::TextureDimension::D2,
-        format,
-        usage: wgpu::TextureUsages::RENDER_ATTACHMENT | wgpu::TextureUsages::COPY_SRC,
-        view_formats: &[],
-    });
-    r.draw(scene, &tex.create_view(&wgpu::TextureViewDescriptor::default()));
-    let row = (4 * scene.width).div_ceil(wgpu::COPY_BYTES_PER_ROW_ALIGNMENT) * wgpu::COPY_BYTES_PER_ROW_ALIGNMENT;
-    let buf = r.device.create_buffer(&wgpu::BufferDescriptor {
-        label: Some("egopm viewer readback"),
-        size: (row * scene.height) as u64,
-        usage: wgpu::BufferUsages::COPY_DST | wgpu::BufferUsages::MAP_READ,
-        mapped_at_creation: false,
-    });
-    let mut enc = r.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: None });
-    enc.copy_texture_to_buffer(
-        wgpu::TexelCopyTextureInfo { texture: &tex, mip_level: 0, origin: wgpu::Origin3d::ZERO, aspect: wgpu::TextureAspect::All },
-        wgpu::TexelCopyBufferInfo {
-            buffer: &buf,
-            layout: wgpu::TexelCopyBufferLayout { offset: 0, bytes_per_row: Some(row), rows_per_image: Some(scene.height) },
-        },
-        size,
-    );
-    r.queue.submit([enc.finish()]);
-    let slice = buf.slice(..);
+    let r = Renderer::new(device, queue, wgpu::TextureFormat::Rgba8Unorm);
+    let (buf, row) = r.draw_offscreen(scene);
     let (tx, rx) = std::sync::mpsc::channel();
-    slice.map_async(wgpu::MapMode::Read, move |res| {
+    buf.slice(..).map_async(wgpu::MapMode::Read, move |res| {
         let _ = tx.send(res);
     });
     r.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| gpu_err("waiting for the GPU", e))?;
     rx.recv()
         .map_err(|e| gpu_err("reading the picture back", e))?
         .map_err(|e| gpu_err("reading the picture back", e))?;
-    let view = slice.get_mapped_range().map_err(|e| gpu_err("reading the picture back", e))?;
-    let mut out = Vec::with_capacity((4 * scene.width * scene.height) as usize);
-    for y in 0..scene.height as usize {
-        out.extend_from_slice(&view[y * row as usize..][..4 * scene.width as usize]);
-    }
-    Ok((out, name))
+    Ok((unpad(&buf, row, scene)?, name))
 }
 
 /// Draws scenes into a browser canvas through WebGPU or WebGL2.
 #[cfg(target_arch = "wasm32")]
 pub struct SurfaceViewer {
+    // kept alive with the surface: dropping the instance loses the WebGPU device
+    _instance: wgpu::Instance,
     surface: wgpu::Surface<'static>,
     renderer: Renderer,
     config: wgpu::SurfaceConfiguration,
@@ -410,11 +428,38 @@ impl SurfaceViewer {
             color_space: Default::default(),
         };
         surface.configure(&device, &config);
-        Ok(Self { surface, renderer: Renderer::new(device, queue, format), config, backend: name })
+        Ok(Self { _instance: instance, surface, renderer: Renderer::new(device, queue, format), config, backend: name })
     }
 
     pub fn backend(&self) -> &'static str {
         self.backend
+    }
+
+    /// Draws `scene` with this canvas's device into an offscreen RGBA8
+    /// texture and reads it back (`width * height * 4` bytes): what the
+    /// canvas shows, checkable where the canvas itself cannot be read
+    /// (a WebGPU canvas in headless Chromium reads back empty).
+    pub async fn read_back(&self, scene: &Scene) -> Result<Vec<u8>> {
+        let scope = self.renderer.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let r = Renderer::new(self.renderer.device.clone(), self.renderer.queue.clone(), wgpu::TextureFormat::Rgba8Unorm);
+        let (buf, row) = r.draw_offscreen(scene);
+        if let Some(e) = scope.pop().await {
+            return Err(gpu_err(&format!("{} refused the drawing", self.backend), e));
+        }
+        let slot: std::rc::Rc<std::cell::RefCell<Option<std::result::Result<(), String>>>> = Default::default();
+        let promise = js_sys::Promise::new(&mut |resolve, _reject| {
+            let slot = slot.clone();
+            buf.slice(..).map_async(wgpu::MapMode::Read, move |res| {
+                *slot.borrow_mut() = Some(res.map_err(|e| e.to_string()));
+                let _ = resolve.call0(&wasm_bindgen::JsValue::NULL);
+            });
+        });
+        // WebGL2 maps on poll; WebGPU resolves on its own
+        let _ = r.device.poll(wgpu::PollType::Poll);
+        wasm_bindgen_futures::JsFuture::from(promise).await.map_err(|e| gpu_err("reading the picture back", format!("{e:?}")))?;
+        let res = slot.borrow_mut().take();
+        res.unwrap_or_else(|| Err("the GPU did not answer".into())).map_err(|e| gpu_err("reading the picture back", e))?;
+        unpad(&buf, row, scene)
     }
 
     /// Draws `scene`; the canvas must already be the scene's size.

@@ -183,6 +183,14 @@ impl GpuViewer {
         self.inner.backend().to_string()
     }
 
+    /// The scene drawn by this renderer's device into an offscreen texture
+    /// and read back: width × height RGBA (for tests: a WebGPU canvas
+    /// cannot be read back in headless Chromium).
+    pub async fn read_back(&self, scene: &ViewerScene) -> Result<Vec<u8>, JsError> {
+        let sc = scene.inner.scene().map_err(err)?;
+        self.inner.read_back(&sc).await.map_err(err)
+    }
+
     /// Draws the scene; the canvas must be the scene's size.
     pub fn render(&mut self, scene: &ViewerScene) -> Result<(), JsError> {
         let sc = scene.inner.scene().map_err(err)?;
