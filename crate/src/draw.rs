@@ -148,7 +148,9 @@ fn scene_image(o: &Overlay) -> Result<RgbImage> {
     RgbImage::from_raw(sc.width, sc.height, rgb).ok_or_else(|| Error::Invalid("overlay raster has the wrong size".into()))
 }
 
-fn overlay(
+/// What `overlay.png` shows, as a [`crate::scene::Overlay`]: the last input
+/// frame, the predicted frames if any, the boxes, and "t=2: …" narrations.
+pub fn overlay(
     last_frame: &[u8],
     predicted_frames: Option<[&[u8]; 2]>,
     size: u32,

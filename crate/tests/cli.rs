@@ -149,6 +149,12 @@ fn predict_writes_json_and_overlay() {
     assert!(j["timings_ms"]["total"].as_f64().unwrap() > 0.0);
     let img = image::open(dir.path().join("overlay.png")).unwrap();
     assert_eq!(img.width(), 256);
+    // the GPU draws the same overlay (wgpu offscreen; lavapipe here)
+    let gpu = tempfile::tempdir().unwrap();
+    let o = predict(&["--boxes", "0.40,0.40,0.50,0.55;0.42,0.40,0.52,0.55", "--seed", "3", "--render", "gpu"], gpu.path());
+    assert!(o.status.success(), "{}", text(&o));
+    let g = image::open(gpu.path().join("overlay.png")).unwrap();
+    assert!(g.to_rgb8() == img.to_rgb8(), "--render gpu drew another overlay than the CPU");
     // without boxes it still predicts
     let o = predict(&[], dir.path());
     assert!(o.status.success(), "{}", text(&o));

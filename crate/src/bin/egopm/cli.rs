@@ -111,6 +111,10 @@ struct PredictArgs {
     /// Tokenizer.
     #[arg(long, default_value = "assets/tokenizer.json")]
     tokenizer: PathBuf,
+    /// How overlay.png is drawn: "cpu", or "gpu" (wgpu offscreen: Vulkan or
+    /// GL; the same scene and the same pixels as the browser's viewer).
+    #[arg(long, default_value = "cpu", value_parser = ["cpu", "gpu"])]
+    render: String,
     /// Output directory.
     #[arg(long)]
     out: PathBuf,
@@ -417,10 +421,22 @@ fn predict(a: PredictArgs) -> Result<()> {
     let inputs = boxes.clone().unwrap_or_default();
     let predicted: Vec<Vec<[f32; 4]>> = pred.states.iter().map(|s| s.boxes.clone()).collect();
     let narr: Vec<String> = pred.states.iter().map(|s| s.narration.clone()).collect();
-    let img = match &drawn {
-        None => egopm::draw::prediction_overlay(&frames[1].rgb, size, &inputs, &predicted, &narr)?,
-        Some(d) => egopm::draw::frames_overlay(&frames[1].rgb, [&d[0], &d[1]], size, &inputs, &predicted, &narr)?,
+    let picture = egopm::draw::overlay(
+        &frames[1].rgb,
+        drawn.as_ref().map(|d| [d[0].as_slice(), d[1].as_slice()]),
+        size,
+        &inputs,
+        &predicted,
+        &narr,
+    )?
+    .scene()?;
+    let rgba = match a.render.as_str() {
+        "gpu" => egopm::gpu::render_offscreen(&picture)?.0,
+        _ => picture.rasterize(),
     };
+    let rgb: Vec<u8> = rgba.chunks_exact(4).flat_map(|p| [p[0], p[1], p[2]]).collect();
+    let img = image::RgbImage::from_raw(picture.width, picture.height, rgb)
+        .ok_or_else(|| Error::Invalid("the overlay has the wrong size".into()))?;
     let overlay = a.out.join("overlay.png");
     img.save(&overlay)?;
     let json = serde_json::json!({
