@@ -8,7 +8,7 @@
 use egopm::scene::{Image, Overlay, Scene, CYAN, WHITE};
 
 fn frame(size: u32, seed: u32) -> Image {
-    let rgb: Vec<u8> = (0..size * size * 3).map(|i| ((i * 2654435761u32.wrapping_add(seed)) >> 13) as u8).collect();
+    let rgb: Vec<u8> = (0..size * size * 3).map(|i: u32| (i.wrapping_mul(2654435761).wrapping_add(seed) >> 13) as u8).collect();
     Image::from_rgb(size, size, &rgb).unwrap()
 }
 
