@@ -10,14 +10,18 @@ use crate::data::shard::BBox;
 use crate::error::{Error, Result};
 use crate::scene::{Image, Overlay};
 
-pub const WHITE: Rgb<u8> = Rgb([255, 255, 255]);
+/// The viewer's palette ([`crate::scene`]) as RGB.
+const fn rgb(c: crate::scene::Rgba) -> Rgb<u8> {
+    Rgb([c[0], c[1], c[2]])
+}
+
+pub const WHITE: Rgb<u8> = rgb(crate::scene::WHITE);
 pub const BLACK: Rgb<u8> = Rgb([0, 0, 0]);
-pub const YELLOW: Rgb<u8> = Rgb([255, 220, 0]);
-pub const CYAN: Rgb<u8> = Rgb([0, 230, 255]);
-pub const MAGENTA: Rgb<u8> = Rgb([255, 60, 200]);
-pub const GRAY: Rgb<u8> = Rgb([150, 150, 150]);
-/// Height of one text line in pixels at scale 1 (8 px glyph + 2 px gap).
-pub const LINE_HEIGHT: u32 = 10;
+pub const YELLOW: Rgb<u8> = rgb(crate::scene::YELLOW);
+pub const CYAN: Rgb<u8> = rgb(crate::scene::CYAN);
+pub const MAGENTA: Rgb<u8> = rgb(crate::scene::MAGENTA);
+pub const GRAY: Rgb<u8> = rgb(crate::scene::GRAY);
+pub use crate::scene::LINE_HEIGHT;
 
 /// A (size, size, 3) u8 frame as an image, scaled up `factor` times (nearest).
 pub fn frame_image(rgb: &[u8], size: u32, factor: u32) -> Result<RgbImage> {
