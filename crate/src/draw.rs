@@ -145,13 +145,6 @@ mod tests {
     }
 }
 
-/// The scene's RGBA raster as an RGB image.
-fn scene_image(o: &Overlay) -> Result<RgbImage> {
-    let sc = o.scene()?;
-    let rgb: Vec<u8> = sc.rasterize().chunks_exact(4).flat_map(|p| [p[0], p[1], p[2]]).collect();
-    RgbImage::from_raw(sc.width, sc.height, rgb).ok_or_else(|| Error::Invalid("overlay raster has the wrong size".into()))
-}
-
 /// What `overlay.png` shows, as a [`crate::scene::Overlay`]: the last input
 /// frame, the predicted frames if any, the boxes, and "t=2: …" narrations.
 pub fn overlay(
@@ -171,32 +164,4 @@ pub fn overlay(
     o.predicted = predicted.to_vec();
     o.narrations = narrations.iter().enumerate().map(|(k, n)| format!("t={}: {n}", k + 2)).collect();
     Ok(o)
-}
-
-/// The prediction overlay (the CLI's `overlay.png` without a frame model):
-/// the last input frame scaled up with the input boxes, the predicted boxes
-/// and the box-centre trajectory, and the narrations under it. Laid out and
-/// drawn by [`crate::scene`], like the browser's viewer.
-pub fn prediction_overlay(
-    last_frame: &[u8],
-    size: u32,
-    inputs: &[Vec<BBox>; 2],
-    predicted: &[Vec<BBox>],
-    narrations: &[String],
-) -> Result<RgbImage> {
-    scene_image(&overlay(last_frame, None, size, inputs, predicted, narrations)?)
-}
-
-/// The overlay with drawn frames: the last input frame, then the predicted
-/// frames t = 2 and t = 3 side by side, each with its boxes, and the
-/// narrations underneath — the picture the browser's viewer ends on.
-pub fn frames_overlay(
-    last_frame: &[u8],
-    predicted_frames: [&[u8]; 2],
-    size: u32,
-    inputs: &[Vec<BBox>; 2],
-    predicted: &[Vec<BBox>],
-    narrations: &[String],
-) -> Result<RgbImage> {
-    scene_image(&overlay(last_frame, Some(predicted_frames), size, inputs, predicted, narrations)?)
 }

@@ -134,19 +134,15 @@ impl Scene {
         self.fill(x1, y0, x1 + t, y1 + t, c);
     }
 
-    /// A line between two points as `t`-pixel squares along it, merged into
-    /// runs (whole pixels, so every rasterizer agrees).
+    /// A line between two points as `t`-pixel squares along it (on whole
+    /// pixels, so every rasterizer agrees).
     pub fn line(&mut self, a: (f32, f32), b: (f32, f32), t: f32, c: Rgba) {
         let n = ((b.0 - a.0).abs().max((b.1 - a.1).abs()).ceil() as usize).max(1);
         let r = (t / 2.0).floor();
-        let pts: Vec<(f32, f32)> = (0..=n)
-            .map(|i| {
-                let s = i as f32 / n as f32;
-                ((a.0 + (b.0 - a.0) * s).round() - r, (a.1 + (b.1 - a.1) * s).round() - r)
-            })
-            .collect();
-        for p in pts.iter().copied() {
-            self.fill(p.0, p.1, p.0 + t, p.1 + t, c);
+        for i in 0..=n {
+            let s = i as f32 / n as f32;
+            let (x, y) = ((a.0 + (b.0 - a.0) * s).round() - r, (a.1 + (b.1 - a.1) * s).round() - r);
+            self.fill(x, y, x + t, y + t, c);
         }
     }
 
