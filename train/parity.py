@@ -205,6 +205,14 @@ def vae_fixture(out: Path = FIXTURES) -> None:
         mean, logvar = m.encoder(x)
         io = {"x": x, "z": z, "mean": mean, "logvar": logvar, "encoded": m.encode(x), "decoded": m.decode(z)}
     save_file({k: v.contiguous() for k, v in io.items()}, str(out / "vae_tiny_io.safetensors"))
+    # the student's decoder: no full-resolution stage, a pixel-shuffle output
+    cfg = VaeConfig(image_size=16, enc_channels=[8, 12, 12], dec_channels=[12, 8, 0], scaling_factor=0.7)
+    m = Vae(cfg).eval()
+    perturb(m)
+    save_weights(out / "vae_tiny_shuffle.safetensors", m, "vae", cfg.to_json())
+    with torch.no_grad():
+        io = {"z": z, "decoded": m.decode(z)}
+    save_file({k: v.contiguous() for k, v in io.items()}, str(out / "vae_tiny_shuffle_io.safetensors"))
 
 
 def unet_fixture(out: Path = FIXTURES) -> None:

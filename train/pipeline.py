@@ -8,7 +8,8 @@ Stage II's inputs per drawn frame t = n+1: the pooled Φ_V tokens of the two
 frames before it (a `[MASK]` frame as zeros), ψ(prompt), T_A = Stage I's
 hidden states over the generated narration followed by the one at its
 `<ACT>`, and the action embeddings of t = n-1, n, n+1 (`slot_embedding`:
-<ACT> + Φ_A(a), or [MASK]); the UNet starts from z_n = E(v_n) noised.
+<ACT> + Φ_A(a), or [MASK]); the UNet starts from z_n noised: E(v_1) for
+t = 2, and for t = 3 the latent sampled for t = 2.
 """
 
 from __future__ import annotations
@@ -55,8 +56,8 @@ def predict(s1: StageOne, s2: StageTwo, images: torch.Tensor, boxes: torch.Tenso
         t_a = torch.cat([h_narr[0, :len(narr[0])], h_act], 0)[None]
         vis = torch.stack([x if x is not None else torch.zeros_like(feats[1]) for x in state_feats])[None]
         c = s2.cond(vis, psi, t_a, torch.tensor([t_a.shape[1]]), torch.stack(slots, 1))
-        last = images[1:2] if step == 0 else frames[-1]
-        z_last = s2.vae.encode(last)
+        # z_n: E(v_1) for t = 2; for t = 3 the latent just sampled (no decode-encode round trip)
+        z_last = s2.vae.encode(images[1:2]) if step == 0 else latents[-1]
         z = s2.sample(z_last, c, noise[step:step + 1], steps, strength,
                       None if callback is None else (lambda i, t, x0, s=step: callback(s, i, t, x0)),
                       s2.box_maps(acts[1], nxt))

@@ -22,6 +22,7 @@ class Run:
                  set_rng_state: Callable[[object], None], weight_decay: float = 0.01, betas=(0.9, 0.98),
                  warmup: int | None = None, log=print):
         self.out, self.model, self.params, self.steps, self.log = Path(out), model, params, steps, log
+        self.out.mkdir(parents=True, exist_ok=True)
         self.config_json, self.run_args, self.rng_state = config_json, run_args, rng_state
         self.opt = torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, betas=betas)
         w = max(warmup if warmup is not None else steps // 20, 1)

@@ -105,9 +105,15 @@ def tail_and_targets(cfg: StageOneConfig, prefix: torch.Tensor, narr: list, digi
 
 
 def step_loss(model: StageOne, sp: Split, cfg, prompts, frames, vis_masked, act_masked, actions_override,
-              digits_override, target_frames, lambda2: float, has_state=None):
+              digits_override, target_frames, lambda2: float, has_state=None, teacher: StageOne | None = None,
+              kd: list | None = None):
     """One rollout step. Returns (lang loss, act loss, the predicted action
-    vector or None, predicted digits (b, 8) or None)."""
+    vector or None, predicted digits (b, 8) or None). With a `teacher` (the
+    same layout and width), appends to `kd` the distillation terms of this
+    step: KL(teacher || model) of the next-token distributions over the
+    narration and <ACT> targets, and the mean squared difference of the
+    hidden states at the narration and <ACT> positions (what Stage II reads
+    as T_A and the action embedding)."""
     feats, acts = gather_states(sp, frames, cfg, has_state)
     if actions_override is not None:
         for s, a in actions_override.items():
@@ -125,6 +131,15 @@ def step_loss(model: StageOne, sp: Split, cfg, prompts, frames, vis_masked, act_
     logits, h = model(ids, feats, torch.from_numpy(vis_masked), acts, torch.from_numpy(act_masked))
     lang = F.cross_entropy(logits.flatten(0, 1), tgt.flatten(), ignore_index=-100)
     b = ids.shape[0]
+    if teacher is not None:
+        with torch.no_grad():
+            t_logits, t_h = teacher(ids, feats, torch.from_numpy(vis_masked), acts, torch.from_numpy(act_masked))
+        on = tgt != -100  # narr_start .. the last target: the narration positions and the <ACT>
+        kl = F.kl_div(logits[on].log_softmax(-1), t_logits[on].log_softmax(-1), log_target=True, reduction="batchmean")
+        hid = torch.zeros(b, ids.shape[1], dtype=torch.bool)
+        for r in range(b):
+            hid[r, cfg.narr_start + 1: act_pos[r] + 1] = True
+        kd.append((kl, F.mse_loss(h[hid], t_h[hid])))
     if text:
         digit_ids = torch.tensor(cfg.digit_ids)
         pos = act_pos[:, None] + torch.arange(TEXT_DIGITS)[None]
@@ -147,8 +162,9 @@ def acts_target(sp: Split, tf: torch.Tensor, cfg) -> torch.Tensor:
 
 
 def cosmo_step(model: StageOne, sp: Split, widx: np.ndarray, rng: np.random.Generator, lambda1=LAMBDA1,
-               lambda2=LAMBDA2):
-    """L_CoSMo on a batch of windows (Algorithm 1's Stage I loop)."""
+               lambda2=LAMBDA2, teacher: StageOne | None = None, kd: list | None = None):
+    """L_CoSMo on a batch of windows (Algorithm 1's Stage I loop); with a
+    `teacher`, each step's distillation terms are appended to `kd`."""
     cfg = model.cfg
     W = sp.windows[widx]
     b = len(W)
@@ -166,10 +182,10 @@ def cosmo_step(model: StageOne, sp: Split, widx: np.ndarray, rng: np.random.Gene
         fr1, vm1, am1 = W[:, 2:3], no[:, None], no_boxes[:, None]
         fr2, vm2, am2 = W[:, 3:4], f2_masked[:, None], no[:, None]
         s_hat = 0
-    lang1, act1, pred1, dig1 = step_loss(model, sp, cfg, prompts, fr1, vm1, am1, None, None, W[:, 3], lambda2, has_state)
+    lang1, act1, pred1, dig1 = step_loss(model, sp, cfg, prompts, fr1, vm1, am1, None, None, W[:, 3], lambda2, has_state, teacher, kd)
     over = None if pred1 is None else {s_hat: pred1}
     dover = None if dig1 is None else {s_hat: dig1}
-    lang2, act2, _, _ = step_loss(model, sp, cfg, prompts, fr2, vm2, am2, over, dover, W[:, 4], lambda2, has_state)
+    lang2, act2, _, _ = step_loss(model, sp, cfg, prompts, fr2, vm2, am2, over, dover, W[:, 4], lambda2, has_state, teacher, kd)
     loss = cosmo_loss(lang1, act1, lang2, act2, lambda1)
     return loss, {"lang1": lang1.item(), "act1": act1.item(), "lang2": lang2.item(), "act2": act2.item()}
 

@@ -3,7 +3,11 @@ Prediction": the LDM runs in the latent space of a VAE). The PyTorch mirror
 of `crate/src/vae.rs`; the module tree is the weight names.
 
 64x64 RGB in [0, 1] -> 16x16 x `latent_channels` latents (two stride-2
-convolutions) and back (two nearest-neighbour upsamplings). Residual blocks
+convolutions) and back (two nearest-neighbour upsamplings; or, with
+`dec_channels[2] = 0`, one, then the last convolution draws 2x2 pixels per
+half-resolution cell: 12 channels rearranged to 3 at full resolution, a
+pixel shuffle, so no convolution runs at full resolution, the student's
+decoder). Residual blocks
 are conv-SiLU-conv with no normalization (as TAESD, so the decoder is cheap
 enough to decode a preview at every denoising step). The encoder outputs a
 mean and a log-variance (a KL-regularized VAE); latents are multiplied by
@@ -35,6 +39,8 @@ class VaeConfig(JsonConfig):
     def validate(self) -> "VaeConfig":
         if len(self.enc_channels) != 3 or len(self.dec_channels) != 3:
             raise ValueError("enc_channels and dec_channels need three widths (full, 1/2 and 1/4 resolution)")
+        if min(self.enc_channels) < 1 or min(self.dec_channels[:2]) < 1 or self.dec_channels[2] < 0:
+            raise ValueError("channel widths must be positive (dec_channels[2] = 0: no full-resolution stage)")
         if self.image_size % 4:
             raise ValueError(f"image_size {self.image_size} is not a multiple of 4")
         if not self.scaling_factor > 0:
@@ -91,16 +97,24 @@ class Decoder(nn.Module):
         self.block0 = ResBlock(c0)
         self.up1 = conv(c0, c1)
         self.block1 = ResBlock(c1)
-        self.up2 = conv(c1, c2)
-        self.block2 = ResBlock(c2)
-        self.conv_out = conv(c2, 3)
+        self.shuffle = c2 == 0
+        if self.shuffle:
+            self.conv_out = conv(c1, 12)
+        else:
+            self.up2 = conv(c1, c2)
+            self.block2 = ResBlock(c2)
+            self.conv_out = conv(c2, 3)
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
         """(b, C, S/4, S/4) -> (b, 3, S, S) in [0, 1]."""
         h = self.block0(self.conv_in(z))
         h = self.block1(self.up1(F.interpolate(F.silu(h), scale_factor=2.0, mode="nearest")))
-        h = self.block2(self.up2(F.interpolate(F.silu(h), scale_factor=2.0, mode="nearest")))
-        return (self.conv_out(F.silu(h)).clamp(-1.0, 1.0) + 1.0) * 0.5
+        if self.shuffle:
+            y = F.pixel_shuffle(self.conv_out(F.silu(h)), 2)
+        else:
+            h = self.block2(self.up2(F.interpolate(F.silu(h), scale_factor=2.0, mode="nearest")))
+            y = self.conv_out(F.silu(h))
+        return (y.clamp(-1.0, 1.0) + 1.0) * 0.5
 
 
 class Vae(nn.Module):

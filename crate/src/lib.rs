@@ -7,6 +7,7 @@
 //! as they land, the Stage I and Stage II models; the same code runs natively
 //! (CLI, evaluation, tests) and in WebAssembly.
 
+pub mod bench;
 pub mod blind;
 pub mod cca;
 pub mod clip;

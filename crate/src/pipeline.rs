@@ -73,7 +73,9 @@ pub struct FrameRun {
     state_feats: [Option<Tensor>; 2],
     acts: [Option<[f32; crate::stage1::ACTION_DIM]>; 2],
     zeros: Tensor,
-    last: Tensor,
+    /// z_n: E(v_1) for t = 2 (encoded once, with the input), then t = 2's
+    /// sampled latent itself for t = 3 (no decode-encode round trip).
+    z_last: Tensor,
     frame: usize,
     phase: Phase,
     outs: Vec<StepOutput>,
@@ -125,7 +127,7 @@ impl FrameRun {
             state_feats: [(!first_masked).then(|| feats.get(0)).transpose()?, Some(feats.get(1)?)],
             acts,
             zeros: feats.get(1)?.zeros_like()?,
-            last: images.narrow(0, 1, 1)?,
+            z_last: s2.vae.encode(&images.narrow(0, 1, 1)?)?,
             frame: 0,
             phase: Phase::Stage1,
             outs: Vec::new(),
@@ -202,7 +204,7 @@ impl FrameRun {
                     0,
                 )?;
                 let cond = s2.cond.forward(&vis, &self.psi, &ta, &Tensor::stack(&slots, 0)?)?;
-                let z_last = s2.vae.encode(&self.last)?;
+                let z_last = self.z_last.clone();
                 let maps = s2.box_maps(self.acts[1].as_ref().map(|a| a.as_slice()), &out.action)?;
                 let mut sched = crate::scheduler::Scheduler::new(s2.cfg.scheduler.clone())?;
                 let ts = sched.set_timesteps(self.steps, self.strength)?.to_vec();
@@ -232,7 +234,7 @@ impl FrameRun {
                 let out = self.outs.last().ok_or_else(|| Error::Invalid("Stage I has not run".into()))?;
                 self.state_feats = [self.state_feats[1].take(), Some(f2)];
                 self.acts = [self.acts[1], Some(out.action)];
-                self.last = frame.clone();
+                self.z_last = z;
                 self.frames.push(frame);
                 self.frame += 1;
                 self.phase = if self.frame == 2 { Phase::Done } else { Phase::Stage1 };

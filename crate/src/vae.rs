@@ -2,7 +2,10 @@
 //!
 //! 64x64 RGB in [0, 1] -> 16x16 x `latent_channels` latents through two
 //! stride-2 convolutions, and back through two nearest-neighbour
-//! upsamplings; residual blocks are conv-SiLU-conv without normalization (as
+//! upsamplings (with `dec_channels[2] = 0`, one, and the last convolution
+//! draws each half-resolution cell's 2x2 pixels: a pixel shuffle, no
+//! convolution at full resolution; the student's decoder); residual blocks
+//! are conv-SiLU-conv without normalization (as
 //! TAESD), so the decoder can draw a preview at every denoising step.
 //! `encode` returns the scaled latent mean; `decode` undoes the scaling.
 
@@ -19,7 +22,8 @@ use crate::weights::WeightFile;
 pub struct VaeConfig {
     pub image_size: usize,
     pub latent_channels: usize,
-    /// Widths at full, 1/2 and 1/4 resolution.
+    /// Widths at full, 1/2 and 1/4 resolution (the decoder's listed from
+    /// 1/4 up; its full-resolution width 0: a pixel-shuffle output).
     pub enc_channels: Vec<usize>,
     pub dec_channels: Vec<usize>,
     /// Latents are multiplied by this before diffusion.
@@ -32,7 +36,10 @@ impl VaeConfig {
         if self.enc_channels.len() != 3 || self.dec_channels.len() != 3 {
             return bad("enc_channels and dec_channels need three widths".into());
         }
-        let all = self.enc_channels.iter().chain(&self.dec_channels).chain([&self.latent_channels, &self.image_size]);
+        let all = self.enc_channels.iter().chain(&self.dec_channels[..2]).chain([&self.latent_channels, &self.image_size]);
+        if self.dec_channels[2] > 4096 {
+            return bad("sizes must be in 1..=4096 (dec_channels[2] may be 0)".into());
+        }
         if all.clone().any(|&c| c == 0 || c > 4096) {
             return bad("sizes must be in 1..=4096".into());
         }
@@ -118,22 +125,27 @@ pub struct Decoder {
     block0: ResBlock,
     up1: Conv2d,
     block1: ResBlock,
-    up2: Conv2d,
-    block2: ResBlock,
+    /// The full-resolution stage (up2, block2), absent for a pixel-shuffle output.
+    full: Option<(Conv2d, ResBlock)>,
     conv_out: Conv2d,
 }
 
 impl Decoder {
     pub fn new(cfg: &VaeConfig, vb: VarBuilder) -> Result<Self> {
         let c = &cfg.dec_channels;
+        let full = if c[2] == 0 {
+            None
+        } else {
+            Some((conv(c[1], c[2], 1, vb.pp("up2"))?, ResBlock::new(c[2], vb.pp("block2"))?))
+        };
+        let (c_last, out) = if c[2] == 0 { (c[1], 12) } else { (c[2], 3) };
         Ok(Decoder {
             conv_in: conv(cfg.latent_channels, c[0], 1, vb.pp("conv_in"))?,
             block0: ResBlock::new(c[0], vb.pp("block0"))?,
             up1: conv(c[0], c[1], 1, vb.pp("up1"))?,
             block1: ResBlock::new(c[1], vb.pp("block1"))?,
-            up2: conv(c[1], c[2], 1, vb.pp("up2"))?,
-            block2: ResBlock::new(c[2], vb.pp("block2"))?,
-            conv_out: conv(c[2], 3, 1, vb.pp("conv_out"))?,
+            full,
+            conv_out: conv(c_last, out, 1, vb.pp("conv_out"))?,
         })
     }
 
@@ -146,8 +158,11 @@ impl Decoder {
         };
         let h = self.block0.forward(&self.conv_in.forward(z)?)?;
         let h = self.block1.forward(&self.up1.forward(&up(&h)?)?)?;
-        let h = self.block2.forward(&self.up2.forward(&up(&h)?)?)?;
-        (self.conv_out.forward(&h.silu()?)?.clamp(-1.0, 1.0)? + 1.0)? * 0.5
+        let y = match &self.full {
+            Some((up2, block2)) => self.conv_out.forward(&block2.forward(&up2.forward(&up(&h)?)?)?.silu()?)?,
+            None => candle_nn::ops::pixel_shuffle(&self.conv_out.forward(&h.silu()?)?, 2)?,
+        };
+        (y.clamp(-1.0, 1.0)? + 1.0)? * 0.5
     }
 }
 

@@ -168,7 +168,7 @@ fn predict_before_load_and_broken_weights_say_so() {
 #[test]
 fn shipped_stage1_predicts_in_one_message_without_stage2() {
     let mut s = Session::new(clock as fn() -> f64);
-    let r = s.load(&read("assets/stage1.safetensors"), &read("assets/tokenizer.json"), None);
+    let r = s.load(&read("assets/student/stage1.safetensors"), &read("assets/tokenizer.json"), None);
     assert!(matches!(r, Response::Load { stage2: None, resolution: 64, .. }), "{r:?}");
     let out = s.handle(push_request(2, None));
     let [Response::Prediction { states, frames: None, .. }] = out.as_slice() else { panic!("{out:?}") };
@@ -177,13 +177,13 @@ fn shipped_stage1_predicts_in_one_message_without_stage2() {
 }
 
 /// The native prediction the wasm test (`crate/tests/wasm.rs`) compares
-/// with: the shipped model on the push example. Regenerate with
+/// with: the shipped model (the quantized student) on the push example. Regenerate with
 /// `EGOPM_REGEN=1 cargo test --test session`.
 #[test]
 fn native_reference_for_the_browser_test_is_current() {
     let mut s = Session::new(clock as fn() -> f64);
-    let stage2 = std::fs::read(root().join("assets/stage2.safetensors")).ok();
-    s.load(&read("assets/stage1.safetensors"), &read("assets/tokenizer.json"), stage2.as_deref());
+    let stage2 = std::fs::read(root().join("assets/student/stage2.safetensors")).ok();
+    s.load(&read("assets/student/stage1.safetensors"), &read("assets/tokenizer.json"), stage2.as_deref());
     let mut all = s.handle(push_request(1, None));
     all.extend(s.run_to_end());
     let Some(Response::Prediction { states, frames, size, .. }) = all.last() else { panic!("{all:?}") };
@@ -216,9 +216,10 @@ fn native_reference_for_the_browser_test_is_current() {
 #[test]
 fn model_manifest_lists_the_shipped_files() {
     let m: serde_json::Value = serde_json::from_slice(&read("assets/model.json")).unwrap();
-    let mut files: Vec<(&str, String)> = vec![("stage1", "stage1.safetensors".into()), ("tokenizer", "tokenizer.json".into())];
-    if root().join("assets/stage2.safetensors").exists() {
-        files.push(("stage2", "stage2.safetensors".into()));
+    let mut files: Vec<(&str, String)> =
+        vec![("stage1", "student/stage1.safetensors".into()), ("tokenizer", "tokenizer.json".into())];
+    if root().join("assets/student/stage2.safetensors").exists() {
+        files.push(("stage2", "student/stage2.safetensors".into()));
     }
     let bytes: Vec<Vec<u8>> = files.iter().map(|(_, p)| read(&format!("assets/{p}"))).collect();
     let refs: Vec<(&str, &str, &[u8])> = files.iter().zip(&bytes).map(|((n, p), b)| (*n, p.as_str(), b.as_slice())).collect();

@@ -25,6 +25,18 @@ fn matches_pytorch() {
 }
 
 #[test]
+fn pixel_shuffle_decoder_matches_pytorch() {
+    // dec_channels [.., .., 0]: the student's decoder, no full-resolution stage
+    let m = Vae::from_bytes(&fixture("vae_tiny_shuffle.safetensors"), "vae_tiny_shuffle.safetensors").unwrap();
+    assert_eq!(m.cfg.dec_channels[2], 0);
+    let io = common::tensors("vae_tiny_shuffle_io.safetensors");
+    let ours = m.decode(&io["z"]).unwrap();
+    assert_eq!(ours.dims(), [2, 3, 16, 16]);
+    let d = max_abs_diff(&ours, &io["decoded"]);
+    assert!(d < 1e-4, "decoded: max |candle - torch| = {d}");
+}
+
+#[test]
 fn wrong_kind_or_damaged_file_is_an_error() {
     let good = fixture("vae_tiny.safetensors");
     assert!(Vae::from_bytes(&fixture("cca_tiny.safetensors"), "x").unwrap_err().to_string().contains("expected `vae`"));

@@ -1,5 +1,5 @@
 //! In the browser (`wasm-pack test --headless --chrome crate --test wasm`):
-//! the shipped model loads from bytes and predicts, through the same session
+//! the shipped model (the quantized student, `assets/student/`) loads from bytes and predicts, through the same session
 //! the worker runs, what the native build predicts on the same input
 //! (`tests/fixtures/web_native_push.json`, kept current by
 //! `tests/session.rs`): boxes within 1e-3, the same narration, the drawn
@@ -13,11 +13,11 @@ use wasm_bindgen_test::*;
 
 wasm_bindgen_test_configure!(run_in_browser);
 
-static STAGE1: &[u8] = include_bytes!("../../assets/stage1.safetensors");
+static STAGE1: &[u8] = include_bytes!("../../assets/student/stage1.safetensors");
 static TOKENIZER: &[u8] = include_bytes!("../../assets/tokenizer.json");
 static PREV: &[u8] = include_bytes!("../../assets/examples/push-t0.png");
 static LAST: &[u8] = include_bytes!("../../assets/examples/push-t1.png");
-static STAGE2: &[u8] = include_bytes!("../../assets/stage2.safetensors");
+static STAGE2: &[u8] = include_bytes!("../../assets/student/stage2.safetensors");
 static NATIVE: &str = include_str!("fixtures/web_native_push.json");
 static NATIVE_T2: &[u8] = include_bytes!("fixtures/web_native_push_t2.png");
 static NATIVE_T3: &[u8] = include_bytes!("fixtures/web_native_push_t3.png");

@@ -148,7 +148,7 @@ test('demo page: upload two frames, prompt, Run: boxes, narration, every step; b
 
   const outside = requests.filter((u) => !u.startsWith(server.origin + '/') && !u.startsWith('blob:') && !u.startsWith('data:'));
   assert.deepEqual(outside, [], 'requests outside the page origin');
-  assert.ok(requests.some((u) => u.endsWith('/assets/stage1.safetensors')), 'the weights came from the page origin');
+  assert.ok(requests.some((u) => u.endsWith('/assets/student/stage1.safetensors')), 'the weights came from the page origin');
   assert.deepEqual(errors.filter((e) => !/Failed to load resource/.test(e)), []);
   await ctx.close();
 });

@@ -20,3 +20,64 @@ def test_smoke_training_runs_and_exports(tmp_path):
     state, cfg = load_weights(out / "stage2.safetensors", "stage2")
     assert "unet.conv_out.weight" in state and "text.proj.weight" in state and "cond.vis_cca.q.weight" in state
     assert stage2_train.main(args) == 0  # resumes at the end
+
+
+def test_distillation_smoke_runs_every_part(tmp_path):
+    """The student's distillation (train/distill.py) on smoke teachers: Stage I
+    with half the layers, a narrower decoder, Stage II's warm start and a
+    one-step student from the teacher's trajectories; the
+    exported configs are the teacher's with the student's changes."""
+    import json
+
+    import torch
+
+    from train import distill
+
+    os.environ["EGOPM_CACHE"] = str(tmp_path / "cache")
+    subset = str(parity.ROOT / "assets/episodes")
+    vae_out, s2_out = tmp_path / "vae", tmp_path / "s2"
+    common = ["--data", subset, "--train-split", "test", "--threads", "1"]
+    assert vae_train.main(["--config", "smoke", *common, "--eval-split", "test", "--steps", "2", "--out", str(vae_out)]) == 0
+    stage1 = str(parity.FIXTURES / "stage1_tiny_cosmo.safetensors")
+    assert stage2_train.main(["--config", "smoke", *common, "--steps", "2", "--stage1", stage1,
+                              "--vae", str(vae_out / "vae.safetensors"), "--clip",
+                              str(parity.FIXTURES / "clip_tiny.safetensors"), "--out", str(s2_out)]) == 0
+    teacher = s2_out / "stage2.safetensors"
+    before = teacher.read_bytes()
+    assert distill.main(["smoke", *common, "--stage1", stage1, "--stage2", str(teacher),
+                         "--vae", str(vae_out / "vae.safetensors")]) == 0
+    assert teacher.read_bytes() == before
+    runs = tmp_path / "cache/runs"
+    _, t1 = load_weights(stage1, "stage1")
+    _, s1 = load_weights(runs / "student-smoke-stage1/stage1.safetensors", "stage1")
+    assert s1 == {**t1, "layers": max(1, t1["layers"] // 2)}
+    _, t2 = load_weights(teacher, "stage2")
+    _, r0 = load_weights(runs / "student-smoke-stage2-r0/stage2.safetensors", "stage2")
+    _, r1 = load_weights(runs / "student-smoke-stage2-n1/stage2.safetensors", "stage2")
+    assert r0["unet"] == {**t2["unet"], **distill.SMOKE_UNET} and r0["vae"] == t2["vae"] and r0["cond"] == t2["cond"]
+    assert (r0["steps"], r1["steps"]) == (t2["steps"], 1)
+    assert json.dumps(r1["unet"]) == json.dumps(r0["unet"])
+    w1, _ = load_weights(runs / "student-smoke-stage2-n1/stage2.safetensors", "stage2")
+    ws, shipped = load_weights(runs / "student-smoke-stage2-n1/student-stage2.safetensors", "stage2")
+    assert shipped == {**r1, "vae": {**t2["vae"], "dec_channels": [8, 8, 0]}}
+    assert all(torch.equal(ws[k], w1[k]) for k in w1 if not k.startswith("vae.decoder."))
+
+
+def test_one_ddim_step_to_the_distillation_target_lands_on_the_two_step_result():
+    """x̃ (train/distill.py): the x0 for which one DDIM step from (z_t, t)
+    reaches the teacher's two-step z_next."""
+    import torch
+
+    from train import distill
+    from train.scheduler import Scheduler, SchedulerConfig
+
+    sched = Scheduler(SchedulerConfig())
+    g = torch.Generator().manual_seed(0)
+    z_t, z_next = torch.randn(3, 4, 2, 2, generator=g), torch.randn(3, 4, 2, 2, generator=g)
+    t, t_next = torch.tensor([999, 749, 249]), torch.tensor([749, 499, -1])
+    x_tilde = distill.distillation_target(sched, z_t, t, z_next, t_next)
+    a_t = sched.abar(t)[:, None, None, None]
+    eps = (z_t - a_t.sqrt() * x_tilde) / (1 - a_t).sqrt()
+    got, x0 = distill.ddim_step(sched, eps, t, t_next, z_t)
+    assert torch.allclose(x0, x_tilde, atol=1e-4)
+    assert torch.allclose(got, z_next, atol=1e-4)

@@ -197,3 +197,18 @@ impl GpuViewer {
         self.inner.render(&sc).map_err(err)
     }
 }
+
+/// Times a model on an example (see `egopm::bench`): the files' bytes, the
+/// example's two frames, prompt and boxes (JSON `[[[x0,y0,x1,y1],…],[…]]`)
+/// -> the report as a JSON string. Runs on the calling thread.
+#[wasm_bindgen]
+#[allow(clippy::too_many_arguments)]
+pub fn bench(stage1: &[u8], tokenizer: &[u8], stage2: &[u8], prev: &[u8], last: &[u8], prompt: &str, boxes: &str,
+             steps: Option<usize>, warmup: usize, runs: usize) -> Result<String, JsError> {
+    console_error_panic_hook::set_once();
+    let boxes: [Vec<[f32; 4]>; 2] = serde_json::from_str(boxes).map_err(|e| JsError::new(&format!("boxes: {e}")))?;
+    let ex = crate::bench::Example { prev, last, prompt, boxes };
+    let r = crate::bench::run(now_ms, stage1, tokenizer, stage2, &ex, steps, warmup, runs)
+        .map_err(|e| JsError::new(&e.to_string()))?;
+    serde_json::to_string(&r).map_err(|e| JsError::new(&e.to_string()))
+}

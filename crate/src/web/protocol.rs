@@ -115,7 +115,8 @@ pub struct ModelInfo {
 pub struct Timings {
     /// Input decoding and Φ_V of the input frames.
     pub input: f64,
-    /// Stage I for both frames.
+    /// Stage I for both frames, with Stage II's conditions and Φ_V of the
+    /// drawn t = 2.
     pub stage1: f64,
     /// Every denoising step (UNet) of both frames.
     pub denoise: f64,

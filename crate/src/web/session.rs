@@ -28,6 +28,10 @@ pub struct Models {
 
 impl Models {
     pub fn from_bytes(stage1: &[u8], tokenizer: &[u8], stage2: Option<&[u8]>) -> Result<Self> {
+        crate::weights::WeightFile::parse(stage1, "stage1", StageOne::KIND)?.check_tokenizer(tokenizer, "stage1")?;
+        if let Some(b) = stage2 {
+            crate::weights::WeightFile::parse(b, "stage2", StageTwo::KIND)?.check_tokenizer(tokenizer, "stage2")?;
+        }
         let s1 = StageOne::from_bytes(stage1, "stage1")?;
         let tok = TextTokenizer::from_bytes(tokenizer)?;
         s1.check_tokenizer(&tok)?;
@@ -242,7 +246,8 @@ impl<C: Fn() -> f64> Session<C> {
                 ]
             }
             Some(RunEvent::Frame { .. }) => {
-                a.timings.decode += (self.clock)() - t;
+                // Φ_V of the drawn frame (its decode is the last preview's): Stage I's input for t = 3
+                a.timings.stage1 += (self.clock)() - t;
                 vec![]
             }
             None => {

@@ -37,15 +37,104 @@ enum Command {
     /// to the manifest, size and SHA-256): `egopm manifest` rewrites
     /// assets/model.json from the shipped files.
     Manifest(ManifestArgs),
+    /// Time a model per stage on the push example (assets/examples): load,
+    /// warm-up runs, then the median of each stage over --runs predictions.
+    /// The wasm counterpart runs in headless Chromium: scripts/bench.sh.
+    Bench(BenchArgs),
+    /// Store a weight file's tensors quantized (format 2): every tensor of
+    /// at least 1,024 weights as Q8_0, Q4_0 or F16 blocks, dequantized to f32
+    /// when loaded.
+    Quantize(QuantizeArgs),
+}
+
+/// The shipped (student) Stage II, which `predict` and `manifest` default to.
+const SHIPPED_STAGE2: &str = "assets/student/stage2.safetensors";
+
+#[derive(Args)]
+struct BenchArgs {
+    #[arg(long, default_value = "assets/student/stage1.safetensors")]
+    stage1: PathBuf,
+    #[arg(long, default_value = "assets/student/stage2.safetensors")]
+    stage2: PathBuf,
+    #[arg(long, default_value = "assets/tokenizer.json")]
+    tokenizer: PathBuf,
+    /// Denoising steps a frame (default: the model's own).
+    #[arg(long)]
+    steps: Option<usize>,
+    #[arg(long, default_value_t = 2)]
+    warmup: usize,
+    #[arg(long, default_value_t = 7)]
+    runs: usize,
+    /// CPU threads for candle (sets RAYON_NUM_THREADS; 0: every core).
+    #[arg(long, default_value_t = 1)]
+    threads: usize,
+    /// Print the report as one JSON line.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Args)]
+struct QuantizeArgs {
+    /// An f32 weight file (stage1, stage2, vae, ...).
+    #[arg(long)]
+    weights: PathBuf,
+    /// q8_0, q4_0 or f16.
+    #[arg(long, default_value = "q8_0")]
+    dtype: String,
+    /// The tokenizer the weights go with: its SHA-256 goes into the header
+    /// and loading them with another tokenizer is refused.
+    #[arg(long)]
+    tokenizer: Option<PathBuf>,
+    #[arg(long)]
+    out: PathBuf,
+}
+
+fn bench(a: BenchArgs) -> Result<()> {
+    if a.threads > 0 {
+        // before candle's first use: its CPU kernels read this once
+        std::env::set_var("RAYON_NUM_THREADS", a.threads.to_string());
+    }
+    let start = std::time::Instant::now();
+    let clock = move || start.elapsed().as_secs_f64() * 1e3;
+    let ex = egopm::bench::Example {
+        prev: &read(std::path::Path::new(egopm::bench::Example::PREV))?,
+        last: &read(std::path::Path::new(egopm::bench::Example::LAST))?,
+        prompt: egopm::bench::Example::PROMPT,
+        boxes: egopm::bench::Example::boxes(),
+    };
+    let r = egopm::bench::run(clock, &read(&a.stage1)?, &read(&a.tokenizer)?, &read(&a.stage2)?, &ex, a.steps, a.warmup, a.runs)?;
+    let threads = candle_core::utils::get_num_threads();
+    if a.json {
+        let mut v = serde_json::to_value(&r).map_err(|e| Error::Invalid(e.to_string()))?;
+        v["threads"] = threads.into();
+        v["stage1_file"] = a.stage1.display().to_string().into();
+        v["stage2_file"] = a.stage2.display().to_string().into();
+        println!("{v}");
+    } else {
+        println!("{} + {}, native, {threads} thread(s)", a.stage1.display(), a.stage2.display());
+        println!("{r}");
+    }
+    Ok(())
+}
+
+fn quantize(a: QuantizeArgs) -> Result<()> {
+    let q = egopm::weights::Quant::parse(&a.dtype)?;
+    let bytes = read(&a.weights)?;
+    let tok = a.tokenizer.as_deref().map(read).transpose()?;
+    let (out, n) = egopm::weights::quantize(&bytes, &a.weights.display().to_string(), q, tok.as_deref())?;
+    std::fs::write(&a.out, &out).map_err(|e| Error::Io { path: a.out.clone(), source: e })?;
+    println!("{}: {n} tensors as {}, {} -> {} bytes", a.out.display(), q.name(), bytes.len(), out.len());
+    Ok(())
 }
 
 #[derive(Args)]
 struct ManifestArgs {
-    #[arg(long, default_value = "assets/stage1.safetensors")]
+    /// Stage I's weights (default: the shipped student).
+    #[arg(long, default_value = "assets/student/stage1.safetensors")]
     stage1: PathBuf,
     #[arg(long, default_value = "assets/tokenizer.json")]
     tokenizer: PathBuf,
-    /// Stage II's weights; by default assets/stage2.safetensors when it exists.
+    /// Stage II's weights; by default assets/student/stage2.safetensors when it exists.
     #[arg(long)]
     stage2: Option<PathBuf>,
     #[arg(long, default_value = "assets/model.json")]
@@ -53,7 +142,7 @@ struct ManifestArgs {
 }
 
 fn write_manifest(a: ManifestArgs) -> Result<()> {
-    let stage2 = a.stage2.or_else(|| Some(PathBuf::from("assets/stage2.safetensors")).filter(|p| p.exists()));
+    let stage2 = a.stage2.or_else(|| Some(PathBuf::from(SHIPPED_STAGE2)).filter(|p| p.exists()));
     let dir = a.out.parent().map(|p| p.to_path_buf()).unwrap_or_default();
     let mut named = vec![("stage1", a.stage1), ("tokenizer", a.tokenizer)];
     if let Some(p) = stage2 {
@@ -97,12 +186,14 @@ struct PredictArgs {
     /// Sampling temperature for the narration; 0 is greedy.
     #[arg(long, default_value_t = 0.0)]
     temperature: f32,
-    /// Stage I weights.
-    #[arg(long, default_value = "assets/stage1.safetensors")]
+    /// Stage I weights (default: the shipped student; the teacher is
+    /// assets/stage1.safetensors).
+    #[arg(long, default_value = "assets/student/stage1.safetensors")]
     weights: PathBuf,
     /// Stage II weights: also draw the frames t=2 and t=3 (DIR/t2.png,
     /// DIR/t3.png, every step's preview in DIR/steps/). Default:
-    /// assets/stage2.safetensors when it exists; "none": Stage I only.
+    /// assets/student/stage2.safetensors when it exists (the teacher:
+    /// assets/stage2.safetensors); "none": Stage I only.
     #[arg(long)]
     stage2: Option<String>,
     /// Denoising steps (default: the Stage II model's own).
@@ -369,7 +460,7 @@ fn predict(a: PredictArgs) -> Result<()> {
     let stage2: Option<PathBuf> = match a.stage2.as_deref() {
         Some("none") => None,
         Some(p) => Some(PathBuf::from(p)),
-        None => Some(PathBuf::from("assets/stage2.safetensors")).filter(|p| p.exists() && a.temperature == 0.0),
+        None => Some(PathBuf::from(SHIPPED_STAGE2)).filter(|p| p.exists() && a.temperature == 0.0),
     };
     let pred = match &stage2 {
         None => model.predict(&tok, [&frames[0].rgb, &frames[1].rgb], boxes.clone(), &a.prompt, sampling)?,
@@ -474,6 +565,8 @@ fn predict(a: PredictArgs) -> Result<()> {
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Manifest(a) => write_manifest(a),
+        Command::Bench(a) => bench(a),
+        Command::Quantize(a) => quantize(a),
         Command::Predict(a) => predict(a),
         Command::Eval(EvalCommand::Stage1 { data, split, weights, blind, tokenizer, max_windows, window }) => {
             let ds = Dataset::open(&data.data)?;

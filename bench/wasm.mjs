@@ -1,0 +1,56 @@
+// The wasm half of the benchmark (scripts/bench.sh runs both halves): loads
+// pkg/ (the release build, simd128) in headless Chromium, hands it the model
+// files and the push example, and prints the report of `egopm::bench`
+// (medians per stage, one thread: the page's wasm has no threads) as JSON.
+//   node bench/wasm.mjs STAGE1 STAGE2 [--steps N] [--warmup N] [--runs N]
+import path from 'node:path';
+import { fileURLToPath } from 'node:url';
+import { chromium } from '../tests/e2e/node_modules/playwright-core/index.mjs';
+import { serve } from '../tests/e2e/serve.mjs';
+
+const ROOT = path.resolve(path.dirname(fileURLToPath(import.meta.url)), '..');
+const args = process.argv.slice(2);
+const opt = (name, dflt) => {
+  const i = args.indexOf(name);
+  if (i < 0) return dflt;
+  const v = args.splice(i, 2)[1];
+  return v === undefined ? dflt : Number(v);
+};
+const steps = opt('--steps', null);
+const warmup = opt('--warmup', 2);
+const runs = opt('--runs', 7);
+const [stage1 = 'assets/student/stage1.safetensors', stage2 = 'assets/student/stage2.safetensors'] = args;
+const rel = (p) => '/' + path.relative(ROOT, path.resolve(p)).split(path.sep).join('/');
+for (const p of [stage1, stage2]) {
+  if (rel(p).startsWith('/..')) throw new Error(`${p}: the model files must lie inside the repository (it is served)`);
+}
+
+const server = await serve(ROOT, { '/__bench.html': '<!doctype html><title>bench</title>', '/favicon.ico': '' });
+const browser = await chromium.launch({
+  executablePath: process.env.CHROMIUM ?? '/usr/bin/chromium',
+  args: ['--no-sandbox', '--disable-gpu', '--disable-background-networking', '--no-first-run'],
+});
+try {
+  const page = await browser.newPage();
+  page.on('console', (m) => m.type() === 'error' && console.error(m.text()));
+  await page.goto(server.origin + '/__bench.html');
+  const report = await page.evaluate(async ({ files, steps, warmup, runs }) => {
+    const egopm = await import('/pkg/egopm.js');
+    await egopm.default();
+    const get = async (u) => {
+      const r = await fetch(u);
+      if (!r.ok) throw new Error(`${u}: HTTP ${r.status}`);
+      return new Uint8Array(await r.arrayBuffer());
+    };
+    const [s1, tok, s2, prev, last] = await Promise.all(files.map(get));
+    const boxes = JSON.stringify([[[0.4989, 0.4456, 0.5957, 0.5816]], [[0.5151, 0.457, 0.6116, 0.5885]]]);
+    return JSON.parse(egopm.bench(s1, tok, s2, prev, last, 'push the puck to the goal', boxes, steps ?? undefined,
+      warmup, runs));
+  }, { files: [rel(stage1), '/assets/tokenizer.json', rel(stage2), '/assets/examples/push-t0.png',
+    '/assets/examples/push-t1.png'], steps, warmup, runs });
+  console.log(JSON.stringify({ ...report, threads: 1, where: 'wasm', browser: browser.version(), stage1_file: stage1,
+    stage2_file: stage2 }));
+} finally {
+  await browser.close();
+  await server.close();
+}

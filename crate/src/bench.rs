@@ -1,0 +1,153 @@
+//! Per-stage timings of a model on the shipped push example, the same
+//! code natively (`egopm bench`) and in the browser (`scripts/bench.sh`
+//! runs both): loads the files from bytes, runs warm-ups, then several
+//! predictions through the worker's [`Session`], and reports the median of
+//! every stage. `clock` returns milliseconds.
+//!
+//! "Per predicted frame" is what issue 6 budgets: Stage I for the frame,
+//! every denoising step and one decode (the frame). Streaming a preview at
+//! every step adds a decode per step; that figure is reported beside it.
+
+use serde::Serialize;
+
+use crate::error::{Error, Result};
+use crate::web::protocol::{FrameInput, Request, Response};
+use crate::web::session::Session;
+
+/// The example every benchmark predicts (the files under `assets/examples/`).
+pub struct Example<'a> {
+    pub prev: &'a [u8],
+    pub last: &'a [u8],
+    pub prompt: &'a str,
+    pub boxes: [Vec<[f32; 4]>; 2],
+}
+
+impl Example<'_> {
+    pub const PREV: &'static str = "assets/examples/push-t0.png";
+    pub const LAST: &'static str = "assets/examples/push-t1.png";
+    pub const PROMPT: &'static str = "push the puck to the goal";
+
+    pub fn boxes() -> [Vec<[f32; 4]>; 2] {
+        [vec![[0.4989, 0.4456, 0.5957, 0.5816]], vec![[0.5151, 0.457, 0.6116, 0.5885]]]
+    }
+}
+
+/// Medians over the timed runs, in milliseconds.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct BenchReport {
+    pub runs: usize,
+    pub warmup: usize,
+    /// Denoising steps a frame.
+    pub steps: usize,
+    pub load: f64,
+    /// Decoding the input frames and Φ_V, once a prediction.
+    pub input: f64,
+    /// Stage I for one predicted frame (the mean of t = 2 and t = 3), with
+    /// Stage II's conditions and Φ_V of the drawn t = 2.
+    pub stage1: f64,
+    /// One denoising step (UNet and scheduler).
+    pub step: f64,
+    /// One decode of a latent to a frame.
+    pub decode: f64,
+    /// Stage I + every step + one decode, for one frame.
+    pub per_frame: f64,
+    /// The same with a preview decoded at every step (what the page shows).
+    pub per_frame_streamed: f64,
+    /// A whole prediction (input, both frames, previews).
+    pub total: f64,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    let n = v.len();
+    if n == 0 {
+        return f64::NAN;
+    }
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
+
+/// Times `runs` predictions after `warmup` untimed ones.
+pub fn run<C: Fn() -> f64 + Copy>(clock: C, stage1: &[u8], tokenizer: &[u8], stage2: &[u8], example: &Example,
+                                  steps: Option<usize>, warmup: usize, runs: usize) -> Result<BenchReport> {
+    if runs == 0 {
+        return Err(Error::Invalid("--runs must be at least 1".into()));
+    }
+    let mut s = Session::new(clock);
+    let load = match s.load(stage1, tokenizer, Some(stage2)) {
+        Response::Load { ms, .. } => ms,
+        Response::Error { message, .. } => return Err(Error::Invalid(format!("loading the model: {message}"))),
+        r => return Err(Error::Invalid(format!("loading the model: unexpected {r:?}"))),
+    };
+    let mut rows: Vec<[f64; 5]> = Vec::new();
+    let mut steps_run = 0;
+    for id in 0..(warmup + runs) as u32 {
+        let req = Request::Predict {
+            id,
+            frames: [
+                FrameInput::Encoded { name: "prev.png".into(), bytes: example.prev.to_vec().into() },
+                FrameInput::Encoded { name: "last.png".into(), bytes: example.last.to_vec().into() },
+            ],
+            prompt: example.prompt.into(),
+            boxes: Some(example.boxes.clone()),
+            steps,
+            seed: Some(5),
+        };
+        let mut out = s.handle(req);
+        out.extend(s.run_to_end());
+        if let Some(Response::Error { message, .. }) = out.iter().find(|r| matches!(r, Response::Error { .. })) {
+            return Err(Error::Invalid(format!("prediction failed: {message}")));
+        }
+        let n_st = out.iter().filter(|r| matches!(r, Response::Step { .. })).count();
+        let Some(Response::Prediction { timings_ms: t, steps: Some(k), .. }) = out.last() else {
+            return Err(Error::Invalid("the prediction did not finish with frames (is the second file a Stage II model?)".into()));
+        };
+        steps_run = *k;
+        if (id as usize) < warmup || n_st == 0 {
+            continue;
+        }
+        let n = n_st as f64;
+        rows.push([t.input, t.stage1 / 2.0, t.denoise / n, t.decode / n, t.total]);
+    }
+    let col = |i: usize| median(rows.iter().map(|r| r[i]).collect());
+    let (stage1, step, decode) = (col(1), col(2), col(3));
+    let k = steps_run as f64;
+    Ok(BenchReport {
+        runs,
+        warmup,
+        steps: steps_run,
+        load,
+        input: col(0),
+        stage1,
+        step,
+        decode,
+        per_frame: stage1 + k * step + decode,
+        per_frame_streamed: stage1 + k * (step + decode),
+        total: col(4),
+    })
+}
+
+impl std::fmt::Display for BenchReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        writeln!(f, "medians of {} runs after {} warm-up(s), {} denoising steps a frame, ms:", self.runs, self.warmup, self.steps)?;
+        writeln!(f, "  load {:.1}  input {:.1}  Stage I/frame {:.1}  step {:.1}  decode {:.1}", self.load, self.input,
+                 self.stage1, self.step, self.decode)?;
+        write!(f, "  per predicted frame {:.1} (streaming every step's preview: {:.1}); whole prediction {:.1}",
+               self.per_frame, self.per_frame_streamed, self.total)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::median;
+
+    #[test]
+    fn median_of_odd_and_even_counts() {
+        assert_eq!(median(vec![3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median(vec![4.0, 1.0, 2.0, 3.0]), 2.5);
+        assert!(median(vec![]).is_nan());
+    }
+}

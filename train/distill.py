@@ -1,0 +1,476 @@
+"""Distil the student that ships to the browser from the teachers (issue 6).
+The student is the same module code as the teachers with a smaller config;
+only what is slow shrinks (measured: `egopm bench`, docs/RESULTS.md).
+
+    python -m train.distill stage1          # Stage I: 2 of the teacher's 4 layers, then KD
+    python -m train.distill decoder         # the VAE decoder, narrower (the encoder is the teacher's)
+    python -m train.distill stage2 --to 0   # warm start: the small UNet outputs the teacher's ε
+    python -m train.distill stage2 --to 2   # then 2 steps along the teacher's trajectories (also --to 4, --to 1)
+    python -m train.distill all             # every part in order, skipping the finished ones
+    python -m train.distill assemble --to 2 --export F   # that Stage II with the distilled decoder
+    python -m train.distill smoke           # every part on the smoke teachers, seconds (tests)
+
+- **Stage I**: the teacher's width (Stage II reads its hidden states and
+  action embeddings, so they stay comparable), half its layers, started
+  from the teacher's blocks 0 and 3 and everything else; Φ_V, the token
+  embeddings and the action encoder frozen (the action embeddings Stage II
+  queries with are the teacher's). Loss: L_CoSMo on the data plus, at every
+  narration and <ACT> target, KL(teacher || student) of the next-token
+  distribution and the squared difference of the hidden states.
+- **Decoder**: D_student(z) against D_teacher(z) and the frame (L1 and
+  image-gradient L1) on the train split's latents, half of them perturbed
+  like a denoising step's x0; the encoder is the teacher's, so the latent
+  space is the same. No convolution at full resolution (a pixel shuffle).
+- **Stage II**, step distillation. A warm start (`--to 0`) trains the small
+  UNet and conditioner to output the teacher's ε at every timestep, on the
+  student Stage I's conditions (the teacher sees its own). Alone it samples
+  badly (docs/RESULTS.md: errors in ε at high noise are amplified ~15x in
+  x0), so `--to N` then learns N steps from the teacher's own sampling:
+  the teacher's DDIM trajectories over its 8 steps, from z_n noised as at
+  inference (`teacher_trajectories`, cached), and for each student step
+  t_i -> t_{i+1} of the N-step grid the x̃ of progressive distillation
+  (Salimans & Ho 2022: the x0 whose one DDIM step lands where the teacher's
+  8/N steps land), loss on x0 weighted by max(SNR, 1). Progressive
+  distillation halves the steps a round with the previous round as
+  teacher; here every N is taught by the teacher's trajectory directly
+  (what the rounds approximate), one run per N.
+
+Every run writes checkpoints and loss.csv under $EGOPM_CACHE/runs/student-*;
+the weights go to --export (default: the run directory).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import sys
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from .clip import ClipConfig
+from .data import Dataset
+from .runs import add_run_args, seeded_run
+from .stage1 import StageOne, StageOneConfig
+from .stage1_data import ROOT, Split, cache_dir, default_data
+from .stage1_train import cosmo_step
+from .stage2 import StageTwo, StageTwoConfig
+from .stage2_train import conditions, latents, load_module
+from .tokenizer import load as load_tokenizer
+from .vae import Vae, VaeConfig
+from .vae_train import gradient_l1, images, load_frames
+from .weights import load_weights, save_weights
+
+# the student's sizes (the teacher's config with these changes)
+STAGE1_LAYERS = [0, 3]  # teacher blocks the student's start from
+DECODER = [32, 24, 0]  # 0: no full-resolution stage, a pixel-shuffle output (train/vae.py)
+UNET = {"channels": 24, "time_dim": 96}
+SMOKE_UNET = {"channels": 8, "heads": 2, "groups": 4, "time_dim": 16}
+
+KD_WEIGHT = 1.0
+HIDDEN_WEIGHT = 1.0
+
+
+def runs_dir(name: str, smoke: bool) -> Path:
+    return cache_dir() / "runs" / (f"student-smoke-{name}" if smoke else f"student-{name}")
+
+
+def student_stage1(teacher: StageOne, layers: list[int]) -> StageOne:
+    cfg = StageOneConfig.from_dict({**json.loads(teacher.cfg.to_json()), "layers": len(layers)})
+    s = StageOne(cfg)
+    own = s.state_dict()
+    src = teacher.state_dict()
+    for k in own:
+        if k.startswith("blocks."):
+            i, rest = k.split(".", 2)[1:]
+            own[k] = src[f"blocks.{layers[int(i)]}.{rest}"].clone()
+        else:
+            own[k] = src[k].clone()
+    s.load_state_dict(own)
+    for m in (s.vision, s.token_embed, s.act_enc):
+        for p in m.parameters():
+            p.requires_grad_(False)
+    return s
+
+
+def distill_stage1(a) -> int:
+    tok = load_tokenizer()
+    teacher, t_sha = load_module(StageOne, StageOneConfig, a.stage1, "stage1")
+    layers = STAGE1_LAYERS if teacher.cfg.layers >= 4 else [0, teacher.cfg.layers - 1][: max(1, teacher.cfg.layers // 2)]
+    model = student_stage1(teacher, layers)
+    cfg = model.cfg
+    ds = Dataset(a.data)
+    log = lambda m: print(m, flush=True)
+    sp = Split(ds, a.train_split, teacher.vision, teacher.cfg, tok, t_sha, log=log)
+    out = a.out or runs_dir("stage1", a.smoke)
+    trainable = [x for x in model.parameters() if x.requires_grad]
+    run_args = {"steps": a.steps, "batch": a.batch, "lr": a.lr, "seed": a.seed, "teacher": t_sha, "layers": layers,
+                "kd": KD_WEIGHT, "hidden": HIDDEN_WEIGHT}
+    cols = ["step", "loss", "cosmo", "kl", "hidden", "lr"]
+    run, rng = seeded_run(out, model, trainable, a.seed, steps=a.steps, lr=a.lr, config_json=cfg.to_json(),
+                          run_args=run_args, columns=cols, log=log)
+    log(f"student stage1: {cfg.layers} layers of width {cfg.width} (teacher {teacher.cfg.layers}), "
+        f"{sum(x.numel() for x in trainable) / 1e6:.2f}M trainable, {a.steps} steps of {a.batch}")
+    model.train()
+    ema = None
+    while not run.done:
+        kd: list = []
+        cosmo, _ = cosmo_step(model, sp, sp.sample(rng, a.batch), rng, teacher=teacher, kd=kd)
+        kl = sum(k for k, _ in kd)
+        hid = sum(h for _, h in kd)
+        loss = cosmo + KD_WEIGHT * kl + HIDDEN_WEIGHT * hid
+        lr = run.update(loss)
+        ema = loss.item() if ema is None else 0.95 * ema + 0.05 * loss.item()
+        run.record(f"{loss.item():.5f}", f"{cosmo.item():.5f}", f"{kl.item():.5f}", f"{hid.item():.5f}", f"{lr:.6f}")
+        if run.step % 10 == 0 or run.done:
+            run.progress(f"loss {ema:.4f} (cosmo {cosmo.item():.3f} kl {kl.item():.3f} hidden {hid.item():.4f}) lr {lr:.2e}")
+        run.maybe_save(a.ckpt_every)
+    run.close()
+    model.eval()
+    export = a.export or out / "stage1.safetensors"
+    save_weights(export, model, "stage1", cfg.to_json())
+    log(f"exported {export}")
+    return 0
+
+
+def distill_decoder(a) -> int:
+    t2, _ = load_module(StageTwo, StageTwoConfig, a.stage2, "stage2")
+    tv = t2.vae
+    cfg = VaeConfig.from_dict({**json.loads(tv.cfg.to_json()), "dec_channels": a.dec_channels})
+    model = Vae(cfg)
+    model.encoder.load_state_dict(tv.encoder.state_dict())
+    for p in model.encoder.parameters():
+        p.requires_grad_(False)
+    ds = Dataset(a.data)
+    frames = load_frames(ds, a.train_split, cfg.image_size)
+    z_all = teacher_latents(ds, a, t2)
+    log = lambda m: print(m, flush=True)
+    out = a.out or runs_dir("decoder", a.smoke)
+    params = list(model.decoder.parameters())
+    run_args = {"steps": a.steps, "batch": a.batch, "lr": a.lr, "seed": a.seed, "teacher": str(a.stage2)}
+    run, rng = seeded_run(out, model, params, a.seed, steps=a.steps, lr=a.lr, config_json=cfg.to_json(),
+                          run_args=run_args, columns=["step", "loss", "teacher", "frame", "lr"], weight_decay=0.0,
+                          betas=(0.9, 0.99), log=log)
+    log(f"student decoder {cfg.dec_channels} (teacher {tv.cfg.dec_channels}): "
+        f"{sum(x.numel() for x in params) / 1e6:.3f}M parameters, {a.steps} steps of {a.batch}")
+    ema = None
+    while not run.done:
+        idx = rng.integers(0, len(frames), a.batch)
+        x = images(frames, idx)
+        with torch.no_grad():
+            z = z_all[idx].float()
+            # half the batch off the data manifold, like a denoising step's predicted x0
+            z = z + torch.randn_like(z) * 0.3 * (torch.from_numpy(rng.random(a.batch) < 0.5).float()[:, None, None, None])
+            y_t = tv.decode(z)
+        y = model.decode(z)
+        l_t = (y - y_t).abs().mean() + gradient_l1(y, y_t)
+        l_x = (y - x).abs().mean() + gradient_l1(y, x)
+        loss = l_t + 0.5 * l_x
+        lr = run.update(loss)
+        ema = loss.item() if ema is None else 0.95 * ema + 0.05 * loss.item()
+        run.record(f"{loss.item():.5f}", f"{l_t.item():.5f}", f"{l_x.item():.5f}", f"{lr:.6f}")
+        if run.step % 20 == 0 or run.done:
+            run.progress(f"loss {ema:.4f} lr {lr:.2e}")
+        run.maybe_save(a.ckpt_every)
+    run.close()
+    model.eval()
+    export = a.export or out / "vae.safetensors"
+    save_weights(export, model, "vae", cfg.to_json())
+    log(f"exported {export}")
+    return 0
+
+
+def ddim_step(sched, out: torch.Tensor, t: torch.Tensor, t_prev: torch.Tensor, z: torch.Tensor):
+    """Batched DDIM (η = 0) from t to t_prev (-1: clean) -> (z_prev, x0)."""
+    x0, eps = batched_x0(sched, out, t, z)
+    a_prev = torch.where(t_prev >= 0, sched.abar(t_prev.clamp(min=0)), torch.ones(len(t)))[:, None, None, None]
+    return a_prev.sqrt() * x0 + (1 - a_prev).sqrt() * eps, x0
+
+
+def batched_x0(sched, out, t, z):
+    a = sched.abar(t)[:, None, None, None]
+    if sched.cfg.prediction == "epsilon":
+        x0 = (z - (1 - a).sqrt() * out) / a.sqrt()
+        return x0, out
+    return a.sqrt() * z - (1 - a).sqrt() * out, a.sqrt() * out + (1 - a).sqrt() * z
+
+
+def distillation_target(sched, z_t: torch.Tensor, t: torch.Tensor, z_next: torch.Tensor, t_next: torch.Tensor):
+    """x̃ (Salimans & Ho, Algorithm 2): the x0 whose one DDIM step from
+    (z_t, t) lands on z_next at t_next (-1: clean, where x̃ = z_next)."""
+    a_t = sched.abar(t)[:, None, None, None]
+    a_n = torch.where(t_next >= 0, sched.abar(t_next.clamp(min=0)), torch.ones(len(t)))[:, None, None, None]
+    r = ((1 - a_n) / (1 - a_t)).sqrt()
+    return (z_next - r * z_t) / (a_n.sqrt() - r * a_t.sqrt())
+
+
+def grid(sched, n: int) -> list[int]:
+    """The trailing DDIM grid of n steps, then -1 (clean)."""
+    return sched.set_timesteps(n) + [-1]
+
+
+def student_stage2(teacher: StageTwo, vae: Vae, unet: dict) -> StageTwo:
+    cfg = json.loads(teacher.cfg.to_json())
+    cfg["unet"].update(unet)
+    cfg["vae"] = json.loads(vae.cfg.to_json())
+    s = StageTwo(StageTwoConfig.from_dict(cfg))
+    s.text.load_state_dict(teacher.text.state_dict())
+    s.vae.load_state_dict(vae.state_dict())
+    s.cond.load_state_dict(teacher.cond.state_dict())
+    for m in (s.text, s.vae):
+        for p in m.parameters():
+            p.requires_grad_(False)
+    return s
+
+
+def teacher_trajectories(a, ds: Dataset, t1: StageOne, t2: StageTwo, sp: Split, tok, clip_cfg, z_all, log) -> dict:
+    """The teacher's own sampling, as at inference (DDIM over its steps from
+    z_n noised to the last timestep, on its Stage I's teacher-forced
+    conditions) for --trajectories random train windows: the window, which
+    frame it draws, the box maps and z at every grid point (n, steps + 1, C,
+    s, s). Cached under $EGOPM_CACHE/features."""
+    sched, steps = t2.scheduler, t2.cfg.steps
+    key = hashlib.sha256(f"{hash_file(a.stage2)}:{hash_file(a.stage1)}:{ds.root.resolve()}:{a.train_split}:"
+                         f"{a.trajectories}:{a.seed}:{a.drop_last_map}".encode()).hexdigest()[:16]
+    path = cache_dir() / "features" / f"trajectories-{key}.pt"
+    if path.exists():
+        return torch.load(path)
+    rng = np.random.default_rng(a.seed + 1)
+    g = torch.Generator().manual_seed(a.seed + 1)
+    ts = grid(sched, steps)
+    out = {"widx": [], "second": [], "maps": [], "z": []}
+    with torch.no_grad():
+        for start in range(0, a.trajectories, 64):
+            b = min(64, a.trajectories - start)
+            widx = sp.sample(rng, b)
+            second = rng.random(b) < 0.5
+            c, fl, _, maps = conditions(t1, t2, sp, sp.windows[widx], second, tok, clip_cfg, rng, a.drop_last_map)
+            z_last = z_all[fl].float()
+            x = sched.add_noise(z_last, torch.randn(z_last.shape, generator=g), torch.full((b,), ts[0]))
+            zs = [x]
+            for i in range(steps):
+                t, t_next = torch.full((b,), ts[i]), torch.full((b,), ts[i + 1])
+                x, _ = ddim_step(sched, t2.unet(x, t, c, z_last, maps), t, t_next, x)
+                zs.append(x)
+            for k, v in [("widx", torch.from_numpy(widx)), ("second", torch.from_numpy(second)), ("maps", maps),
+                         ("z", torch.stack(zs, 1))]:
+                out[k].append(v)
+            log(f"teacher trajectories {start + b}/{a.trajectories}")
+    out = {k: torch.cat(v) for k, v in out.items()}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(out, path.with_suffix(".tmp"))
+    os.replace(path.with_suffix(".tmp"), path)
+    return out
+
+
+def distill_stage2(a) -> int:
+    tok = load_tokenizer()
+    t1, t1_sha = load_module(StageOne, StageOneConfig, a.stage1, "stage1")
+    s1, s1_sha = load_module(StageOne, StageOneConfig, a.student_stage1, "stage1")
+    t2, t2_sha = load_module(StageTwo, StageTwoConfig, a.stage2, "stage2")
+    clip_cfg = ClipConfig.from_dict(json.loads(t2.cfg.to_json())["clip"])
+    sched = t2.scheduler
+    ds = Dataset(a.data)
+    log = lambda m: print(m, flush=True)
+    sp = Split(ds, a.train_split, t1.vision, t1.cfg, tok, t1_sha, log=log)
+    z_all = teacher_latents(ds, a, t2)
+    n, teacher_steps = a.to, t2.cfg.steps
+    if n and (n > teacher_steps or teacher_steps % n):
+        raise SystemExit(f"--to {n}: the student's steps must divide the teacher's {teacher_steps}")
+    if n == 0:
+        # the teacher's VAE rides along (the UNet never runs the decoder); `assemble` puts the distilled one in
+        model = student_stage2(t2, t2.vae, SMOKE_UNET if a.smoke else UNET)
+        traj = None
+    else:
+        if a.unet == "teacher":  # the teacher's UNet and conditioner, fewer steps
+            init = a.stage2
+        else:
+            init = runs_dir("stage2-r0", a.smoke) / "stage2.safetensors"
+            if not init.exists():
+                raise SystemExit(f"--to {n} starts from the warm start: run `python -m train.distill stage2 --to 0` first ({init} is missing)")
+        model, _ = load_module(StageTwo, StageTwoConfig, init, "stage2")
+        for name, p in model.named_parameters():
+            p.requires_grad_(not name.startswith(("text.", "vae.")))
+        traj = teacher_trajectories(a, ds, t1, t2, sp, tok, clip_cfg, z_all, log)
+    cfg = StageTwoConfig.from_dict({**json.loads(model.cfg.to_json()), "steps": n or teacher_steps})
+    model.cfg = cfg
+    if n == 0 and a.unet == "teacher":
+        raise SystemExit("--unet teacher starts from the teacher itself: it needs no warm start (--to 0)")
+    out = a.out or runs_dir(stage2_run(n, a.unet), a.smoke)
+    trainable = [x for x in model.parameters() if x.requires_grad]
+    run_args = {"steps": a.steps, "batch": a.batch, "lr": a.lr, "seed": a.seed, "to": n, "unet": a.unet, "teacher": t2_sha,
+                "stage1": s1_sha, "drop_last_map": a.drop_last_map}
+    if n:
+        run_args["trajectories"] = a.trajectories
+    run, rng = seeded_run(out, model, trainable, a.seed, steps=a.steps, lr=a.lr, config_json=cfg.to_json(),
+                          run_args=run_args, columns=["step", "loss", "lr"], betas=(0.9, 0.999), warmup=a.steps // 50,
+                          log=log)
+    what = "ε of the teacher at every timestep" if not n else f"{n} steps along the teacher's {teacher_steps}-step trajectories"
+    log(f"student stage2 ({what}): {sum(x.numel() for x in trainable) / 1e6:.2f}M trainable "
+        f"(UNet {sum(x.numel() for x in model.unet.parameters()) / 1e6:.2f}M, teacher's "
+        f"{sum(x.numel() for x in t2.unet.parameters()) / 1e6:.2f}M), {a.steps} steps of {a.batch}")
+    T = sched.cfg.train_timesteps
+    if n:
+        coarse, stride = grid(sched, n), teacher_steps // n
+    ema = None
+    while not run.done:
+        b = a.batch
+        if not n:
+            W = sp.windows[sp.sample(rng, b)]
+            second = rng.random(b) < 0.5
+            state = rng.bit_generator.state  # the same box-map blanking for both models
+            c_s, fl, fn, maps = conditions(s1, model, sp, W, second, tok, clip_cfg, rng, a.drop_last_map)
+            rng.bit_generator.state = state
+            with torch.no_grad():
+                c_t, _, _, maps_t = conditions(t1, t2, sp, W, second, tok, clip_cfg, rng, a.drop_last_map)
+            z_last, z0 = z_all[fl].float(), z_all[fn].float()
+            t = torch.from_numpy(rng.integers(0, T, b))
+            z_t = sched.add_noise(z0, torch.randn_like(z0), t)
+            with torch.no_grad():
+                target = t2.unet(z_t, t, c_t, z_last, maps_t)
+            loss = F.mse_loss(model.unet(z_t, t, c_s, z_last, maps), target)
+        else:
+            r = torch.from_numpy(rng.integers(0, len(traj["widx"]), b))
+            i = rng.integers(0, n, b)
+            W = sp.windows[traj["widx"][r].numpy()]
+            c_s, fl, _, _ = conditions(s1, model, sp, W, traj["second"][r].numpy(), tok, clip_cfg)
+            maps = traj["maps"][r]
+            z_last = z_all[fl].float()
+            t, t_next = torch.tensor([coarse[j] for j in i]), torch.tensor([coarse[j + 1] for j in i])
+            z_t = traj["z"][r, torch.from_numpy(i * stride)]
+            z_next = traj["z"][r, torch.from_numpy((i + 1) * stride)]
+            x_tilde = distillation_target(sched, z_t, t, z_next, t_next)
+            a_t = sched.abar(t)[:, None, None, None]
+            w = (a_t / (1 - a_t)).clamp(min=1.0)  # truncated SNR
+            x0, _ = batched_x0(sched, model.unet(z_t, t, c_s, z_last, maps), t, z_t)
+            loss = (w * (x0 - x_tilde) ** 2).mean()
+        lr = run.update(loss)
+        ema = loss.item() if ema is None else 0.98 * ema + 0.02 * loss.item()
+        run.record(f"{loss.item():.5f}", f"{lr:.6f}")
+        if run.step % 10 == 0 or run.done:
+            run.progress(f"loss {ema:.4f} lr {lr:.2e}")
+        run.maybe_save(a.ckpt_every)
+    run.close()
+    model.eval()
+    export = a.export or out / "stage2.safetensors"
+    save_weights(export, model, "stage2", cfg.to_json())
+    log(f"exported {export} ({cfg.steps} steps)")
+    return 0
+
+
+def stage2_run(n: int, unet: str) -> str:
+    """The run directory name of a Stage II student."""
+    return "stage2-r0" if n == 0 else f"stage2-n{n}" + ("-teacher-unet" if unet == "teacher" else "")
+
+
+def hash_file(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def assemble(stage2: Path, decoder: Path, export: Path) -> int:
+    """A distilled Stage II with the distilled decoder in place of the
+    teacher's (the encoder, and so the latent space, is the same)."""
+    t2, cfg = load_weights(stage2, "stage2")
+    v, vcfg = load_weights(decoder, "vae")
+    enc = {k: x for k, x in v.items() if k.startswith("encoder.")}
+    if any(not torch.equal(x, t2[f"vae.{k}"]) for k, x in enc.items()) or len(enc) != sum(
+            k.startswith("vae.encoder.") for k in t2):
+        raise SystemExit(f"{decoder}'s encoder is not the one in {stage2}: distil the decoder from this teacher")
+    model = StageTwo(StageTwoConfig.from_dict({**cfg, "vae": vcfg}))
+    model.load_state_dict({**{k: x for k, x in t2.items() if not k.startswith("vae.")},
+                           **{f"vae.{k}": x for k, x in v.items()}})
+    save_weights(export, model.eval(), "stage2", model.cfg.to_json())
+    print(f"exported {export}: {stage2.parent.name} ({cfg['steps']} steps) with the decoder {vcfg['dec_channels']}",
+          flush=True)
+    return 0
+
+
+def teacher_latents(ds: Dataset, a, t2: StageTwo) -> torch.Tensor:
+    """E(v) of the train split by the teacher's VAE, from the cache Stage II's
+    training filled (keyed by the --vae file, which must be the teacher's)."""
+    vae, sha = load_module(Vae, VaeConfig, a.vae, "vae")
+    own = t2.vae.state_dict()
+    if vae.cfg.to_json() != t2.vae.cfg.to_json() or any(not torch.equal(v, own[k]) for k, v in vae.state_dict().items()):
+        raise SystemExit(f"{a.vae} is not the VAE inside {a.stage2}; pass the teacher's with --vae")
+    return latents(ds, a.train_split, vae, sha)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("part", choices=["stage1", "decoder", "stage2", "all", "assemble", "smoke"])
+    p.add_argument("--to", type=int, default=0, help="stage2: the student's steps (0: the ε warm start)")
+    p.add_argument("--unet", default="small", choices=["small", "teacher"],
+                   help="stage2: the student's UNet: the small config (UNET, from the --to 0 warm start) or the "
+                        "teacher's own (started from its weights)")
+    p.add_argument("--trajectories", type=int, default=3000, help="stage2 --to N: teacher trajectories to learn from")
+    p.add_argument("--data", type=Path, default=None)
+    p.add_argument("--train-split", default="train")
+    p.add_argument("--stage1", type=Path, default=ROOT / "assets/stage1.safetensors", help="the Stage I teacher")
+    p.add_argument("--stage2", type=Path, default=ROOT / "assets/stage2.safetensors", help="the Stage II teacher")
+    p.add_argument("--vae", type=Path, default=ROOT / "assets/vae.safetensors", help="the teacher's VAE (for the latent cache)")
+    p.add_argument("--student-stage1", type=Path, default=None, help="stage2: the distilled Stage I (default: its run)")
+    p.add_argument("--decoder", type=Path, default=None, help="assemble: the distilled VAE (default: its run)")
+    p.add_argument("--dec-channels", type=int, nargs=3, default=DECODER)
+    p.add_argument("--drop-last-map", type=float, default=0.2)
+    p.add_argument("--lr", type=float, default=None)
+    add_run_args(p, ckpt_every=100)
+    a = p.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    a.data = a.data or default_data()
+    a.smoke = a.part == "smoke"
+    if a.smoke:
+        return smoke(a)
+    a.student_stage1 = a.student_stage1 or runs_dir("stage1", False) / "stage1.safetensors"
+    a.decoder = a.decoder or runs_dir("decoder", False) / "vae.safetensors"
+    if a.part == "assemble":
+        d = runs_dir(stage2_run(a.to, a.unet), False)
+        return assemble(d / "stage2.safetensors", a.decoder, a.export or d / "student-stage2.safetensors")
+    if a.part == "all":
+        if a.out or a.export or a.steps:
+            raise SystemExit("`all` runs every part with its defaults; give --out/--export/--steps to one part")
+        plan = [("stage1", 0, a.student_stage1)]
+        plan += [("stage2", k, runs_dir(f"stage2-n{k}" if k else "stage2-r0", False) / "stage2.safetensors")
+                 for k in (0, 2, 1, 4)]
+        plan += [("decoder", 0, a.decoder)]
+        for part, k, done in plan:
+            if done.exists():
+                print(f"{part}{f' --to {k}' if part == 'stage2' else ''}: {done} exists, skipped", flush=True)
+                continue
+            if main([part, "--to", str(k), *argv_rest(argv)]):
+                return 1
+        return 0
+    defaults = {"stage1": (600, 24, 3e-4), "decoder": (1000, 24, 1e-3), "stage2": (1500 if a.to == 0 else 800, 24,
+                                                                               5e-4 if a.to == 0 else 2e-4)}
+    steps, batch, lr = defaults[a.part]
+    a.steps, a.batch, a.lr = a.steps or steps, a.batch or batch, a.lr or lr
+    return {"stage1": distill_stage1, "decoder": distill_decoder, "stage2": distill_stage2}[a.part](a)
+
+
+def argv_rest(argv) -> list[str]:
+    """The options given to `all`, passed on to each part."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    return [x for x in argv if x != "all"]
+
+
+def smoke(a) -> int:
+    """Every part in seconds on the given (smoke) teachers, under student-smoke-* runs."""
+    base = dict(vars(a))
+    for part, fn, extra in [("stage1", distill_stage1, {}), ("decoder", distill_decoder, {"dec_channels": [8, 8, 0]}),
+                            ("stage2", distill_stage2, {"to": 0}), ("stage2", distill_stage2, {"to": 1})]:
+        ns = argparse.Namespace(**{**base, "steps": a.steps or 3, "batch": a.batch or 4, "lr": a.lr or 1e-4,
+                                   "out": None, "export": None, "trajectories": 6, **extra})
+        ns.student_stage1 = runs_dir("stage1", True) / "stage1.safetensors"
+        ns.decoder = runs_dir("decoder", True) / "vae.safetensors"
+        if fn(ns):
+            return 1
+    n1 = runs_dir("stage2-n1", True)
+    return assemble(n1 / "stage2.safetensors", runs_dir("decoder", True) / "vae.safetensors", n1 / "student-stage2.safetensors")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
