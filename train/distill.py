@@ -46,7 +46,6 @@ import hashlib
 import json
 import os
 import sys
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -117,25 +116,16 @@ def distill_stage1(a) -> int:
     log(f"student stage1: {cfg.layers} layers of width {cfg.width} (teacher {teacher.cfg.layers}), "
         f"{sum(x.numel() for x in trainable) / 1e6:.2f}M trainable, {a.steps} steps of {a.batch}")
     model.train()
-    ema = None
     while not run.done:
         kd: list = []
         cosmo, _ = cosmo_step(model, sp, sp.sample(rng, a.batch), rng, teacher=teacher, kd=kd)
         kl = sum(k for k, _ in kd)
         hid = sum(h for _, h in kd)
         loss = cosmo + KD_WEIGHT * kl + HIDDEN_WEIGHT * hid
-        lr = run.update(loss)
-        ema = loss.item() if ema is None else 0.95 * ema + 0.05 * loss.item()
-        run.record(f"{loss.item():.5f}", f"{cosmo.item():.5f}", f"{kl.item():.5f}", f"{hid.item():.5f}", f"{lr:.6f}")
-        if run.step % 10 == 0 or run.done:
-            run.progress(f"loss {ema:.4f} (cosmo {cosmo.item():.3f} kl {kl.item():.3f} hidden {hid.item():.4f}) lr {lr:.2e}")
-        run.maybe_save(a.ckpt_every)
-    run.close()
-    model.eval()
-    export = a.export or out / "stage1.safetensors"
-    save_weights(export, model, "stage1", cfg.to_json())
-    log(f"exported {export}")
-    return 0
+        run.train_step(loss, f"{cosmo.item():.5f}", f"{kl.item():.5f}", f"{hid.item():.5f}", smoothing=0.95,
+                       ckpt_every=a.ckpt_every,
+                       note=f" (cosmo {cosmo.item():.3f} kl {kl.item():.3f} hidden {hid.item():.4f})")
+    return finish(run, model, a.export or out / "stage1.safetensors", "stage1", cfg.to_json(), log)
 
 
 def distill_decoder(a) -> int:
@@ -158,7 +148,6 @@ def distill_decoder(a) -> int:
                           betas=(0.9, 0.99), log=log)
     log(f"student decoder {cfg.dec_channels} (teacher {tv.cfg.dec_channels}): "
         f"{sum(x.numel() for x in params) / 1e6:.3f}M parameters, {a.steps} steps of {a.batch}")
-    ema = None
     while not run.done:
         idx = rng.integers(0, len(frames), a.batch)
         x = images(frames, idx)
@@ -171,18 +160,9 @@ def distill_decoder(a) -> int:
         l_t = (y - y_t).abs().mean() + gradient_l1(y, y_t)
         l_x = (y - x).abs().mean() + gradient_l1(y, x)
         loss = l_t + 0.5 * l_x
-        lr = run.update(loss)
-        ema = loss.item() if ema is None else 0.95 * ema + 0.05 * loss.item()
-        run.record(f"{loss.item():.5f}", f"{l_t.item():.5f}", f"{l_x.item():.5f}", f"{lr:.6f}")
-        if run.step % 20 == 0 or run.done:
-            run.progress(f"loss {ema:.4f} lr {lr:.2e}")
-        run.maybe_save(a.ckpt_every)
-    run.close()
-    model.eval()
-    export = a.export or out / "vae.safetensors"
-    save_weights(export, model, "vae", cfg.to_json())
-    log(f"exported {export}")
-    return 0
+        run.train_step(loss, f"{l_t.item():.5f}", f"{l_x.item():.5f}", smoothing=0.95, every=20,
+                       ckpt_every=a.ckpt_every)
+    return finish(run, model, a.export or out / "vae.safetensors", "vae", cfg.to_json(), log)
 
 
 def ddim_step(sched, out: torch.Tensor, t: torch.Tensor, t_prev: torch.Tensor, z: torch.Tensor):
@@ -317,7 +297,6 @@ def distill_stage2(a) -> int:
     T = sched.cfg.train_timesteps
     if n:
         coarse, stride = grid(sched, n), teacher_steps // n
-    ema = None
     while not run.done:
         b = a.batch
         if not n:
@@ -349,17 +328,16 @@ def distill_stage2(a) -> int:
             w = (a_t / (1 - a_t)).clamp(min=1.0)  # truncated SNR
             x0, _ = batched_x0(sched, model.unet(z_t, t, c_s, z_last, maps), t, z_t)
             loss = (w * (x0 - x_tilde) ** 2).mean()
-        lr = run.update(loss)
-        ema = loss.item() if ema is None else 0.98 * ema + 0.02 * loss.item()
-        run.record(f"{loss.item():.5f}", f"{lr:.6f}")
-        if run.step % 10 == 0 or run.done:
-            run.progress(f"loss {ema:.4f} lr {lr:.2e}")
-        run.maybe_save(a.ckpt_every)
+        run.train_step(loss, ckpt_every=a.ckpt_every)
+    return finish(run, model, a.export or out / "stage2.safetensors", "stage2", cfg.to_json(), log,
+                  f" ({cfg.steps} steps)")
+
+
+def finish(run, model, export: Path, kind: str, config_json: str, log, what: str = "") -> int:
+    """Closes the run and exports the weights."""
     run.close()
-    model.eval()
-    export = a.export or out / "stage2.safetensors"
-    save_weights(export, model, "stage2", cfg.to_json())
-    log(f"exported {export} ({cfg.steps} steps)")
+    save_weights(export, model.eval(), kind, config_json)
+    log(f"exported {export}{what}")
     return 0
 
 

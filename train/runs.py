@@ -29,6 +29,7 @@ class Run:
         self.sched = torch.optim.lr_scheduler.LambdaLR(
             self.opt, lambda s: min(1.0, (s + 1) / w) * 0.5 * (1 + math.cos(math.pi * min(s, steps) / steps)))
         self.step = 0
+        self.ema: float | None = None  # the smoothed loss of progress lines
         self.ckpt = self.out / "checkpoint.pt"
         if self.ckpt.exists():
             st = torch.load(self.ckpt, weights_only=False)
@@ -64,6 +65,19 @@ class Run:
         self.opt.step()
         self.sched.step()
         self.step += 1
+        return lr
+
+    def train_step(self, loss: torch.Tensor, *values: str, smoothing: float = 0.98, every: int = 10,
+                   ckpt_every: int = 100, note: str = "") -> float:
+        """`update`, the loss.csv row (loss, `values`, lr), a progress line every
+        `every` steps with the smoothed loss and `note`, and the checkpoint."""
+        lr = self.update(loss)
+        v = loss.item()
+        self.ema = v if self.ema is None else smoothing * self.ema + (1 - smoothing) * v
+        self.record(f"{v:.5f}", *values, f"{lr:.6f}")
+        if self.step % every == 0 or self.done:
+            self.progress(f"loss {self.ema:.4f}{note} lr {lr:.2e}")
+        self.maybe_save(ckpt_every)
         return lr
 
     def record(self, *values) -> None:

@@ -205,7 +205,6 @@ def main(argv=None) -> int:
                           log=log)
     log(f"stage2-{a.config}: {sum(x.numel() for x in trainable) / 1e6:.2f}M trainable parameters, {steps} steps of {bsz}")
     T = s2.scheduler.cfg.train_timesteps
-    ema = None
     while not run.done:
         W = sp.windows[sp.sample(rng, bsz)]
         second = rng.random(bsz) < 0.5
@@ -215,12 +214,7 @@ def main(argv=None) -> int:
         t = torch.from_numpy(rng.integers(0, T, bsz))
         z_t = s2.scheduler.add_noise(z0, noise, t)
         loss = F.mse_loss(s2.unet(z_t, t, c, z_last, maps), s2.scheduler.target(z0, noise, t))
-        lr = run.update(loss)
-        ema = loss.item() if ema is None else 0.98 * ema + 0.02 * loss.item()
-        run.record(f"{loss.item():.5f}", f"{lr:.6f}")
-        if run.step % 10 == 0 or run.done:
-            run.progress(f"loss {ema:.4f} lr {lr:.2e}")
-        run.maybe_save(a.ckpt_every)
+        run.train_step(loss, ckpt_every=a.ckpt_every)
     run.close()
     s2.eval()
     save_weights(export, s2, "stage2", cfg.to_json())
