@@ -196,3 +196,75 @@ pub fn var_builder(bytes: &[u8]) -> Result<VarBuilder<'static>> {
     let tensors = candle_core::safetensors::load_buffer(bytes, &Device::Cpu)?;
     Ok(VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu))
 }
+
+/// A 3x3 convolution with padding 1, the UNet's and the VAE's. Stride 1
+/// (all but the encoder's downsamplings) runs as one matmul of the weights
+/// (cout, cin·9) with an im2col matrix built from whole-row copies; candle's
+/// own conv builds that matrix element by element, which measured 2–4x
+/// slower at these sizes (docs/RESULTS.md, "The shipped student"). Stride 2
+/// is candle's conv. The same weights either way (`weight`, `bias`), and the
+/// same result to float rounding (`crate/tests/conv.rs`).
+#[derive(Debug, Clone)]
+pub struct Conv3 {
+    conv: candle_nn::Conv2d,
+    /// (cout, cin·9) and (cout, 1), for stride 1.
+    fast: Option<(Tensor, Tensor)>,
+}
+
+impl Conv3 {
+    pub fn new(cin: usize, cout: usize, stride: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+        let cfg = candle_nn::Conv2dConfig { padding: 1, stride, ..Default::default() };
+        let conv = candle_nn::conv2d(cin, cout, 3, cfg, vb)?;
+        let fast = if stride == 1 {
+            let b = conv.bias().cloned().unwrap_or(Tensor::zeros(cout, conv.weight().dtype(), conv.weight().device())?);
+            Some((conv.weight().reshape((cout, cin * 9))?.contiguous()?, b.reshape((cout, 1))?))
+        } else {
+            None
+        };
+        Ok(Conv3 { conv, fast })
+    }
+
+    /// candle's convolution, the reference the fast path is tested against.
+    pub fn reference(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        self.conv.forward(x)
+    }
+}
+
+impl Module for Conv3 {
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let Some((w, b)) = &self.fast else { return self.conv.forward(x) };
+        let (n, cin, h, wd) = x.dims4()?;
+        if cin * 9 != w.dim(1)? || x.dtype() != DType::F32 || h == 0 || wd == 0 {
+            return self.conv.forward(x);
+        }
+        let hw = h * wd;
+        let xv = x.flatten_all()?.to_vec1::<f32>()?;
+        let mut outs = Vec::with_capacity(n);
+        for img in xv.chunks_exact(cin * hw) {
+            let mut col = vec![0f32; cin * 9 * hw];
+            for ci in 0..cin {
+                let plane = &img[ci * hw..][..hw];
+                for k in 0..9 {
+                    let (ky, kx) = (k / 3, k % 3);
+                    let row = &mut col[(ci * 9 + k) * hw..][..hw];
+                    for y in 0..h {
+                        let sy = y + ky;
+                        if sy == 0 || sy > h {
+                            continue; // the zero padding above and below
+                        }
+                        let src = &plane[(sy - 1) * wd..][..wd];
+                        let dst = &mut row[y * wd..][..wd];
+                        match kx {
+                            0 => dst[1..].copy_from_slice(&src[..wd - 1]),
+                            1 => dst.copy_from_slice(src),
+                            _ => dst[..wd - 1].copy_from_slice(&src[1..]),
+                        }
+                    }
+                }
+            }
+            let col = Tensor::from_vec(col, (cin * 9, hw), x.device())?;
+            outs.push(w.matmul(&col)?.broadcast_add(b)?);
+        }
+        Tensor::stack(&outs, 0)?.reshape((n, w.dim(0)?, h, wd))
+    }
+}

@@ -9,7 +9,9 @@
 //! cross-attention to C, MLP).
 
 use candle_core::{DType, Device, Module, Result, Tensor};
-use candle_nn::{conv2d, group_norm, layer_norm, linear, Conv2d, Conv2dConfig, GroupNorm, LayerNorm, Linear, VarBuilder};
+use candle_nn::{conv2d, group_norm, layer_norm, linear, Conv2d, GroupNorm, LayerNorm, Linear, VarBuilder};
+
+use crate::nn::Conv3;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result as EgoResult};
@@ -104,17 +106,17 @@ pub fn timestep_embedding(t: &[f32], dim: usize, device: &Device) -> Result<Tens
     Tensor::from_vec(v, (t.len(), dim), device)
 }
 
-fn conv3(cin: usize, cout: usize, stride: usize, vb: VarBuilder) -> Result<Conv2d> {
-    conv2d(cin, cout, 3, Conv2dConfig { padding: 1, stride, ..Default::default() }, vb)
+fn conv3(cin: usize, cout: usize, stride: usize, vb: VarBuilder) -> Result<Conv3> {
+    Conv3::new(cin, cout, stride, vb)
 }
 
 #[derive(Debug, Clone)]
 pub struct ResBlock {
     norm1: GroupNorm,
-    conv1: Conv2d,
+    conv1: Conv3,
     time: Linear,
     norm2: GroupNorm,
-    conv2: Conv2d,
+    conv2: Conv3,
     skip: Option<Conv2d>,
 }
 
@@ -211,9 +213,9 @@ impl TransformerBlock {
 pub struct Unet {
     time_fc1: Linear,
     time_fc2: Linear,
-    conv_in: Conv2d,
+    conv_in: Conv3,
     down0: ResBlock,
-    downsample: Conv2d,
+    downsample: Conv3,
     down1: ResBlock,
     down1_attn: TransformerBlock,
     mid1: ResBlock,
@@ -221,10 +223,10 @@ pub struct Unet {
     mid2: ResBlock,
     up1: ResBlock,
     up1_attn: TransformerBlock,
-    upsample: Conv2d,
+    upsample: Conv3,
     up0: ResBlock,
     norm_out: GroupNorm,
-    conv_out: Conv2d,
+    conv_out: Conv3,
     pub cfg: UnetConfig,
 }
 

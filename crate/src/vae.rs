@@ -10,7 +10,9 @@
 //! `encode` returns the scaled latent mean; `decode` undoes the scaling.
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{conv2d, Conv2d, Conv2dConfig, VarBuilder};
+use candle_nn::VarBuilder;
+
+use crate::nn::Conv3;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result as EgoResult};
@@ -57,15 +59,15 @@ impl VaeConfig {
     }
 }
 
-fn conv(cin: usize, cout: usize, stride: usize, vb: VarBuilder) -> Result<Conv2d> {
-    conv2d(cin, cout, 3, Conv2dConfig { padding: 1, stride, ..Default::default() }, vb)
+fn conv(cin: usize, cout: usize, stride: usize, vb: VarBuilder) -> Result<Conv3> {
+    Conv3::new(cin, cout, stride, vb)
 }
 
 /// x + conv2(silu(conv1(silu(x)))).
 #[derive(Debug, Clone)]
 pub struct ResBlock {
-    conv1: Conv2d,
-    conv2: Conv2d,
+    conv1: Conv3,
+    conv2: Conv3,
 }
 
 impl ResBlock {
@@ -83,13 +85,13 @@ impl Module for ResBlock {
 /// E.
 #[derive(Debug, Clone)]
 pub struct Encoder {
-    conv_in: Conv2d,
+    conv_in: Conv3,
     block0: ResBlock,
-    down1: Conv2d,
+    down1: Conv3,
     block1: ResBlock,
-    down2: Conv2d,
+    down2: Conv3,
     block2: ResBlock,
-    conv_out: Conv2d,
+    conv_out: Conv3,
 }
 
 impl Encoder {
@@ -121,13 +123,13 @@ impl Encoder {
 /// D.
 #[derive(Debug, Clone)]
 pub struct Decoder {
-    conv_in: Conv2d,
+    conv_in: Conv3,
     block0: ResBlock,
-    up1: Conv2d,
+    up1: Conv3,
     block1: ResBlock,
     /// The full-resolution stage (up2, block2), absent for a pixel-shuffle output.
-    full: Option<(Conv2d, ResBlock)>,
-    conv_out: Conv2d,
+    full: Option<(Conv3, ResBlock)>,
+    conv_out: Conv3,
 }
 
 impl Decoder {
