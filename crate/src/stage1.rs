@@ -457,7 +457,11 @@ impl StageOne {
 
     /// Loads a Stage I weight file from its bytes (config and checksum checked).
     pub fn from_bytes(bytes: &[u8], name: &str) -> Result<Self> {
-        let wf = WeightFile::parse(bytes, name, Self::KIND)?;
+        Self::from_weights(&WeightFile::parse(bytes, name, Self::KIND)?, name)
+    }
+
+    /// From a parsed (checked) weight file.
+    pub fn from_weights(wf: &WeightFile, name: &str) -> Result<Self> {
         let cfg: StageOneConfig = wf.config(name)?;
         StageOne::new(&cfg, wf.var_builder(&Device::Cpu)?)
     }

@@ -145,7 +145,11 @@ impl StageTwo {
     }
 
     pub fn from_bytes(bytes: &[u8], name: &str) -> Result<Self> {
-        let wf = crate::weights::WeightFile::parse(bytes, name, Self::KIND)?;
+        Self::from_weights(&crate::weights::WeightFile::parse(bytes, name, Self::KIND)?, name)
+    }
+
+    /// From a parsed (checked) weight file.
+    pub fn from_weights(wf: &crate::weights::WeightFile, name: &str) -> Result<Self> {
         let cfg: StageTwoConfig = wf.config(name)?;
         StageTwo::new(&cfg, wf.var_builder(&Device::Cpu)?)
     }

@@ -166,6 +166,18 @@ fn predict_before_load_and_broken_weights_say_so() {
 }
 
 #[test]
+fn the_shipped_weights_refuse_another_tokenizer() {
+    // the same vocabulary, other bytes: the header's tokenizer SHA-256 no longer matches
+    let mut s = Session::new(clock as fn() -> f64);
+    let mut tok = read("assets/tokenizer.json");
+    tok.push(b'\n');
+    let r = s.load(&read("assets/student/stage1.safetensors"), &tok, Some(&read("assets/student/stage2.safetensors")));
+    let Response::Error { kind: ErrorKind::Load, message, .. } = &r else { panic!("{r:?}") };
+    assert!(message.contains("tokenizer"), "{message}");
+    assert!(s.models().is_none());
+}
+
+#[test]
 fn shipped_stage1_predicts_in_one_message_without_stage2() {
     let mut s = Session::new(clock as fn() -> f64);
     let r = s.load(&read("assets/student/stage1.safetensors"), &read("assets/tokenizer.json"), None);

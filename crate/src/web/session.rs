@@ -28,14 +28,20 @@ pub struct Models {
 
 impl Models {
     pub fn from_bytes(stage1: &[u8], tokenizer: &[u8], stage2: Option<&[u8]>) -> Result<Self> {
-        crate::weights::WeightFile::parse(stage1, "stage1", StageOne::KIND)?.check_tokenizer(tokenizer, "stage1")?;
-        if let Some(b) = stage2 {
-            crate::weights::WeightFile::parse(b, "stage2", StageTwo::KIND)?.check_tokenizer(tokenizer, "stage2")?;
-        }
-        let s1 = StageOne::from_bytes(stage1, "stage1")?;
+        use crate::weights::WeightFile;
+        let wf1 = WeightFile::parse(stage1, "stage1", StageOne::KIND)?;
+        wf1.check_tokenizer(tokenizer, "stage1")?;
+        let s1 = StageOne::from_weights(&wf1, "stage1")?;
         let tok = TextTokenizer::from_bytes(tokenizer)?;
         s1.check_tokenizer(&tok)?;
-        let s2 = stage2.map(|b| StageTwo::from_bytes(b, "stage2")).transpose()?;
+        let s2 = match stage2 {
+            Some(b) => {
+                let wf2 = WeightFile::parse(b, "stage2", StageTwo::KIND)?;
+                wf2.check_tokenizer(tokenizer, "stage2")?;
+                Some(StageTwo::from_weights(&wf2, "stage2")?)
+            }
+            None => None,
+        };
         if let Some(s2) = &s2 {
             if s2.cfg.vae.image_size != s1.cfg.clip.image_size {
                 return Err(Error::Invalid(format!(
