@@ -1,8 +1,10 @@
 // The wasm half of the benchmark (scripts/bench.sh runs both halves): loads
 // pkg/ (the release build, simd128) in headless Chromium, hands it the model
-// files and the push example, and prints the report of `egopm::bench`
+// files and an example window of assets/examples/examples.json (--example ID,
+// default push, as `egopm bench`), and prints the report of `egopm::bench`
 // (medians per stage, one thread: the page's wasm has no threads) as JSON.
-//   node bench/wasm.mjs STAGE1 STAGE2 [--steps N] [--warmup N] [--runs N]
+//   node bench/wasm.mjs STAGE1 STAGE2 [--example ID] [--steps N] [--warmup N] [--runs N]
+import fs from 'node:fs';
 import path from 'node:path';
 import { fileURLToPath } from 'node:url';
 import { chromium } from '../tests/e2e/node_modules/playwright-core/index.mjs';
@@ -16,11 +18,18 @@ const opt = (name, dflt) => {
   const v = args.splice(i, 2)[1];
   return v === undefined ? dflt : Number(v);
 };
+const exampleId = (() => {
+  const i = args.indexOf('--example');
+  return i < 0 ? 'push' : args.splice(i, 2)[1];
+})();
 const steps = opt('--steps', null);
 const warmup = opt('--warmup', 2);
 const runs = opt('--runs', 7);
 const [stage1 = 'assets/student/stage1.safetensors', stage2 = 'assets/student/stage2.safetensors'] = args;
 const rel = (p) => '/' + path.relative(ROOT, path.resolve(p)).split(path.sep).join('/');
+const example = JSON.parse(fs.readFileSync(path.join(ROOT, 'assets/examples/examples.json'), 'utf8'))
+  .examples.find((e) => e.id === exampleId);
+if (!example) throw new Error(`no example ${exampleId} in assets/examples/examples.json`);
 for (const p of [stage1, stage2]) {
   if (rel(p).startsWith('/..')) throw new Error(`${p}: the model files must lie inside the repository (it is served)`);
 }
@@ -34,7 +43,7 @@ try {
   const page = await browser.newPage();
   page.on('console', (m) => m.type() === 'error' && console.error(m.text()));
   await page.goto(server.origin + '/__bench.html');
-  const report = await page.evaluate(async ({ files, steps, warmup, runs }) => {
+  const report = await page.evaluate(async ({ files, prompt, boxes, steps, warmup, runs }) => {
     const egopm = await import('/pkg/egopm.js');
     await egopm.default();
     const get = async (u) => {
@@ -43,12 +52,10 @@ try {
       return new Uint8Array(await r.arrayBuffer());
     };
     const [s1, tok, s2, prev, last] = await Promise.all(files.map(get));
-    const boxes = JSON.stringify([[[0.4989, 0.4456, 0.5957, 0.5816]], [[0.5151, 0.457, 0.6116, 0.5885]]]);
-    return JSON.parse(egopm.bench(s1, tok, s2, prev, last, 'push the puck to the goal', boxes, steps ?? undefined,
-      warmup, runs));
-  }, { files: [rel(stage1), '/assets/tokenizer.json', rel(stage2), '/assets/examples/push-t0.png',
-    '/assets/examples/push-t1.png'], steps, warmup, runs });
-  console.log(JSON.stringify({ ...report, threads: 1, where: 'wasm', browser: browser.version(), stage1_file: stage1,
+    return JSON.parse(egopm.bench(s1, tok, s2, prev, last, prompt, boxes, steps ?? undefined, warmup, runs));
+  }, { files: [rel(stage1), '/assets/tokenizer.json', rel(stage2), ...example.frames.map((f) => `/assets/examples/${f}`)],
+    prompt: example.prompt, boxes: JSON.stringify(example.boxes.map((b) => [b])), steps, warmup, runs });
+  console.log(JSON.stringify({ ...report, example: exampleId, threads: 1, where: 'wasm', browser: browser.version(), stage1_file: stage1,
     stage2_file: stage2 }));
 } finally {
   await browser.close();

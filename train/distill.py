@@ -3,11 +3,12 @@ The student is the same module code as the teachers with a smaller config;
 only what is slow shrinks (measured: `egopm bench`, docs/RESULTS.md).
 
     python -m train.distill stage1          # Stage I: 2 of the teacher's 4 layers, then KD
-    python -m train.distill decoder         # the VAE decoder, narrower (the encoder is the teacher's)
-    python -m train.distill stage2 --to 0   # warm start: the small UNet outputs the teacher's ε
-    python -m train.distill stage2 --to 2   # then 2 steps along the teacher's trajectories (also --to 4, --to 1)
-    python -m train.distill all             # every part in order, skipping the finished ones
-    python -m train.distill assemble --to 2 --export F   # that Stage II with the distilled decoder
+    python -m train.distill stage2 --to 2   # the teacher's UNet, 2 steps along its own trajectories (also --to 1)
+    python -m train.distill decoder         # the VAE decoder, no full-resolution stage (the encoder is the teacher's)
+    python -m train.distill assemble --to 2 # that Stage II with the distilled decoder (--export F)
+    python -m train.distill all             # the four above in order, skipping finished parts: the shipped pair in f32
+    python -m train.distill stage2 --to 0 --unet small                 # the small UNet's ε warm start, then
+    python -m train.distill stage2 --to 2 --unet small                 # its trajectory distillation (a negative result)
     python -m train.distill smoke           # every part on the smoke teachers, seconds (tests)
 
 - **Stage I**: the teacher's width (Stage II reads its hidden states and
@@ -67,7 +68,7 @@ from .weights import load_weights, save_weights
 
 # the student's sizes (the teacher's config with these changes)
 STAGE1_LAYERS = [0, 3]  # teacher blocks the student's start from
-DECODER = [32, 24, 0]  # 0: no full-resolution stage, a pixel-shuffle output (train/vae.py)
+DECODER = [64, 32, 0]  # 0: no full-resolution stage, a pixel-shuffle output (train/vae.py)
 UNET = {"channels": 24, "time_dim": 96}
 SMOKE_UNET = {"channels": 8, "heads": 2, "groups": 4, "time_dim": 16}
 
@@ -382,9 +383,9 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("part", choices=["stage1", "decoder", "stage2", "all", "assemble", "smoke"])
     p.add_argument("--to", type=int, default=0, help="stage2: the student's steps (0: the ε warm start)")
-    p.add_argument("--unet", default="small", choices=["small", "teacher"],
-                   help="stage2: the student's UNet: the small config (UNET, from the --to 0 warm start) or the "
-                        "teacher's own (started from its weights)")
+    p.add_argument("--unet", default="teacher", choices=["small", "teacher"],
+                   help="stage2: the student's UNet: the teacher's own (started from its weights; shipped) or the "
+                        "small config UNET (from the --to 0 warm start; did not learn to sample, docs/RESULTS.md)")
     p.add_argument("--trajectories", type=int, default=3000, help="stage2 --to N: teacher trajectories to learn from")
     p.add_argument("--data", type=Path, default=None)
     p.add_argument("--train-split", default="train")
@@ -411,19 +412,19 @@ def main(argv=None) -> int:
     if a.part == "all":
         if a.out or a.export or a.steps:
             raise SystemExit("`all` runs every part with its defaults; give --out/--export/--steps to one part")
-        plan = [("stage1", 0, a.student_stage1)]
-        plan += [("stage2", k, runs_dir(f"stage2-n{k}" if k else "stage2-r0", False) / "stage2.safetensors")
-                 for k in (0, 2, 1, 4)]
-        plan += [("decoder", 0, a.decoder)]
-        for part, k, done in plan:
+        plan = [("stage1", [], a.student_stage1),
+                ("stage2", ["--to", "2"], runs_dir(stage2_run(2, a.unet), False) / "stage2.safetensors"),
+                ("decoder", [], a.decoder)]
+        for part, extra, done in plan:
             if done.exists():
-                print(f"{part}{f' --to {k}' if part == 'stage2' else ''}: {done} exists, skipped", flush=True)
+                print(f"{part} {' '.join(extra)}: {done} exists, skipped", flush=True)
                 continue
-            if main([part, "--to", str(k), *argv_rest(argv)]):
+            if main([part, *extra, *argv_rest(argv)]):
                 return 1
-        return 0
-    defaults = {"stage1": (600, 24, 3e-4), "decoder": (1000, 24, 1e-3), "stage2": (1500 if a.to == 0 else 800, 24,
-                                                                               5e-4 if a.to == 0 else 2e-4)}
+        return main(["assemble", "--to", "2", *argv_rest(argv)])
+    small = a.unet == "small"
+    defaults = {"stage1": (600, 24, 3e-4), "decoder": (1500, 24, 1e-3),
+                "stage2": (1500, 24, 5e-4) if a.to == 0 else (800, 24, 2e-4) if small else (400, 24, 1e-4)}
     steps, batch, lr = defaults[a.part]
     a.steps, a.batch, a.lr = a.steps or steps, a.batch or batch, a.lr or lr
     return {"stage1": distill_stage1, "decoder": distill_decoder, "stage2": distill_stage2}[a.part](a)
@@ -439,7 +440,8 @@ def smoke(a) -> int:
     """Every part in seconds on the given (smoke) teachers, under student-smoke-* runs."""
     base = dict(vars(a))
     for part, fn, extra in [("stage1", distill_stage1, {}), ("decoder", distill_decoder, {"dec_channels": [8, 8, 0]}),
-                            ("stage2", distill_stage2, {"to": 0}), ("stage2", distill_stage2, {"to": 1})]:
+                            ("stage2", distill_stage2, {"to": 0, "unet": "small"}),
+                            ("stage2", distill_stage2, {"to": 1, "unet": "small"})]:
         ns = argparse.Namespace(**{**base, "steps": a.steps or 3, "batch": a.batch or 4, "lr": a.lr or 1e-4,
                                    "out": None, "export": None, "trajectories": 6, **extra})
         ns.student_stage1 = runs_dir("stage1", True) / "stage1.safetensors"

@@ -1,4 +1,4 @@
-//! Per-stage timings of a model on the shipped push example, the same
+//! Per-stage timings of a model on one of the shipped examples, the same
 //! code natively (`egopm bench`) and in the browser (`scripts/bench.sh`
 //! runs both): loads the files from bytes, runs warm-ups, then several
 //! predictions through the worker's [`Session`], and reports the median of
@@ -14,22 +14,13 @@ use crate::error::{Error, Result};
 use crate::web::protocol::{FrameInput, Request, Response};
 use crate::web::session::Session;
 
-/// The example every benchmark predicts (the files under `assets/examples/`).
+/// What a benchmark predicts: one of `assets/examples/examples.json`'s
+/// windows (its two frames' bytes, prompt and one box a frame).
 pub struct Example<'a> {
     pub prev: &'a [u8],
     pub last: &'a [u8],
     pub prompt: &'a str,
     pub boxes: [Vec<[f32; 4]>; 2],
-}
-
-impl Example<'_> {
-    pub const PREV: &'static str = "assets/examples/push-t0.png";
-    pub const LAST: &'static str = "assets/examples/push-t1.png";
-    pub const PROMPT: &'static str = "push the puck to the goal";
-
-    pub fn boxes() -> [Vec<[f32; 4]>; 2] {
-        [vec![[0.4989, 0.4456, 0.5957, 0.5816]], vec![[0.5151, 0.457, 0.6116, 0.5885]]]
-    }
 }
 
 /// Medians over the timed runs, in milliseconds.

@@ -262,3 +262,21 @@ fn eval_stage2_writes_table_sheet_and_steering() {
     assert!(image::open(&sheet).unwrap().width() > 6 * 192);
     assert!(image::open(&steer).unwrap().height() > 192);
 }
+
+#[test]
+fn bench_times_the_shipped_student_per_stage() {
+    let r = |p: &str| root().join(p).to_str().unwrap().to_string();
+    let (s1, s2, tok, ex) = (r("assets/student/stage1.safetensors"), r("assets/student/stage2.safetensors"),
+                             r("assets/tokenizer.json"), r("assets/examples"));
+    let o = egopm(&["bench", "--stage1", &s1, "--stage2", &s2, "--tokenizer", &tok, "--examples", &ex, "--example", "door-open",
+                    "--runs", "1", "--warmup", "0", "--json"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(j["steps"], 2, "the student's own step count");
+    let f = |k: &str| j[k].as_f64().unwrap();
+    assert!(f("stage1") > 0.0 && f("step") > 0.0 && f("decode") > 0.0, "{j}");
+    let want = f("stage1") + 2.0 * f("step") + f("decode");
+    assert!((f("per_frame") - want).abs() < 1e-6 && f("per_frame_streamed") > f("per_frame") && f("total") > f("per_frame"), "{j}");
+    let o = egopm(&["bench", "--stage1", &s1, "--stage2", &s2, "--tokenizer", &tok, "--examples", &ex, "--example", "nope"]);
+    assert!(!o.status.success() && text(&o).contains("no example `nope`"), "{}", text(&o));
+}

@@ -81,3 +81,20 @@ def test_one_ddim_step_to_the_distillation_target_lands_on_the_two_step_result()
     got, x0 = distill.ddim_step(sched, eps, t, t_next, z_t)
     assert torch.allclose(x0, x_tilde, atol=1e-4)
     assert torch.allclose(got, z_next, atol=1e-4)
+
+
+def test_flops_counts_every_part_and_each_step():
+    """train/flops.py on the parity fixtures: every part does work, and each
+    denoising step adds one UNet pass."""
+    from train import flops
+    from train.stage1 import StageOne, StageOneConfig
+    from train.stage2 import StageTwo, StageTwoConfig
+    from train.stage2_train import load_module
+
+    s1, _ = load_module(StageOne, StageOneConfig, parity.FIXTURES / "stage1_tiny_cosmo.safetensors", "stage1")
+    s2, _ = load_module(StageTwo, StageTwoConfig, parity.FIXTURES / "stage2_tiny.safetensors", "stage2")
+    a, b = flops.measure(s1, s2, 2, 5), flops.measure(s1, s2, 4, 5)
+    for k in ["stage1", "phi_v", "cond", "unet_step", "decode", "encode", "psi"]:
+        assert a[f"gflop_{k}"] > 0, k
+    assert abs(b["gflop_per_frame"] - a["gflop_per_frame"] - 2 * a["gflop_unet_step"]) < 1e-9
+    assert a["params_stage1"] == sum(p.numel() for p in s1.parameters())

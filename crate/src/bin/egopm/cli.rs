@@ -37,7 +37,7 @@ enum Command {
     /// to the manifest, size and SHA-256): `egopm manifest` rewrites
     /// assets/model.json from the shipped files.
     Manifest(ManifestArgs),
-    /// Time a model per stage on the push example (assets/examples): load,
+    /// Time a model per stage on an example window (assets/examples): load,
     /// warm-up runs, then the median of each stage over --runs predictions.
     /// The wasm counterpart runs in headless Chromium: scripts/bench.sh.
     Bench(BenchArgs),
@@ -58,6 +58,11 @@ struct BenchArgs {
     stage2: PathBuf,
     #[arg(long, default_value = "assets/tokenizer.json")]
     tokenizer: PathBuf,
+    /// The example window to predict (an `id` of EXAMPLES/examples.json).
+    #[arg(long, default_value = "push")]
+    example: String,
+    #[arg(long, default_value = "assets/examples")]
+    examples: PathBuf,
     /// Denoising steps a frame (default: the model's own).
     #[arg(long)]
     steps: Option<usize>,
@@ -96,11 +101,25 @@ fn bench(a: BenchArgs) -> Result<()> {
     }
     let start = std::time::Instant::now();
     let clock = move || start.elapsed().as_secs_f64() * 1e3;
+    let dir = a.examples.as_path();
+    let file = dir.join("examples.json");
+    let name = file.display().to_string();
+    let list: serde_json::Value = serde_json::from_slice(&read(&file)?).map_err(|e| Error::Format { file: name.clone(), msg: e.to_string() })?;
+    let e = list["examples"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .find(|e| e["id"] == a.example.as_str())
+        .ok_or_else(|| Error::Invalid(format!("no example `{}` in {name}", a.example)))?;
+    let bad = || Error::Format { file: name.clone(), msg: format!("example `{}` lacks frames, prompt or boxes", a.example) };
+    let frame = |k: usize| e["frames"][k].as_str().ok_or_else(bad).and_then(|f| read(&dir.join(f)));
+    let boxes: [[f32; 4]; 2] = serde_json::from_value(e["boxes"].clone()).map_err(|_| bad())?;
+    let (prev, last) = (frame(0)?, frame(1)?);
     let ex = egopm::bench::Example {
-        prev: &read(std::path::Path::new(egopm::bench::Example::PREV))?,
-        last: &read(std::path::Path::new(egopm::bench::Example::LAST))?,
-        prompt: egopm::bench::Example::PROMPT,
-        boxes: egopm::bench::Example::boxes(),
+        prev: &prev,
+        last: &last,
+        prompt: e["prompt"].as_str().ok_or_else(bad)?,
+        boxes: [vec![boxes[0]], vec![boxes[1]]],
     };
     let r = egopm::bench::run(clock, &read(&a.stage1)?, &read(&a.tokenizer)?, &read(&a.stage2)?, &ex, a.steps, a.warmup, a.runs)?;
     let threads = candle_core::utils::get_num_threads();
