@@ -178,6 +178,8 @@ def batched_x0(sched, out, t, z):
     if sched.cfg.prediction == "epsilon":
         x0 = (z - (1 - a).sqrt() * out) / a.sqrt()
         return x0, out
+    if sched.cfg.prediction == "sample":
+        return out, (z - a.sqrt() * out) / (1 - a).sqrt()
     return a.sqrt() * z - (1 - a).sqrt() * out, a.sqrt() * out + (1 - a).sqrt() * z
 
 

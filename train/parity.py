@@ -154,7 +154,7 @@ def scheduler_fixture(out: Path = FIXTURES) -> None:
     x = torch.randn(2, 4, 3, 3, generator=g)
     out_ = torch.randn(2, 4, 3, 3, generator=g)
     noise = torch.randn(2, 4, 3, 3, generator=g)
-    for pred in ("epsilon", "v"):
+    for pred in ("epsilon", "v", "sample"):
         for sched in ("scaled_linear", "linear"):
             s = Scheduler(SchedulerConfig(prediction=pred, beta_schedule=sched))
             k = f"{pred}.{sched}"
@@ -167,7 +167,7 @@ def scheduler_fixture(out: Path = FIXTURES) -> None:
             io[f"{k}.last"] = last
             io[f"{k}.noised"] = s.add_noise(x, noise, torch.tensor([ts[0], ts[0]]))
     io.update({"x": x, "out": out_, "noise": noise})
-    save_file({k: v.contiguous() for k, v in io.items()}, str(out / "scheduler_io.safetensors"))
+    save_file({k: v.clone().contiguous() for k, v in io.items()}, str(out / "scheduler_io.safetensors"))
 
 
 def cca_fixture(out: Path = FIXTURES) -> None:

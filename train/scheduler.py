@@ -7,7 +7,9 @@ sampling (`set_timesteps`, `step`). The PyTorch mirror of
   "linear", from `beta_start` to `beta_end` over `train_timesteps`.
 - Prediction: "epsilon" (the paper's L_LDM: the network predicts the noise)
   or "v" (v = sqrt(ᾱ) ε - sqrt(1 - ᾱ) x0; errors at high noise levels are not
-  amplified when x0 is recovered).
+  amplified when x0 is recovered), or "sample" (the network predicts x0
+  itself; with one step this is a one-step regression of the frame, the
+  baseline Stage II's teacher is compared against).
 - DDIM (η = 0, deterministic) over `n` steps with "trailing" spacing
   (Lin et al. 2024, "Common Diffusion Noise Schedules and Sample Steps are
   Flawed"): t_i = floor(T - i T / n + 1/2) - 1, so even one step starts at
@@ -43,8 +45,8 @@ class SchedulerConfig(JsonConfig):
             raise ValueError(f"need 0 < beta_start < beta_end < 1, got {self.beta_start}, {self.beta_end}")
         if self.beta_schedule not in ("scaled_linear", "linear"):
             raise ValueError(f"beta_schedule must be scaled_linear or linear, not {self.beta_schedule!r}")
-        if self.prediction not in ("epsilon", "v"):
-            raise ValueError(f"prediction must be epsilon or v, not {self.prediction!r}")
+        if self.prediction not in ("epsilon", "v", "sample"):
+            raise ValueError(f"prediction must be epsilon, v or sample, not {self.prediction!r}")
         return self
 
 
@@ -71,6 +73,8 @@ class Scheduler:
         """What the network is trained to output."""
         if self.cfg.prediction == "epsilon":
             return noise
+        if self.cfg.prediction == "sample":
+            return x0
         a = self.abar(t).view(-1, *([1] * (x0.dim() - 1)))
         return a.sqrt() * noise - (1 - a).sqrt() * x0
 
@@ -96,6 +100,9 @@ class Scheduler:
         if self.cfg.prediction == "epsilon":
             eps = out
             x0 = (x_t - (1 - a).sqrt() * eps) / a.sqrt()
+        elif self.cfg.prediction == "sample":
+            x0 = out
+            eps = (x_t - a.sqrt() * x0) / (1 - a).sqrt()
         else:
             x0 = a.sqrt() * x_t - (1 - a).sqrt() * out
             eps = a.sqrt() * out + (1 - a).sqrt() * x_t

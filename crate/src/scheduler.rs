@@ -29,6 +29,9 @@ pub enum Prediction {
     Epsilon,
     /// v = sqrt(ᾱ)·ε − sqrt(1 − ᾱ)·x0.
     V,
+    /// x0 itself: with one step, a one-step regression of the next frame
+    /// (the baseline the teacher is measured against).
+    Sample,
 }
 
 /// The same JSON schema as `train/scheduler.py`'s `SchedulerConfig`.
@@ -132,6 +135,7 @@ impl Scheduler {
         Ok(match self.cfg.prediction {
             Prediction::Epsilon => (((x_t - (out * sb)?)? / sa)?, out.clone()),
             Prediction::V => (((x_t * sa)? - (out * sb)?)?, ((out * sa)? + (x_t * sb)?)?),
+            Prediction::Sample => (out.clone(), ((x_t - (out * sa)?)? / sb)?),
         })
     }
 

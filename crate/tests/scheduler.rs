@@ -1,6 +1,6 @@
 //! The DDPM/DDIM scheduler against `train/scheduler.py` (fixture written by
 //! `python -m train.parity`): schedules, timesteps, noising and DDIM steps
-//! for ε- and v-prediction. Tolerance 1e-5.
+//! for ε-, v- and x0 ("sample") prediction. Tolerance 1e-5.
 #![cfg(not(target_arch = "wasm32"))] // native: files, processes, the dataset
 
 mod common;
@@ -18,7 +18,7 @@ fn io() -> std::collections::HashMap<String, Tensor> {
 fn matches_pytorch() {
     let io = io();
     let (x, out, noise) = (&io["x"], &io["out"], &io["noise"]);
-    for (pred, pn) in [(Prediction::Epsilon, "epsilon"), (Prediction::V, "v")] {
+    for (pred, pn) in [(Prediction::Epsilon, "epsilon"), (Prediction::V, "v"), (Prediction::Sample, "sample")] {
         for (sched, sn) in [(BetaSchedule::ScaledLinear, "scaled_linear"), (BetaSchedule::Linear, "linear")] {
             let k = format!("{pn}.{sn}");
             let mut s = Scheduler::new(SchedulerConfig { prediction: pred, beta_schedule: sched, ..Default::default() }).unwrap();
