@@ -409,7 +409,7 @@ def main(argv=None) -> int:
     a.student_stage1 = a.student_stage1 or runs_dir("stage1", False) / "stage1.safetensors"
     a.decoder = a.decoder or runs_dir("decoder", False) / "vae.safetensors"
     if a.part == "assemble":
-        d = runs_dir(stage2_run(a.to, a.unet), False)
+        d = a.out or runs_dir(stage2_run(a.to, a.unet), False)  # --out: the stage2 run to assemble
         return assemble(d / "stage2.safetensors", a.decoder, a.export or d / "student-stage2.safetensors")
     if a.part == "all":
         if a.out or a.export or a.steps:

@@ -230,9 +230,12 @@ impl FrameRun {
                     Some(img) => img,
                     None => s2.vae.decode(&z)?,
                 };
-                let f2 = s1.features(&frame)?.get(0)?;
                 let out = self.outs.last().ok_or_else(|| Error::Invalid("Stage I has not run".into()))?;
-                self.state_feats = [self.state_feats[1].take(), Some(f2)];
+                if f + 1 < 2 {
+                    // Φ_V of the drawn frame is the next Stage I's input; after the last frame there is none
+                    let f2 = s1.features(&frame)?.get(0)?;
+                    self.state_feats = [self.state_feats[1].take(), Some(f2)];
+                }
                 self.acts = [self.acts[1], Some(out.action)];
                 self.z_last = z;
                 self.frames.push(frame);
