@@ -425,7 +425,7 @@ def main(argv=None) -> int:
                 return 1
         return main(["assemble", "--to", "2", *argv_rest(argv)])
     small = a.unet == "small"
-    defaults = {"stage1": (600, 24, 3e-4), "decoder": (1500, 24, 1e-3),
+    defaults = {"stage1": (3000, 24, 3e-4), "decoder": (1500, 24, 1e-3),
                 "stage2": (1500, 24, 5e-4) if a.to == 0 else (800, 24, 2e-4) if small else (400, 24, 1e-4)}
     steps, batch, lr = defaults[a.part]
     a.steps, a.batch, a.lr = a.steps or steps, a.batch or batch, a.lr or lr
