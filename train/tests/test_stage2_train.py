@@ -5,26 +5,9 @@ from train.weights import load_weights
 
 
 def test_smoke_training_runs_and_exports(tmp_path):
-    os.environ["EGOPM_CACHE"] = str(tmp_path / "cache")
-    subset = str(parity.ROOT / "assets/episodes")
-    vae_out = tmp_path / "vae"
-    assert vae_train.main(["--config", "smoke", "--data", subset, "--train-split", "test", "--eval-split", "test",
-                           "--threads", "1", "--steps", "4", "--out", str(vae_out)]) == 0
-    out = tmp_path / "s2"
-    args = ["--config", "smoke", "--data", subset, "--train-split", "test", "--threads", "1",
-            "--stage1", str(parity.FIXTURES / "stage1_tiny_cosmo.safetensors"), "--vae", str(vae_out / "vae.safetensors"),
-            "--clip", str(parity.FIXTURES / "clip_tiny.safetensors"), "--out", str(out)]
-    assert stage2_train.main(args) == 0
-    rows = (out / "loss.csv").read_text().splitlines()[1:]
-    assert len(rows) == stage2_train.RUN_PRESETS["smoke"][1]
-    state, cfg = load_weights(out / "stage2.safetensors", "stage2")
-    assert "unet.conv_out.weight" in state and "text.proj.weight" in state and "cond.vis_cca.q.weight" in state
-    assert stage2_train.main(args) == 0  # resumes at the end
-
-
-def test_regression_baseline_trains_x0_in_one_step(tmp_path):
-    """--regression: the same UNet, L1 on z_{n+1} itself at the 1-step
-    schedule's timestep, exported as a 1-step x0 ("sample") model."""
+    """The diffusion teacher's smoke run (exports, resumes at the end), then
+    --regression on the same VAE: the same UNet, L1 on z_{n+1} itself at the
+    1-step schedule's timestep, exported as a 1-step x0 ("sample") model."""
     import torch
 
     from train.scheduler import Scheduler, SchedulerConfig
@@ -34,22 +17,31 @@ def test_regression_baseline_trains_x0_in_one_step(tmp_path):
     subset = str(parity.ROOT / "assets/episodes")
     vae_out = tmp_path / "vae"
     assert vae_train.main(["--config", "smoke", "--data", subset, "--train-split", "test", "--eval-split", "test",
-                           "--threads", "1", "--steps", "2", "--out", str(vae_out)]) == 0
-    out = tmp_path / "reg"
-    assert stage2_train.main(["--config", "smoke", "--regression", "--steps", "3", "--data", subset, "--train-split", "test",
-                              "--threads", "1", "--stage1", str(parity.FIXTURES / "stage1_tiny_cosmo.safetensors"),
-                              "--vae", str(vae_out / "vae.safetensors"), "--clip",
-                              str(parity.FIXTURES / "clip_tiny.safetensors"), "--out", str(out)]) == 0
+                           "--threads", "1", "--steps", "4", "--out", str(vae_out)]) == 0
+    out = tmp_path / "s2"
+    common = ["--config", "smoke", "--data", subset, "--train-split", "test", "--threads", "1",
+              "--stage1", str(parity.FIXTURES / "stage1_tiny_cosmo.safetensors"), "--vae", str(vae_out / "vae.safetensors"),
+              "--clip", str(parity.FIXTURES / "clip_tiny.safetensors")]
+    args = [*common, "--out", str(out)]
+    assert stage2_train.main(args) == 0
+    rows = (out / "loss.csv").read_text().splitlines()[1:]
+    assert len(rows) == stage2_train.RUN_PRESETS["smoke"][1]
     state, cfg = load_weights(out / "stage2.safetensors", "stage2")
+    assert "unet.conv_out.weight" in state and "text.proj.weight" in state and "cond.vis_cca.q.weight" in state
+    assert cfg["scheduler"]["prediction"] == "epsilon"
+    assert stage2_train.main(args) == 0  # resumes at the end
+
+    reg = tmp_path / "reg"
+    assert stage2_train.main([*common, "--regression", "--steps", "3", "--out", str(reg)]) == 0
+    state, cfg = load_weights(reg / "stage2.safetensors", "stage2")
     assert cfg["steps"] == 1 and cfg["scheduler"]["prediction"] == "sample"
+    StageTwo(StageTwoConfig.from_dict(cfg)).load_state_dict(state)
     # one step of an x0 model returns its output as the sample, whatever the input noise
     s = Scheduler(SchedulerConfig(prediction="sample"))
     (t,) = s.set_timesteps(1)
     x_t, out_ = torch.randn(1, 4, 2, 2), torch.randn(1, 4, 2, 2)
     prev, x0 = s.step(out_, t, x_t)
     assert torch.allclose(prev, out_) and torch.allclose(x0, out_)
-    m = StageTwo(StageTwoConfig.from_dict(cfg))
-    m.load_state_dict(state)
 
 
 def test_distillation_smoke_runs_every_part(tmp_path):
