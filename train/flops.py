@@ -6,9 +6,10 @@ FLOPs; matmuls and convolutions, which are all but a sliver of the work).
 
 Per predicted frame, as `egopm bench` times it: Stage I over its prefix and
 a narration of --narration tokens plus <ACT> (one pass, what the cached
-generation computes), Φ_V of the drawn frame (Stage I's input for the next
-one), the conditioner, N UNet steps and one decode. Once a prediction (not
-per frame): Φ_V of the two inputs, ψ(prompt) and E(v_1).
+generation computes), half a Φ_V (the drawn t = 2 is Stage I's input for
+t = 3; nothing reads Φ_V of the drawn t = 3), the conditioner, N UNet steps
+and one decode. Once a prediction (not per frame): Φ_V of the two inputs,
+ψ(prompt) and E(v_1).
 """
 
 from __future__ import annotations
@@ -62,7 +63,7 @@ def measure(s1: StageOne, s2: StageTwo, steps: int, narration: int) -> dict:
         "encode": count(lambda: s2.vae.encode(img)),
         "psi": count(lambda: s2.text(text)),
     }
-    per_frame = parts["stage1"] + parts["phi_v"] + parts["cond"] + steps * parts["unet_step"] + parts["decode"]
+    per_frame = parts["stage1"] + parts["phi_v"] / 2 + parts["cond"] + steps * parts["unet_step"] + parts["decode"]
     once = 2 * parts["phi_v"] + parts["psi"] + parts["encode"]
     n1 = sum(p.numel() for p in s1.parameters())
     n2 = sum(p.numel() for n, p in s2.named_parameters() if not n.startswith("text."))  # ψ is Φ_V's CLIP twin

@@ -165,7 +165,7 @@ def main(argv=None) -> int:
     p.add_argument("--train-split", default="train")
     add_run_args(p, ckpt_every=200)
     p.add_argument("--lr", type=float, default=5e-4)
-    p.add_argument("--prediction", default="epsilon", choices=["epsilon", "v"],
+    p.add_argument("--prediction", default="epsilon", choices=["epsilon", "v", "sample"],
                    help="what the UNet predicts (with --regression: x0, always)")
     p.add_argument("--regression", action="store_true",
                    help="the one-step regression baseline (module doc): x0 at t = T - 1 with L1, exported with 1 step")
