@@ -12,6 +12,8 @@ v̂_2, the true action of the drawn state for Stage I's predicted one (so the
 action condition is what moves the gripper), and T_A is Stage I's hidden
 states over the true narration. The target is ε (or v) for z_{n+1} = E(v_{n+1})
 noised at a uniform timestep; z_n is the UNet's concatenated input.
+Checkpoints (resumable) and loss.csv in --out; the final weights (ψ
+included) go to --export.
 
 `--regression` trains the baseline the issue asks for: the same UNet
 (box maps, z_n concatenated, the same conditions) trained with L1 to output
@@ -19,8 +21,6 @@ z_{n+1} itself in one step (prediction "sample", the one timestep T - 1 of
 a 1-step schedule, its input z_n noised there exactly as at inference), so
 it runs through the same pipeline, CLI and evaluation as the diffusion
 teacher.
-Checkpoints (resumable) and loss.csv in --out; the final weights (ψ
-included) go to --export.
 """
 
 from __future__ import annotations
@@ -178,8 +178,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(a.threads)
     overrides, steps, bsz = RUN_PRESETS[a.config]
     steps, bsz = a.steps or steps, a.batch or bsz
-    regression = a.regression
-    prediction = "sample" if regression else a.prediction
+    prediction = "sample" if a.regression else a.prediction
     data = a.data or default_data()
     out = a.out or cache_dir() / "runs" / f"stage2-{a.config}{'-regression' if a.regression else ''}"
     export = a.export or (ROOT / "assets/stage2.safetensors" if a.config == "base" else out / "stage2.safetensors")
@@ -197,7 +196,7 @@ def main(argv=None) -> int:
         clip=asdict(clip_cfg), vae=json.loads(vae.cfg.to_json()), unet=asdict(unet),
         cond=asdict(ConditionConfig(vision_width=clip_cfg.vision_width, text_width=clip_cfg.embed_dim,
                                     stage1_width=s1.cfg.width, width=unet.cond_width, heads=unet.heads)),
-        scheduler=asdict(SchedulerConfig(prediction=prediction)), **({"steps": 1} if regression else {}))
+        scheduler=asdict(SchedulerConfig(prediction=prediction)), **({"steps": 1} if a.regression else {}))
     torch.manual_seed(a.seed)
     s2 = StageTwo(cfg)
     s2.text.load_state_dict({k[len("text."):]: v for k, v in clip_t.items() if k.startswith("text.")})
@@ -205,7 +204,7 @@ def main(argv=None) -> int:
     for p_ in s2.vae.parameters():
         p_.requires_grad_(False)
     run_args = {"steps": steps, "batch": bsz, "lr": a.lr, "seed": a.seed, "data": str(data), "stage1": s1_sha,
-                "regression": regression,
+                "regression": a.regression,
                 "vae": vae_sha}
     if unet.box_maps:
         run_args["drop_last_map"] = a.drop_last_map
@@ -224,7 +223,7 @@ def main(argv=None) -> int:
         c, fl, fn, maps = conditions(s1, s2, sp, W, second, tok, clip_cfg, rng, a.drop_last_map)
         z_last, z0 = z_all[fl].float(), z_all[fn].float()
         noise = torch.randn_like(z0)
-        if regression:  # the 1-step schedule's timestep, from z_n noised as at inference
+        if a.regression:  # the 1-step schedule's timestep, from z_n noised as at inference
             t = torch.full((bsz,), s2.scheduler.set_timesteps(1)[0])
             loss = F.l1_loss(s2.unet(s2.scheduler.add_noise(z_last, noise, t), t, c, z_last, maps), z0)
         else:
