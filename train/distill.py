@@ -263,6 +263,8 @@ def distill_stage2(a) -> int:
     sp = Split(ds, a.train_split, t1.vision, t1.cfg, tok, t1_sha, log=log)
     z_all = teacher_latents(ds, a, t2)
     n, teacher_steps = a.to, t2.cfg.steps
+    if sched.cfg.prediction == "sample":
+        return distill_stage2_x0(a, t1, s1, s1_sha, t2, t2_sha, sp, tok, clip_cfg, z_all, log)
     if n and (n > teacher_steps or teacher_steps % n):
         raise SystemExit(f"--to {n}: the student's steps must divide the teacher's {teacher_steps}")
     if n == 0:
@@ -336,6 +338,56 @@ def distill_stage2(a) -> int:
                   f" ({cfg.steps} steps)")
 
 
+def distill_stage2_x0(a, t1, s1, s1_sha, t2, t2_sha, sp, tok, clip_cfg, z_all, log) -> int:
+    """One step from an x0-prediction teacher. Its DDIM lands on the same
+    frame from any step count (docs/RESULTS.md), so there is no trajectory
+    to follow: the student learns the teacher's x0 at the 1-step grid's
+    timestep, from z_n noised as at inference, on fresh windows and noise
+    every batch (student Stage I's conditions for the student, the teacher's
+    for the teacher), plus the frame itself: L1 to both. `--unet small`
+    starts the UNet from scratch (the conditioner from the teacher's),
+    `--unet teacher` from the teacher."""
+    if a.to != 1:
+        raise SystemExit(f"--to {a.to}: an x0 teacher gives the same frame at every step count; distil it --to 1")
+    sched = t2.scheduler
+    if a.unet == "small":
+        model = student_stage2(t2, t2.vae, SMOKE_UNET if a.smoke else UNET)
+    else:
+        model, _ = load_module(StageTwo, StageTwoConfig, a.stage2, "stage2")
+        for name, p in model.named_parameters():
+            p.requires_grad_(not name.startswith(("text.", "vae.")))
+    cfg = StageTwoConfig.from_dict({**json.loads(model.cfg.to_json()), "steps": 1})
+    model.cfg = cfg
+    out = a.out or runs_dir(stage2_run(1, a.unet, x0=True), a.smoke)
+    trainable = [x for x in model.parameters() if x.requires_grad]
+    run_args = {"steps": a.steps, "batch": a.batch, "lr": a.lr, "seed": a.seed, "to": 1, "unet": a.unet, "teacher": t2_sha,
+                "stage1": s1_sha, "drop_last_map": a.drop_last_map, "loss": "l1(teacher x0) + l1(frame)"}
+    run, rng = seeded_run(out, model, trainable, a.seed, steps=a.steps, lr=a.lr, config_json=cfg.to_json(),
+                          run_args=run_args, columns=["step", "loss", "teacher", "frame", "lr"], betas=(0.9, 0.999),
+                          warmup=a.steps // 50, log=log)
+    log(f"student stage2 (1 step from the x0 teacher): {sum(x.numel() for x in trainable) / 1e6:.2f}M trainable "
+        f"(UNet {sum(x.numel() for x in model.unet.parameters()) / 1e6:.2f}M, teacher's "
+        f"{sum(x.numel() for x in t2.unet.parameters()) / 1e6:.2f}M), {a.steps} steps of {a.batch}")
+    t_one = sched.set_timesteps(1)[0]
+    while not run.done:
+        b = a.batch
+        W = sp.windows[sp.sample(rng, b)]
+        second = rng.random(b) < 0.5
+        state = rng.bit_generator.state  # the same box-map blanking for both models
+        c_s, fl, fn, maps = conditions(s1, model, sp, W, second, tok, clip_cfg, rng, a.drop_last_map)
+        rng.bit_generator.state = state
+        z_last, z0 = z_all[fl].float(), z_all[fn].float()
+        t = torch.full((b,), t_one)
+        z_t = sched.add_noise(z_last, torch.randn_like(z_last), t)
+        with torch.no_grad():
+            c_t, _, _, maps_t = conditions(t1, t2, sp, W, second, tok, clip_cfg, rng, a.drop_last_map)
+            target = t2.unet(z_t, t, c_t, z_last, maps_t)
+        x0 = model.unet(z_t, t, c_s, z_last, maps)
+        l_t, l_x = F.l1_loss(x0, target), F.l1_loss(x0, z0)
+        run.train_step(l_t + l_x, f"{l_t.item():.5f}", f"{l_x.item():.5f}", ckpt_every=a.ckpt_every)
+    return finish(run, model, a.export or out / "stage2.safetensors", "stage2", cfg.to_json(), log, " (1 step)")
+
+
 def finish(run, model, export: Path, kind: str, config_json: str, log, what: str = "") -> int:
     """Closes the run and exports the weights."""
     run.close()
@@ -344,9 +396,16 @@ def finish(run, model, export: Path, kind: str, config_json: str, log, what: str
     return 0
 
 
-def stage2_run(n: int, unet: str) -> str:
-    """The run directory name of a Stage II student."""
+def stage2_run(n: int, unet: str, x0: bool = False) -> str:
+    """The run directory name of a Stage II student (`x0`: from an x0 teacher)."""
+    if x0:
+        return f"stage2-x0-n{n}-{unet}-unet"
     return "stage2-r0" if n == 0 else f"stage2-n{n}" + ("-teacher-unet" if unet == "teacher" else "")
+
+
+def stage2_prediction(path: Path) -> str:
+    """What a Stage II file's UNet predicts (its scheduler config)."""
+    return load_weights(path, "stage2")[1]["scheduler"]["prediction"]
 
 
 def hash_file(path: Path) -> str:
@@ -427,6 +486,8 @@ def main(argv=None) -> int:
     small = a.unet == "small"
     defaults = {"stage1": (3000, 24, 3e-4), "decoder": (1500, 24, 1e-3),
                 "stage2": (1500, 24, 5e-4) if a.to == 0 else (800, 24, 2e-4) if small else (400, 24, 1e-4)}
+    if a.part == "stage2" and stage2_prediction(a.stage2) == "sample":  # distill_stage2_x0
+        defaults["stage2"] = (2400, 24, 5e-4) if small else (600, 24, 1e-4)
     steps, batch, lr = defaults[a.part]
     a.steps, a.batch, a.lr = a.steps or steps, a.batch or batch, a.lr or lr
     return {"stage1": distill_stage1, "decoder": distill_decoder, "stage2": distill_stage2}[a.part](a)

@@ -281,6 +281,24 @@ def stage2_fixture(out: Path = FIXTURES) -> None:
               str(out / "cond_tiny_io.safetensors"))
 
 
+def cond_ablation_fixture(out: Path = FIXTURES) -> None:
+    """The Table 5 ablations of the conditioner: cond_tiny's weights and
+    inputs with `causal` off, then with `action` off."""
+    from .stage2 import ConditionConfig, Conditioner
+
+    from .weights import load_weights
+
+    state, cfg = load_weights(out / "cond_tiny.safetensors", "conditioner")
+    io = load_file_io(out / "cond_tiny_io.safetensors")
+    res = {}
+    for name, off in [("no_causal", {"causal": False}), ("no_action", {"action": False})]:
+        m = Conditioner(ConditionConfig.from_dict({**cfg, **off})).eval()
+        m.load_state_dict(state)
+        with torch.no_grad():
+            res[name] = m(io["vis"], io["text"], io["narr"], io["narr_len"], io["actions"]).contiguous()
+    save_file(res, str(out / "cond_tiny_ablations.safetensors"))
+
+
 def pipeline_fixture(out: Path = FIXTURES) -> None:
     """The whole prediction (Stage I + Stage II, two frames) with the tiny
     CoSMo Stage I fixture and a tiny random Stage II, fixed noise."""
@@ -385,6 +403,7 @@ def main() -> int:
     vae_fixture()
     unet_fixture()
     stage2_fixture()
+    cond_ablation_fixture()
     pipeline_fixture()
     metrics_fixture()
     print(f"wrote parity fixtures to {FIXTURES}")

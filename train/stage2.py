@@ -23,11 +23,16 @@ draw (n = 1 here: two frames in):
   `act_proj`, `query_proj`), since the sources differ in width; a learned
   time embedding (`time_embed`) marks each token's time step before the
   self-attention.
+- Ablations (paper Table 5), config switches: `causal: false` drops the
+  block mask (every query attends to every time step: what "causal" buys);
+  `action: false` zeroes the action embeddings (C_A and the CCA queries
+  carry no action; the UNet of such a run takes no box maps either).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import json
+from dataclasses import asdict, dataclass
 
 import torch
 from torch import nn
@@ -47,6 +52,17 @@ class ConditionConfig(JsonConfig):
     width: int = 128  # C's width (the UNet's cond_width)
     heads: int = 4
     states: int = 2  # observed states 0..n (n + 1 of them)
+    # the paper's Table 5 ablations (written into a config only when off):
+    causal: bool = True  # False: the CCAs without the block mask (every query sees every time step)
+    action: bool = True  # False: no action condition (the action embeddings zeroed: C_A and the CCA queries uninformed)
+
+    def to_dict(self) -> dict:
+        """The config as written into weight files: the ablation switches only when off."""
+        d = asdict(self)
+        return {k: v for k, v in d.items() if k not in ("causal", "action") or not v}
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
 
     def validate(self) -> "ConditionConfig":
         if self.width % self.heads:
@@ -80,11 +96,13 @@ class Conditioner(nn.Module):
         stage1_width) the action embeddings of t = 0..n+1.
         -> C (b, 2 (states + 1) + states, width)."""
         b, s, k, _ = vis.shape
+        if not self.cfg.action:
+            actions = torch.zeros_like(actions)
         te = self.time_embed
         v = self.vis_proj(vis) + te[:s, None, :]  # (b, s, K, w)
         v = self.vis_attn(v.reshape(b, s * k, -1))
         q = self.query_proj(actions)  # (b, s + 1, w)
-        q_time = torch.arange(s + 1)
+        q_time = torch.arange(s + 1) if self.cfg.causal else torch.zeros(s + 1, dtype=torch.long)  # t = 0 sees all
         c_v = self.vis_cca(q, v, q_time, torch.arange(s).repeat_interleave(k))
         L = narr.shape[1]
         t_tok = torch.cat([(self.text_proj(text) + te[0])[:, None], self.narr_proj(narr) + te[s]], 1)  # (b, 1 + L, w)

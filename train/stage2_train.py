@@ -21,6 +21,10 @@ z_{n+1} itself in one step (prediction "sample", the one timestep T - 1 of
 a 1-step schedule, its input z_n noised there exactly as at inference), so
 it runs through the same pipeline, CLI and evaluation as the diffusion
 teacher.
+
+`--ablate cca` / `--ablate action` train the paper's Table 5 ablations with
+the same recipe: the conditioner's CCAs without their block mask, or no
+action condition at all (action embeddings zeroed, no box maps).
 """
 
 from __future__ import annotations
@@ -167,6 +171,8 @@ def main(argv=None) -> int:
     p.add_argument("--lr", type=float, default=5e-4)
     p.add_argument("--prediction", default="epsilon", choices=["epsilon", "v", "sample"],
                    help="what the UNet predicts (with --regression: x0, always)")
+    p.add_argument("--ablate", choices=["cca", "action"], default=None,
+                   help="a Table 5 ablation: the CCAs without the block mask, or no action condition (train/stage2.py)")
     p.add_argument("--regression", action="store_true",
                    help="the one-step regression baseline (module doc): x0 at t = T - 1 with L1, exported with 1 step")
     p.add_argument("--init", type=Path, default=None,
@@ -180,7 +186,8 @@ def main(argv=None) -> int:
     steps, bsz = a.steps or steps, a.batch or bsz
     prediction = "sample" if a.regression else a.prediction
     data = a.data or default_data()
-    out = a.out or cache_dir() / "runs" / f"stage2-{a.config}{'-regression' if a.regression else ''}"
+    out = a.out or cache_dir() / "runs" / (f"stage2-{a.config}{'-regression' if a.regression else ''}"
+                                           f"{f'-no-{a.ablate}' if a.ablate else ''}")
     export = a.export or (ROOT / "assets/stage2.safetensors" if a.config == "base" else out / "stage2.safetensors")
     out.mkdir(parents=True, exist_ok=True)
     tok = load_tokenizer()
@@ -191,11 +198,14 @@ def main(argv=None) -> int:
     ds = Dataset(data)
     sp = Split(ds, a.train_split, s1.vision, s1.cfg, tok, s1_sha, log=lambda m: print(m, flush=True))
     z_all = latents(ds, a.train_split, vae, vae_sha)
+    if a.ablate == "action":  # no action condition: no box maps either (they are the action's boxes)
+        overrides = {**overrides, "box_maps": 0}
     unet = UnetConfig(latent_channels=vae.cfg.latent_channels, **overrides)
     cfg = StageTwoConfig(
         clip=asdict(clip_cfg), vae=json.loads(vae.cfg.to_json()), unet=asdict(unet),
-        cond=asdict(ConditionConfig(vision_width=clip_cfg.vision_width, text_width=clip_cfg.embed_dim,
-                                    stage1_width=s1.cfg.width, width=unet.cond_width, heads=unet.heads)),
+        cond=ConditionConfig(vision_width=clip_cfg.vision_width, text_width=clip_cfg.embed_dim,
+                             stage1_width=s1.cfg.width, width=unet.cond_width, heads=unet.heads,
+                             causal=a.ablate != "cca", action=a.ablate != "action").to_dict(),
         scheduler=asdict(SchedulerConfig(prediction=prediction)), **({"steps": 1} if a.regression else {}))
     torch.manual_seed(a.seed)
     s2 = StageTwo(cfg)
@@ -205,6 +215,7 @@ def main(argv=None) -> int:
         p_.requires_grad_(False)
     run_args = {"steps": steps, "batch": bsz, "lr": a.lr, "seed": a.seed, "data": str(data), "stage1": s1_sha,
                 "regression": a.regression,
+                **({"ablate": a.ablate} if a.ablate else {}),
                 "vae": vae_sha}
     if unet.box_maps:
         run_args["drop_last_map"] = a.drop_last_map

@@ -9,7 +9,15 @@ without blurring), plus `--grad` times the L1 distance between the image
 gradients (|∂x|, |∂y| differences) of reconstruction and frame: pixel losses
 alone settle on blurred edges, which caps how sharp Stage II's frames can be
 (see train.vae_sharpness). `--init RUN_DIR` starts from another run's
-checkpoint weights (a fresh optimizer and schedule), to fine-tune. Resumable checkpoints and loss.csv in --out (default
+checkpoint weights (a fresh optimizer and schedule), to fine-tune.
+`--decoder-only` keeps the encoder (and so the latent space Stage II was
+trained in, and the scaling factor) frozen and trains the decoder alone;
+`--adv W` adds a patch discriminator (`PatchDisc`, ~18 px receptive field)
+and its hinge loss, the decoder's adversarial term weighted by W times the
+adaptive weight of taming-transformers' VQGAN (the ratio of the gradient
+norms of the reconstruction and adversarial losses at the decoder's last
+layer), which makes the decoder draw detail the pixel losses average away.
+Resumable checkpoints and loss.csv in --out (default
 $EGOPM_CACHE/runs/vae-<config>). At the end the latent scaling factor
 (1 / std of the latent means on train frames) is written into the config,
 and reconstruction PSNR/SSIM on the --eval-split frames are printed and
@@ -38,6 +46,30 @@ RUN_PRESETS = {
     "base": (VaeConfig(), 6000, 32),
     "smoke": (VaeConfig(enc_channels=[8, 12, 12], dec_channels=[12, 8, 8]), 30, 8),
 }
+
+
+class PatchDisc(torch.nn.Module):
+    """A small PatchGAN discriminator: one logit per ~18x18 patch of a
+    (b, 3, 64, 64) frame in [0, 1]. Training only (never exported)."""
+
+    def __init__(self, width: int = 32):
+        super().__init__()
+        c = torch.nn.Conv2d
+        self.net = torch.nn.Sequential(
+            c(3, width, 4, 2, 1), torch.nn.LeakyReLU(0.2),
+            c(width, 2 * width, 4, 2, 1), torch.nn.GroupNorm(8, 2 * width), torch.nn.LeakyReLU(0.2),
+            c(2 * width, 2 * width, 3, 1, 1), torch.nn.GroupNorm(8, 2 * width), torch.nn.LeakyReLU(0.2),
+            c(2 * width, 1, 3, 1, 1))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x * 2 - 1)
+
+
+def adaptive_weight(rec: torch.Tensor, gen: torch.Tensor, last: torch.Tensor) -> torch.Tensor:
+    """VQGAN's λ: |∇_last rec| / |∇_last gen| (detached, clamped)."""
+    g_rec = torch.autograd.grad(rec, last, retain_graph=True)[0]
+    g_gen = torch.autograd.grad(gen, last, retain_graph=True)[0]
+    return (g_rec.norm() / (g_gen.norm() + 1e-4)).clamp(0.0, 1e4).detach()
 
 
 def load_frames(ds: Dataset, split: str, size: int) -> np.ndarray:
@@ -98,7 +130,11 @@ def main(argv=None) -> int:
     p.add_argument("--kl", type=float, default=1e-6)
     p.add_argument("--grad", type=float, default=0.0, help="weight of the image-gradient L1 term")
     p.add_argument("--init", type=Path, default=None, help="a run directory whose checkpoint weights to start from")
+    p.add_argument("--decoder-only", action="store_true", help="freeze the encoder (needs --init): the latent space stays")
+    p.add_argument("--adv", type=float, default=0.0, help="weight of the patch-discriminator term (module doc)")
     a = p.parse_args(argv)
+    if a.decoder_only and a.init is None:
+        raise SystemExit("--decoder-only fine-tunes a trained VAE's decoder: give --init RUN_DIR")
     torch.set_num_threads(a.threads)
     cfg, steps, bsz = RUN_PRESETS[a.config]
     steps, bsz = a.steps or steps, a.batch or bsz
@@ -113,8 +149,9 @@ def main(argv=None) -> int:
     torch.manual_seed(a.seed)
     model = Vae(cfg)
     run_args = {"steps": steps, "batch": bsz, "lr": a.lr, "kl": a.kl, "seed": a.seed, "data": str(data)}
-    if a.grad:
-        run_args["grad"] = a.grad
+    for k in ("grad", "adv", "decoder_only"):
+        if getattr(a, k):
+            run_args[k] = getattr(a, k)
     if a.init is not None:
         st = torch.load(a.init / "checkpoint.pt", weights_only=False)
         if st["config"] != cfg.to_json():
@@ -122,10 +159,27 @@ def main(argv=None) -> int:
         model.load_state_dict(st["model"])
         run_args["init"] = f"{a.init} @ step {st['step']}"
     log = lambda m: print(m, flush=True)
-    run, rng = seeded_run(out, model, list(model.parameters()), a.seed, steps=steps, lr=a.lr,
-                          config_json=cfg.to_json(), run_args=run_args, columns=["step", "loss", "rec", "kl", "lr"],
+    if a.decoder_only:
+        for q in model.encoder.parameters():
+            q.requires_grad_(False)
+    params = [q for q in model.parameters() if q.requires_grad]
+    cols = ["step", "loss", "rec", "kl", *(["gen", "disc", "lambda"] if a.adv else []), "lr"]
+    run, rng = seeded_run(out, model, params, a.seed, steps=steps, lr=a.lr,
+                          config_json=cfg.to_json(), run_args=run_args, columns=cols,
                           weight_decay=0.0, betas=(0.9, 0.99), warmup=steps // 50, log=log)
-    log(f"vae-{a.config}: {sum(x.numel() for x in model.parameters()) / 1e6:.2f}M parameters, {steps} steps of {bsz}")
+    disc = disc_opt = None
+    if a.adv:  # its own optimizer, saved beside the run's checkpoint at the same steps
+        disc = PatchDisc()
+        disc_opt = torch.optim.Adam(disc.parameters(), lr=a.lr, betas=(0.5, 0.9))
+        side = out / "disc.pt"
+        if run.step and side.exists():
+            st = torch.load(side, weights_only=False)
+            if st["step"] != run.step:
+                raise SystemExit(f"{side} is at step {st['step']}, the checkpoint at {run.step}: start a new --out")
+            disc.load_state_dict(st["disc"])
+            disc_opt.load_state_dict(st["opt"])
+    log(f"vae-{a.config}: {sum(x.numel() for x in params) / 1e6:.2f}M trained parameters"
+        f"{' (decoder only)' if a.decoder_only else ''}, {steps} steps of {bsz}")
     ema = None
     while not run.done:
         x = images(train, rng.integers(0, len(train), bsz))
@@ -137,12 +191,31 @@ def main(argv=None) -> int:
             rec = rec + a.grad * gradient_l1(y, x)
         kl = 0.5 * (mean ** 2 + logvar.exp() - 1 - logvar).sum((1, 2, 3)).mean()
         loss = rec + a.kl * kl
+        extra = []
+        if disc is not None:
+            for q in disc.parameters():
+                q.requires_grad_(False)
+            gen = -disc(y).mean()
+            lam = adaptive_weight(rec, gen, model.decoder.conv_out.weight)
+            loss = loss + a.adv * lam * gen
         lr = run.update(loss)
+        if disc is not None:  # after the decoder's step: its backward reads the discriminator's weights
+            for q in disc.parameters():
+                q.requires_grad_(True)
+            d_loss = F.relu(1 - disc(x)).mean() + F.relu(1 + disc(y.detach())).mean()
+            disc_opt.zero_grad(set_to_none=True)
+            d_loss.backward()
+            disc_opt.step()
+            extra = [f"{gen.item():.4f}", f"{d_loss.item():.4f}", f"{lam.item():.4f}"]
         ema = loss.item() if ema is None else 0.95 * ema + 0.05 * loss.item()
-        run.record(f"{loss.item():.5f}", f"{rec.item():.5f}", f"{kl.item():.2f}", f"{lr:.6f}")
+        run.record(f"{loss.item():.5f}", f"{rec.item():.5f}", f"{kl.item():.2f}", *extra, f"{lr:.6f}")
         if run.step % 20 == 0 or run.done:
-            run.progress(f"loss {ema:.4f} kl {kl.item():.0f} lr {lr:.2e}")
+            run.progress(f"loss {ema:.4f} kl {kl.item():.0f}" + (f" disc {extra[1]} λ {extra[2]}" if extra else "")
+                         + f" lr {lr:.2e}")
         run.maybe_save(a.ckpt_every)
+        if disc is not None and (run.step % a.ckpt_every == 0 or run.done):
+            torch.save({"disc": disc.state_dict(), "opt": disc_opt.state_dict(), "step": run.step}, out / "disc.pt.tmp")
+            (out / "disc.pt.tmp").replace(out / "disc.pt")
     run.close()
     model.eval()
     with torch.no_grad():  # unit-variance latents for diffusion

@@ -9,6 +9,9 @@
 //! - C_T = CCA(SelfAttn(F([ψ(T), T_A]))): ψ(T) has time 0, the narration
 //!   hidden states T_A time n+1.
 //! - C_A = F(A_1..n+1).
+//! - The paper's Table 5 ablations are config switches (`causal: false`:
+//!   no block mask; `action: false`: the action embeddings zeroed), so an
+//!   ablation run goes through the same pipeline and `egopm eval`.
 
 use candle_core::{Device, Module, Tensor};
 use candle_nn::{linear, Linear, VarBuilder};
@@ -29,6 +32,22 @@ pub struct ConditionConfig {
     pub heads: usize,
     /// Observed states t = 0..n (n + 1 of them).
     pub states: usize,
+    /// Ablation (paper Table 5): false drops the CCAs' block mask, every
+    /// query attending to every time step. Written only when false.
+    #[serde(default = "yes", skip_serializing_if = "is_yes")]
+    pub causal: bool,
+    /// Ablation: false zeroes the action embeddings (no action condition:
+    /// C_A and the CCA queries carry none). Written only when false.
+    #[serde(default = "yes", skip_serializing_if = "is_yes")]
+    pub action: bool,
+}
+
+fn yes() -> bool {
+    true
+}
+
+fn is_yes(b: &bool) -> bool {
+    *b
 }
 
 /// F, the self-attention blocks and the two CCAs.
@@ -83,11 +102,19 @@ impl Conditioner {
                 actions.dim(0)?, narr.dim(0)?, self.cfg.states, self.cfg.states + 1
             )));
         }
+        let zeroed;
+        let actions = if self.cfg.action {
+            actions
+        } else {
+            zeroed = actions.zeros_like()?;
+            &zeroed
+        };
         let te = &self.time_embed;
         let v = self.vis_proj.forward(vis)?.broadcast_add(&te.narrow(0, 0, s)?.unsqueeze(1)?)?; // (s, K, w)
         let v = self.vis_attn.forward(&v.reshape((1, s * k, w))?, false)?;
         let q = self.query_proj.forward(actions)?.unsqueeze(0)?; // (1, s + 1, w)
-        let q_time: Vec<usize> = (0..=s).collect();
+        // without the block mask every query is t = 0's, which sees every time step
+        let q_time: Vec<usize> = (0..=s).map(|t| if self.cfg.causal { t } else { 0 }).collect();
         let kv_time: Vec<usize> = (0..s).flat_map(|t| std::iter::repeat_n(t, k)).collect();
         let c_v = self.vis_cca.forward(&q, &v, &q_time, &kv_time)?;
         let n = narr.dim(0)?;

@@ -120,3 +120,56 @@ def test_flops_counts_every_part_and_each_step():
         assert a[f"gflop_{k}"] > 0, k
     assert abs(b["gflop_per_frame"] - a["gflop_per_frame"] - 2 * a["gflop_unet_step"]) < 1e-9
     assert a["params_stage1"] == sum(p.numel() for p in s1.parameters())
+
+
+def test_ablations_x0_student_and_adversarial_decoder_smoke(tmp_path):
+    """The Table 5 ablation runs write their switches (and the no-action run
+    has no box maps); a 1-step small student distils from an x0 teacher; the
+    decoder-only adversarial fine-tune leaves the encoder, and so the latent
+    space and its scaling factor, untouched and resumes its discriminator."""
+    import torch
+
+    from train import distill
+
+    os.environ["EGOPM_CACHE"] = str(tmp_path / "cache")
+    subset = str(parity.ROOT / "assets/episodes")
+    data = ["--data", subset, "--train-split", "test", "--threads", "1"]
+    vae_out = tmp_path / "vae"
+    assert vae_train.main(["--config", "smoke", *data, "--eval-split", "test", "--steps", "3", "--out", str(vae_out)]) == 0
+    stage1 = str(parity.FIXTURES / "stage1_tiny_cosmo.safetensors")
+    common = ["--config", "smoke", *data, "--stage1", stage1, "--vae", str(vae_out / "vae.safetensors"),
+              "--clip", str(parity.FIXTURES / "clip_tiny.safetensors"), "--regression", "--steps", "2"]
+    cfgs = {}
+    for ablate in [None, "cca", "action"]:
+        out = tmp_path / f"abl-{ablate}"
+        assert stage2_train.main([*common, *(["--ablate", ablate] if ablate else []), "--out", str(out)]) == 0
+        cfgs[ablate] = load_weights(out / "stage2.safetensors", "stage2")[1]
+    assert "causal" not in cfgs[None]["cond"] and "action" not in cfgs[None]["cond"]
+    assert cfgs["cca"]["cond"] == {**cfgs[None]["cond"], "causal": False} and cfgs["cca"]["unet"] == cfgs[None]["unet"]
+    assert cfgs["action"]["cond"] == {**cfgs[None]["cond"], "action": False}
+    assert cfgs[None]["unet"]["box_maps"] == 2 and cfgs["action"]["unet"]["box_maps"] == 0
+
+    teacher = tmp_path / "abl-None/stage2.safetensors"
+    assert distill.main(["stage2", "--to", "1", "--unet", "small", *data, "--stage1", stage1, "--student-stage1", stage1,
+                         "--stage2", str(teacher), "--vae", str(vae_out / "vae.safetensors"), "--steps", "2",
+                         "--batch", "3", "--out", str(tmp_path / "x0-student")]) == 0
+    _, s = load_weights(tmp_path / "x0-student/stage2.safetensors", "stage2")
+    assert s["steps"] == 1 and s["scheduler"]["prediction"] == "sample"
+    assert s["unet"] == {**cfgs[None]["unet"], **distill.UNET}
+    import pytest
+
+    with pytest.raises(SystemExit, match="distil it --to 1"):
+        distill.main(["stage2", "--to", "2", *data, "--stage1", stage1, "--student-stage1", stage1,
+                      "--stage2", str(teacher), "--vae", str(vae_out / "vae.safetensors"), "--steps", "1"])
+
+    gan = tmp_path / "gan"
+    args = ["--config", "smoke", *data, "--eval-split", "test", "--init", str(vae_out), "--decoder-only",
+            "--adv", "0.5", "--grad", "1", "--ckpt-every", "2", "--out", str(gan)]
+    assert vae_train.main([*args, "--steps", "2"]) == 0
+    assert vae_train.main([*args, "--steps", "3"]) == 0  # resumes, the discriminator too
+    old, old_cfg = load_weights(vae_out / "vae.safetensors", "vae")
+    new, new_cfg = load_weights(gan / "vae.safetensors", "vae")
+    assert new_cfg == old_cfg
+    assert all(torch.equal(new[k], old[k]) for k in old if k.startswith("encoder."))
+    assert any(not torch.equal(new[k], old[k]) for k in old if k.startswith("decoder."))
+    assert torch.load(gan / "disc.pt", weights_only=False)["step"] == 3
