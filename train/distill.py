@@ -22,6 +22,10 @@ only what is slow shrinks (measured: `egopm bench`, docs/RESULTS.md).
   image-gradient L1) on the train split's latents, half of them perturbed
   like a denoising step's x0; the encoder is the teacher's, so the latent
   space is the same. No convolution at full resolution (a pixel shuffle).
+  With an x0 teacher, `--predicted P` replaces the perturbed half: a share
+  P of each batch is the teacher's own predicted frame for a train window
+  (`teacher_predictions`, cached), against D_teacher of it and the true
+  next frame: the latents the decoder meets in the pipeline.
 - **Stage II**, step distillation. A warm start (`--to 0`) trains the small
   UNet and conditioner to output the teacher's ε at every timestep, on the
   student Stage I's conditions (the teacher sees its own). Alone it samples
@@ -144,6 +148,20 @@ def distill_decoder(a) -> int:
     out = a.out or runs_dir("decoder", a.smoke)
     params = list(model.decoder.parameters())
     run_args = {"steps": a.steps, "batch": a.batch, "lr": a.lr, "seed": a.seed, "teacher": str(a.stage2)}
+    pred = None
+    if a.predicted:  # the teacher's own frames to draw, with the true next frame as the target
+        tok = load_tokenizer()
+        t1, t1_sha = load_module(StageOne, StageOneConfig, a.stage1, "stage1")
+        sp = Split(ds, a.train_split, t1.vision, t1.cfg, tok, t1_sha, log=log)
+        clip_cfg = ClipConfig.from_dict(json.loads(t2.cfg.to_json())["clip"])
+        pred = teacher_predictions(a, ds, t1, t2, sp, tok, clip_cfg, z_all, log)
+        run_args.update(predicted=a.predicted, windows=a.trajectories)
+    if a.init_decoder is not None:
+        init, init_cfg = load_weights(a.init_decoder, "vae")
+        if init_cfg["dec_channels"] != cfg.dec_channels:
+            raise SystemExit(f"{a.init_decoder} has the decoder {init_cfg['dec_channels']}, not --dec-channels {cfg.dec_channels}")
+        model.decoder.load_state_dict({k[len("decoder."):]: v for k, v in init.items() if k.startswith("decoder.")})
+        run_args["init"] = hash_file(a.init_decoder)
     run, rng = seeded_run(out, model, params, a.seed, steps=a.steps, lr=a.lr, config_json=cfg.to_json(),
                           run_args=run_args, columns=["step", "loss", "teacher", "frame", "lr"], weight_decay=0.0,
                           betas=(0.9, 0.99), log=log)
@@ -154,8 +172,15 @@ def distill_decoder(a) -> int:
         x = images(frames, idx)
         with torch.no_grad():
             z = z_all[idx].float()
-            # half the batch off the data manifold, like a denoising step's predicted x0
-            z = z + torch.randn_like(z) * 0.3 * (torch.from_numpy(rng.random(a.batch) < 0.5).float()[:, None, None, None])
+            off = torch.from_numpy(rng.random(a.batch) < (a.predicted if pred is not None else 0.5))
+            if pred is not None:
+                # a share of the batch is the teacher's predicted x0 of a window, the target its true next frame
+                r = rng.integers(0, len(pred["z"]), a.batch)
+                z = torch.where(off[:, None, None, None], pred["z"][r], z)
+                x = torch.where(off[:, None, None, None], images(frames, pred["next"][r].numpy()), x)
+            else:
+                # half the batch off the data manifold, like a denoising step's predicted x0
+                z = z + torch.randn_like(z) * 0.3 * off.float()[:, None, None, None]
             y_t = tv.decode(z)
         y = model.decode(z)
         l_t = (y - y_t).abs().mean() + gradient_l1(y, y_t)
@@ -249,6 +274,40 @@ def teacher_trajectories(a, ds: Dataset, t1: StageOne, t2: StageTwo, sp: Split, 
     torch.save(out, path.with_suffix(".tmp"))
     os.replace(path.with_suffix(".tmp"), path)
     return out
+
+
+def teacher_predictions(a, ds: Dataset, t1: StageOne, t2: StageTwo, sp: Split, tok, clip_cfg, z_all, log) -> dict:
+    """The x0-prediction teacher's one-step frames (latents) for
+    --trajectories random train windows, on its Stage I's teacher-forced
+    conditions from z_n noised as at inference: {"z": (n, C, s, s), "next":
+    the true next frame's index}. Cached under $EGOPM_CACHE/features."""
+    sched = t2.scheduler
+    if sched.cfg.prediction != "sample":
+        raise SystemExit("--predicted needs an x0-prediction teacher (--stage2)")
+    key = hashlib.sha256(f"pred:{hash_file(a.stage2)}:{hash_file(a.stage1)}:{ds.root.resolve()}:{a.train_split}:"
+                         f"{a.trajectories}:{a.seed}".encode()).hexdigest()[:16]
+    path = cache_dir() / "features" / f"predictions-{key}.pt"
+    if path.exists():
+        return torch.load(path)
+    rng = np.random.default_rng(a.seed + 2)
+    g = torch.Generator().manual_seed(a.seed + 2)
+    (t_one,) = sched.set_timesteps(1)
+    zs, nxt = [], []
+    with torch.no_grad():
+        for start in range(0, a.trajectories, 64):
+            b = min(64, a.trajectories - start)
+            W = sp.windows[sp.sample(rng, b)]
+            c, fl, fn, maps = conditions(t1, t2, sp, W, rng.random(b) < 0.5, tok, clip_cfg)
+            z_last = z_all[fl].float()
+            t = torch.full((b,), t_one)
+            zs.append(t2.unet(sched.add_noise(z_last, torch.randn(z_last.shape, generator=g), t), t, c, z_last, maps))
+            nxt.append(fn)
+            log(f"teacher predictions {start + b}/{a.trajectories}")
+    res = {"z": torch.cat(zs), "next": torch.cat(nxt)}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(res, path.with_suffix(".tmp"))
+    os.replace(path.with_suffix(".tmp"), path)
+    return res
 
 
 def distill_stage2(a) -> int:
@@ -456,6 +515,10 @@ def main(argv=None) -> int:
     p.add_argument("--student-stage1", type=Path, default=None, help="stage2: the distilled Stage I (default: its run)")
     p.add_argument("--decoder", type=Path, default=None, help="assemble: the distilled VAE (default: its run)")
     p.add_argument("--dec-channels", type=int, nargs=3, default=DECODER)
+    p.add_argument("--predicted", type=float, default=0.0,
+                   help="decoder: the share of each batch that is the (x0) teacher's predicted frames, "
+                        "against the true next frame (instead of perturbed latents; --trajectories windows)")
+    p.add_argument("--init-decoder", type=Path, default=None, help="decoder: start from this distilled VAE's decoder")
     p.add_argument("--drop-last-map", type=float, default=0.2)
     p.add_argument("--lr", type=float, default=None)
     add_run_args(p, ckpt_every=100)

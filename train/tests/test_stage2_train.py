@@ -156,6 +156,14 @@ def test_ablations_x0_student_and_adversarial_decoder_smoke(tmp_path):
     _, s = load_weights(tmp_path / "x0-student/stage2.safetensors", "stage2")
     assert s["steps"] == 1 and s["scheduler"]["prediction"] == "sample"
     assert s["unet"] == {**cfgs[None]["unet"], **distill.UNET}
+    dec = tmp_path / "x0-decoder"
+    assert distill.main(["decoder", *data, "--stage1", stage1, "--stage2", str(teacher), "--vae", str(vae_out / "vae.safetensors"),
+                         "--dec-channels", "8", "8", "0", "--predicted", "0.5", "--trajectories", "5", "--steps", "2",
+                         "--batch", "3", "--out", str(dec)]) == 0
+    assert load_weights(dec / "vae.safetensors", "vae")[1]["dec_channels"] == [8, 8, 0]
+    assert distill.main(["decoder", *data, "--stage1", stage1, "--stage2", str(teacher), "--vae", str(vae_out / "vae.safetensors"),
+                         "--dec-channels", "8", "8", "0", "--predicted", "0.5", "--trajectories", "5", "--steps", "1",
+                         "--batch", "3", "--init-decoder", str(dec / "vae.safetensors"), "--out", str(tmp_path / "dec2")]) == 0
     import pytest
 
     with pytest.raises(SystemExit, match="distil it --to 1"):
