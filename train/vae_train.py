@@ -17,6 +17,8 @@ and its hinge loss, the decoder's adversarial term weighted by W times the
 adaptive weight of taming-transformers' VQGAN (the ratio of the gradient
 norms of the reconstruction and adversarial losses at the decoder's last
 layer), which makes the decoder draw detail the pixel losses average away.
+With `--init` a run's discriminator comes along (`disc.pt`; a fresh
+optimizer), so a second round can raise W without training a new one.
 Resumable checkpoints and loss.csv in --out (default
 $EGOPM_CACHE/runs/vae-<config>). At the end the latent scaling factor
 (1 / std of the latent means on train frames) is written into the config,
@@ -172,6 +174,9 @@ def main(argv=None) -> int:
         disc = PatchDisc()
         disc_opt = torch.optim.Adam(disc.parameters(), lr=a.lr, betas=(0.5, 0.9))
         side = out / "disc.pt"
+        if not run.step and a.init is not None and (a.init / "disc.pt").exists():  # --init's discriminator too
+            disc.load_state_dict(torch.load(a.init / "disc.pt", weights_only=False)["disc"])
+            log(f"discriminator from {a.init / 'disc.pt'}")
         if run.step and side.exists():
             st = torch.load(side, weights_only=False)
             if st["step"] != run.step:

@@ -181,3 +181,6 @@ def test_ablations_x0_student_and_adversarial_decoder_smoke(tmp_path):
     assert all(torch.equal(new[k], old[k]) for k in old if k.startswith("encoder."))
     assert any(not torch.equal(new[k], old[k]) for k in old if k.startswith("decoder."))
     assert torch.load(gan / "disc.pt", weights_only=False)["step"] == 3
+    gan2 = tmp_path / "gan2"  # a second round from the first: its discriminator comes along
+    assert vae_train.main([*args[:-2], "--init", str(gan), "--adv", "8", "--steps", "1", "--out", str(gan2)]) == 0
+    assert load_weights(gan2 / "vae.safetensors", "vae")[1] == old_cfg
