@@ -6,6 +6,7 @@ only what is slow shrinks (measured: `egopm bench`, docs/RESULTS.md).
     python -m train.distill stage2 --to 2   # the teacher's UNet, 2 steps along its own trajectories (also --to 1)
     python -m train.distill decoder         # the VAE decoder, no full-resolution stage (the encoder is the teacher's)
     python -m train.distill assemble --to 2 # that Stage II with the distilled decoder (--export F)
+    python -m train.distill assemble --out RUN --to 1   # RUN's Stage II with it, run at 1 step
     python -m train.distill all             # the four above in order, skipping finished parts: the shipped pair in f32
     python -m train.distill stage2 --to 0 --unet small                 # the small UNet's ε warm start, then
     python -m train.distill stage2 --to 2 --unet small                 # its trajectory distillation (a negative result)
@@ -471,10 +472,14 @@ def hash_file(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def assemble(stage2: Path, decoder: Path, export: Path) -> int:
+def assemble(stage2: Path, decoder: Path, export: Path, steps: int | None = None) -> int:
     """A distilled Stage II with the distilled decoder in place of the
-    teacher's (the encoder, and so the latent space, is the same)."""
+    teacher's (the encoder, and so the latent space, is the same); `steps`
+    sets its default step count (an x0 teacher's UNet runs as a 1-step
+    student unchanged)."""
     t2, cfg = load_weights(stage2, "stage2")
+    if steps:
+        cfg = {**cfg, "steps": steps}
     v, vcfg = load_weights(decoder, "vae")
     enc = {k: x for k, x in v.items() if k.startswith("encoder.")}
     if any(not torch.equal(x, t2[f"vae.{k}"]) for k, x in enc.items()) or len(enc) != sum(
@@ -532,7 +537,8 @@ def main(argv=None) -> int:
     a.decoder = a.decoder or runs_dir("decoder", False) / "vae.safetensors"
     if a.part == "assemble":
         d = a.out or runs_dir(stage2_run(a.to, a.unet), False)  # --out: the stage2 run to assemble
-        return assemble(d / "stage2.safetensors", a.decoder, a.export or d / "student-stage2.safetensors")
+        return assemble(d / "stage2.safetensors", a.decoder, a.export or d / "student-stage2.safetensors",
+                        a.to if a.out and a.to else None)
     if a.part == "all":
         if a.out or a.export or a.steps:
             raise SystemExit("`all` runs every part with its defaults; give --out/--export/--steps to one part")
