@@ -7,7 +7,9 @@ only what is slow shrinks (measured: `egopm bench`, docs/RESULTS.md).
     python -m train.distill decoder         # the VAE decoder, no full-resolution stage (the encoder is the teacher's)
     python -m train.distill assemble --to 2 # that Stage II with the distilled decoder (--export F)
     python -m train.distill assemble --out RUN --to 1   # RUN's Stage II with it, run at 1 step
-    python -m train.distill all             # the four above in order, skipping finished parts: the shipped pair in f32
+    python -m train.distill all             # the four above in order, skipping finished parts (an ε teacher)
+    python -m train.distill decoder --predicted 0.5 --init-decoder F    # with an x0 teacher: the decoder on its
+                                            # predicted frames; its UNet runs as the 1-step student (`assemble --to 1`)
     python -m train.distill stage2 --to 0 --unet small                 # the small UNet's ε warm start, then
     python -m train.distill stage2 --to 2 --unet small                 # its trajectory distillation (a negative result)
     python -m train.distill smoke           # every part on the smoke teachers, seconds (tests)
@@ -244,11 +246,9 @@ def teacher_trajectories(a, ds: Dataset, t1: StageOne, t2: StageTwo, sp: Split, 
     frame it draws, the box maps and z at every grid point (n, steps + 1, C,
     s, s). Cached under $EGOPM_CACHE/features."""
     sched, steps = t2.scheduler, t2.cfg.steps
-    key = hashlib.sha256(f"{hash_file(a.stage2)}:{hash_file(a.stage1)}:{ds.root.resolve()}:{a.train_split}:"
-                         f"{a.trajectories}:{a.seed}:{a.drop_last_map}".encode()).hexdigest()[:16]
-    path = cache_dir() / "features" / f"trajectories-{key}.pt"
-    if path.exists():
-        return torch.load(path)
+    path, hit = cache_lookup("trajectories", "", a, ds, a.drop_last_map)
+    if hit is not None:
+        return hit
     rng = np.random.default_rng(a.seed + 1)
     g = torch.Generator().manual_seed(a.seed + 1)
     ts = grid(sched, steps)
@@ -270,11 +270,25 @@ def teacher_trajectories(a, ds: Dataset, t1: StageOne, t2: StageTwo, sp: Split, 
                          ("z", torch.stack(zs, 1))]:
                 out[k].append(v)
             log(f"teacher trajectories {start + b}/{a.trajectories}")
-    out = {k: torch.cat(v) for k, v in out.items()}
+    return cache_store(path, {k: torch.cat(v) for k, v in out.items()})
+
+
+def cache_lookup(kind: str, prefix: str, a, ds: Dataset, *extra):
+    """(path, the cached value or None) of a feature cache entry under
+    $EGOPM_CACHE/features, keyed by the teachers' files, the data, the
+    split, --trajectories, --seed and `extra`."""
+    key = ":".join(str(x) for x in [f"{prefix}{hash_file(a.stage2)}", hash_file(a.stage1), ds.root.resolve(),
+                                     a.train_split, a.trajectories, a.seed, *extra])
+    path = cache_dir() / "features" / f"{kind}-{hashlib.sha256(key.encode()).hexdigest()[:16]}.pt"
+    return path, (torch.load(path) if path.exists() else None)
+
+
+def cache_store(path: Path, value):
+    """Writes a cache entry atomically; returns the value."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(out, path.with_suffix(".tmp"))
+    torch.save(value, path.with_suffix(".tmp"))
     os.replace(path.with_suffix(".tmp"), path)
-    return out
+    return value
 
 
 def teacher_predictions(a, ds: Dataset, t1: StageOne, t2: StageTwo, sp: Split, tok, clip_cfg, z_all, log) -> dict:
@@ -285,11 +299,9 @@ def teacher_predictions(a, ds: Dataset, t1: StageOne, t2: StageTwo, sp: Split, t
     sched = t2.scheduler
     if sched.cfg.prediction != "sample":
         raise SystemExit("--predicted needs an x0-prediction teacher (--stage2)")
-    key = hashlib.sha256(f"pred:{hash_file(a.stage2)}:{hash_file(a.stage1)}:{ds.root.resolve()}:{a.train_split}:"
-                         f"{a.trajectories}:{a.seed}".encode()).hexdigest()[:16]
-    path = cache_dir() / "features" / f"predictions-{key}.pt"
-    if path.exists():
-        return torch.load(path)
+    path, hit = cache_lookup("predictions", "pred:", a, ds)
+    if hit is not None:
+        return hit
     rng = np.random.default_rng(a.seed + 2)
     g = torch.Generator().manual_seed(a.seed + 2)
     (t_one,) = sched.set_timesteps(1)
@@ -304,11 +316,7 @@ def teacher_predictions(a, ds: Dataset, t1: StageOne, t2: StageTwo, sp: Split, t
             zs.append(t2.unet(sched.add_noise(z_last, torch.randn(z_last.shape, generator=g), t), t, c, z_last, maps))
             nxt.append(fn)
             log(f"teacher predictions {start + b}/{a.trajectories}")
-    res = {"z": torch.cat(zs), "next": torch.cat(nxt)}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(res, path.with_suffix(".tmp"))
-    os.replace(path.with_suffix(".tmp"), path)
-    return res
+    return cache_store(path, {"z": torch.cat(zs), "next": torch.cat(nxt)})
 
 
 def distill_stage2(a) -> int:
@@ -540,6 +548,9 @@ def main(argv=None) -> int:
         return assemble(d / "stage2.safetensors", a.decoder, a.export or d / "student-stage2.safetensors",
                         a.to if a.out and a.to else None)
     if a.part == "all":
+        if stage2_prediction(a.stage2) == "sample":
+            raise SystemExit(f"{a.stage2} is an x0 teacher: its student is its own UNet at 1 step with a decoder "
+                             "fine-tuned on its predictions; run the commands of docs/RESULTS.md, \"The shipped student\"")
         if a.out or a.export or a.steps:
             raise SystemExit("`all` runs every part with its defaults; give --out/--export/--steps to one part")
         plan = [("stage1", [], a.student_stage1),
