@@ -272,11 +272,15 @@ fn bench_times_the_shipped_student_per_stage() {
                     "--runs", "1", "--warmup", "0", "--json"]);
     assert!(o.status.success(), "{}", text(&o));
     let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
-    assert_eq!(j["steps"], 2, "the student's own step count");
-    let f = |k: &str| j[k].as_f64().unwrap();
+    let bytes = std::fs::read(&s2).unwrap();
+    let cfg: egopm::stage2::StageTwoConfig = egopm::weights::WeightFile::parse(&bytes, "s2", "stage2").unwrap().config("s2").unwrap();
+    assert_eq!(j["steps"], cfg.steps, "the student's own step count");
+    let (f, n) = (|k: &str| j[k].as_f64().unwrap(), cfg.steps as f64);
     assert!(f("stage1") > 0.0 && f("step") > 0.0 && f("decode") > 0.0, "{j}");
-    let want = f("stage1") + 2.0 * f("step") + f("decode");
-    assert!((f("per_frame") - want).abs() < 1e-6 && f("per_frame_streamed") > f("per_frame") && f("total") > f("per_frame"), "{j}");
+    let want = f("stage1") + n * f("step") + f("decode");
+    // streaming decodes a preview at every step but the last (the last one is the frame)
+    let streamed = want + (n - 1.0) * f("decode");
+    assert!((f("per_frame") - want).abs() < 1e-6 && (f("per_frame_streamed") - streamed).abs() < 1e-6 && f("total") > f("per_frame"), "{j}");
     let o = egopm(&["bench", "--stage1", &s1, "--stage2", &s2, "--tokenizer", &tok, "--examples", &ex, "--example", "nope"]);
     assert!(!o.status.success() && text(&o).contains("no example `nope`"), "{}", text(&o));
 }
