@@ -373,13 +373,7 @@ def distill_stage2(a) -> int:
     while not run.done:
         b = a.batch
         if not n:
-            W = sp.windows[sp.sample(rng, b)]
-            second = rng.random(b) < 0.5
-            state = rng.bit_generator.state  # the same box-map blanking for both models
-            c_s, fl, fn, maps = conditions(s1, model, sp, W, second, tok, clip_cfg, rng, a.drop_last_map)
-            rng.bit_generator.state = state
-            with torch.no_grad():
-                c_t, _, _, maps_t = conditions(t1, t2, sp, W, second, tok, clip_cfg, rng, a.drop_last_map)
+            c_s, c_t, fl, fn, maps, maps_t = paired_conditions(a, s1, model, t1, t2, sp, tok, clip_cfg, rng, b)
             z_last, z0 = z_all[fl].float(), z_all[fn].float()
             t = torch.from_numpy(rng.integers(0, T, b))
             z_t = sched.add_noise(z0, torch.randn_like(z0), t)
@@ -404,6 +398,21 @@ def distill_stage2(a) -> int:
         run.train_step(loss, ckpt_every=a.ckpt_every)
     return finish(run, model, a.export or out / "stage2.safetensors", "stage2", cfg.to_json(), log,
                   f" ({cfg.steps} steps)")
+
+
+def paired_conditions(a, s1, model, t1, t2, sp, tok, clip_cfg, rng, b: int):
+    """`b` random train windows' conditions for the student (its Stage I,
+    `model`'s conditioner) and, without gradients, for the teacher, with the
+    same box-map blanking: (c_student, c_teacher, last and next frame
+    indices, the student's maps, the teacher's)."""
+    W = sp.windows[sp.sample(rng, b)]
+    second = rng.random(b) < 0.5
+    state = rng.bit_generator.state
+    c_s, fl, fn, maps = conditions(s1, model, sp, W, second, tok, clip_cfg, rng, a.drop_last_map)
+    rng.bit_generator.state = state
+    with torch.no_grad():
+        c_t, _, _, maps_t = conditions(t1, t2, sp, W, second, tok, clip_cfg, rng, a.drop_last_map)
+    return c_s, c_t, fl, fn, maps, maps_t
 
 
 def distill_stage2_x0(a, t1, s1, s1_sha, t2, t2_sha, sp, tok, clip_cfg, z_all, log) -> int:
@@ -439,16 +448,11 @@ def distill_stage2_x0(a, t1, s1, s1_sha, t2, t2_sha, sp, tok, clip_cfg, z_all, l
     t_one = sched.set_timesteps(1)[0]
     while not run.done:
         b = a.batch
-        W = sp.windows[sp.sample(rng, b)]
-        second = rng.random(b) < 0.5
-        state = rng.bit_generator.state  # the same box-map blanking for both models
-        c_s, fl, fn, maps = conditions(s1, model, sp, W, second, tok, clip_cfg, rng, a.drop_last_map)
-        rng.bit_generator.state = state
+        c_s, c_t, fl, fn, maps, maps_t = paired_conditions(a, s1, model, t1, t2, sp, tok, clip_cfg, rng, b)
         z_last, z0 = z_all[fl].float(), z_all[fn].float()
         t = torch.full((b,), t_one)
         z_t = sched.add_noise(z_last, torch.randn_like(z_last), t)
         with torch.no_grad():
-            c_t, _, _, maps_t = conditions(t1, t2, sp, W, second, tok, clip_cfg, rng, a.drop_last_map)
             target = t2.unet(z_t, t, c_t, z_last, maps_t)
         x0 = model.unet(z_t, t, c_s, z_last, maps)
         l_t, l_x = F.l1_loss(x0, target), F.l1_loss(x0, z0)
