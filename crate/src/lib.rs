@@ -12,6 +12,7 @@ pub mod blind;
 pub mod cca;
 pub mod clip;
 pub mod data;
+pub mod decode;
 pub mod draw;
 pub mod error;
 pub mod eval;

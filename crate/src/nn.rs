@@ -99,6 +99,11 @@ impl KvCache {
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
+
+    /// The keys and values held, each (b, heads, positions, head_dim).
+    pub fn tensors(&self) -> Option<(&Tensor, &Tensor)> {
+        self.kv.as_ref().map(|(k, v)| (k, v))
+    }
 }
 
 /// Two linear layers with SiLU between them (`fc1`, `fc2`).
@@ -146,6 +151,12 @@ impl Block {
         &x + self.mlp.forward(&self.ln2.forward(&x)?)?
     }
 
+    /// Its layers (`ln1`, `attn.qkv`, `attn.out`, `ln2`, `mlp.fc1`, `mlp.fc2`),
+    /// for [`crate::decode::TokenDecoder`].
+    pub fn parts(&self) -> (&LayerNorm, &Linear, &Linear, &LayerNorm, &Linear, &Linear) {
+        (&self.ln1, &self.attn.qkv, &self.attn.out, &self.ln2, &self.mlp.fc1, &self.mlp.fc2)
+    }
+
     /// [`Block::forward`], causal, with a key/value cache.
     pub fn forward_cached(&self, x: &Tensor, cache: &mut KvCache) -> Result<Tensor> {
         let x = (x + self.attn.forward_cached(&self.ln1.forward(x)?, cache)?)?;
@@ -177,6 +188,11 @@ impl Blocks {
             candle_core::bail!("{} caches for {} blocks", caches.len(), self.0.len());
         }
         self.0.iter().zip(caches.iter_mut()).try_fold(x.clone(), |x, (blk, c)| blk.forward_cached(&x, c))
+    }
+
+    /// The blocks, in order.
+    pub fn blocks(&self) -> &[Block] {
+        &self.0
     }
 
     /// Empty caches, one per block.

@@ -33,7 +33,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::clip::{frames_to_tensor, ClipConfig, VisionEncoder};
 use crate::error::{Error, Result};
-use crate::nn::{Blocks, KvCache, LN_EPS};
+use crate::decode::{TokenCache, TokenDecoder};
+use crate::nn::{Blocks, LN_EPS};
 use crate::tokenizer::TextTokenizer;
 use crate::weights::WeightFile;
 
@@ -386,6 +387,10 @@ pub struct StageOne {
     lm_head: Linear,
     act_enc: Option<Mlp3>,
     act_dec: Option<Mlp3>,
+    /// The blocks, `ln_final` and `lm_head` for token-at-a-time generation.
+    decoder: TokenDecoder,
+    /// `token_embed` and `pos_embed` as rows (vocab, width) and (max_seq, width).
+    rows: (Vec<f32>, Vec<f32>),
     pub cfg: StageOneConfig,
 }
 
@@ -441,16 +446,28 @@ impl StageOne {
             ),
             ActionMode::Text => (None, None),
         };
+        let token_embed = embedding(cfg.vocab_size, w, vb.pp("token_embed"))?;
+        let pos_embed = vb.get((cfg.max_seq(), w), "pos_embed")?;
+        let blocks = Blocks::new(cfg.layers, w, cfg.heads, cfg.mlp_ratio, vb.clone())?;
+        let ln_final = layer_norm(w, LN_EPS, vb.pp("ln_final"))?;
+        let lm_head = linear_no_bias(w, cfg.vocab_size, vb.pp("lm_head"))?;
+        let decoder = TokenDecoder::new(blocks.blocks(), &ln_final, &lm_head, cfg.heads)?;
+        let rows = (
+            token_embed.embeddings().flatten_all()?.to_vec1::<f32>()?,
+            pos_embed.flatten_all()?.to_vec1::<f32>()?,
+        );
         Ok(StageOne {
             vision: VisionEncoder::new(&cfg.clip, vb.pp("vision"))?,
             proj: linear(cfg.clip.vision_width, w, vb.pp("proj"))?,
-            token_embed: embedding(cfg.vocab_size, w, vb.pp("token_embed"))?,
-            pos_embed: vb.get((cfg.max_seq(), w), "pos_embed")?,
-            blocks: Blocks::new(cfg.layers, w, cfg.heads, cfg.mlp_ratio, vb.clone())?,
-            ln_final: layer_norm(w, LN_EPS, vb.pp("ln_final"))?,
-            lm_head: linear_no_bias(w, cfg.vocab_size, vb.pp("lm_head"))?,
+            token_embed,
+            pos_embed,
+            blocks,
+            ln_final,
+            lm_head,
             act_enc,
             act_dec,
+            decoder,
+            rows,
             cfg: cfg.clone(),
         })
     }
@@ -613,26 +630,54 @@ impl StageOne {
         Ok((self.lm_head.forward(&h)?, h))
     }
 
-    /// Feeds one token at position `pos` through the cached model -> hidden (width).
-    fn feed(&self, id: u32, pos: usize, caches: &mut [KvCache]) -> Result<Tensor> {
-        let x = self.token_embed.forward(&Tensor::new(&[id], &Device::Cpu)?)?;
-        let x = (x + self.pos_embed.narrow(0, pos, 1)?)?.unsqueeze(0)?;
-        Ok(self.ln_final.forward(&self.blocks.forward_cached(&x, caches)?)?.i((0, 0))?)
+    /// The prefix through the blocks (candle, all positions at once): the
+    /// token cache for generation and the last position's hidden state.
+    fn start(&self, states: &[StateInput], prompt: &[u32]) -> Result<(TokenCache, usize, Vec<f32>)> {
+        let x = self.embed_prefix(states, prompt)?;
+        let mut caches = self.blocks.new_caches();
+        let h = self.ln_final.forward(&self.blocks.forward_cached(&x, &mut caches)?)?;
+        let pos = x.dim(1)?;
+        Ok((self.decoder.cache_from(&caches)?, pos, h.i((0, pos - 1))?.to_vec1::<f32>()?))
     }
 
-    fn logits(&self, h: &Tensor) -> Result<Vec<f32>> {
-        Ok(self.lm_head.forward(&h.unsqueeze(0)?)?.squeeze(0)?.to_vec1::<f32>()?)
+    /// Feeds one token at position `pos` after the cached ones -> hidden (width).
+    fn feed(&self, id: u32, pos: usize, cache: &mut TokenCache) -> Result<Vec<f32>> {
+        let w = self.cfg.width;
+        let (tok, p) = (&self.rows.0, &self.rows.1);
+        if id as usize >= self.cfg.vocab_size || pos >= self.cfg.max_seq() {
+            return Err(Error::Invalid(format!("token {id} at position {pos}: past the vocabulary or the sequence")));
+        }
+        let x: Vec<f32> = tok[id as usize * w..][..w].iter().zip(&p[pos * w..][..w]).map(|(a, b)| a + b).collect();
+        Ok(self.decoder.feed(&x, cache)?)
+    }
+
+    fn logits(&self, h: &[f32]) -> Result<Vec<f32>> {
+        Ok(self.decoder.logits(h)?)
+    }
+
+    /// Hidden states and logits of `tail` fed a token at a time after the
+    /// prefix, as generation runs them (the token decoder); the same as
+    /// [`StageOne::forward_full`]'s last rows, which the tests check.
+    ///
+    /// # Shapes
+    /// -> (logits (tail, vocab), hidden (tail, width)), as rows.
+    pub fn forward_tokens(&self, states: &[StateInput], prompt: &[u32], tail: &[u32]) -> Result<(Vec<Vec<f32>>, Vec<Vec<f32>>)> {
+        let (mut cache, mut pos, _) = self.start(states, prompt)?;
+        let (mut logits, mut hidden) = (Vec::new(), Vec::new());
+        for &id in tail {
+            let h = self.feed(id, pos, &mut cache)?;
+            pos += 1;
+            logits.push(self.logits(&h)?);
+            hidden.push(h);
+        }
+        Ok((logits, hidden))
     }
 
     /// One rollout step: generates the narration of the next action, then
     /// `<ACT>`, and decodes the next state's action (mirror of `generate`).
     pub fn step(&self, states: &[StateInput], prompt: &[u32], sampling: Sampling) -> Result<StepOutput> {
         let c = &self.cfg;
-        let x = self.embed_prefix(states, prompt)?;
-        let mut caches = self.blocks.new_caches();
-        let h = self.ln_final.forward(&self.blocks.forward_cached(&x, &mut caches)?)?;
-        let mut pos = x.dim(1)?;
-        let mut h_last = h.i((0, pos - 1))?;
+        let (mut caches, mut pos, mut h_last) = self.start(states, prompt)?;
         let seed = match sampling {
             Sampling::Seeded { seed, .. } => seed,
             Sampling::Greedy => 0,
@@ -652,14 +697,14 @@ impl StageOne {
                 break;
             }
             narration_ids.push(next);
-            text_embedding.push(h_last.to_vec1::<f32>()?);
+            text_embedding.push(h_last.clone());
         }
-        let action_embedding = h_last.to_vec1::<f32>()?;
+        let action_embedding = h_last.clone();
         let (action, digits) = match c.action_mode {
             ActionMode::Embedding => {
                 let dec = self.act_dec.as_ref().ok_or_else(|| Error::Invalid("this model has no action decoder".into()))?;
                 let raw: [f32; ACTION_DIM - 1] = dec
-                    .forward(&h_last.unsqueeze(0)?)?
+                    .forward(&Tensor::from_slice(&h_last, (1, c.width), &Device::Cpu)?)?
                     .squeeze(0)?
                     .to_vec1::<f32>()?
                     .try_into()

@@ -80,6 +80,44 @@ fn features_and_teacher_forced_forward_match_pytorch() {
     }
 }
 
+/// Generation feeds the narration a token at a time through the token
+/// decoder (plain loops, `egopm::decode`), not candle's blocks: its hidden
+/// states and logits must be PyTorch's teacher-forced rows, and a token past
+/// the sequence an error.
+#[test]
+fn token_decoder_matches_the_teacher_forced_forward() {
+    let m = model("cosmo");
+    let io = io();
+    let c = &m.cfg;
+    let vm = io["cosmo.vis_masked"].to_vec2::<u8>().unwrap();
+    let am = io["cosmo.act_masked"].to_vec2::<u8>().unwrap();
+    let n = c.narr_start() + 1;
+    for r in 0..2 {
+        let states: Vec<StateInput> = (0..2)
+            .map(|s| {
+                let a: Vec<f32> = io["cosmo.actions"].i((r, s)).unwrap().to_vec1().unwrap();
+                StateInput {
+                    features: (vm[r][s] == 0).then(|| io["cosmo.feats"].i((r, s)).unwrap()),
+                    action: (am[r][s] == 0).then(|| a.try_into().unwrap()),
+                    digits: None,
+                }
+            })
+            .collect();
+        let row = ids_of(&io["cosmo.ids"].i(r).unwrap());
+        let prompt = ids_of(&io[&format!("cosmo.prompt{r}")]);
+        let (logits, hidden) = m.forward_tokens(&states, &prompt, &row[n..]).unwrap();
+        assert_eq!(logits.len(), row.len() - n);
+        for (k, (l, h)) in logits.iter().zip(&hidden).enumerate() {
+            let dl = max_abs_diff(&Tensor::new(l.as_slice(), &Device::Cpu).unwrap(), &io["cosmo.logits"].i((r, n + k)).unwrap());
+            let dh = max_abs_diff(&Tensor::new(h.as_slice(), &Device::Cpu).unwrap(), &io["cosmo.hidden"].i((r, n + k)).unwrap());
+            assert!(dl < TOL && dh < TOL, "row {r}, token {k}: logits differ by {dl}, hidden by {dh}");
+        }
+        let mut long = row[n..].to_vec();
+        long.push(c.eos_id);
+        assert!(m.forward_tokens(&states, &prompt, &long).is_err(), "a token past max_seq must be refused");
+    }
+}
+
 #[test]
 fn rollout_matches_pytorch_for_cosmo_and_ablations() {
     let io = io();
