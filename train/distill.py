@@ -108,7 +108,10 @@ def student_stage1(teacher: StageOne, layers: list[int]) -> StageOne:
 def distill_stage1(a) -> int:
     tok = load_tokenizer()
     teacher, t_sha = load_module(StageOne, StageOneConfig, a.stage1, "stage1")
-    layers = STAGE1_LAYERS if teacher.cfg.layers >= 4 else [0, teacher.cfg.layers - 1][: max(1, teacher.cfg.layers // 2)]
+    layers = a.stage1_layers or (STAGE1_LAYERS if teacher.cfg.layers >= 4
+                                 else [0, teacher.cfg.layers - 1][: max(1, teacher.cfg.layers // 2)])
+    if any(not 0 <= i < teacher.cfg.layers for i in layers):
+        raise SystemExit(f"--stage1-layers {layers}: the teacher has blocks 0..{teacher.cfg.layers - 1}")
     model = student_stage1(teacher, layers)
     cfg = model.cfg
     ds = Dataset(a.data)
@@ -429,6 +432,13 @@ def distill_stage2_x0(a, t1, s1, s1_sha, t2, t2_sha, sp, tok, clip_cfg, z_all, l
     sched = t2.scheduler
     if a.unet == "small":
         model = student_stage2(t2, t2.vae, SMOKE_UNET if a.smoke else UNET)
+        if a.init_student is not None:  # a second round: the small UNet and its conditioner from an earlier run
+            init, init_cfg = load_weights(a.init_student, "stage2")
+            if init_cfg["unet"] != json.loads(model.cfg.to_json())["unet"]:
+                raise SystemExit(f"{a.init_student} has the UNet {init_cfg['unet']}, not the small config's")
+            r = model.load_state_dict({k: v for k, v in init.items() if k.startswith(("unet.", "cond."))}, strict=False)
+            if r.unexpected_keys or any(k.startswith(("unet.", "cond.")) for k in r.missing_keys):
+                raise SystemExit(f"{a.init_student} does not fit the small student: {r.unexpected_keys or r.missing_keys}")
     else:
         model, _ = load_module(StageTwo, StageTwoConfig, a.stage2, "stage2")
         for name, p in model.named_parameters():
@@ -438,6 +448,7 @@ def distill_stage2_x0(a, t1, s1, s1_sha, t2, t2_sha, sp, tok, clip_cfg, z_all, l
     out = a.out or runs_dir(stage2_run(1, a.unet, x0=True), a.smoke)
     trainable = [x for x in model.parameters() if x.requires_grad]
     run_args = {"steps": a.steps, "batch": a.batch, "lr": a.lr, "seed": a.seed, "to": 1, "unet": a.unet, "teacher": t2_sha,
+                "init": a.init_student and hash_file(a.init_student),
                 "stage1": s1_sha, "drop_last_map": a.drop_last_map, "loss": "l1(teacher x0) + l1(frame)"}
     run, rng = seeded_run(out, model, trainable, a.seed, steps=a.steps, lr=a.lr, config_json=cfg.to_json(),
                           run_args=run_args, columns=["step", "loss", "teacher", "frame", "lr"], betas=(0.9, 0.999),
@@ -536,6 +547,10 @@ def main(argv=None) -> int:
                    help="decoder: the share of each batch that is the (x0) teacher's predicted frames, "
                         "against the true next frame (instead of perturbed latents; --trajectories windows)")
     p.add_argument("--init-decoder", type=Path, default=None, help="decoder: start from this distilled VAE's decoder")
+    p.add_argument("--stage1-layers", type=int, nargs="+", default=None,
+                   help=f"stage1: the teacher blocks the student's start from (its depth; default {STAGE1_LAYERS})")
+    p.add_argument("--init-student", type=Path, default=None,
+                   help="stage2 --to 1 --unet small: start the UNet and conditioner from this student's file")
     p.add_argument("--drop-last-map", type=float, default=0.2)
     p.add_argument("--lr", type=float, default=None)
     add_run_args(p, ckpt_every=100)
