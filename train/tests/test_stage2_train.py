@@ -1,4 +1,5 @@
 import os
+from pathlib import Path
 
 from train import parity, stage2_train, vae_train
 from train.weights import load_weights
@@ -156,6 +157,28 @@ def test_ablations_x0_student_and_adversarial_decoder_smoke(tmp_path):
     _, s = load_weights(tmp_path / "x0-student/stage2.safetensors", "stage2")
     assert s["steps"] == 1 and s["scheduler"]["prediction"] == "sample"
     assert s["unet"] == {**cfgs[None]["unet"], **distill.UNET}
+    # a second round starts from the first's UNet and conditioner (at lr ~0 it stays there)
+    r1, _ = load_weights(tmp_path / "x0-student/stage2.safetensors", "stage2")
+    assert distill.main(["stage2", "--to", "1", "--unet", "small", *data, "--stage1", stage1, "--student-stage1", stage1,
+                         "--stage2", str(teacher), "--vae", str(vae_out / "vae.safetensors"), "--steps", "1", "--lr", "1e-12",
+                         "--batch", "3", "--init-student", str(tmp_path / "x0-student/stage2.safetensors"),
+                         "--out", str(tmp_path / "x0-student-r2")]) == 0
+    r2, _ = load_weights(tmp_path / "x0-student-r2/stage2.safetensors", "stage2")
+    assert all(torch.allclose(r2[k], r1[k], atol=1e-6) for k in r1 if k.startswith(("unet.", "cond.")))
+    import pytest
+
+    with pytest.raises(SystemExit, match="has the UNet"):  # the teacher's UNet is not the small one
+        distill.main(["stage2", "--to", "1", "--unet", "small", *data, "--stage1", stage1, "--student-stage1", stage1,
+                      "--stage2", str(teacher), "--vae", str(vae_out / "vae.safetensors"), "--steps", "1",
+                      "--init-student", str(teacher), "--out", str(tmp_path / "x0-bad")])
+    # a one-block Stage I student from a chosen teacher block
+    assert distill.main(["stage1", *data, "--stage1", stage1, "--stage1-layers", "1", "--steps", "1", "--batch", "2",
+                         "--out", str(tmp_path / "s1-one")]) == 0
+    one, c1 = load_weights(tmp_path / "s1-one/stage1.safetensors", "stage1")
+    t1w, _ = load_weights(Path(stage1), "stage1")
+    assert c1["layers"] == 1 and one["blocks.0.attn.qkv.weight"].shape == t1w["blocks.1.attn.qkv.weight"].shape
+    with pytest.raises(SystemExit, match="blocks 0"):
+        distill.main(["stage1", *data, "--stage1", stage1, "--stage1-layers", "9", "--steps", "1", "--out", str(tmp_path / "s1-bad")])
     dec = tmp_path / "x0-decoder"
     assert distill.main(["decoder", *data, "--stage1", stage1, "--stage2", str(teacher), "--vae", str(vae_out / "vae.safetensors"),
                          "--dec-channels", "8", "8", "0", "--predicted", "0.5", "--trajectories", "5", "--steps", "2",
@@ -164,8 +187,6 @@ def test_ablations_x0_student_and_adversarial_decoder_smoke(tmp_path):
     assert distill.main(["decoder", *data, "--stage1", stage1, "--stage2", str(teacher), "--vae", str(vae_out / "vae.safetensors"),
                          "--dec-channels", "8", "8", "0", "--predicted", "0.5", "--trajectories", "5", "--steps", "1",
                          "--batch", "3", "--init-decoder", str(dec / "vae.safetensors"), "--out", str(tmp_path / "dec2")]) == 0
-    import pytest
-
     with pytest.raises(SystemExit, match="distil it --to 1"):
         distill.main(["stage2", "--to", "2", *data, "--stage1", stage1, "--student-stage1", stage1,
                       "--stage2", str(teacher), "--vae", str(vae_out / "vae.safetensors"), "--steps", "1"])
