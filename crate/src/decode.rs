@@ -60,42 +60,34 @@ fn gemv(x: &[f32], wt: &[f32], out: &mut [f32]) {
 }
 
 fn gemv_plain(x: &[f32], wt: &[f32], out: &mut [f32]) {
-    let n = out.len();
-    let mut rows = wt.chunks_exact(n);
-    let mut xs = x.chunks_exact(4);
-    for xk in &mut xs {
-        let (r0, r1, r2, r3) = (rows.next(), rows.next(), rows.next(), rows.next());
-        let (Some(r0), Some(r1), Some(r2), Some(r3)) = (r0, r1, r2, r3) else { return };
-        for j in 0..n {
-            out[j] += xk[0] * r0[j] + xk[1] * r1[j] + xk[2] * r2[j] + xk[3] * r3[j];
-        }
-    }
-    for (&xk, r) in xs.remainder().iter().zip(rows) {
-        for (o, w) in out.iter_mut().zip(r) {
-            *o += xk * w;
-        }
-    }
+    gemv_with(x, wt, out, |w, x, o| o + w * x)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn gemv_fma(x: &[f32], wt: &[f32], out: &mut [f32]) {
+    gemv_with(x, wt, out, |w, x, o| w.mul_add(x, o))
+}
+
+/// The loop of [`gemv`], four rows at a time; `madd(w, x, o)` is
+/// `o + w · x` (fused where the caller is compiled with FMA).
+#[inline(always)]
+fn gemv_with(x: &[f32], wt: &[f32], out: &mut [f32], madd: impl Fn(f32, f32, f32) -> f32) {
     let n = out.len();
     let mut rows = wt.chunks_exact(n);
     let mut xs = x.chunks_exact(4);
     for xk in &mut xs {
-        let (r0, r1, r2, r3) = (rows.next(), rows.next(), rows.next(), rows.next());
-        let (Some(r0), Some(r1), Some(r2), Some(r3)) = (r0, r1, r2, r3) else { return };
+        let (Some(r0), Some(r1), Some(r2), Some(r3)) = (rows.next(), rows.next(), rows.next(), rows.next()) else { return };
         for j in 0..n {
-            let a = r0[j].mul_add(xk[0], out[j]);
-            let a = r1[j].mul_add(xk[1], a);
-            let a = r2[j].mul_add(xk[2], a);
-            out[j] = r3[j].mul_add(xk[3], a);
+            let a = madd(r0[j], xk[0], out[j]);
+            let a = madd(r1[j], xk[1], a);
+            let a = madd(r2[j], xk[2], a);
+            out[j] = madd(r3[j], xk[3], a);
         }
     }
     for (&xk, r) in xs.remainder().iter().zip(rows) {
         for (o, w) in out.iter_mut().zip(r) {
-            *o = w.mul_add(xk, *o);
+            *o = madd(*w, xk, *o);
         }
     }
 }
