@@ -587,6 +587,10 @@ def main(argv=None) -> int:
                 "stage2": (1500, 24, 5e-4) if a.to == 0 else (800, 24, 2e-4) if small else (400, 24, 1e-4)}
     if a.part == "stage2" and stage2_prediction(a.stage2) == "sample":  # distill_stage2_x0
         defaults["stage2"] = (2400, 24, 5e-4) if small else (600, 24, 1e-4)
+    if a.init_student is not None and (a.part != "stage2" or a.unet != "small" or a.to != 1):
+        raise SystemExit("--init-student starts a small 1-step student: give it with stage2 --to 1 --unet small")
+    if a.stage1_layers is not None and a.part != "stage1":
+        raise SystemExit("--stage1-layers is for the stage1 part")
     steps, batch, lr = defaults[a.part]
     a.steps, a.batch, a.lr = a.steps or steps, a.batch or batch, a.lr or lr
     return {"stage1": distill_stage1, "decoder": distill_decoder, "stage2": distill_stage2}[a.part](a)

@@ -1,9 +1,9 @@
 //! Token-at-a-time causal decoding of the autoregressive model's blocks in
 //! plain f32 loops: the narration is generated one token at a time (batch 1,
 //! a single position), where candle's ops cost more in dispatch, allocation
-//! and strided copies than in arithmetic (about 0.33 ms a token for two
-//! blocks of width 192, of which the matrix-vector products are under half;
-//! docs/RESULTS.md, "The shipped student"). The same weights as
+//! and strided copies than in arithmetic. For the shipped student's 8
+//! tokens and `<ACT>` these loops take 0.95 ms, about 1.4 ms less a frame (Stage I medians 12.1 → 10.7) than
+//! candle's path (docs/RESULTS.md, "The narration a token at a time…"). The same weights as
 //! [`crate::nn::Blocks`] (transposed once at load), the same math as
 //! [`crate::nn::Block::forward_cached`]; `crate/tests/stage1.rs` checks the
 //! token-at-a-time hidden states and logits against PyTorch's.
@@ -148,17 +148,6 @@ struct Layer {
 #[derive(Debug, Clone, Default)]
 pub struct TokenCache {
     kv: Vec<(Vec<f32>, Vec<f32>)>,
-}
-
-impl TokenCache {
-    /// Positions held.
-    pub fn len(&self) -> usize {
-        self.kv.first().map_or(0, |(k, _)| k.len())
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
 }
 
 /// The blocks, the final LayerNorm and the LM head, for one token at a time.

@@ -171,6 +171,8 @@ def test_ablations_x0_student_and_adversarial_decoder_smoke(tmp_path):
         distill.main(["stage2", "--to", "1", "--unet", "small", *data, "--stage1", stage1, "--student-stage1", stage1,
                       "--stage2", str(teacher), "--vae", str(vae_out / "vae.safetensors"), "--steps", "1",
                       "--init-student", str(teacher), "--out", str(tmp_path / "x0-bad")])
+    with pytest.raises(SystemExit, match="--init-student starts"):  # not silently ignored elsewhere
+        distill.main(["decoder", *data, "--init-student", str(tmp_path / "x0-student/stage2.safetensors")])
     # a one-block Stage I student from a chosen teacher block
     assert distill.main(["stage1", *data, "--stage1", stage1, "--stage1-layers", "1", "--steps", "1", "--batch", "2",
                          "--out", str(tmp_path / "s1-one")]) == 0
