@@ -87,8 +87,43 @@ def runs_dir(name: str, smoke: bool) -> Path:
     return cache_dir() / "runs" / (f"student-smoke-{name}" if smoke else f"student-{name}")
 
 
-def student_stage1(teacher: StageOne, layers: list[int]) -> StageOne:
-    cfg = StageOneConfig.from_dict({**json.loads(teacher.cfg.to_json()), "layers": len(layers)})
+def layout_map(src: StageOneConfig, dst: StageOneConfig) -> list[list[int]]:
+    """For each position of `dst`'s sequence the positions of `src`'s that
+    hold the same thing (the same layout but for the vision tokens per
+    state: a pooled token maps to the finer tokens it averages), to start a
+    student's positional embeddings from the teacher's."""
+    if (src.states, src.action_mode, src.max_prompt_tokens, src.out_len) != (dst.states, dst.action_mode,
+                                                                             dst.max_prompt_tokens, dst.out_len):
+        raise ValueError("the layouts differ in more than the vision tokens")
+    gs, gd = (c.clip.image_size // c.clip.patch_size // c.vision_pool for c in (src, dst))
+    if gs % gd:
+        raise ValueError(f"a {gd}x{gd} token grid does not pool a {gs}x{gs} one")
+    f = gs // gd
+    out = [[0]]
+    for s in range(dst.states):
+        b_s, b_d = 1 + s * src.state_len, 1 + s * dst.state_len
+        out += [[b_s], [b_s + 1], [vision_slot(src, s)]]  # <STATE>, <IMG>, the class token
+        for j in range(gd * gd):
+            gy, gx = divmod(j, gd)
+            out.append([vision_slot(src, s) + 1 + (gy * f + dy) * gs + gx * f + dx for dy in range(f) for dx in range(f)])
+        rest = dst.state_len - 2 - dst.vision_tokens  # </IMG>, <ACT> (and digits), </STATE>
+        e_s = vision_slot(src, s) + src.vision_tokens
+        out += [[e_s + o] for o in range(rest)]
+        assert len(out) == b_d + dst.state_len
+    p_s, p_d = 1 + src.states * src.state_len, 1 + dst.states * dst.state_len
+    out += [[p_s + o] for o in range(dst.max_seq - p_d)]
+    return out
+
+
+def vision_slot(cfg: StageOneConfig, s: int) -> int:
+    return 1 + s * cfg.state_len + 2
+
+
+def student_stage1(teacher: StageOne, layers: list[int], changes: dict | None = None) -> StageOne:
+    """The teacher's config with `layers` of its blocks and `changes` (a
+    coarser `vision_pool`, `mask_prompt_pad`), started from its weights (the
+    positional embeddings through `layout_map`)."""
+    cfg = StageOneConfig.from_dict({**json.loads(teacher.cfg.to_json()), "layers": len(layers), **(changes or {})})
     s = StageOne(cfg)
     own = s.state_dict()
     src = teacher.state_dict()
@@ -96,6 +131,8 @@ def student_stage1(teacher: StageOne, layers: list[int]) -> StageOne:
         if k.startswith("blocks."):
             i, rest = k.split(".", 2)[1:]
             own[k] = src[f"blocks.{layers[int(i)]}.{rest}"].clone()
+        elif k == "pos_embed":
+            own[k] = torch.stack([src[k][ix].mean(0) for ix in layout_map(teacher.cfg, cfg)])
         else:
             own[k] = src[k].clone()
     s.load_state_dict(own)
@@ -112,7 +149,12 @@ def distill_stage1(a) -> int:
                                  else [0, teacher.cfg.layers - 1][: max(1, teacher.cfg.layers // 2)])
     if any(not 0 <= i < teacher.cfg.layers for i in layers):
         raise SystemExit(f"--stage1-layers {layers}: the teacher has blocks 0..{teacher.cfg.layers - 1}")
-    model = student_stage1(teacher, layers)
+    changes = {}
+    if a.vision_pool:
+        changes["vision_pool"] = a.vision_pool
+    if a.mask_prompt_pad:
+        changes["mask_prompt_pad"] = True
+    model = student_stage1(teacher, layers, changes)
     cfg = model.cfg
     ds = Dataset(a.data)
     log = lambda m: print(m, flush=True)
@@ -120,11 +162,13 @@ def distill_stage1(a) -> int:
     out = a.out or runs_dir("stage1", a.smoke)
     trainable = [x for x in model.parameters() if x.requires_grad]
     run_args = {"steps": a.steps, "batch": a.batch, "lr": a.lr, "seed": a.seed, "teacher": t_sha, "layers": layers,
-                "kd": KD_WEIGHT, "hidden": HIDDEN_WEIGHT}
+                "kd": KD_WEIGHT, "hidden": HIDDEN_WEIGHT, **({"changes": changes} if changes else {})}
     cols = ["step", "loss", "cosmo", "kl", "hidden", "lr"]
     run, rng = seeded_run(out, model, trainable, a.seed, steps=a.steps, lr=a.lr, config_json=cfg.to_json(),
                           run_args=run_args, columns=cols, log=log)
     log(f"student stage1: {cfg.layers} layers of width {cfg.width} (teacher {teacher.cfg.layers}), "
+        f"{cfg.narr_start + 1} prefix positions (teacher {teacher.cfg.narr_start + 1}"
+        f"{', less the prompt padding' if cfg.mask_prompt_pad else ''}), "
         f"{sum(x.numel() for x in trainable) / 1e6:.2f}M trainable, {a.steps} steps of {a.batch}")
     model.train()
     while not run.done:
@@ -549,6 +593,10 @@ def main(argv=None) -> int:
     p.add_argument("--init-decoder", type=Path, default=None, help="decoder: start from this distilled VAE's decoder")
     p.add_argument("--stage1-layers", type=int, nargs="+", default=None,
                    help=f"stage1: the teacher blocks the student's start from (its depth; default {STAGE1_LAYERS})")
+    p.add_argument("--vision-pool", type=int, default=None,
+                   help="stage1: the student's pooling of Φ_V's patch grid (the teacher's: 2, 17 tokens a frame; 4: 5)")
+    p.add_argument("--mask-prompt-pad", action="store_true",
+                   help="stage1: the prompt's [PAD]s are no position's keys, so inference leaves them out")
     p.add_argument("--init-student", type=Path, default=None,
                    help="stage2 --to 1 --unet small: start the UNet and conditioner from this student's file")
     p.add_argument("--drop-last-map", type=float, default=0.2)
@@ -589,8 +637,8 @@ def main(argv=None) -> int:
         defaults["stage2"] = (2400, 24, 5e-4) if small else (600, 24, 1e-4)
     if a.init_student is not None and (a.part != "stage2" or a.unet != "small" or a.to != 1):
         raise SystemExit("--init-student starts a small 1-step student: give it with stage2 --to 1 --unet small")
-    if a.stage1_layers is not None and a.part != "stage1":
-        raise SystemExit("--stage1-layers is for the stage1 part")
+    if (a.stage1_layers is not None or a.vision_pool or a.mask_prompt_pad) and a.part != "stage1":
+        raise SystemExit("--stage1-layers, --vision-pool and --mask-prompt-pad are for the stage1 part")
     steps, batch, lr = defaults[a.part]
     a.steps, a.batch, a.lr = a.steps or steps, a.batch or batch, a.lr or lr
     return {"stage1": distill_stage1, "decoder": distill_decoder, "stage2": distill_stage2}[a.part](a)

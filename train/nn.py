@@ -29,7 +29,9 @@ class Attention(nn.Module):
         self.qkv = nn.Linear(width, 3 * width)
         self.out = nn.Linear(width, width)
 
-    def forward(self, x: torch.Tensor, causal: bool = False) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, causal: bool = False, key_mask: torch.Tensor | None = None) -> torch.Tensor:
+        """`key_mask` (b, t) bool: True where a position is no query's key
+        (the prompt's padding, `StageOneConfig.mask_prompt_pad`)."""
         b, t, c = x.shape
         h, d = self.heads, c // self.heads
         q, k, v = self.qkv(x).reshape(b, t, 3, h, d).permute(2, 0, 3, 1, 4)  # 3 x (b, h, t, d)
@@ -37,6 +39,8 @@ class Attention(nn.Module):
         if causal:
             mask = torch.ones(t, t, dtype=torch.bool, device=x.device).triu(1)
             att = att.masked_fill(mask, float("-inf"))
+        if key_mask is not None:
+            att = att.masked_fill(key_mask[:, None, None, :], float("-inf"))
         y = att.softmax(-1) @ v  # (b, h, t, d)
         return self.out(y.transpose(1, 2).reshape(b, t, c))
 
@@ -61,6 +65,6 @@ class Block(nn.Module):
         self.ln2 = nn.LayerNorm(width, eps=LN_EPS)
         self.mlp = Mlp(width, mlp_ratio * width)
 
-    def forward(self, x: torch.Tensor, causal: bool = False) -> torch.Tensor:
-        x = x + self.attn(self.ln1(x), causal)
+    def forward(self, x: torch.Tensor, causal: bool = False, key_mask: torch.Tensor | None = None) -> torch.Tensor:
+        x = x + self.attn(self.ln1(x), causal, key_mask)
         return x + self.mlp(self.ln2(x))

@@ -65,10 +65,13 @@ def stage1_fixture(out: Path = FIXTURES) -> None:
     the two ablations (predict only)."""
     from .stage1 import PRESETS as S1, StageOne, StageOneConfig, predict
     from .stage1_train import tail_and_targets
-    from .stage1 import prefix_ids, ACTION_DIM
+    from .stage1 import prefix_ids, prompt_pad_mask, ACTION_DIM
 
     io = {}
-    for name, extra in [("cosmo", {}), ("text", {"action_mode": "text"}), ("single", {"states": 1})]:
+    # "packed": the student's shorter prefix (a coarser pooling, fed the finer
+    # features Stage II reads, and the prompt's [PAD]s masked as keys)
+    for name, extra in [("cosmo", {}), ("text", {"action_mode": "text"}), ("single", {"states": 1}),
+                        ("packed", {"vision_pool": 4, "mask_prompt_pad": True})]:
         torch.manual_seed(0)
         cfg = StageOneConfig(clip=PRESETS["tiny"], **{**S1["tiny"], **extra}).validate()
         model = StageOne(cfg).eval()
@@ -83,7 +86,7 @@ def stage1_fixture(out: Path = FIXTURES) -> None:
         s = cfg.clip.image_size
         images = torch.rand(2, 2, 3, s, s, generator=g)
         with torch.no_grad():
-            feats = model.features(images.flatten(0, 1)).unflatten(0, (2, 2))
+            feats = model.features(images.flatten(0, 1), 2).unflatten(0, (2, 2))
         prompts = [[int(x) for x in torch.randint(11, cfg.vocab_size, (n,), generator=g)] for n in (3, cfg.max_prompt_tokens + 2)]
         boxes = torch.rand(2, 2, 2, generator=g) * 0.5
         boxes = torch.cat([boxes, boxes + 0.1 + torch.rand(2, 2, 2, generator=g) * 0.3], -1)  # (b, 2, 4) xyxy
@@ -94,7 +97,7 @@ def stage1_fixture(out: Path = FIXTURES) -> None:
                    f"{name}.prompt0": torch.tensor(prompts[0]), f"{name}.prompt1": torch.tensor(prompts[1]),
                    f"{name}.pred_boxes": pb, f"{name}.pred_narr": pad(narr),
                    f"{name}.nobox_pred_boxes": nb, f"{name}.nobox_pred_narr": pad(nnarr)})
-        if name == "cosmo":
+        if name in ("cosmo", "packed"):
             vm = torch.tensor([[True, False], [False, False]])
             am = torch.tensor([[True, False], [False, True]])
             acts = torch.rand(2, 2, ACTION_DIM, generator=g)
@@ -103,9 +106,11 @@ def stage1_fixture(out: Path = FIXTURES) -> None:
             with torch.no_grad():
                 logits, h = model(ids, feats, vm, acts, am)
                 raw = model.decode(h[torch.arange(2), act_pos])
-            io.update({"cosmo.ids": ids, "cosmo.vis_masked": vm.to(torch.uint8), "cosmo.act_masked": am.to(torch.uint8),
-                       "cosmo.actions": acts, "cosmo.logits": logits, "cosmo.hidden": h, "cosmo.act_pos": act_pos,
-                       "cosmo.raw": raw})
+            io.update({f"{name}.ids": ids, f"{name}.vis_masked": vm.to(torch.uint8), f"{name}.act_masked": am.to(torch.uint8),
+                       f"{name}.actions": acts, f"{name}.logits": logits, f"{name}.hidden": h, f"{name}.act_pos": act_pos,
+                       f"{name}.raw": raw})
+            if cfg.mask_prompt_pad:
+                io[f"{name}.kept"] = (~prompt_pad_mask(ids, cfg)).to(torch.uint8)
     save_file({k: v.contiguous() for k, v in io.items()}, str(out / "stage1_tiny_io.safetensors"))
 
 
@@ -321,8 +326,8 @@ def pipeline_fixture(out: Path = FIXTURES) -> None:
     cfg = StageTwoConfig(
         clip=asdict(clip), vae=asdict(VaeConfig(enc_channels=[8, 12, 12], dec_channels=[12, 8, 8])),
         unet=asdict(UnetConfig(channels=16, cond_width=16, heads=2, groups=4, time_dim=24, box_maps=2)),
-        cond=asdict(ConditionConfig(vision_width=clip.vision_width, text_width=clip.embed_dim,
-                                    stage1_width=s1.cfg.width, width=16, heads=2)),
+        cond=ConditionConfig(vision_width=clip.vision_width, text_width=clip.embed_dim,
+                             stage1_width=s1.cfg.width, width=16, heads=2).to_dict(),
         scheduler=asdict(SchedulerConfig()), steps=3, strength=0.8)
     s2 = StageTwo(cfg).eval()
     perturb(s2)

@@ -30,7 +30,8 @@ def predict(s1: StageOne, s2: StageTwo, images: torch.Tensor, boxes: torch.Tenso
     cfg = s1.cfg
     if cfg.states != 2 or cfg.action_mode != "embedding":
         raise ValueError("the pipeline needs the CoSMo Stage I with action embeddings")
-    feats = s1.features(images)  # (2, K, Cv)
+    pool = s2.cond.cfg.vision_pool  # the conditioner's; a coarser Stage I pools them again (StageOne.embed)
+    feats = s1.features(images, pool)  # (2, K, Cv)
     psi = s2.text(text_ids)  # (1, embed_dim)
     no_boxes = boxes is None
     present = torch.zeros(1, N_BOXES, dtype=torch.bool)
@@ -65,6 +66,6 @@ def predict(s1: StageOne, s2: StageTwo, images: torch.Tensor, boxes: torch.Tenso
         frames.append(frame)
         latents.append(z)
         # the drawn frame becomes the state t = 2 for the next step
-        state_feats = [state_feats[1], s1.features(frame)[0]]
+        state_feats = [state_feats[1], s1.features(frame, pool)[0]]
         acts = [acts[1], nxt]
     return {"boxes": torch.stack(out_boxes), "narration": out_narr, "frames": torch.cat(frames), "latents": torch.cat(latents)}

@@ -34,7 +34,7 @@ model reads a fixed layout (every row of a batch has the same positions):
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
 from torch import nn
@@ -67,6 +67,9 @@ class StageOneConfig(JsonConfig):
     states: int = 2  # 2 = CoSMo, 1 = the single-state ablation
     action_mode: str = "embedding"  # or "text"
     max_prompt_tokens: int = 16
+    # the prompt's [PAD]s are no position's keys, so inference can leave them
+    # out of the sequence (the same result; the student's shorter prefix)
+    mask_prompt_pad: bool = False
     max_narration_tokens: int = 12
     vocab_size: int = 494
     # robot state normalization: (x - mean) / scale
@@ -141,6 +144,27 @@ def action_slot(cfg: StageOneConfig, s: int) -> int:
     return vision_slots(cfg, s) + cfg.vision_tokens + 1
 
 
+def prompt_pad_mask(ids: torch.Tensor, cfg: StageOneConfig) -> torch.Tensor:
+    """(b, L) bool: the [PAD]s of the prompt slots (between <PROMPT> and <NARR>)."""
+    p0 = 1 + cfg.states * cfg.state_len
+    pos = torch.arange(ids.shape[1])
+    return (ids == cfg.pad_id) & (pos > p0) & (pos < cfg.narr_start)
+
+
+def repool(feats: torch.Tensor, cfg: StageOneConfig) -> torch.Tensor:
+    """Pooled features (…, 1 + g'², c) of a finer pooling -> (…, K, c) at
+    cfg.vision_pool (averages of equal blocks: the same as pooling the patch
+    grid directly)."""
+    *lead, n, c = feats.shape
+    gf = int(round((n - 1) ** 0.5))
+    g = cfg.clip.image_size // cfg.clip.patch_size // cfg.vision_pool
+    if gf * gf != n - 1 or gf % g:
+        raise ValueError(f"cannot pool {n} tokens to {cfg.vision_tokens}")
+    f = gf // g
+    grid = feats[..., 1:, :].reshape(-1, g, f, g, f, c).mean((2, 4)).reshape(*lead, g * g, c)
+    return torch.cat([feats[..., :1, :], grid], -2)
+
+
 def pool_tokens(tokens: torch.Tensor, cfg: StageOneConfig) -> torch.Tensor:
     """(b, 1 + g*g, c) CLIP tokens -> (b, K, c): the class token, then the
     patch grid average-pooled by vision_pool (row-major)."""
@@ -211,18 +235,24 @@ class StageOne(nn.Module):
             self.act_enc = Mlp3(ACTION_DIM, cfg.action_hidden, w)
             self.act_dec = Mlp3(w, cfg.action_hidden, ACTION_DIM - 1)
 
-    def features(self, images: torch.Tensor) -> torch.Tensor:
-        """(b, 3, S, S) in [0, 1] -> (b, K, vision_width): Φ_V's pooled tokens (frozen)."""
+    def features(self, images: torch.Tensor, pool: int | None = None) -> torch.Tensor:
+        """(b, 3, S, S) in [0, 1] -> (b, K, vision_width): Φ_V's pooled tokens
+        (frozen), by this model's vision_pool or `pool` (Stage II's)."""
+        cfg = self.cfg if pool is None else replace(self.cfg, vision_pool=pool)
         with torch.no_grad():
-            return pool_tokens(self.vision.tokens(images), self.cfg)
+            return pool_tokens(self.vision.tokens(images), cfg)
 
     def embed(self, ids, feats, vis_masked, actions, act_masked):
         """Input embeddings of a batch in the fixed layout.
 
         ids (b, L) long; feats (b, states, K, Cv); vis_masked (b, states) bool;
         actions (b, states, ACTION_DIM) (ignored in text mode, where the ids
-        hold the digits); act_masked (b, states) bool."""
+        hold the digits); act_masked (b, states) bool. Features of a finer
+        pooling (the teacher's, as the split caches them) are pooled to
+        this model's."""
         cfg = self.cfg
+        if feats.shape[2] != cfg.vision_tokens:
+            feats = repool(feats, cfg)
         x = self.token_embed(ids)
         mask_e = self.token_embed.weight[cfg.mask_id]
         parts = []
@@ -252,14 +282,17 @@ class StageOne(nn.Module):
         a = self.token_embed.weight[cfg.act_id] + self.act_enc(actions)
         return torch.where(masked[:, None], self.token_embed.weight[cfg.mask_id].expand_as(a), a)
 
-    def hidden(self, x: torch.Tensor) -> torch.Tensor:
+    def hidden(self, x: torch.Tensor, key_mask: torch.Tensor | None = None) -> torch.Tensor:
         for blk in self.blocks:
-            x = blk(x, causal=True)
+            x = blk(x, causal=True, key_mask=key_mask)
         return self.ln_final(x)
 
     def forward(self, ids, feats, vis_masked, actions, act_masked):
-        """-> (logits (b, L, vocab), hidden (b, L, w))."""
-        h = self.hidden(self.embed(ids, feats, vis_masked, actions, act_masked))
+        """-> (logits (b, L, vocab), hidden (b, L, w)). With
+        `mask_prompt_pad` the rows at the prompt's [PAD]s are computed but
+        nothing reads them (no position attends to them)."""
+        km = prompt_pad_mask(ids, self.cfg) if self.cfg.mask_prompt_pad else None
+        h = self.hidden(self.embed(ids, feats, vis_masked, actions, act_masked), km)
         return self.lm_head(h), h
 
     def decode(self, h_act: torch.Tensor) -> torch.Tensor:

@@ -115,6 +115,7 @@ def step_loss(model: StageOne, sp: Split, cfg, prompts, frames, vis_masked, act_
     hidden states at the narration and <ACT> positions (what Stage II reads
     as T_A and the action embedding)."""
     feats, acts = gather_states(sp, frames, cfg, has_state)
+    t_feats = feats  # the split's pooling, the teacher's (StageOne.embed pools them to a coarser student's)
     if actions_override is not None:
         for s, a in actions_override.items():
             acts[:, s] = a
@@ -132,14 +133,22 @@ def step_loss(model: StageOne, sp: Split, cfg, prompts, frames, vis_masked, act_
     lang = F.cross_entropy(logits.flatten(0, 1), tgt.flatten(), ignore_index=-100)
     b = ids.shape[0]
     if teacher is not None:
+        tc = teacher.cfg
+        t_ids, t_tgt, t_act = ids, tgt, act_pos
+        if tc.narr_start != cfg.narr_start:  # a student with fewer vision tokens: the teacher's own layout
+            t_prefix = prefix_ids(tc, prompts, digits_in, torch.from_numpy(act_masked))
+            t_ids, t_tgt, t_act = tail_and_targets(tc, t_prefix, narr, box_digits(sp.boxes[tf, 0]) if text else None)
         with torch.no_grad():
-            t_logits, t_h = teacher(ids, feats, torch.from_numpy(vis_masked), acts, torch.from_numpy(act_masked))
-        on = tgt != -100  # narr_start .. the last target: the narration positions and the <ACT>
-        kl = F.kl_div(logits[on].log_softmax(-1), t_logits[on].log_softmax(-1), log_target=True, reduction="batchmean")
+            t_logits, t_h = teacher(t_ids, t_feats, torch.from_numpy(vis_masked), acts, torch.from_numpy(act_masked))
+        # narr_start .. the last target: the narration positions and the <ACT>, the same rows in both layouts
+        on, t_on = tgt != -100, t_tgt != -100
+        kl = F.kl_div(logits[on].log_softmax(-1), t_logits[t_on].log_softmax(-1), log_target=True, reduction="batchmean")
         hid = torch.zeros(b, ids.shape[1], dtype=torch.bool)
+        t_hid = torch.zeros(b, t_ids.shape[1], dtype=torch.bool)
         for r in range(b):
             hid[r, cfg.narr_start + 1: act_pos[r] + 1] = True
-        kd.append((kl, F.mse_loss(h[hid], t_h[hid])))
+            t_hid[r, tc.narr_start + 1: t_act[r] + 1] = True
+        kd.append((kl, F.mse_loss(h[hid], t_h[t_hid])))
     if text:
         digit_ids = torch.tensor(cfg.digit_ids)
         pos = act_pos[:, None] + torch.arange(TEXT_DIGITS)[None]

@@ -52,6 +52,8 @@ class ConditionConfig(JsonConfig):
     width: int = 128  # C's width (the UNet's cond_width)
     heads: int = 4
     states: int = 2  # observed states 0..n (n + 1 of them)
+    # the pooling of Φ_V's grid its vision tokens come at (the teacher Stage I's), written only when not 2
+    vision_pool: int = 2
     # the paper's Table 5 ablations (written into a config only when off):
     causal: bool = True  # False: the CCAs without the block mask (every query sees every time step)
     action: bool = True  # False: no action condition (the action embeddings zeroed: C_A and the CCA queries uninformed)
@@ -59,7 +61,8 @@ class ConditionConfig(JsonConfig):
     def to_dict(self) -> dict:
         """The config as written into weight files: the ablation switches only when off."""
         d = asdict(self)
-        return {k: v for k, v in d.items() if k not in ("causal", "action") or not v}
+        return {k: v for k, v in d.items()
+                if (k not in ("causal", "action") or not v) and (k != "vision_pool" or v != 2)}
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), sort_keys=True)

@@ -25,6 +25,8 @@ pub struct CausalCrossAttention {
     kv: Linear,
     out: Linear,
     heads: usize,
+    /// `q`, `kv`, `out` packed for [`CausalCrossAttention::forward`]'s plain loops.
+    fast: std::sync::Arc<[crate::fast::Dense; 3]>,
 }
 
 impl CausalCrossAttention {
@@ -32,18 +34,80 @@ impl CausalCrossAttention {
         if heads == 0 || width % heads != 0 {
             candle_core::bail!("width {width} is not divisible by {heads} heads");
         }
-        Ok(CausalCrossAttention {
-            q: linear(width, width, vb.pp("q"))?,
-            kv: linear(kv_width, 2 * width, vb.pp("kv"))?,
-            out: linear(width, width, vb.pp("out"))?,
-            heads,
-        })
+        let (q, kv, out) = (linear(width, width, vb.pp("q"))?, linear(kv_width, 2 * width, vb.pp("kv"))?,
+                            linear(width, width, vb.pp("out"))?);
+        let fast = std::sync::Arc::new([crate::fast::Dense::new(&q)?, crate::fast::Dense::new(&kv)?, crate::fast::Dense::new(&out)?]);
+        Ok(CausalCrossAttention { q, kv, out, heads, fast })
+    }
+
+    /// [`CausalCrossAttention::reference`]'s result in plain f32 loops (f32
+    /// inputs; the conditioner's few queries and tokens cost candle more in
+    /// dispatch than in arithmetic).
+    pub fn forward(&self, queries: &Tensor, tokens: &Tensor, q_time: &[usize], kv_time: &[usize]) -> Result<Tensor> {
+        let (b, nq, c) = queries.dims3()?;
+        let (tb, nkv, kc) = tokens.dims3()?;
+        if q_time.len() != nq || kv_time.len() != nkv || tb != b {
+            candle_core::bail!("{} query times for {nq} queries, {} token times for {nkv} tokens", q_time.len(), kv_time.len());
+        }
+        let [fq, fkv, fout] = self.fast.as_ref();
+        if queries.dtype() != candle_core::DType::F32 || tokens.dtype() != candle_core::DType::F32 || c != fq.d_in()
+            || kc != fkv.d_in()
+        {
+            return self.reference(queries, tokens, q_time, kv_time);
+        }
+        let (h, d) = (self.heads, c / self.heads);
+        let scale = 1.0 / (d as f32).sqrt();
+        let qs = queries.flatten_all()?.to_vec1::<f32>()?;
+        let ts = tokens.flatten_all()?.to_vec1::<f32>()?;
+        let mut out = vec![0f32; b * nq * c];
+        let (mut q, mut kv, mut y) = (vec![0f32; nq * c], vec![0f32; nkv * 2 * c], vec![0f32; nq * c]);
+        let mut att = vec![0f32; nkv];
+        for i in 0..b {
+            fq.forward(&qs[i * nq * c..][..nq * c], nq, &mut q, false);
+            fkv.forward(&ts[i * nkv * kc..][..nkv * kc], nkv, &mut kv, false);
+            y.fill(0.0);
+            for (r, &qt) in q_time.iter().enumerate() {
+                // query r sees the tokens of its own and later time steps (block_mask); none: a zero row
+                for head in 0..h {
+                    let qr = &q[r * c + head * d..][..d];
+                    let mut max = f32::NEG_INFINITY;
+                    for (j, a) in att.iter_mut().enumerate() {
+                        *a = if kv_time[j] >= qt {
+                            let k = &kv[j * 2 * c + head * d..][..d];
+                            qr.iter().zip(k).map(|(x, y)| x * y).sum::<f32>() * scale
+                        } else {
+                            f32::NEG_INFINITY
+                        };
+                        max = max.max(*a);
+                    }
+                    if max == f32::NEG_INFINITY {
+                        continue;
+                    }
+                    let mut total = 0.0;
+                    for a in att.iter_mut() {
+                        *a = (*a - max).exp();
+                        total += *a;
+                    }
+                    let yr = &mut y[r * c + head * d..][..d];
+                    for (j, a) in att.iter().enumerate() {
+                        if *a > 0.0 {
+                            let v = &kv[j * 2 * c + c + head * d..][..d];
+                            let a = a / total;
+                            yr.iter_mut().zip(v).for_each(|(o, v)| *o += a * v);
+                        }
+                    }
+                }
+            }
+            fout.forward(&y, nq, &mut out[i * nq * c..][..nq * c], false);
+        }
+        Tensor::from_vec(out, (b, nq, c), queries.device())
     }
 
     /// # Shapes
     /// `queries`: (b, n_q, width), `tokens`: (b, n_kv, kv_width) -> (b, n_q, width);
     /// `q_time` has n_q entries, `kv_time` n_kv.
-    pub fn forward(&self, queries: &Tensor, tokens: &Tensor, q_time: &[usize], kv_time: &[usize]) -> Result<Tensor> {
+    /// The same in candle's ops, the reference the tests compare the plain loops with.
+    pub fn reference(&self, queries: &Tensor, tokens: &Tensor, q_time: &[usize], kv_time: &[usize]) -> Result<Tensor> {
         let (b, nq, c) = queries.dims3()?;
         let nkv = tokens.dim(1)?;
         if q_time.len() != nq || kv_time.len() != nkv {

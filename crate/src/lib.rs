@@ -16,6 +16,7 @@ pub mod decode;
 pub mod draw;
 pub mod error;
 pub mod eval;
+pub mod fast;
 pub mod frames;
 pub mod gpu;
 pub mod metrics;

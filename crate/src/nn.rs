@@ -4,6 +4,8 @@
 //! Pre-LayerNorm blocks: `x + attn(ln1(x))`, then `x + mlp(ln2(x))`, with a
 //! SiLU MLP and LayerNorm eps 1e-5.
 
+use std::sync::Arc;
+
 use candle_core::{DType, Device, Module, Result, Tensor, D};
 use candle_nn::{layer_norm, linear, LayerNorm, Linear, VarBuilder};
 
@@ -26,6 +28,11 @@ impl Attention {
         Ok(Attention { qkv: linear(width, 3 * width, vb.pp("qkv"))?, out: linear(width, width, vb.pp("out"))?, heads })
     }
 
+    /// `qkv`, `out`.
+    pub fn parts(&self) -> (&Linear, &Linear) {
+        (&self.qkv, &self.out)
+    }
+
     /// # Shapes
     /// `x`: (b, t, c) -> (b, t, c). With `causal`, position i sees 0..=i.
     pub fn forward(&self, x: &Tensor, causal: bool) -> Result<Tensor> {
@@ -40,32 +47,6 @@ impl Attention {
             att = att.broadcast_add(&causal_mask(t, x.device())?)?;
         }
         let y = candle_nn::ops::softmax_last_dim(&att)?.matmul(&v)?; // (b, h, t, d)
-        self.out.forward(&y.transpose(1, 2)?.reshape((b, t, c))?)
-    }
-
-    /// Causal attention of `t` new positions over the cached ones and
-    /// themselves; appends their keys and values to `cache`. Equal to
-    /// [`Attention::forward`] with `causal` over the whole sequence.
-    ///
-    /// # Shapes
-    /// `x`: (b, t, c) -> (b, t, c).
-    pub fn forward_cached(&self, x: &Tensor, cache: &mut KvCache) -> Result<Tensor> {
-        let (b, t, c) = x.dims3()?;
-        let (h, d) = (self.heads, c / self.heads);
-        let qkv = self.qkv.forward(x)?.reshape((b, t, 3, h, d))?.permute((2, 0, 3, 1, 4))?;
-        let q = qkv.get(0)?.contiguous()?;
-        let (mut k, mut v) = (qkv.get(1)?.contiguous()?, qkv.get(2)?.contiguous()?);
-        let past = cache.len();
-        if let Some((pk, pv)) = &cache.kv {
-            k = Tensor::cat(&[pk, &k], 2)?;
-            v = Tensor::cat(&[pv, &v], 2)?;
-        }
-        let mut att = (q.matmul(&k.t()?.contiguous()?)? / (d as f64).sqrt())?; // (b, h, t, past + t)
-        if t > 1 {
-            att = att.broadcast_add(&causal_mask_after(t, past, x.device())?)?;
-        }
-        let y = candle_nn::ops::softmax_last_dim(&att)?.matmul(&v)?;
-        cache.kv = Some((k, v));
         self.out.forward(&y.transpose(1, 2)?.reshape((b, t, c))?)
     }
 }
@@ -83,29 +64,6 @@ pub fn causal_mask_after(t: usize, past: usize, device: &Device) -> Result<Tenso
     Tensor::from_vec(v, (t, n), device)
 }
 
-/// Keys and values of the positions seen so far, for incremental causal
-/// decoding (one per attention layer).
-#[derive(Debug, Clone, Default)]
-pub struct KvCache {
-    kv: Option<(Tensor, Tensor)>,
-}
-
-impl KvCache {
-    /// Positions held.
-    pub fn len(&self) -> usize {
-        self.kv.as_ref().map_or(0, |(k, _)| k.dim(2).unwrap_or(0))
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-
-    /// The keys and values held, each (b, heads, positions, head_dim).
-    pub fn tensors(&self) -> Option<(&Tensor, &Tensor)> {
-        self.kv.as_ref().map(|(k, v)| (k, v))
-    }
-}
-
 /// Two linear layers with SiLU between them (`fc1`, `fc2`).
 #[derive(Debug, Clone)]
 pub struct Mlp {
@@ -119,48 +77,57 @@ impl Mlp {
     }
 }
 
+impl Mlp {
+    /// `fc1`, `fc2`.
+    pub fn parts(&self) -> (&Linear, &Linear) {
+        (&self.fc1, &self.fc2)
+    }
+}
+
 impl Module for Mlp {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         self.fc2.forward(&self.fc1.forward(x)?.silu()?)
     }
 }
 
-/// One pre-LN transformer block (`ln1`, `attn`, `ln2`, `mlp`).
+/// One pre-LN transformer block (`ln1`, `attn`, `ln2`, `mlp`). It runs in
+/// the plain loops of [`crate::fast`] (its weights packed once here); candle's
+/// ops are [`Block::forward_reference`], which the tests compare it with.
 #[derive(Debug, Clone)]
 pub struct Block {
     ln1: LayerNorm,
     attn: Attention,
     ln2: LayerNorm,
     mlp: Mlp,
+    fast: Arc<crate::fast::Layer>,
 }
 
 impl Block {
     pub fn new(width: usize, heads: usize, mlp_ratio: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(Block {
-            ln1: layer_norm(width, LN_EPS, vb.pp("ln1"))?,
-            attn: Attention::new(width, heads, vb.pp("attn"))?,
-            ln2: layer_norm(width, LN_EPS, vb.pp("ln2"))?,
-            mlp: Mlp::new(width, mlp_ratio * width, vb.pp("mlp"))?,
-        })
+        let (ln1, attn) = (layer_norm(width, LN_EPS, vb.pp("ln1"))?, Attention::new(width, heads, vb.pp("attn"))?);
+        let (ln2, mlp) = (layer_norm(width, LN_EPS, vb.pp("ln2"))?, Mlp::new(width, mlp_ratio * width, vb.pp("mlp"))?);
+        let fast = Arc::new(crate::fast::Layer::new((&ln1, &attn.qkv, &attn.out, &ln2, &mlp.fc1, &mlp.fc2), heads)?);
+        Ok(Block { ln1, attn, ln2, mlp, fast })
     }
 
     /// # Shapes
-    /// `x`: (b, t, c) -> (b, t, c).
+    /// `x`: (b, t, c) f32 -> (b, t, c). With `causal`, position i sees 0..=i.
     pub fn forward(&self, x: &Tensor, causal: bool) -> Result<Tensor> {
+        if x.dtype() != DType::F32 {
+            return self.forward_reference(x, causal);
+        }
+        crate::fast::forward_tensor(&[&self.fast], x, causal)
+    }
+
+    /// [`Block::forward`] in candle's ops (any dtype).
+    pub fn forward_reference(&self, x: &Tensor, causal: bool) -> Result<Tensor> {
         let x = (x + self.attn.forward(&self.ln1.forward(x)?, causal)?)?;
         &x + self.mlp.forward(&self.ln2.forward(&x)?)?
     }
 
-    /// Its layers (`ln1`, `attn.qkv`, `attn.out`, `ln2`, `mlp.fc1`, `mlp.fc2`),
-    /// for [`crate::decode::TokenDecoder`].
-    pub fn parts(&self) -> (&LayerNorm, &Linear, &Linear, &LayerNorm, &Linear, &Linear) {
-        (&self.ln1, &self.attn.qkv, &self.attn.out, &self.ln2, &self.mlp.fc1, &self.mlp.fc2)
-    }
-
-    /// [`Block::forward`], causal, with a key/value cache.
-    pub fn forward_cached(&self, x: &Tensor, cache: &mut KvCache) -> Result<Tensor> {
-        let x = (x + self.attn.forward_cached(&self.ln1.forward(x)?, cache)?)?;
-        &x + self.mlp.forward(&self.ln2.forward(&x)?)?
+    /// The block's packed weights, for [`crate::decode::TokenDecoder`].
+    pub fn fast(&self) -> &Arc<crate::fast::Layer> {
+        &self.fast
     }
 }
 
@@ -178,26 +145,20 @@ impl Blocks {
     /// # Shapes
     /// `x`: (b, t, c) -> (b, t, c).
     pub fn forward(&self, x: &Tensor, causal: bool) -> Result<Tensor> {
-        self.0.iter().try_fold(x.clone(), |x, blk| blk.forward(&x, causal))
+        if x.dtype() != DType::F32 || self.0.is_empty() {
+            return self.forward_reference(x, causal);
+        }
+        crate::fast::forward_tensor(&self.0.iter().map(|b| b.fast.as_ref()).collect::<Vec<_>>(), x, causal)
     }
 
-    /// Causal forward of new positions with one cache per block (`caches`
-    /// starts empty, see [`Blocks::new_caches`]).
-    pub fn forward_cached(&self, x: &Tensor, caches: &mut [KvCache]) -> Result<Tensor> {
-        if caches.len() != self.0.len() {
-            candle_core::bail!("{} caches for {} blocks", caches.len(), self.0.len());
-        }
-        self.0.iter().zip(caches.iter_mut()).try_fold(x.clone(), |x, (blk, c)| blk.forward_cached(&x, c))
+    /// [`Blocks::forward`] in candle's ops.
+    pub fn forward_reference(&self, x: &Tensor, causal: bool) -> Result<Tensor> {
+        self.0.iter().try_fold(x.clone(), |x, blk| blk.forward_reference(&x, causal))
     }
 
     /// The blocks, in order.
     pub fn blocks(&self) -> &[Block] {
         &self.0
-    }
-
-    /// Empty caches, one per block.
-    pub fn new_caches(&self) -> Vec<KvCache> {
-        vec![KvCache::default(); self.0.len()]
     }
 }
 
@@ -214,17 +175,18 @@ pub fn var_builder(bytes: &[u8]) -> Result<VarBuilder<'static>> {
 }
 
 /// A 3x3 convolution with padding 1, the UNet's and the VAE's. Stride 1
-/// (all but the encoder's downsamplings) runs as one matmul of the weights
-/// (cout, cin·9) with an im2col matrix built from whole-row copies; candle's
-/// own conv builds that matrix element by element, which measured 2–4x
-/// slower at these sizes (docs/RESULTS.md, "The shipped student"). Stride 2
-/// is candle's conv. The same weights either way (`weight`, `bias`), and the
-/// same result to float rounding (`crate/tests/conv.rs`).
+/// (all but the encoder's downsamplings) runs as [`crate::fast::conv3`]: one
+/// packed matrix product of the weights (cout, cin·9) with the input packed
+/// in im2col order, which measured faster than candle's convolution (which
+/// builds the im2col matrix element by element) and than a candle matmul
+/// over a row-copied one (docs/RESULTS.md). Stride 2 is candle's conv. The
+/// same weights either way (`weight`, `bias`), and the same result to float
+/// rounding (`crate/tests/conv.rs`).
 #[derive(Debug, Clone)]
 pub struct Conv3 {
     conv: candle_nn::Conv2d,
-    /// (cout, cin·9) and (cout, 1), for stride 1.
-    fast: Option<(Tensor, Tensor)>,
+    /// (cout, cin·9) row-major and (cout), for stride 1.
+    fast: Option<(Vec<f32>, Vec<f32>)>,
 }
 
 impl Conv3 {
@@ -232,8 +194,11 @@ impl Conv3 {
         let cfg = candle_nn::Conv2dConfig { padding: 1, stride, ..Default::default() };
         let conv = candle_nn::conv2d(cin, cout, 3, cfg, vb)?;
         let fast = if stride == 1 {
-            let b = conv.bias().cloned().unwrap_or(Tensor::zeros(cout, conv.weight().dtype(), conv.weight().device())?);
-            Some((conv.weight().reshape((cout, cin * 9))?.contiguous()?, b.reshape((cout, 1))?))
+            let b = match conv.bias() {
+                Some(b) => b.to_dtype(DType::F32)?.to_vec1::<f32>()?,
+                None => vec![0.0; cout],
+            };
+            Some((conv.weight().to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?, b))
         } else {
             None
         };
@@ -244,43 +209,37 @@ impl Conv3 {
     pub fn reference(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         self.conv.forward(x)
     }
+
+    /// The convolution of `x` upsampled 2x (nearest) first, without the
+    /// upsampled tensor: (n, cin, h, w) -> (n, cout, 2h, 2w).
+    pub fn forward_upsampled(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        self.run(x, true)
+    }
+
+    fn run(&self, x: &Tensor, upsample: bool) -> candle_core::Result<Tensor> {
+        let (n, cin, h, wd) = x.dims4()?;
+        let (oh, ow) = if upsample { (2 * h, 2 * wd) } else { (h, wd) };
+        let Some((w, b)) = &self.fast else {
+            let x = if upsample { x.upsample_nearest2d(oh, ow)? } else { x.clone() };
+            return self.conv.forward(&x);
+        };
+        if cin * 9 * b.len() != w.len() || x.dtype() != DType::F32 || h == 0 || wd == 0 {
+            let x = if upsample { x.upsample_nearest2d(oh, ow)? } else { x.clone() };
+            return self.conv.forward(&x);
+        }
+        let cout = b.len();
+        let xv = x.flatten_all()?.to_vec1::<f32>()?;
+        let mut out = vec![0f32; n * cout * oh * ow];
+        let (mut packed, mut row) = (crate::fast::Packed::new(0, 0, |_, _| 0.0), Vec::new());
+        for (img, o) in xv.chunks_exact(cin * h * wd).zip(out.chunks_exact_mut(cout * oh * ow)) {
+            crate::fast::conv3(img, cin, oh, ow, upsample, w, b, o, &mut packed, &mut row);
+        }
+        Tensor::from_vec(out, (n, cout, oh, ow), x.device())
+    }
 }
 
 impl Module for Conv3 {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let Some((w, b)) = &self.fast else { return self.conv.forward(x) };
-        let (n, cin, h, wd) = x.dims4()?;
-        if cin * 9 != w.dim(1)? || x.dtype() != DType::F32 || h == 0 || wd == 0 {
-            return self.conv.forward(x);
-        }
-        let hw = h * wd;
-        let xv = x.flatten_all()?.to_vec1::<f32>()?;
-        let mut outs = Vec::with_capacity(n);
-        for img in xv.chunks_exact(cin * hw) {
-            let mut col = vec![0f32; cin * 9 * hw];
-            for ci in 0..cin {
-                let plane = &img[ci * hw..][..hw];
-                for k in 0..9 {
-                    let (ky, kx) = (k / 3, k % 3);
-                    let row = &mut col[(ci * 9 + k) * hw..][..hw];
-                    for y in 0..h {
-                        let sy = y + ky;
-                        if sy == 0 || sy > h {
-                            continue; // the zero padding above and below
-                        }
-                        let src = &plane[(sy - 1) * wd..][..wd];
-                        let dst = &mut row[y * wd..][..wd];
-                        match kx {
-                            0 => dst[1..].copy_from_slice(&src[..wd - 1]),
-                            1 => dst.copy_from_slice(src),
-                            _ => dst[..wd - 1].copy_from_slice(&src[1..]),
-                        }
-                    }
-                }
-            }
-            let col = Tensor::from_vec(col, (cin * 9, hw), x.device())?;
-            outs.push(w.matmul(&col)?.broadcast_add(b)?);
-        }
-        Tensor::stack(&outs, 0)?.reshape((n, w.dim(0)?, h, wd))
+        self.run(x, false)
     }
 }

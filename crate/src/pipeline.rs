@@ -108,7 +108,8 @@ impl FrameRun {
         if steps == 0 {
             return Err(Error::Invalid("the number of denoising steps must be at least 1".into()));
         }
-        let feats = s1.features(images)?; // (2, K, Cv)
+        // (2, K, Cv) at the conditioner's pooling, which Stage I pools again if it reads fewer tokens
+        let feats = s1.features_at(images, s2.cfg.cond.vision_pool)?;
         let psi = s2.text.forward(text_ids)?.squeeze(0)?;
         let acts = match &actions {
             Some(a) => {
@@ -233,7 +234,7 @@ impl FrameRun {
                 let out = self.outs.last().ok_or_else(|| Error::Invalid("Stage I has not run".into()))?;
                 if f + 1 < 2 {
                     // Φ_V of the drawn frame is the next Stage I's input; after the last frame there is none
-                    let f2 = s1.features(&frame)?.get(0)?;
+                    let f2 = s1.features_at(&frame, s2.cfg.cond.vision_pool)?.get(0)?;
                     self.state_feats = [self.state_feats[1].take(), Some(f2)];
                 }
                 self.acts = [self.acts[1], Some(out.action)];

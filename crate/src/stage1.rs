@@ -78,6 +78,10 @@ pub struct StageOneConfig {
     pub states: usize,
     pub action_mode: ActionMode,
     pub max_prompt_tokens: usize,
+    /// The prompt's `[PAD]`s are no position's keys (trained so), so the
+    /// prefix pass leaves them out: the same result on fewer positions.
+    #[serde(default)]
+    pub mask_prompt_pad: bool,
     pub max_narration_tokens: usize,
     pub vocab_size: usize,
     /// Robot state normalization: (x - mean) / scale.
@@ -205,9 +209,16 @@ impl Module for Mlp3 {
 /// (b, 1 + g², c) CLIP tokens -> (b, K, c): the class token, then the patch
 /// grid average-pooled by `vision_pool` (row-major).
 pub fn pool_tokens(tokens: &Tensor, cfg: &StageOneConfig) -> candle_core::Result<Tensor> {
-    let (b, _, c) = tokens.dims3()?;
-    let g = cfg.clip.image_size / cfg.clip.patch_size;
-    let p = cfg.vision_pool;
+    pool_grid(tokens, cfg.clip.image_size / cfg.clip.patch_size, cfg.vision_pool)
+}
+
+/// [`pool_tokens`] of a `g` x `g` patch grid by `p` (Stage II's conditioner
+/// pools the same Φ_V tokens by its own factor).
+pub fn pool_grid(tokens: &Tensor, g: usize, p: usize) -> candle_core::Result<Tensor> {
+    let (b, n, c) = tokens.dims3()?;
+    if p == 0 || g % p != 0 || n != 1 + g * g {
+        candle_core::bail!("cannot pool {n} tokens of a {g}x{g} grid by {p}");
+    }
     let grid = tokens
         .narrow(1, 1, g * g)?
         .reshape((b, g / p, p, g / p, p, c))?
@@ -215,6 +226,22 @@ pub fn pool_tokens(tokens: &Tensor, cfg: &StageOneConfig) -> candle_core::Result
         .mean(2)?
         .reshape((b, (g / p) * (g / p), c))?;
     Tensor::cat(&[&tokens.narrow(1, 0, 1)?, &grid], 1)
+}
+
+/// Features (K', c) of a pooling at least as fine as `cfg`'s -> (K, c), or
+/// `None` where K' is no such pooling (averages of equal blocks of averages:
+/// the same as pooling the patch grid by `vision_pool` directly).
+fn repool(f: &Tensor, cfg: &StageOneConfig) -> Option<candle_core::Result<Tensor>> {
+    let (n, _) = f.dims2().ok()?;
+    if n == cfg.vision_tokens() {
+        return Some(Ok(f.clone()));
+    }
+    let g = cfg.clip.image_size / cfg.clip.patch_size / cfg.vision_pool;
+    let gf = (1..=cfg.clip.image_size).find(|&x| 1 + x * x >= n)?;
+    if 1 + gf * gf != n || gf % g != 0 {
+        return None;
+    }
+    Some(f.unsqueeze(0).and_then(|t| pool_grid(&t, gf, gf / g)).and_then(|t| t.squeeze(0)))
 }
 
 /// A hand action: up to [`N_BOXES`] boxes (normalized xyxy) and, for robot
@@ -317,6 +344,7 @@ pub fn digits_box(d: &[u32; TEXT_DIGITS]) -> [f32; 4] {
 #[derive(Debug, Clone)]
 pub struct StateInput {
     /// Pooled Φ_V features (K, vision_width), or `None` for a `[MASK]` frame.
+    /// A finer pooling (Stage II's, more tokens) is pooled to this model's.
     pub features: Option<Tensor>,
     /// The action vector, or `None` for a `[MASK]` action.
     pub action: Option<[f32; ACTION_DIM]>,
@@ -451,7 +479,7 @@ impl StageOne {
         let blocks = Blocks::new(cfg.layers, w, cfg.heads, cfg.mlp_ratio, vb.clone())?;
         let ln_final = layer_norm(w, LN_EPS, vb.pp("ln_final"))?;
         let lm_head = linear_no_bias(w, cfg.vocab_size, vb.pp("lm_head"))?;
-        let decoder = TokenDecoder::new(blocks.blocks(), &ln_final, &lm_head, cfg.heads)?;
+        let decoder = TokenDecoder::new(blocks.blocks(), &ln_final, &lm_head)?;
         let rows = (
             token_embed.embeddings().flatten_all()?.to_vec1::<f32>()?,
             pos_embed.flatten_all()?.to_vec1::<f32>()?,
@@ -507,6 +535,17 @@ impl StageOne {
     /// `images`: (b, 3, S, S) in [0, 1] -> (b, K, vision_width).
     pub fn features(&self, images: &Tensor) -> Result<Tensor> {
         Ok(pool_tokens(&self.vision.tokens(images)?, &self.cfg)?)
+    }
+
+    /// Φ_V features pooled by `pool` instead of this model's factor (Stage
+    /// II's conditioner reads them at its own; a finer pooling is also this
+    /// model's input, pooled again, see [`StateInput::features`]).
+    pub fn features_at(&self, images: &Tensor, pool: usize) -> Result<Tensor> {
+        let g = self.cfg.clip.image_size / self.cfg.clip.patch_size;
+        if pool == 0 || g % pool != 0 {
+            return Err(Error::Invalid(format!("a pooling by {pool} of the {g}x{g} patch grid")));
+        }
+        Ok(pool_grid(&self.vision.tokens(images)?, g, pool)?)
     }
 
     /// Φ_A of an action vector -> (width).
@@ -567,10 +606,16 @@ impl StageOne {
         Ok(ids)
     }
 
-    /// Input embeddings of the prefix (1, L, width), positions added.
-    fn embed_prefix(&self, states: &[StateInput], prompt: &[u32]) -> Result<Tensor> {
+    /// Input embeddings of the prefix (1, L', width), positions added, and
+    /// its length L (`narr_start + 1`): with `mask_prompt_pad` the rows of the
+    /// prompt's `[PAD]`s are left out (L' < L), which no position attends to.
+    fn embed_prefix(&self, states: &[StateInput], prompt: &[u32]) -> Result<(Tensor, usize)> {
         let c = &self.cfg;
         let ids = self.prefix_ids(states, prompt)?;
+        let kept: Option<Vec<u32>> = c.mask_prompt_pad.then(|| {
+            let p0 = 1 + c.states * c.state_len();
+            (0..ids.len() as u32).filter(|&i| !(i as usize > p0 && (i as usize) < c.narr_start() && ids[i as usize] == c.pad_id)).collect()
+        });
         let n = ids.len();
         let x = self.token_embed.forward(&Tensor::new(ids, &Device::Cpu)?)?; // (L, w)
         let mask_e = self.token_embed.forward(&Tensor::new(&[c.mask_id], &Device::Cpu)?)?; // (1, w)
@@ -583,10 +628,11 @@ impl StageOne {
             parts.push(match &st.features {
                 Some(f) => {
                     let (fk, fc) = f.dims2()?;
-                    if (fk, fc) != (k, c.clip.vision_width) {
-                        return Err(Error::Invalid(format!("state {s}: features {fk}x{fc}, expected {k}x{}", c.clip.vision_width)));
-                    }
-                    self.proj.forward(f)?
+                    let f = match repool(f, c) {
+                        Some(f) if fc == c.clip.vision_width => f?,
+                        _ => return Err(Error::Invalid(format!("state {s}: features {fk}x{fc}, expected {k}x{} (or a finer pooling)", c.clip.vision_width))),
+                    };
+                    self.proj.forward(&f)?
                 }
                 None => mask_e.repeat((k, 1))?,
             });
@@ -603,8 +649,12 @@ impl StageOne {
             }
         }
         parts.push(x.narrow(0, pos, n - pos)?);
-        let x = Tensor::cat(&parts, 0)?;
-        Ok((x + self.pos_embed.narrow(0, 0, n)?)?.unsqueeze(0)?)
+        let x = (Tensor::cat(&parts, 0)? + self.pos_embed.narrow(0, 0, n)?)?;
+        let x = match kept {
+            Some(rows) if rows.len() < n => x.index_select(&Tensor::new(rows, &Device::Cpu)?, 0)?,
+            _ => x,
+        };
+        Ok((x.unsqueeze(0)?, n))
     }
 
     /// Hidden states and logits of a whole sequence at once (no cache), for
@@ -612,10 +662,10 @@ impl StageOne {
     /// tail), `states` fill the vision and action slots.
     ///
     /// # Shapes
-    /// -> (logits (L, vocab), hidden (L, width)).
+    /// -> (logits (L, vocab), hidden (L, width)), without the rows of the
+    /// prompt's `[PAD]`s where `mask_prompt_pad` leaves them out.
     pub fn forward_full(&self, states: &[StateInput], prompt: &[u32], tail: &[u32]) -> Result<(Tensor, Tensor)> {
-        let pre = self.embed_prefix(states, prompt)?;
-        let n = pre.dim(1)?;
+        let (pre, n) = self.embed_prefix(states, prompt)?;
         if n + tail.len() > self.cfg.max_seq() {
             return Err(Error::Invalid(format!("sequence of {} is longer than {}", n + tail.len(), self.cfg.max_seq())));
         }
@@ -630,14 +680,12 @@ impl StageOne {
         Ok((self.lm_head.forward(&h)?, h))
     }
 
-    /// The prefix through the blocks (candle, all positions at once): the
+    /// The prefix through the blocks (all positions at once, then a token at a time: `crate::decode`): the
     /// token cache for generation and the last position's hidden state.
     fn start(&self, states: &[StateInput], prompt: &[u32]) -> Result<(TokenCache, usize, Vec<f32>)> {
-        let x = self.embed_prefix(states, prompt)?;
-        let mut caches = self.blocks.new_caches();
-        let h = self.ln_final.forward(&self.blocks.forward_cached(&x, &mut caches)?)?;
-        let pos = x.dim(1)?;
-        Ok((self.decoder.cache_from(&caches)?, pos, h.i((0, pos - 1))?.to_vec1::<f32>()?))
+        let (x, pos) = self.embed_prefix(states, prompt)?;
+        let (cache, h) = self.decoder.start(x.flatten_all()?.to_vec1::<f32>()?)?;
+        Ok((cache, pos, h))
     }
 
     /// Feeds one token at position `pos` after the cached ones -> hidden (width).

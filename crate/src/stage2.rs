@@ -32,6 +32,11 @@ pub struct ConditionConfig {
     pub heads: usize,
     /// Observed states t = 0..n (n + 1 of them).
     pub states: usize,
+    /// The pooling of Φ_V's patch grid the vision tokens come at (the
+    /// teacher Stage I's: 2, 17 tokens a frame), whatever the Stage I
+    /// beside it reads. Written only when not 2.
+    #[serde(default = "two", skip_serializing_if = "is_two")]
+    pub vision_pool: usize,
     /// Ablation (paper Table 5): false drops the CCAs' block mask, every
     /// query attending to every time step. Written only when false.
     #[serde(default = "yes", skip_serializing_if = "is_yes")]
@@ -44,6 +49,14 @@ pub struct ConditionConfig {
 
 fn yes() -> bool {
     true
+}
+
+fn two() -> usize {
+    2
+}
+
+fn is_two(v: &usize) -> bool {
+    *v == 2
 }
 
 fn is_yes(b: &bool) -> bool {
@@ -69,7 +82,7 @@ pub struct Conditioner {
 impl Conditioner {
     pub fn new(cfg: &ConditionConfig, vb: VarBuilder) -> Result<Self> {
         let w = cfg.width;
-        if cfg.heads == 0 || w % cfg.heads != 0 || cfg.states == 0 || cfg.states > 64 {
+        if cfg.heads == 0 || w % cfg.heads != 0 || cfg.states == 0 || cfg.states > 64 || cfg.vision_pool == 0 {
             return Err(Error::Invalid(format!("condition config: bad sizes {cfg:?}")));
         }
         Ok(Conditioner {

@@ -175,7 +175,10 @@ impl CrossAttention {
     }
 }
 
-/// On (b, c, h, w): tokens + SelfAttn(LN) + CrossAttn(LN, C) + MLP(LN).
+/// On (b, c, h, w): tokens + SelfAttn(LN) + CrossAttn(LN, C) + MLP(LN). It
+/// runs in the plain loops of [`crate::fast`] (weights packed once here);
+/// [`TransformerBlock::forward_reference`] is candle's ops, which the tests
+/// compare it with.
 #[derive(Debug, Clone)]
 pub struct TransformerBlock {
     ln1: LayerNorm,
@@ -184,21 +187,55 @@ pub struct TransformerBlock {
     cross: CrossAttention,
     ln3: LayerNorm,
     mlp: Mlp,
+    fast: std::sync::Arc<crate::fast::CrossLayer>,
 }
 
 impl TransformerBlock {
     pub fn new(c: usize, cond_width: usize, heads: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(TransformerBlock {
-            ln1: layer_norm(c, LN_EPS, vb.pp("ln1"))?,
-            attn: Attention::new(c, heads, vb.pp("attn"))?,
-            ln2: layer_norm(c, LN_EPS, vb.pp("ln2"))?,
-            cross: CrossAttention::new(c, cond_width, heads, vb.pp("cross"))?,
-            ln3: layer_norm(c, LN_EPS, vb.pp("ln3"))?,
-            mlp: Mlp::new(c, 4 * c, vb.pp("mlp"))?,
-        })
+        let (ln1, attn, ln2) = (layer_norm(c, LN_EPS, vb.pp("ln1"))?, Attention::new(c, heads, vb.pp("attn"))?,
+                                layer_norm(c, LN_EPS, vb.pp("ln2"))?);
+        let (cross, ln3, mlp) = (CrossAttention::new(c, cond_width, heads, vb.pp("cross"))?,
+                                 layer_norm(c, LN_EPS, vb.pp("ln3"))?, Mlp::new(c, 4 * c, vb.pp("mlp"))?);
+        let fast = crate::fast::CrossLayer::new(&ln1, attn.parts(), &ln2, (&cross.q, &cross.kv, &cross.out), &ln3,
+                                                mlp.parts(), heads)?;
+        Ok(TransformerBlock { ln1, attn, ln2, cross, ln3, mlp, fast: std::sync::Arc::new(fast) })
     }
 
+    /// # Shapes
+    /// `x`: (b, c, h, w) f32, `cond`: (b, n_c, cond_width) -> (b, c, h, w).
     pub fn forward(&self, x: &Tensor, cond: &Tensor) -> Result<Tensor> {
+        let (b, c, hh, ww) = x.dims4()?;
+        let (cb, n_c, _) = cond.dims3()?;
+        if x.dtype() != DType::F32 || cond.dtype() != DType::F32 || cb != b {
+            return self.forward_reference(x, cond);
+        }
+        let n = hh * ww;
+        let xv = x.flatten_all()?.to_vec1::<f32>()?;
+        let cv = cond.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
+        let cw = cv.len() / (b * n_c).max(1);
+        let mut out = vec![0f32; xv.len()];
+        let mut s = crate::fast::Scratch::default();
+        let mut t = vec![0f32; n * c];
+        for i in 0..b {
+            let img = &xv[i * c * n..][..c * n];
+            for ch in 0..c {
+                for p in 0..n {
+                    t[p * c + ch] = img[ch * n + p];
+                }
+            }
+            self.fast.forward(&mut t, n, &cv[i * n_c * cw..][..n_c * cw], n_c, &mut s)?;
+            let o = &mut out[i * c * n..][..c * n];
+            for ch in 0..c {
+                for p in 0..n {
+                    o[ch * n + p] = t[p * c + ch];
+                }
+            }
+        }
+        Tensor::from_vec(out, (b, c, hh, ww), x.device())
+    }
+
+    /// [`TransformerBlock::forward`] in candle's ops.
+    pub fn forward_reference(&self, x: &Tensor, cond: &Tensor) -> Result<Tensor> {
         let (b, c, hh, ww) = x.dims4()?;
         let t = x.flatten_from(2)?.transpose(1, 2)?.contiguous()?; // (b, hw, c)
         let t = (&t + self.attn.forward(&self.ln1.forward(&t)?, false)?)?;
@@ -289,8 +326,7 @@ impl Unet {
         let h1 = self.down1_attn.forward(&self.down1.forward(&self.downsample.forward(&h0)?, &temb)?, cond)?;
         let m = self.mid2.forward(&self.mid_attn.forward(&self.mid1.forward(&h1, &temb)?, cond)?, &temb)?;
         let u1 = self.up1_attn.forward(&self.up1.forward(&Tensor::cat(&[&m, &h1], 1)?, &temb)?, cond)?;
-        let (_, _, hh, ww) = u1.dims4()?;
-        let u0 = self.upsample.forward(&u1.upsample_nearest2d(2 * hh, 2 * ww)?)?;
+        let u0 = self.upsample.forward_upsampled(&u1)?; // nearest 2x, fused into the convolution
         let u0 = self.up0.forward(&Tensor::cat(&[&u0, &h0], 1)?, &temb)?;
         Ok(self.conv_out.forward(&self.norm_out.forward(&u0)?.silu()?)?)
     }

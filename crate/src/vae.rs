@@ -154,14 +154,11 @@ impl Decoder {
     /// # Shapes
     /// (b, C, S/4, S/4) -> (b, 3, S, S) in [0, 1].
     pub fn forward(&self, z: &Tensor) -> Result<Tensor> {
-        let up = |h: &Tensor| -> Result<Tensor> {
-            let (_, _, hh, ww) = h.dims4()?;
-            h.silu()?.upsample_nearest2d(2 * hh, 2 * ww)
-        };
+        // SiLU, then each upsampling fused into the next convolution's input packing
         let h = self.block0.forward(&self.conv_in.forward(z)?)?;
-        let h = self.block1.forward(&self.up1.forward(&up(&h)?)?)?;
+        let h = self.block1.forward(&self.up1.forward_upsampled(&h.silu()?)?)?;
         let y = match &self.full {
-            Some((up2, block2)) => self.conv_out.forward(&block2.forward(&up2.forward(&up(&h)?)?)?.silu()?)?,
+            Some((up2, block2)) => self.conv_out.forward(&block2.forward(&up2.forward_upsampled(&h.silu()?)?)?.silu()?)?,
             None => candle_nn::ops::pixel_shuffle(&self.conv_out.forward(&h.silu()?)?, 2)?,
         };
         (y.clamp(-1.0, 1.0)? + 1.0)? * 0.5

@@ -21,7 +21,9 @@ fn matches_pytorch() {
     let m = CausalCrossAttention::new(16, 12, 2, w.var_builder(&Device::Cpu).unwrap()).unwrap();
     let y = m.forward(&io["queries"], &io["tokens"], &times(&io["q_time"]), &times(&io["kv_time"])).unwrap();
     let d = max_abs_diff(&y, &io["out"]);
-    assert!(d < 1e-5, "max |candle - torch| = {d}");
+    assert!(d < 1e-5, "max |plain loops - torch| = {d}");
+    let r = m.reference(&io["queries"], &io["tokens"], &times(&io["q_time"]), &times(&io["kv_time"])).unwrap();
+    assert!(max_abs_diff(&r, &io["out"]) < 1e-5, "candle's ops against torch");
     // the query at t = 4 has no token at its time or later: only out's bias remains, equal in both rows
     let last = y.i((.., 3)).unwrap().to_vec2::<f32>().unwrap();
     assert_eq!(last[0], last[1]);

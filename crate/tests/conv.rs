@@ -34,6 +34,19 @@ fn fast_path_matches_candles_convolution() {
 }
 
 #[test]
+fn the_fused_upsampling_matches_upsampling_first() {
+    for (n, cin, cout, h, w) in [(1, 4, 8, 8, 8), (2, 6, 5, 3, 7), (1, 3, 2, 1, 1)] {
+        let c = conv(cin, cout, 1, (cin * 7 + h) as u64);
+        let x = Tensor::randn(0f32, 1f32, (n, cin, h, w), &Device::Cpu).unwrap();
+        let fused = c.forward_upsampled(&x).unwrap();
+        let reference = c.reference(&x.upsample_nearest2d(2 * h, 2 * w).unwrap()).unwrap();
+        assert_eq!(fused.dims(), [n, cout, 2 * h, 2 * w]);
+        let d = max_abs_diff(&fused, &reference);
+        assert!(d < 1e-4, "{n}x{cin}x{h}x{w} upsampled -> {cout}: {d}");
+    }
+}
+
+#[test]
 fn stride_two_is_candles() {
     let c = conv(4, 6, 2, 7);
     let x = Tensor::randn(0f32, 1f32, (1, 4, 8, 8), &Device::Cpu).unwrap();

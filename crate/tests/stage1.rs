@@ -43,41 +43,66 @@ fn vec4(t: &Tensor) -> [f32; 4] {
     [v[0], v[1], v[2], v[3]]
 }
 
+/// The teacher-forced rows of model `name`'s fixture: its states (row r),
+/// prompt and full ids.
+fn forced_row(io: &HashMap<String, Tensor>, name: &str, r: usize) -> (Vec<StateInput>, Vec<u32>, Vec<u32>) {
+    let vm = io[&format!("{name}.vis_masked")].to_vec2::<u8>().unwrap();
+    let am = io[&format!("{name}.act_masked")].to_vec2::<u8>().unwrap();
+    let states = (0..2)
+        .map(|s| {
+            let a: Vec<f32> = io[&format!("{name}.actions")].i((r, s)).unwrap().to_vec1().unwrap();
+            StateInput {
+                features: (vm[r][s] == 0).then(|| io[&format!("{name}.feats")].i((r, s)).unwrap()),
+                action: (am[r][s] == 0).then(|| a.try_into().unwrap()),
+                digits: None,
+            }
+        })
+        .collect();
+    (states, ids_of(&io[&format!("{name}.prompt{r}")]), ids_of(&io[&format!("{name}.ids")].i(r).unwrap()))
+}
+
+/// The rows of PyTorch's (L, n) output that Rust computes: all, or where
+/// `mask_prompt_pad` leaves the prompt's [PAD]s out, the kept ones.
+fn kept_rows(io: &HashMap<String, Tensor>, name: &str, key: &str, r: usize) -> Tensor {
+    let t = io[&format!("{name}.{key}")].i(r).unwrap();
+    match io.get(&format!("{name}.kept")) {
+        None => t,
+        Some(k) => {
+            let rows: Vec<u32> = k.i(r).unwrap().to_vec1::<u8>().unwrap().iter().enumerate()
+                .filter(|(_, &v)| v == 1).map(|(i, _)| i as u32).collect();
+            t.index_select(&Tensor::new(rows, &Device::Cpu).unwrap(), 0).unwrap()
+        }
+    }
+}
+
 #[test]
 fn features_and_teacher_forced_forward_match_pytorch() {
-    let m = model("cosmo");
     let io = io();
-    let c = &m.cfg;
-    let images = io["cosmo.images"].flatten_to(1).unwrap();
-    let feats = m.features(&images).unwrap().reshape(io["cosmo.feats"].dims()).unwrap();
-    let d = max_abs_diff(&feats, &io["cosmo.feats"]);
-    assert!(d < TOL, "features differ by {d}");
-    assert_eq!(feats.dims(), [2, 2, c.vision_tokens(), c.clip.vision_width]);
-    let vm = io["cosmo.vis_masked"].to_vec2::<u8>().unwrap();
-    let am = io["cosmo.act_masked"].to_vec2::<u8>().unwrap();
-    let acts = &io["cosmo.actions"];
-    let ids = &io["cosmo.ids"];
-    let n = c.narr_start() + 1;
-    for r in 0..2 {
-        let states: Vec<StateInput> = (0..2)
-            .map(|s| {
-                let a: Vec<f32> = acts.i((r, s)).unwrap().to_vec1().unwrap();
-                StateInput {
-                    features: (vm[r][s] == 0).then(|| io["cosmo.feats"].i((r, s)).unwrap()),
-                    action: (am[r][s] == 0).then(|| a.try_into().unwrap()),
-                    digits: None,
-                }
-            })
-            .collect();
-        let row = ids_of(&ids.i(r).unwrap());
-        let prompt = ids_of(&io[&format!("cosmo.prompt{r}")]);
-        assert_eq!(m.prefix_ids(&states, &prompt).unwrap(), row[..n], "prefix layout, row {r}");
-        let (logits, hidden) = m.forward_full(&states, &prompt, &row[n..]).unwrap();
-        let dl = max_abs_diff(&logits, &io["cosmo.logits"].i(r).unwrap());
-        let dh = max_abs_diff(&hidden, &io["cosmo.hidden"].i(r).unwrap());
-        assert!(dl < TOL && dh < TOL, "row {r}: logits differ by {dl}, hidden by {dh}");
-        assert_eq!(logits.dims(), [c.max_seq(), c.vocab_size]);
+    // "packed": a coarser pooling fed the finer features (Stage II's) and the prompt's [PAD]s left out
+    for name in ["cosmo", "packed"] {
+        let m = model(name);
+        let c = &m.cfg;
+        let images = io[&format!("{name}.images")].flatten_to(1).unwrap();
+        let feats = m.features_at(&images, 2).unwrap().reshape(io[&format!("{name}.feats")].dims()).unwrap();
+        let d = max_abs_diff(&feats, &io[&format!("{name}.feats")]);
+        assert!(d < TOL, "{name}: features differ by {d}");
+        assert_eq!(m.features(&images).unwrap().dim(1).unwrap(), c.vision_tokens());
+        let n = c.narr_start() + 1;
+        for r in 0..2 {
+            let (states, prompt, row) = forced_row(&io, name, r);
+            assert_eq!(m.prefix_ids(&states, &prompt).unwrap(), row[..n], "{name}: prefix layout, row {r}");
+            let (logits, hidden) = m.forward_full(&states, &prompt, &row[n..]).unwrap();
+            let dl = max_abs_diff(&logits, &kept_rows(&io, name, "logits", r));
+            let dh = max_abs_diff(&hidden, &kept_rows(&io, name, "hidden", r));
+            assert!(dl < TOL && dh < TOL, "{name} row {r}: logits differ by {dl}, hidden by {dh}");
+            let pads = if c.mask_prompt_pad { c.max_prompt_tokens - prompt.len().min(c.max_prompt_tokens) } else { 0 };
+            assert_eq!(logits.dims(), [c.max_seq() - pads, c.vocab_size], "{name} row {r}");
+        }
     }
+    let m = model("packed");
+    let (mut odd, prompt, _) = forced_row(&io, "packed", 0);
+    odd[1].features = Some(Tensor::zeros((3, m.cfg.clip.vision_width), DType::F32, &Device::Cpu).unwrap());
+    assert!(m.forward_full(&odd, &prompt, &[]).is_err(), "3 vision tokens are no pooling of the grid");
 }
 
 /// Generation feeds the narration a token at a time through the token
@@ -86,42 +111,30 @@ fn features_and_teacher_forced_forward_match_pytorch() {
 /// the sequence an error.
 #[test]
 fn token_decoder_matches_the_teacher_forced_forward() {
-    let m = model("cosmo");
     let io = io();
-    let c = &m.cfg;
-    let vm = io["cosmo.vis_masked"].to_vec2::<u8>().unwrap();
-    let am = io["cosmo.act_masked"].to_vec2::<u8>().unwrap();
-    let n = c.narr_start() + 1;
-    for r in 0..2 {
-        let states: Vec<StateInput> = (0..2)
-            .map(|s| {
-                let a: Vec<f32> = io["cosmo.actions"].i((r, s)).unwrap().to_vec1().unwrap();
-                StateInput {
-                    features: (vm[r][s] == 0).then(|| io["cosmo.feats"].i((r, s)).unwrap()),
-                    action: (am[r][s] == 0).then(|| a.try_into().unwrap()),
-                    digits: None,
-                }
-            })
-            .collect();
-        let row = ids_of(&io["cosmo.ids"].i(r).unwrap());
-        let prompt = ids_of(&io[&format!("cosmo.prompt{r}")]);
-        let (logits, hidden) = m.forward_tokens(&states, &prompt, &row[n..]).unwrap();
-        assert_eq!(logits.len(), row.len() - n);
-        for (k, (l, h)) in logits.iter().zip(&hidden).enumerate() {
-            let dl = max_abs_diff(&Tensor::new(l.as_slice(), &Device::Cpu).unwrap(), &io["cosmo.logits"].i((r, n + k)).unwrap());
-            let dh = max_abs_diff(&Tensor::new(h.as_slice(), &Device::Cpu).unwrap(), &io["cosmo.hidden"].i((r, n + k)).unwrap());
-            assert!(dl < TOL && dh < TOL, "row {r}, token {k}: logits differ by {dl}, hidden by {dh}");
+    for name in ["cosmo", "packed"] {
+        let m = model(name);
+        let n = m.cfg.narr_start() + 1;
+        for r in 0..2 {
+            let (states, prompt, row) = forced_row(&io, name, r);
+            let (logits, hidden) = m.forward_tokens(&states, &prompt, &row[n..]).unwrap();
+            assert_eq!(logits.len(), row.len() - n);
+            for (k, (l, h)) in logits.iter().zip(&hidden).enumerate() {
+                let dl = max_abs_diff(&Tensor::new(l.as_slice(), &Device::Cpu).unwrap(), &io[&format!("{name}.logits")].i((r, n + k)).unwrap());
+                let dh = max_abs_diff(&Tensor::new(h.as_slice(), &Device::Cpu).unwrap(), &io[&format!("{name}.hidden")].i((r, n + k)).unwrap());
+                assert!(dl < TOL && dh < TOL, "{name} row {r}, token {k}: logits differ by {dl}, hidden by {dh}");
+            }
+            let mut long = row[n..].to_vec();
+            long.push(m.cfg.eos_id);
+            assert!(m.forward_tokens(&states, &prompt, &long).is_err(), "a token past max_seq must be refused");
         }
-        let mut long = row[n..].to_vec();
-        long.push(c.eos_id);
-        assert!(m.forward_tokens(&states, &prompt, &long).is_err(), "a token past max_seq must be refused");
     }
 }
 
 #[test]
 fn rollout_matches_pytorch_for_cosmo_and_ablations() {
     let io = io();
-    for name in ["cosmo", "text", "single"] {
+    for name in ["cosmo", "text", "single", "packed"] {
         let m = model(name);
         let feats = &io[&format!("{name}.feats")];
         let boxes = &io[&format!("{name}.boxes")];

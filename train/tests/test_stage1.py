@@ -32,12 +32,41 @@ def test_parity_fixtures_are_current(tmp_path):
     parity.stage1_fixture(tmp_path)
     parity.blind_fixture(tmp_path)
     for name, kind in [("stage1_tiny_cosmo", "stage1"), ("stage1_tiny_text", "stage1"),
-                       ("stage1_tiny_single", "stage1"), ("blind_tiny", "blind")]:
+                       ("stage1_tiny_single", "stage1"), ("stage1_tiny_packed", "stage1"), ("blind_tiny", "blind")]:
         ours, cfg = load_weights(tmp_path / f"{name}.safetensors", kind)
         shipped, shipped_cfg = load_weights(parity.FIXTURES / f"{name}.safetensors", kind)
         assert cfg == shipped_cfg and ours.keys() == shipped.keys(), f"{name}: rerun python -m train.parity"
         for k in ours:
             assert torch.allclose(ours[k], shipped[k], atol=1e-6), f"{name} {k}: rerun python -m train.parity"
+
+
+def test_masked_prompt_padding_leaves_the_other_rows_as_if_it_were_not_there():
+    """`mask_prompt_pad`: the rows of the prompt's [PAD]s are no position's
+    keys, so the other rows equal a forward over the sequence without them
+    (what inference runs); features of a finer pooling are pooled again."""
+    cfg = tiny(mask_prompt_pad=True)
+    m = S.StageOne(cfg).eval()
+    ids = S.prefix_ids(cfg, [[20, 21], [22, 23, 24, 25, 26, 27]], None, torch.zeros(2, 2, dtype=torch.bool))
+    feats = torch.randn(2, 2, cfg.vision_tokens, cfg.clip.vision_width)
+    no = torch.zeros(2, 2, dtype=torch.bool)
+    acts = torch.rand(2, 2, S.ACTION_DIM)
+    pad = S.prompt_pad_mask(ids, cfg)
+    assert pad.sum(1).tolist() == [cfg.max_prompt_tokens - 2, 0]
+    with torch.no_grad():
+        _, h = m(ids, feats, no, acts, no)
+        x = m.embed(ids, feats, no, acts, no)
+        keep = ~pad[0]
+        alone = x[:1, keep]
+        for blk in m.blocks:
+            alone = blk(alone, causal=True)
+        assert torch.allclose(m.ln_final(alone)[0], h[0, keep], atol=1e-5)
+        # without the mask the padding is attended to: <NARR>'s row changes
+        plain = S.StageOne(tiny()).eval()
+        plain.load_state_dict(m.state_dict())
+        assert not torch.allclose(plain(ids, feats, no, acts, no)[1][0, -1], h[0, -1], atol=1e-4)
+    tokens = torch.randn(3, 1 + 16, 8)  # a 4x4 grid
+    c2, c4 = (S.StageOneConfig(clip=CLIP["tiny"].__class__(patch_size=16), vision_pool=p) for p in (1, 4))
+    assert torch.allclose(S.repool(S.pool_tokens(tokens, c2), c4), S.pool_tokens(tokens, c4), atol=1e-6)
 
 
 def test_weight_names_are_the_module_tree():

@@ -1,3 +1,4 @@
+import pytest
 import os
 from pathlib import Path
 
@@ -74,6 +75,18 @@ def test_distillation_smoke_runs_every_part(tmp_path):
     _, t1 = load_weights(stage1, "stage1")
     _, s1 = load_weights(runs / "student-smoke-stage1/stage1.safetensors", "stage1")
     assert s1 == {**t1, "layers": max(1, t1["layers"] // 2)}
+    # the student with the shorter prefix: a coarser pooling and the prompt's padding masked
+    out = tmp_path / "s1-packed"
+    assert distill.main(["stage1", *common, "--stage1", stage1, "--vision-pool", "4", "--mask-prompt-pad",
+                         "--steps", "2", "--batch", "4", "--out", str(out)]) == 0
+    wp, sp = load_weights(out / "stage1.safetensors", "stage1")
+    assert sp == {**t1, "layers": max(1, t1["layers"] // 2), "vision_pool": 4, "mask_prompt_pad": True}
+    tc, pc = (distill.StageOneConfig.from_dict(c) for c in (t1, sp))
+    lm = distill.layout_map(tc, pc)
+    assert len(lm) == pc.max_seq and lm[0] == [0] and lm[-1] == [tc.max_seq - 1]
+    assert wp["pos_embed"].shape[0] == pc.max_seq
+    with pytest.raises(SystemExit):
+        distill.main(["decoder", *common, "--vision-pool", "4"])
     _, t2 = load_weights(teacher, "stage2")
     _, r0 = load_weights(runs / "student-smoke-stage2-r0/stage2.safetensors", "stage2")
     _, r1 = load_weights(runs / "student-smoke-stage2-n1/stage2.safetensors", "stage2")
