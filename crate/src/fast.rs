@@ -342,6 +342,12 @@ impl Layer {
     /// appended to it (position-major, `pos * width + head * head_dim + j`),
     /// for token-at-a-time decoding after the sequence.
     pub fn forward_seq(&self, x: &mut [f32], m: usize, causal: bool, s: &mut Scratch, kv: Option<&mut (Vec<f32>, Vec<f32>)>) {
+        self.self_attention(x, m, causal, s, kv);
+        self.feed_forward(x, m, s);
+    }
+
+    /// `x += out(Attn(ln1 x))` over `m` positions (see [`Layer::forward_seq`]).
+    fn self_attention(&self, x: &mut [f32], m: usize, causal: bool, s: &mut Scratch, kv: Option<&mut (Vec<f32>, Vec<f32>)>) {
         let w = self.width();
         let (h, d) = (self.heads, w / self.heads);
         self.ln1.forward(x, &mut s.h);
@@ -360,9 +366,12 @@ impl Layer {
         let v = Rows { data: &s.qkv, ld: 3 * w, off: 2 * w };
         attend(q, k, v, m, m, h, d, causal, &mut s.att, &mut s.keys, &mut s.values, &mut s.y);
         self.out.forward(&s.y, m, x, true);
+    }
+
+    /// `x += fc2(SiLU(fc1(ln2 x)))` over `m` positions.
+    fn feed_forward(&self, x: &mut [f32], m: usize, s: &mut Scratch) {
         self.ln2.forward(x, &mut s.h);
-        let hidden = self.fc1.d_out();
-        s.m.resize(m * hidden, 0.0);
+        s.m.resize(m * self.fc1.d_out(), 0.0);
         self.fc1.forward(&s.h, m, &mut s.m, false);
         silu(&mut s.m);
         self.fc2.forward(&s.m, m, x, true);
@@ -396,11 +405,7 @@ impl Layer {
             }
         }
         self.out.forward(&s.y, 1, x, true);
-        self.ln2.forward(x, &mut s.h);
-        s.m.resize(self.fc1.d_out(), 0.0);
-        self.fc1.forward(&s.h, 1, &mut s.m, false);
-        silu(&mut s.m);
-        self.fc2.forward(&s.m, 1, x, true);
+        self.feed_forward(x, 1, s);
     }
 }
 
@@ -527,79 +532,51 @@ pub fn forward_tensor(layers: &[&Layer], x: &Tensor, causal: bool) -> Result<Ten
 }
 
 /// The UNet's transformer block ([`crate::unet::TransformerBlock`]) on one
-/// latent's tokens: `t + SelfAttn(LN1 t)`, `+ CrossAttn(LN2 t, C)`, `+ MLP(LN3 t)`.
+/// latent's tokens: `t + SelfAttn(LN1 t)`, `+ CrossAttn(LN2 t, C)`, `+ MLP(LN3 t)`:
+/// a [`Layer`] (its `ln2` the block's `ln3`) with a cross-attention between.
 #[derive(Debug, Clone)]
 pub struct CrossLayer {
-    pub(crate) ln1: Norm,
-    pub(crate) qkv: Dense,
-    pub(crate) out: Dense,
-    pub(crate) ln2: Norm,
-    pub(crate) q: Dense,
-    pub(crate) kv: Dense,
-    pub(crate) cross_out: Dense,
-    pub(crate) ln3: Norm,
-    pub(crate) fc1: Dense,
-    pub(crate) fc2: Dense,
-    pub(crate) heads: usize,
+    layer: Layer,
+    ln: Norm,
+    q: Dense,
+    kv: Dense,
+    out: Dense,
 }
 
 impl CrossLayer {
     #[allow(clippy::too_many_arguments)]
     pub fn new(ln1: &LayerNorm, attn: (&Linear, &Linear), ln2: &LayerNorm, cross: (&Linear, &Linear, &Linear),
                ln3: &LayerNorm, mlp: (&Linear, &Linear), heads: usize) -> Result<Self> {
-        let l = CrossLayer {
-            ln1: Norm::new(ln1)?,
-            qkv: Dense::new(attn.0)?,
-            out: Dense::new(attn.1)?,
-            ln2: Norm::new(ln2)?,
-            q: Dense::new(cross.0)?,
-            kv: Dense::new(cross.1)?,
-            cross_out: Dense::new(cross.2)?,
-            ln3: Norm::new(ln3)?,
-            fc1: Dense::new(mlp.0)?,
-            fc2: Dense::new(mlp.1)?,
-            heads,
-        };
-        let w = l.qkv.d_in();
-        if heads == 0 || w % heads != 0 || l.qkv.d_out() != 3 * w || l.q.d_out() != w || l.kv.d_out() != 2 * w
-            || l.cross_out.d_in() != w || l.fc2.d_out() != w
-        {
-            candle_core::bail!("a UNet transformer block of width {w} with {heads} heads has mismatched layers");
+        let layer = Layer::new((ln1, attn.0, attn.1, ln3, mlp.0, mlp.1), heads)?;
+        let l = CrossLayer { layer, ln: Norm::new(ln2)?, q: Dense::new(cross.0)?, kv: Dense::new(cross.1)?, out: Dense::new(cross.2)? };
+        let w = l.layer.width();
+        if l.q.d_in() != w || l.q.d_out() != w || l.kv.d_out() != 2 * w || l.out.d_in() != w || l.out.d_out() != w {
+            candle_core::bail!("a UNet transformer block of width {w} has a mismatched cross-attention");
         }
         Ok(l)
     }
 
     /// `x`: n tokens (n, c), in place; `cond`: (n_c, cond_width).
     pub fn forward(&self, x: &mut [f32], n: usize, cond: &[f32], n_c: usize, s: &mut Scratch) -> Result<()> {
-        let w = self.qkv.d_in();
+        let w = self.layer.width();
         if x.len() != n * w || cond.len() != n_c * self.kv.d_in() || n_c == 0 {
             candle_core::bail!("{} token values for {n} x {w}, or {} condition values for {n_c} x {}", x.len(), cond.len(),
                                self.kv.d_in());
         }
-        let (h, d) = (self.heads, w / self.heads);
-        self.ln1.forward(x, &mut s.h);
-        s.qkv.resize(n * 3 * w, 0.0);
-        self.qkv.forward(&s.h, n, &mut s.qkv, false);
-        s.y.clear();
-        s.y.resize(n * w, 0.0);
-        let (q, k, v) = (Rows { data: &s.qkv, ld: 3 * w, off: 0 }, Rows { data: &s.qkv, ld: 3 * w, off: w },
-                         Rows { data: &s.qkv, ld: 3 * w, off: 2 * w });
-        attend(q, k, v, n, n, h, d, false, &mut s.att, &mut s.keys, &mut s.values, &mut s.y);
-        self.out.forward(&s.y, n, x, true);
-        self.ln2.forward(x, &mut s.h);
+        let (h, d) = (self.layer.heads, w / self.layer.heads);
+        self.layer.self_attention(x, n, false, s, None);
+        self.ln.forward(x, &mut s.h);
         s.qkv.resize(n * w, 0.0);
         self.q.forward(&s.h, n, &mut s.qkv, false);
         s.kv.resize(n_c * 2 * w, 0.0);
         self.kv.forward(cond, n_c, &mut s.kv, false);
+        s.y.clear();
+        s.y.resize(n * w, 0.0);
         let (q, k, v) = (Rows { data: &s.qkv, ld: w, off: 0 }, Rows { data: &s.kv, ld: 2 * w, off: 0 },
                          Rows { data: &s.kv, ld: 2 * w, off: w });
         attend(q, k, v, n, n_c, h, d, false, &mut s.att, &mut s.keys, &mut s.values, &mut s.y);
-        self.cross_out.forward(&s.y, n, x, true);
-        self.ln3.forward(x, &mut s.h);
-        s.m.resize(n * self.fc1.d_out(), 0.0);
-        self.fc1.forward(&s.h, n, &mut s.m, false);
-        silu(&mut s.m);
-        self.fc2.forward(&s.m, n, x, true);
+        self.out.forward(&s.y, n, x, true);
+        self.layer.feed_forward(x, n, s);
         Ok(())
     }
 }

@@ -107,9 +107,9 @@ def test_mask_state_puts_the_mask_embedding_in_its_slots():
     mask = m.token_embed.weight[cfg.mask_id]
     v0, a0 = S.vision_slots(cfg, 0), S.action_slot(cfg, 0)
     for pos in [*range(v0, v0 + cfg.vision_tokens), a0]:
-        assert torch.allclose(x[0, pos], mask + m.pos_embed[pos])
+        assert torch.allclose(x[0, pos], mask + m.pos_embed[pos], atol=1e-6)
     v1 = S.vision_slots(cfg, 1)
-    assert torch.allclose(x[0, v1], m.proj(feats[0, 1, 0]) + m.pos_embed[v1])
+    assert torch.allclose(x[0, v1], m.proj(feats[0, 1, 0]) + m.pos_embed[v1], atol=1e-6)  # float rounding near 0
 
 
 def test_actions_and_digits():
