@@ -1,17 +1,20 @@
-//! The pre-LN transformer block ([`crate::nn::Block`]) in plain f32 loops
-//! over row-major buffers, for one sequence at a time: Φ_V, ψ, the Stage I
-//! prefix, the conditioner's self-attention, and (through
-//! [`crate::decode::TokenDecoder`]) one narration token at a time. At these
-//! sizes (tens of positions, widths of 128–192) candle's ops cost about as
-//! much in dispatch, allocation and strided copies as in arithmetic; here a
-//! block is six matrix products with a packed, register-tiled kernel (AVX2
-//! and FMA picked at run time natively; plain loops elsewhere, which the
-//! compiler vectorizes for wasm's `simd128`) and a few passes over the rows.
+//! Plain f32 loops over row-major buffers for the ops where candle's cost
+//! more in dispatch, allocation and strided copies than in arithmetic at
+//! these sizes (tens of positions, widths of 24–192, one image): the pre-LN
+//! transformer block ([`crate::nn::Block`]: Φ_V, ψ, the Stage I prefix, the
+//! conditioner's self-attention, and through [`crate::decode::TokenDecoder`]
+//! one narration token at a time), the UNet's transformer block
+//! ([`CrossLayer`]), and the 3x3 convolution ([`conv3`], for
+//! [`crate::nn::Conv3`]). All of it is one packed, register-tiled matrix
+//! product ([`gemm`]: AVX2 and FMA picked at run time natively; plain loops
+//! elsewhere, which the compiler vectorizes for wasm's `simd128`) and a few
+//! passes over the rows, with a branch-free `exp` for SiLU and softmax.
 //!
-//! The same weights as the candle block (packed once at load), the same math
-//! as [`crate::nn::Block::forward`] to float rounding; `crate/tests/fast.rs`
-//! compares every path with candle's reference on odd sizes, and the
-//! models' parity tests compare the result with PyTorch.
+//! The same weights as the candle modules (packed once at load), the same
+//! math to float rounding: `crate/tests/fast.rs`, `conv.rs` and `cca.rs`
+//! compare every path with candle's reference on odd sizes, and the models'
+//! parity tests compare the results with PyTorch. Measured in
+//! docs/RESULTS.md ("The shorter prefix, the plain-loop kernels…").
 
 use candle_core::{Result, Tensor};
 use candle_nn::{LayerNorm, Linear};
@@ -21,7 +24,7 @@ use crate::nn::LN_EPS;
 /// Columns of a packed panel (two AVX registers).
 const NR: usize = 16;
 
-/// B (k, n) of `C = A · B` packed as panels of [`NR`] columns, each (k, NR)
+/// B (k, n) of `C = A · B` packed as panels of 16 columns (`NR`), each (k, NR)
 /// row-major and zero-padded past column n.
 #[derive(Debug, Clone)]
 pub struct Packed {
@@ -33,20 +36,9 @@ pub struct Packed {
 impl Packed {
     /// From `get(row, col)` of a (k, n) matrix.
     pub fn new(k: usize, n: usize, get: impl Fn(usize, usize) -> f32) -> Self {
-        let panels = n.div_ceil(NR);
-        let mut p = vec![0f32; panels * k * NR];
-        for pi in 0..panels {
-            for kk in 0..k {
-                let row = &mut p[(pi * k + kk) * NR..][..NR];
-                for (j, v) in row.iter_mut().enumerate() {
-                    let c = pi * NR + j;
-                    if c < n {
-                        *v = get(kk, c);
-                    }
-                }
-            }
-        }
-        Packed { p, k, n }
+        let mut p = Packed { p: Vec::new(), k: 0, n: 0 };
+        p.refill(k, n, get);
+        p
     }
 
     /// Refills a packed buffer in place (attention's keys and values, once a
@@ -429,7 +421,7 @@ fn exp_approx(x: f32) -> f32 {
     p = p * r + 8.333_452e-3;
     p = p * r + 4.166_579_6e-2;
     p = p * r + 1.666_666_5e-1;
-    p = p * r + 5.000_000_1e-1;
+    p = p * r + 0.5; // Cephes: 5.0000001201e-1, which is 0.5 in f32
     let e = p * r * r + r + 1.0;
     // 2^n from the bits, without a float-to-int conversion (which would not vectorize)
     e * f32::from_bits(t.to_bits().wrapping_sub(ROUND.to_bits() - 127) << 23)
