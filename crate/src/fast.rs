@@ -295,13 +295,13 @@ fn attend(q: Rows, k: Rows, v: Rows, m: usize, n: usize, heads: usize, d: usize,
 /// `mlp.fc1`, `mlp.fc2`), for whole sequences and for one position at a time.
 #[derive(Debug, Clone)]
 pub struct Layer {
-    pub(crate) ln1: Norm,
-    pub(crate) qkv: Dense,
-    pub(crate) out: Dense,
-    pub(crate) ln2: Norm,
-    pub(crate) fc1: Dense,
-    pub(crate) fc2: Dense,
-    pub(crate) heads: usize,
+    ln1: Norm,
+    qkv: Dense,
+    out: Dense,
+    ln2: Norm,
+    fc1: Dense,
+    fc2: Dense,
+    heads: usize,
 }
 
 impl Layer {

@@ -53,15 +53,8 @@ impl Attention {
 
 /// (t, t) additive mask: 0 on and below the diagonal, -inf above.
 pub fn causal_mask(t: usize, device: &Device) -> Result<Tensor> {
-    causal_mask_after(t, 0, device)
-}
-
-/// (t, past + t) additive mask for `t` new positions after `past` cached
-/// ones: new position i sees 0..=past + i.
-pub fn causal_mask_after(t: usize, past: usize, device: &Device) -> Result<Tensor> {
-    let n = past + t;
-    let v: Vec<f32> = (0..t * n).map(|k| if k % n > past + k / n { f32::NEG_INFINITY } else { 0.0 }).collect();
-    Tensor::from_vec(v, (t, n), device)
+    let v: Vec<f32> = (0..t * t).map(|k| if k % t > k / t { f32::NEG_INFINITY } else { 0.0 }).collect();
+    Tensor::from_vec(v, (t, t), device)
 }
 
 /// Two linear layers with SiLU between them (`fc1`, `fc2`).
