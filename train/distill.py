@@ -28,7 +28,11 @@ only what is slow shrinks (measured: `egopm bench`, docs/RESULTS.md).
   With an x0 teacher, `--predicted P` replaces the perturbed half: a share
   P of each batch is the teacher's own predicted frame for a train window
   (`teacher_predictions`, cached), against D_teacher of it and the true
-  next frame: the latents the decoder meets in the pipeline.
+  next frame: the latents the decoder meets in the pipeline. `--adv W`
+  adds train.vae_train's patch discriminator on the student's frames
+  against the true ones (its term W times VQGAN's adaptive weight;
+  `--disc` starts it from another run's `disc.pt`, `--disc-lr` sets its
+  learning rate), which trades PSNR for sharpness (docs/RESULTS.md).
 - **Stage II**, step distillation. A warm start (`--to 0`) trains the small
   UNet and conditioner to output the teacher's ε at every timestep, on the
   student Stage I's conditions (the teacher sees its own). Alone it samples
@@ -70,7 +74,7 @@ from .stage2 import StageTwo, StageTwoConfig
 from .stage2_train import conditions, latents, load_module
 from .tokenizer import load as load_tokenizer
 from .vae import Vae, VaeConfig
-from .vae_train import gradient_l1, images, load_frames
+from .vae_train import Adversary, gradient_l1, images, load_frames
 from .weights import load_weights, save_weights
 
 # the student's sizes (the teacher's config with these changes)
@@ -212,11 +216,15 @@ def distill_decoder(a) -> int:
             raise SystemExit(f"{a.init_decoder} has the decoder {init_cfg['dec_channels']}, not --dec-channels {cfg.dec_channels}")
         model.decoder.load_state_dict({k[len("decoder."):]: v for k, v in init.items() if k.startswith("decoder.")})
         run_args["init"] = hash_file(a.init_decoder)
+    if a.adv:
+        run_args.update(adv=a.adv, disc=str(a.disc) if a.disc else None, disc_lr=a.disc_lr or a.lr)
+    cols = ["step", "loss", "teacher", "frame", *(["gen", "disc", "lambda"] if a.adv else []), "lr"]
     run, rng = seeded_run(out, model, params, a.seed, steps=a.steps, lr=a.lr, config_json=cfg.to_json(),
-                          run_args=run_args, columns=["step", "loss", "teacher", "frame", "lr"], weight_decay=0.0,
-                          betas=(0.9, 0.99), log=log)
+                          run_args=run_args, columns=cols, weight_decay=0.0, betas=(0.9, 0.99), log=log)
+    adv = Adversary(a.adv, a.disc_lr or a.lr, out, run.step, a.disc, log) if a.adv else None
     log(f"student decoder {cfg.dec_channels} (teacher {tv.cfg.dec_channels}): "
-        f"{sum(x.numel() for x in params) / 1e6:.3f}M parameters, {a.steps} steps of {a.batch}")
+        f"{sum(x.numel() for x in params) / 1e6:.3f}M parameters, {a.steps} steps of {a.batch}"
+        + (f", adversarial weight {a.adv}" if adv else ""))
     while not run.done:
         idx = rng.integers(0, len(frames), a.batch)
         x = images(frames, idx)
@@ -236,8 +244,20 @@ def distill_decoder(a) -> int:
         l_t = (y - y_t).abs().mean() + gradient_l1(y, y_t)
         l_x = (y - x).abs().mean() + gradient_l1(y, x)
         loss = l_t + 0.5 * l_x
-        run.train_step(loss, f"{l_t.item():.5f}", f"{l_x.item():.5f}", smoothing=0.95, every=20,
-                       ckpt_every=a.ckpt_every)
+        if adv is None:
+            run.train_step(loss, f"{l_t.item():.5f}", f"{l_x.item():.5f}", smoothing=0.95, every=20,
+                           ckpt_every=a.ckpt_every)
+            continue
+        term, gen, lam = adv.generator_term(y, loss, model.decoder.conv_out.weight)
+        lr = run.update(loss + term)
+        d_loss = adv.step(x, y)  # real frames against the student's
+        run.record(f"{(loss + term).item():.5f}", f"{l_t.item():.5f}", f"{l_x.item():.5f}", f"{gen:.4f}",
+                   f"{d_loss:.4f}", f"{lam:.4f}", f"{lr:.6f}")
+        run.ema = loss.item() if run.ema is None else 0.95 * run.ema + 0.05 * loss.item()
+        if run.step % 20 == 0 or run.done:
+            run.progress(f"pixel loss {run.ema:.4f} disc {d_loss:.3f} λ {lam:.4f} lr {lr:.2e}")
+        run.maybe_save(a.ckpt_every)
+        adv.maybe_save(run.step, a.ckpt_every, run.done)
     return finish(run, model, a.export or out / "vae.safetensors", "vae", cfg.to_json(), log)
 
 
@@ -591,6 +611,10 @@ def main(argv=None) -> int:
                    help="decoder: the share of each batch that is the (x0) teacher's predicted frames, "
                         "against the true next frame (instead of perturbed latents; --trajectories windows)")
     p.add_argument("--init-decoder", type=Path, default=None, help="decoder: start from this distilled VAE's decoder")
+    p.add_argument("--adv", type=float, default=0.0,
+                   help="decoder: weight of a patch discriminator's term on the student's frames (train.vae_train)")
+    p.add_argument("--disc", type=Path, default=None, help="decoder --adv: start the discriminator from this disc.pt")
+    p.add_argument("--disc-lr", type=float, default=None, help="decoder --adv: the discriminator's learning rate (default --lr)")
     p.add_argument("--stage1-layers", type=int, nargs="+", default=None,
                    help=f"stage1: the teacher blocks the student's start from (its depth; default {STAGE1_LAYERS})")
     p.add_argument("--vision-pool", type=int, default=None,
@@ -639,6 +663,10 @@ def main(argv=None) -> int:
         raise SystemExit("--init-student starts a small 1-step student: give it with stage2 --to 1 --unet small")
     if (a.stage1_layers is not None or a.vision_pool or a.mask_prompt_pad) and a.part != "stage1":
         raise SystemExit("--stage1-layers, --vision-pool and --mask-prompt-pad are for the stage1 part")
+    if (a.adv or a.disc or a.disc_lr) and a.part != "decoder":
+        raise SystemExit("--adv, --disc and --disc-lr are for the decoder part")
+    if (a.disc or a.disc_lr) and not a.adv:
+        raise SystemExit("--disc and --disc-lr are for an adversarial run: give --adv W too")
     steps, batch, lr = defaults[a.part]
     a.steps, a.batch, a.lr = a.steps or steps, a.batch or batch, a.lr or lr
     return {"stage1": distill_stage1, "decoder": distill_decoder, "stage2": distill_stage2}[a.part](a)

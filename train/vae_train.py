@@ -74,6 +74,60 @@ def adaptive_weight(rec: torch.Tensor, gen: torch.Tensor, last: torch.Tensor) ->
     return (g_rec.norm() / (g_gen.norm() + 1e-4)).clamp(0.0, 1e4).detach()
 
 
+class Adversary:
+    """The discriminator's side of a decoder's training with `--adv W`: a
+    `PatchDisc` with its own Adam, its hinge loss, and the decoder's term
+    W · λ · (−D(y)) with λ the `adaptive_weight` at the decoder's last layer.
+    Saved as `disc.pt` beside the run's checkpoint at the same steps, so a
+    resumed run picks up the same discriminator; `init` (a `disc.pt` of
+    another run) starts a new run from that one's."""
+
+    def __init__(self, weight: float, lr: float, out: Path, step: int, init: Path | None = None, log=print):
+        self.weight = weight
+        self.disc = PatchDisc()
+        self.opt = torch.optim.Adam(self.disc.parameters(), lr=lr, betas=(0.5, 0.9))
+        self.side = out / "disc.pt"
+        if step and self.side.exists():
+            st = torch.load(self.side, weights_only=False)
+            if st["step"] != step:
+                raise SystemExit(f"{self.side} is at step {st['step']}, the checkpoint at {step}: start a new --out")
+            self.disc.load_state_dict(st["disc"])
+            self.opt.load_state_dict(st["opt"])
+        elif step:
+            raise SystemExit(f"{out} has a checkpoint at step {step} but no disc.pt: start a new --out")
+        elif init is not None:
+            if not init.exists():
+                raise SystemExit(f"no discriminator at {init}")
+            self.disc.load_state_dict(torch.load(init, weights_only=False)["disc"])
+            log(f"discriminator from {init}")
+
+    def generator_term(self, y: torch.Tensor, rec: torch.Tensor, last: torch.Tensor) -> tuple[torch.Tensor, float, float]:
+        """The decoder's adversarial term for frames `y` beside the
+        reconstruction loss `rec` -> (term, −D(y), λ)."""
+        for q in self.disc.parameters():
+            q.requires_grad_(False)
+        gen = -self.disc(y).mean()
+        lam = adaptive_weight(rec, gen, last)
+        for q in self.disc.parameters():
+            q.requires_grad_(True)
+        return self.weight * lam * gen, gen.item(), lam.item()
+
+    def step(self, x: torch.Tensor, y: torch.Tensor) -> float:
+        """One discriminator step: real frames `x` against decoded `y` -> its hinge loss.
+        Call it after the decoder's step (whose backward reads these weights)."""
+        d_loss = F.relu(1 - self.disc(x)).mean() + F.relu(1 + self.disc(y.detach())).mean()
+        self.opt.zero_grad(set_to_none=True)
+        d_loss.backward()
+        self.opt.step()
+        return d_loss.item()
+
+    def maybe_save(self, step: int, every: int, done: bool) -> None:
+        if step % every == 0 or done:
+            tmp = self.side.with_suffix(".pt.tmp")
+            torch.save({"disc": self.disc.state_dict(), "opt": self.opt.state_dict(), "step": step}, tmp)
+            tmp.replace(self.side)
+
+
 def load_frames(ds: Dataset, split: str, size: int) -> np.ndarray:
     return np.concatenate([ds.load_shard(i)[f"rgb_{size}"] for i in ds.shards(split)])
 
@@ -169,20 +223,10 @@ def main(argv=None) -> int:
     run, rng = seeded_run(out, model, params, a.seed, steps=steps, lr=a.lr,
                           config_json=cfg.to_json(), run_args=run_args, columns=cols,
                           weight_decay=0.0, betas=(0.9, 0.99), warmup=steps // 50, log=log)
-    disc = disc_opt = None
-    if a.adv:  # its own optimizer, saved beside the run's checkpoint at the same steps
-        disc = PatchDisc()
-        disc_opt = torch.optim.Adam(disc.parameters(), lr=a.lr, betas=(0.5, 0.9))
-        side = out / "disc.pt"
-        if not run.step and a.init is not None and (a.init / "disc.pt").exists():  # --init's discriminator too
-            disc.load_state_dict(torch.load(a.init / "disc.pt", weights_only=False)["disc"])
-            log(f"discriminator from {a.init / 'disc.pt'}")
-        if run.step and side.exists():
-            st = torch.load(side, weights_only=False)
-            if st["step"] != run.step:
-                raise SystemExit(f"{side} is at step {st['step']}, the checkpoint at {run.step}: start a new --out")
-            disc.load_state_dict(st["disc"])
-            disc_opt.load_state_dict(st["opt"])
+    adv = None
+    if a.adv:  # --init's discriminator too, where it has one
+        init = a.init / "disc.pt" if a.init is not None and (a.init / "disc.pt").exists() else None
+        adv = Adversary(a.adv, a.lr, out, run.step, init, log)
     log(f"vae-{a.config}: {sum(x.numel() for x in params) / 1e6:.2f}M trained parameters"
         f"{' (decoder only)' if a.decoder_only else ''}, {steps} steps of {bsz}")
     ema = None
@@ -197,30 +241,20 @@ def main(argv=None) -> int:
         kl = 0.5 * (mean ** 2 + logvar.exp() - 1 - logvar).sum((1, 2, 3)).mean()
         loss = rec + a.kl * kl
         extra = []
-        if disc is not None:
-            for q in disc.parameters():
-                q.requires_grad_(False)
-            gen = -disc(y).mean()
-            lam = adaptive_weight(rec, gen, model.decoder.conv_out.weight)
-            loss = loss + a.adv * lam * gen
+        if adv is not None:
+            term, gen, lam = adv.generator_term(y, rec, model.decoder.conv_out.weight)
+            loss = loss + term
         lr = run.update(loss)
-        if disc is not None:  # after the decoder's step: its backward reads the discriminator's weights
-            for q in disc.parameters():
-                q.requires_grad_(True)
-            d_loss = F.relu(1 - disc(x)).mean() + F.relu(1 + disc(y.detach())).mean()
-            disc_opt.zero_grad(set_to_none=True)
-            d_loss.backward()
-            disc_opt.step()
-            extra = [f"{gen.item():.4f}", f"{d_loss.item():.4f}", f"{lam.item():.4f}"]
+        if adv is not None:
+            extra = [f"{gen:.4f}", f"{adv.step(x, y):.4f}", f"{lam:.4f}"]
         ema = loss.item() if ema is None else 0.95 * ema + 0.05 * loss.item()
         run.record(f"{loss.item():.5f}", f"{rec.item():.5f}", f"{kl.item():.2f}", *extra, f"{lr:.6f}")
         if run.step % 20 == 0 or run.done:
             run.progress(f"loss {ema:.4f} kl {kl.item():.0f}" + (f" disc {extra[1]} λ {extra[2]}" if extra else "")
                          + f" lr {lr:.2e}")
         run.maybe_save(a.ckpt_every)
-        if disc is not None and (run.step % a.ckpt_every == 0 or run.done):
-            torch.save({"disc": disc.state_dict(), "opt": disc_opt.state_dict(), "step": run.step}, out / "disc.pt.tmp")
-            (out / "disc.pt.tmp").replace(out / "disc.pt")
+        if adv is not None:
+            adv.maybe_save(run.step, a.ckpt_every, run.done)
     run.close()
     model.eval()
     with torch.no_grad():  # unit-variance latents for diffusion

@@ -220,3 +220,17 @@ def test_ablations_x0_student_and_adversarial_decoder_smoke(tmp_path):
     gan2 = tmp_path / "gan2"  # a second round from the first: its discriminator comes along
     assert vae_train.main([*args[:-2], "--init", str(gan), "--adv", "8", "--steps", "1", "--out", str(gan2)]) == 0
     assert load_weights(gan2 / "vae.safetensors", "vae")[1] == old_cfg
+    # the student decoder with a discriminator, started from that round's and resumed with it
+    adv = ["decoder", *data, "--stage1", stage1, "--stage2", str(teacher), "--vae", str(vae_out / "vae.safetensors"),
+           "--dec-channels", "8", "8", "0", "--predicted", "0.5", "--trajectories", "5", "--batch", "3",
+           "--init-decoder", str(dec / "vae.safetensors"), "--adv", "0.5", "--disc", str(gan / "disc.pt"),
+           "--ckpt-every", "1", "--out", str(tmp_path / "dec-adv")]
+    assert distill.main([*adv, "--steps", "2"]) == 0
+    assert distill.main([*adv, "--steps", "3"]) == 0
+    assert torch.load(tmp_path / "dec-adv/disc.pt", weights_only=False)["step"] == 3
+    header = (tmp_path / "dec-adv/loss.csv").read_text().splitlines()[0]
+    assert header == "step,loss,teacher,frame,gen,disc,lambda,lr"
+    with pytest.raises(SystemExit, match="give --adv"):
+        distill.main(["decoder", *data, "--disc", str(gan / "disc.pt")])
+    with pytest.raises(SystemExit, match="for the decoder part"):
+        distill.main(["stage1", *data, "--adv", "1"])
