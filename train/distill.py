@@ -400,6 +400,9 @@ def distill_stage2(a) -> int:
     n, teacher_steps = a.to, t2.cfg.steps
     if sched.cfg.prediction == "sample":
         return distill_stage2_x0(a, t1, s1, s1_sha, t2, t2_sha, sp, tok, clip_cfg, z_all, log)
+    if a.pixel:
+        raise SystemExit("--pixel is for a 1-step student of an x0 teacher (this teacher predicts "
+                         f"{sched.cfg.prediction})")
     if n and (n > teacher_steps or teacher_steps % n):
         raise SystemExit(f"--to {n}: the student's steps must divide the teacher's {teacher_steps}")
     if n == 0:
@@ -514,9 +517,15 @@ def distill_stage2_x0(a, t1, s1, s1_sha, t2, t2_sha, sp, tok, clip_cfg, z_all, l
     run_args = {"steps": a.steps, "batch": a.batch, "lr": a.lr, "seed": a.seed, "to": 1, "unet": a.unet, "teacher": t2_sha,
                 "init": a.init_student and hash_file(a.init_student),
                 "stage1": s1_sha, "drop_last_map": a.drop_last_map, "loss": "l1(teacher x0) + l1(frame)"}
+    pixel = None
+    if a.pixel:  # the frame through a frozen decoder, against the true frame's pixels
+        dec = pixel_decoder(a.pixel_decoder, t2.vae)
+        pixel = (dec, load_frames(Dataset(a.data), a.train_split, dec.cfg.image_size))
+        run_args.update(pixel=a.pixel, pixel_decoder=hash_file(a.pixel_decoder),
+                        loss=run_args["loss"] + f" + {a.pixel} (l1 + gradient l1)(decoded, frame)")
+    cols = ["step", "loss", "teacher", "frame", *(["pixels"] if pixel else []), "lr"]
     run, rng = seeded_run(out, model, trainable, a.seed, steps=a.steps, lr=a.lr, config_json=cfg.to_json(),
-                          run_args=run_args, columns=["step", "loss", "teacher", "frame", "lr"], betas=(0.9, 0.999),
-                          warmup=a.steps // 50, log=log)
+                          run_args=run_args, columns=cols, betas=(0.9, 0.999), warmup=a.steps // 50, log=log)
     log(f"student stage2 (1 step from the x0 teacher): {sum(x.numel() for x in trainable) / 1e6:.2f}M trainable "
         f"(UNet {sum(x.numel() for x in model.unet.parameters()) / 1e6:.2f}M, teacher's "
         f"{sum(x.numel() for x in t2.unet.parameters()) / 1e6:.2f}M), {a.steps} steps of {a.batch}")
@@ -531,8 +540,31 @@ def distill_stage2_x0(a, t1, s1, s1_sha, t2, t2_sha, sp, tok, clip_cfg, z_all, l
             target = t2.unet(z_t, t, c_t, z_last, maps_t)
         x0 = model.unet(z_t, t, c_s, z_last, maps)
         l_t, l_x = F.l1_loss(x0, target), F.l1_loss(x0, z0)
-        run.train_step(l_t + l_x, f"{l_t.item():.5f}", f"{l_x.item():.5f}", ckpt_every=a.ckpt_every)
+        if pixel is None:
+            run.train_step(l_t + l_x, f"{l_t.item():.5f}", f"{l_x.item():.5f}", ckpt_every=a.ckpt_every)
+            continue
+        dec, frames = pixel
+        y, x = dec.decode(x0), images(frames, np.asarray(fn))
+        l_p = (y - x).abs().mean() + gradient_l1(y, x)
+        run.train_step(l_t + l_x + a.pixel * l_p, f"{l_t.item():.5f}", f"{l_x.item():.5f}", f"{l_p.item():.5f}",
+                       ckpt_every=a.ckpt_every)
     return finish(run, model, a.export or out / "stage2.safetensors", "stage2", cfg.to_json(), log, " (1 step)")
+
+
+def pixel_decoder(path: Path | None, teacher_vae: Vae) -> Vae:
+    """The frozen VAE whose decoder renders a 1-step student's x0 for `--pixel`
+    (its latents must be the teacher's: the same scaling factor)."""
+    if path is None:
+        raise SystemExit("--pixel W renders the student's x0 with a decoder: give --pixel-decoder F (a distilled VAE)")
+    sd, cfg = load_weights(path, "vae")
+    vae = Vae(VaeConfig.from_dict(cfg))
+    vae.load_state_dict(sd)
+    if abs(vae.cfg.scaling_factor - teacher_vae.cfg.scaling_factor) > 1e-6:
+        raise SystemExit(f"{path} scales latents by {vae.cfg.scaling_factor}, the teacher by "
+                         f"{teacher_vae.cfg.scaling_factor}: not a decoder of these latents")
+    for p in vae.parameters():
+        p.requires_grad_(False)
+    return vae.eval()
 
 
 def finish(run, model, export: Path, kind: str, config_json: str, log, what: str = "") -> int:
@@ -623,6 +655,10 @@ def main(argv=None) -> int:
                    help="stage1: the prompt's [PAD]s are no position's keys, so inference leaves them out")
     p.add_argument("--init-student", type=Path, default=None,
                    help="stage2 --to 1 --unet small: start the UNet and conditioner from this student's file")
+    p.add_argument("--pixel", type=float, default=0.0,
+                   help="stage2 --to 1 from an x0 teacher: weight of an L1 + image-gradient loss on the student's x0 "
+                        "decoded by --pixel-decoder, against the true frame")
+    p.add_argument("--pixel-decoder", type=Path, default=None, help="stage2 --pixel: the (frozen) VAE that decodes")
     p.add_argument("--drop-last-map", type=float, default=0.2)
     p.add_argument("--lr", type=float, default=None)
     add_run_args(p, ckpt_every=100)
@@ -663,6 +699,8 @@ def main(argv=None) -> int:
         raise SystemExit("--init-student starts a small 1-step student: give it with stage2 --to 1 --unet small")
     if (a.stage1_layers is not None or a.vision_pool or a.mask_prompt_pad) and a.part != "stage1":
         raise SystemExit("--stage1-layers, --vision-pool and --mask-prompt-pad are for the stage1 part")
+    if (a.pixel or a.pixel_decoder) and a.part != "stage2":
+        raise SystemExit("--pixel and --pixel-decoder are for the stage2 part (an x0 teacher, --to 1)")
     if (a.adv or a.disc or a.disc_lr) and a.part != "decoder":
         raise SystemExit("--adv, --disc and --disc-lr are for the decoder part")
     if (a.disc or a.disc_lr) and not a.adv:

@@ -202,6 +202,17 @@ def test_ablations_x0_student_and_adversarial_decoder_smoke(tmp_path):
     assert distill.main(["decoder", *data, "--stage1", stage1, "--stage2", str(teacher), "--vae", str(vae_out / "vae.safetensors"),
                          "--dec-channels", "8", "8", "0", "--predicted", "0.5", "--trajectories", "5", "--steps", "1",
                          "--batch", "3", "--init-decoder", str(dec / "vae.safetensors"), "--out", str(tmp_path / "dec2")]) == 0
+    # a round with the student's x0 decoded by a frozen distilled decoder, against the frame's pixels
+    px = ["stage2", "--to", "1", "--unet", "small", *data, "--stage1", stage1, "--student-stage1", stage1,
+          "--stage2", str(teacher), "--vae", str(vae_out / "vae.safetensors"), "--steps", "2", "--batch", "3",
+          "--init-student", str(tmp_path / "x0-student/stage2.safetensors")]
+    assert distill.main([*px, "--pixel", "1", "--pixel-decoder", str(dec / "vae.safetensors"),
+                         "--out", str(tmp_path / "x0-pixel")]) == 0
+    assert (tmp_path / "x0-pixel/loss.csv").read_text().splitlines()[0] == "step,loss,teacher,frame,pixels,lr"
+    with pytest.raises(SystemExit, match="give --pixel-decoder"):
+        distill.main([*px, "--pixel", "1", "--out", str(tmp_path / "x0-pixel-bad")])
+    with pytest.raises(SystemExit, match="for the stage2 part"):
+        distill.main(["decoder", *data, "--pixel", "1"])
     with pytest.raises(SystemExit, match="distil it --to 1"):
         distill.main(["stage2", "--to", "2", *data, "--stage1", stage1, "--student-stage1", stage1,
                       "--stage2", str(teacher), "--vae", str(vae_out / "vae.safetensors"), "--steps", "1"])
