@@ -45,7 +45,10 @@ only what is slow shrinks (measured: `egopm bench`, docs/RESULTS.md).
   8/N steps land), loss on x0 weighted by max(SNR, 1). Progressive
   distillation halves the steps a round with the previous round as
   teacher; here every N is taught by the teacher's trajectory directly
-  (what the rounds approximate), one run per N.
+  (what the rounds approximate), one run per N. From an x0 teacher the
+  student is one step (`distill_stage2_x0`); `--pixel W --pixel-decoder F`
+  adds its x0 decoded by a frozen decoder against the true frame (a round
+  of it gained nothing on the small UNet: docs/RESULTS.md).
 
 Every run writes checkpoints and loss.csv under $EGOPM_CACHE/runs/student-*;
 the weights go to --export (default: the run directory).
