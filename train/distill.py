@@ -33,6 +33,13 @@ only what is slow shrinks (measured: `egopm bench`, docs/RESULTS.md).
   against the true ones (its term W times VQGAN's adaptive weight;
   `--disc` starts it from another run's `disc.pt`, `--disc-lr` sets its
   learning rate), which trades PSNR for sharpness (docs/RESULTS.md).
+  `--composite` (with `--predicted`) makes it a composite decoder
+  (train/vae.py): its frame laid over the window's last frame through a
+  learned mask; each batch is predicted windows (their predicted latents in
+  the share P, the true next latents in the rest) drawn over their last
+  frames, the frame term on the composite, the teacher term on the decoder's
+  own frame. From a plain `--init-decoder` the colours start as its, the
+  mask as a threshold on |y - last|.
 - **Stage II**, step distillation. A warm start (`--to 0`) trains the small
   UNet and conditioner to output the teacher's ε at every timestep, on the
   student Stage I's conditions (the teacher sees its own). Alone it samples
@@ -190,10 +197,32 @@ def distill_stage1(a) -> int:
     return finish(run, model, a.export or out / "stage1.safetensors", "stage1", cfg.to_json(), log)
 
 
+def composite_init(sd: dict) -> dict:
+    """A plain pixel-shuffle decoder's weights as a composite one's start:
+    its colours unchanged (the latents' change read at zero weight,
+    conv_out's 12 channels, then 4 mask logits at zero) and the mask
+    convolution a threshold, m = sigmoid(20 * sum|y -
+    last| - 2): pixels whose colours moved by more than ~8/255 a channel
+    take the decoded frame."""
+    sd = dict(sd)
+    w = sd["conv_in.weight"]  # the latents' change: a new input, at zero
+    sd["conv_in.weight"] = torch.cat([w, torch.zeros_like(w)], 1)
+    w, b = sd["conv_out.weight"], sd["conv_out.bias"]
+    sd["conv_out.weight"] = torch.cat([w, torch.zeros(4, *w.shape[1:])])
+    sd["conv_out.bias"] = torch.cat([b, torch.zeros(4)])
+    mw = torch.zeros(1, 6, 3, 3)
+    mw[0, 3:, 1, 1] = 20.0
+    sd["mask.weight"], sd["mask.bias"] = mw, torch.tensor([-2.0])
+    return sd
+
+
 def distill_decoder(a) -> int:
     t2, _ = load_module(StageTwo, StageTwoConfig, a.stage2, "stage2")
     tv = t2.vae
-    cfg = VaeConfig.from_dict({**json.loads(tv.cfg.to_json()), "dec_channels": a.dec_channels})
+    if a.composite and not a.predicted:
+        raise SystemExit("--composite learns on predicted windows over their last frames: give --predicted P")
+    cfg = VaeConfig.from_dict({**json.loads(tv.cfg.to_json()), "dec_channels": a.dec_channels,
+                               **({"composite": True} if a.composite else {})})
     model = Vae(cfg)
     model.encoder.load_state_dict(tv.encoder.state_dict())
     for p in model.encoder.parameters():
@@ -213,11 +242,18 @@ def distill_decoder(a) -> int:
         clip_cfg = ClipConfig.from_dict(json.loads(t2.cfg.to_json())["clip"])
         pred = teacher_predictions(a, ds, t1, t2, sp, tok, clip_cfg, z_all, log)
         run_args.update(predicted=a.predicted, windows=a.trajectories)
+        if a.composite:
+            run_args["composite"] = True
     if a.init_decoder is not None:
-        init, init_cfg = load_weights(a.init_decoder, "vae")
+        init, init_cfg = decoder_weights(a.init_decoder)
         if init_cfg["dec_channels"] != cfg.dec_channels:
             raise SystemExit(f"{a.init_decoder} has the decoder {init_cfg['dec_channels']}, not --dec-channels {cfg.dec_channels}")
-        model.decoder.load_state_dict({k[len("decoder."):]: v for k, v in init.items() if k.startswith("decoder.")})
+        sd = {k[len("decoder."):]: v for k, v in init.items() if k.startswith("decoder.")}
+        if a.composite and not init_cfg.get("composite"):
+            sd = composite_init(sd)
+        elif bool(init_cfg.get("composite")) != a.composite:
+            raise SystemExit(f"{a.init_decoder} is a composite decoder: continue it with --composite")
+        model.decoder.load_state_dict(sd)
         run_args["init"] = hash_file(a.init_decoder)
     if a.adv:
         run_args.update(adv=a.adv, disc=str(a.disc) if a.disc else None, disc_lr=a.disc_lr or a.lr)
@@ -231,10 +267,18 @@ def distill_decoder(a) -> int:
     while not run.done:
         idx = rng.integers(0, len(frames), a.batch)
         x = images(frames, idx)
+        last = dz = None
         with torch.no_grad():
             z = z_all[idx].float()
             off = torch.from_numpy(rng.random(a.batch) < (a.predicted if pred is not None else 0.5))
-            if pred is not None:
+            if a.composite:
+                # predicted windows: the share P their predicted latent, the rest their true next latent
+                r = rng.integers(0, len(pred["z"]), a.batch)
+                z = torch.where(off[:, None, None, None], pred["z"][r], z_all[pred["next"][r]].float())
+                x = images(frames, pred["next"][r].numpy())
+                last = images(frames, pred["last"][r].numpy())
+                dz = (z - z_all[pred["last"][r]].float()) / cfg.scaling_factor
+            elif pred is not None:
                 # a share of the batch is the teacher's predicted x0 of a window, the target its true next frame
                 r = rng.integers(0, len(pred["z"]), a.batch)
                 z = torch.where(off[:, None, None, None], pred["z"][r], z)
@@ -243,8 +287,10 @@ def distill_decoder(a) -> int:
                 # half the batch off the data manifold, like a denoising step's predicted x0
                 z = z + torch.randn_like(z) * 0.3 * off.float()[:, None, None, None]
             y_t = tv.decode(z)
-        y = model.decode(z)
+        y, logit = model.decoder.draw(z / cfg.scaling_factor, dz)
         l_t = (y - y_t).abs().mean() + gradient_l1(y, y_t)
+        if last is not None:  # the frame term on the composite over the last frame
+            y = model.decoder.lay_over(y, logit, last)
         l_x = (y - x).abs().mean() + gradient_l1(y, x)
         loss = l_t + 0.5 * l_x
         if adv is None:
@@ -365,17 +411,18 @@ def teacher_predictions(a, ds: Dataset, t1: StageOne, t2: StageTwo, sp: Split, t
     """The x0-prediction teacher's one-step frames (latents) for
     --trajectories random train windows, on its Stage I's teacher-forced
     conditions from z_n noised as at inference: {"z": (n, C, s, s), "next":
-    the true next frame's index}. Cached under $EGOPM_CACHE/features."""
+    the true next frame's index, "last": the last observed frame's}. Cached
+    under $EGOPM_CACHE/features."""
     sched = t2.scheduler
     if sched.cfg.prediction != "sample":
         raise SystemExit("--predicted needs an x0-prediction teacher (--stage2)")
     path, hit = cache_lookup("predictions", "pred:", a, ds)
-    if hit is not None:
+    if hit is not None and "last" in hit:
         return hit
     rng = np.random.default_rng(a.seed + 2)
     g = torch.Generator().manual_seed(a.seed + 2)
     (t_one,) = sched.set_timesteps(1)
-    zs, nxt = [], []
+    zs, nxt, lst = [], [], []
     with torch.no_grad():
         for start in range(0, a.trajectories, 64):
             b = min(64, a.trajectories - start)
@@ -385,8 +432,9 @@ def teacher_predictions(a, ds: Dataset, t1: StageOne, t2: StageTwo, sp: Split, t
             t = torch.full((b,), t_one)
             zs.append(t2.unet(sched.add_noise(z_last, torch.randn(z_last.shape, generator=g), t), t, c, z_last, maps))
             nxt.append(fn)
+            lst.append(fl)
             log(f"teacher predictions {start + b}/{a.trajectories}")
-    return cache_store(path, {"z": torch.cat(zs), "next": torch.cat(nxt)})
+    return cache_store(path, {"z": torch.cat(zs), "next": torch.cat(nxt), "last": torch.cat(lst)})
 
 
 def distill_stage2(a) -> int:
@@ -562,6 +610,9 @@ def pixel_decoder(path: Path | None, teacher_vae: Vae) -> Vae:
     sd, cfg = load_weights(path, "vae")
     vae = Vae(VaeConfig.from_dict(cfg))
     vae.load_state_dict(sd)
+    if vae.cfg.composite:
+        raise SystemExit(f"{path} is a composite decoder (it draws over each window's last frame); "
+                         "--pixel renders x0 with a plain one")
     if abs(vae.cfg.scaling_factor - teacher_vae.cfg.scaling_factor) > 1e-6:
         raise SystemExit(f"{path} scales latents by {vae.cfg.scaling_factor}, the teacher by "
                          f"{teacher_vae.cfg.scaling_factor}: not a decoder of these latents")
@@ -594,6 +645,27 @@ def hash_file(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
+def same_weights(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """Equal, or equal within Q8_0's rounding (a block's step is at most its
+    max |w| / 127): a Stage II file dequantized from a shipped student
+    (`egopm quantize --dtype f32`) holds the teacher's encoder so rounded."""
+    if a.shape != b.shape:
+        return False
+    return torch.equal(a, b) or bool((a - b).abs().max() <= a.abs().max() / 127 + 1e-7)
+
+
+def decoder_weights(path: Path) -> tuple[dict, dict]:
+    """A VAE file's weights and config, or those of the VAE inside a Stage II
+    file (a shipped student, dequantized)."""
+    try:
+        return load_weights(path, "vae")
+    except ValueError as e:
+        if "'stage2' weights" not in str(e):
+            raise
+        t2, cfg = load_weights(path, "stage2")
+        return {k[len("vae."):]: v for k, v in t2.items() if k.startswith("vae.")}, cfg["vae"]
+
+
 def assemble(stage2: Path, decoder: Path, export: Path, steps: int | None = None) -> int:
     """A distilled Stage II with the distilled decoder in place of the
     teacher's (the encoder, and so the latent space, is the same); `steps`
@@ -604,7 +676,7 @@ def assemble(stage2: Path, decoder: Path, export: Path, steps: int | None = None
         cfg = {**cfg, "steps": steps}
     v, vcfg = load_weights(decoder, "vae")
     enc = {k: x for k, x in v.items() if k.startswith("encoder.")}
-    if any(not torch.equal(x, t2[f"vae.{k}"]) for k, x in enc.items()) or len(enc) != sum(
+    if any(not same_weights(x, t2[f"vae.{k}"]) for k, x in enc.items()) or len(enc) != sum(
             k.startswith("vae.encoder.") for k in t2):
         raise SystemExit(f"{decoder}'s encoder is not the one in {stage2}: distil the decoder from this teacher")
     model = StageTwo(StageTwoConfig.from_dict({**cfg, "vae": vcfg}))
@@ -645,7 +717,10 @@ def main(argv=None) -> int:
     p.add_argument("--predicted", type=float, default=0.0,
                    help="decoder: the share of each batch that is the (x0) teacher's predicted frames, "
                         "against the true next frame (instead of perturbed latents; --trajectories windows)")
-    p.add_argument("--init-decoder", type=Path, default=None, help="decoder: start from this distilled VAE's decoder")
+    p.add_argument("--init-decoder", type=Path, default=None,
+                   help="decoder: start from this distilled VAE's decoder (a VAE file, or a Stage II file's VAE)")
+    p.add_argument("--composite", action="store_true",
+                   help="decoder --predicted: a composite decoder, its frame laid over the last frame through a mask")
     p.add_argument("--adv", type=float, default=0.0,
                    help="decoder: weight of a patch discriminator's term on the student's frames (train.vae_train)")
     p.add_argument("--disc", type=Path, default=None, help="decoder --adv: start the discriminator from this disc.pt")

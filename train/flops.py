@@ -72,7 +72,7 @@ def measure(s1: StageOne, s2: StageTwo, steps: int, narration: int, prompt_token
         "phi_v": count(lambda: s1.features(img)),
         "cond": count(lambda: s2.cond(vis, psi, t_a, torch.tensor([narration + 1]), slots)),
         "unet_step": count(lambda: s2.unet(z, torch.tensor([500]), cond, z, maps)),
-        "decode": count(lambda: s2.vae.decode(z)),
+        "decode": count(lambda: s2.vae.decode(z, img)),  # over a last frame (a composite decoder draws over it)
         "encode": count(lambda: s2.vae.encode(img)),
         "psi": count(lambda: s2.text(text)),
     }

@@ -6,6 +6,7 @@ small config, for the candle tests in `crate/tests/` (tolerance stated there).
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import torch
@@ -218,6 +219,16 @@ def vae_fixture(out: Path = FIXTURES) -> None:
     with torch.no_grad():
         io = {"z": z, "decoded": m.decode(z)}
     save_file({k: v.contiguous() for k, v in io.items()}, str(out / "vae_tiny_shuffle_io.safetensors"))
+    # the composite decoder: the pixel-shuffle one laid over a last frame through its mask
+    cfg = VaeConfig(image_size=16, enc_channels=[8, 12, 12], dec_channels=[12, 8, 0], scaling_factor=0.7, composite=True)
+    m = Vae(cfg).eval()
+    perturb(m)
+    save_weights(out / "vae_tiny_composite.safetensors", m, "vae", cfg.to_json())
+    last = torch.rand(2, 3, 16, 16, generator=g)
+    z_last = torch.randn(2, cfg.latent_channels, 4, 4, generator=g)
+    with torch.no_grad():
+        io = {"z": z, "last": last, "z_last": z_last, "decoded": m.decode(z), "composited": m.decode(z, last, z_last)}
+    save_file({k: v.contiguous() for k, v in io.items()}, str(out / "vae_tiny_composite_io.safetensors"))
 
 
 def unet_fixture(out: Path = FIXTURES) -> None:
@@ -329,10 +340,6 @@ def pipeline_fixture(out: Path = FIXTURES) -> None:
         cond=ConditionConfig(vision_width=clip.vision_width, text_width=clip.embed_dim,
                              stage1_width=s1.cfg.width, width=16, heads=2).to_dict(),
         scheduler=asdict(SchedulerConfig()), steps=3, strength=0.8)
-    s2 = StageTwo(cfg).eval()
-    perturb(s2)
-    s2.text.load_state_dict(Clip(clip).text.state_dict())  # any fixed text tower
-    save_weights(out / "stage2_tiny.safetensors", s2, "stage2", cfg.to_json())
     io = load_file_io(out / "stage1_tiny_io.safetensors")
     images = io["cosmo.images"][0]  # (2, 3, 64, 64)
     boxes = io["cosmo.boxes"][0]
@@ -340,14 +347,24 @@ def pipeline_fixture(out: Path = FIXTURES) -> None:
     g = torch.Generator().manual_seed(9)
     noise = torch.randn(2, 4, 16, 16, generator=g)
     text_ids = text_ids_fixed(clip, prompt)
-    previews = []
-    res = predict(s1, s2, images, boxes, prompt, text_ids, noise, cfg.steps, cfg.strength,
-                  callback=lambda s, i, t, x0: previews.append(s2.vae.decode(x0)))
     pad = lambda r: r + [-1] * (s1.cfg.max_narration_tokens - len(r))
-    save_file({"images": images, "boxes": boxes, "prompt": torch.tensor(prompt), "text_ids": text_ids, "noise": noise,
-               "pred_boxes": res["boxes"], "pred_narr": torch.tensor([pad(r) for r in res["narration"]]),
-               "frames": res["frames"], "previews": torch.cat(previews)},
-              str(out / "pipeline_tiny_io.safetensors"))
+    # the teacher's kind of decoder, then the student's composite one (frames laid over the frame before)
+    for name, vae in [("", VaeConfig(enc_channels=[8, 12, 12], dec_channels=[12, 8, 8])),
+                      ("_composite", VaeConfig(enc_channels=[8, 12, 12], dec_channels=[12, 8, 0], composite=True))]:
+        cfg.vae = json.loads(vae.to_json())
+        torch.manual_seed(0)
+        s2 = StageTwo(cfg).eval()
+        perturb(s2)
+        s2.text.load_state_dict(Clip(clip).text.state_dict())  # any fixed text tower
+        save_weights(out / f"stage2_tiny{name}.safetensors", s2, "stage2", cfg.to_json())
+        previews = []
+        res = predict(s1, s2, images, boxes, prompt, text_ids, noise, cfg.steps, cfg.strength,
+                      callback=lambda s, i, t, x0, last, z_last: previews.append(s2.vae.decode(x0, last, z_last)))
+        save_file({"images": images, "boxes": boxes, "prompt": torch.tensor(prompt), "text_ids": text_ids,
+                   "noise": noise, "pred_boxes": res["boxes"],
+                   "pred_narr": torch.tensor([pad(r) for r in res["narration"]]),
+                   "frames": res["frames"], "previews": torch.cat(previews)},
+                  str(out / f"pipeline_tiny{name}_io.safetensors"))
 
 
 def load_file_io(path: Path) -> dict:

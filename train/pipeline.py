@@ -25,7 +25,9 @@ def predict(s1: StageOne, s2: StageTwo, images: torch.Tensor, boxes: torch.Tenso
             text_ids: torch.Tensor, noise: torch.Tensor, steps: int, strength: float, first_masked: bool = False,
             callback=None) -> dict:
     """images (2, 3, S, S) in [0, 1] (t = 0, 1); boxes (2, 4) or None; text_ids
-    (1, max_text_len) ψ's ids of the prompt; noise (2, C, s, s) for t = 2, 3.
+    (1, max_text_len) ψ's ids of the prompt; noise (2, C, s, s) for t = 2, 3;
+    callback(frame, i, t, x0, last, z_last) after every step (`last`, `z_last`:
+    the frame a composite decoder lays x0's image over, and its latents).
     Returns boxes (2, 4), narration id lists, frames (2, 3, S, S), latents."""
     cfg = s1.cfg
     if cfg.states != 2 or cfg.action_mode != "embedding":
@@ -59,10 +61,11 @@ def predict(s1: StageOne, s2: StageTwo, images: torch.Tensor, boxes: torch.Tenso
         c = s2.cond(vis, psi, t_a, torch.tensor([t_a.shape[1]]), torch.stack(slots, 1))
         # z_n: E(v_1) for t = 2; for t = 3 the latent just sampled (no decode-encode round trip)
         z_last = s2.vae.encode(images[1:2]) if step == 0 else latents[-1]
+        last = images[1:2] if step == 0 else frames[-1]  # what a composite decoder lays its frames over
         z = s2.sample(z_last, c, noise[step:step + 1], steps, strength,
-                      None if callback is None else (lambda i, t, x0, s=step: callback(s, i, t, x0)),
+                      None if callback is None else (lambda i, t, x0, s=step, l=last, zl=z_last: callback(s, i, t, x0, l, zl)),
                       s2.box_maps(acts[1], nxt))
-        frame = s2.vae.decode(z)
+        frame = s2.vae.decode(z, last, z_last)
         frames.append(frame)
         latents.append(z)
         # the drawn frame becomes the state t = 2 for the next step

@@ -13,11 +13,23 @@ enough to decode a preview at every denoising step). The encoder outputs a
 mean and a log-variance (a KL-regularized VAE); latents are multiplied by
 `scaling_factor` (measured on the train split so they have unit variance)
 before diffusion.
+
+With `composite` (the student's decoder, docs/RESULTS.md), the decoded
+frame is laid over the last observed frame through a per-pixel mask, as
+video predictors composite the previous frame (Finn et al. 2016, CDNA):
+out = last + m * (y - last), m = sigmoid(conv3x3([y - last, |y - last|])
++ the decoder's own mask logit, pixel-shuffled beside its colours). The
+decoder also reads the latents' change z - z_last (its first convolution
+takes both), which says where something moved. What did not move is
+copied from the last frame, so the small decoder's blur stays on what
+did. Without a last frame (reconstructions, the VAE's own training) the
+change is taken as zero and the decoder returns y.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import json
+from dataclasses import asdict, dataclass, field
 
 import torch
 from torch import nn
@@ -35,6 +47,13 @@ class VaeConfig(JsonConfig):
     enc_channels: list = field(default_factory=lambda: [32, 64, 64])
     dec_channels: list = field(default_factory=lambda: [64, 64, 32])
     scaling_factor: float = 1.0
+    composite: bool = False  # the decoder composites over the last observed frame (written only when true)
+
+    def to_json(self) -> str:
+        d = asdict(self)
+        if not d["composite"]:
+            del d["composite"]
+        return json.dumps(d, sort_keys=True)
 
     def validate(self) -> "VaeConfig":
         if len(self.enc_channels) != 3 or len(self.dec_channels) != 3:
@@ -45,6 +64,8 @@ class VaeConfig(JsonConfig):
             raise ValueError(f"image_size {self.image_size} is not a multiple of 4")
         if not self.scaling_factor > 0:
             raise ValueError("scaling_factor must be positive")
+        if self.composite and self.dec_channels[2] != 0:
+            raise ValueError("composite needs the pixel-shuffle decoder (dec_channels[2] = 0)")
         return self
 
     @property
@@ -93,28 +114,56 @@ class Decoder(nn.Module):
     def __init__(self, cfg: VaeConfig):
         super().__init__()
         c0, c1, c2 = cfg.dec_channels
-        self.conv_in = conv(cfg.latent_channels, c0)
+        # a composite decoder reads [z, z - z_last]
+        self.conv_in = conv(cfg.latent_channels * (2 if cfg.composite else 1), c0)
         self.block0 = ResBlock(c0)
         self.up1 = conv(c0, c1)
         self.block1 = ResBlock(c1)
         self.shuffle = c2 == 0
-        if self.shuffle:
+        self.composite = cfg.composite
+        if self.composite:  # 12 colours + 4 mask logits, pixel-shuffled
+            self.conv_out = conv(c1, 16)
+            self.mask = conv(6, 1)
+        elif self.shuffle:
             self.conv_out = conv(c1, 12)
         else:
             self.up2 = conv(c1, c2)
             self.block2 = ResBlock(c2)
             self.conv_out = conv(c2, 3)
 
-    def forward(self, z: torch.Tensor) -> torch.Tensor:
-        """(b, C, S/4, S/4) -> (b, 3, S, S) in [0, 1]."""
+    def draw(self, z: torch.Tensor, dz: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(b, C, S/4, S/4) unscaled latents -> the frame (b, 3, S, S) in [0, 1]
+        and, for a composite decoder, its mask logits (b, 1, S, S); `dz` the
+        latents' change since the last frame (a composite decoder's input;
+        None: zero)."""
+        if self.composite:
+            z = torch.cat([z, torch.zeros_like(z) if dz is None else dz], 1)
         h = self.block0(self.conv_in(z))
         h = self.block1(self.up1(F.interpolate(F.silu(h), scale_factor=2.0, mode="nearest")))
+        if self.composite:
+            o = F.pixel_shuffle(self.conv_out(F.silu(h)), 2)
+            return (o[:, :3].clamp(-1.0, 1.0) + 1.0) * 0.5, o[:, 3:]
         if self.shuffle:
             y = F.pixel_shuffle(self.conv_out(F.silu(h)), 2)
         else:
             h = self.block2(self.up2(F.interpolate(F.silu(h), scale_factor=2.0, mode="nearest")))
             y = self.conv_out(F.silu(h))
-        return (y.clamp(-1.0, 1.0) + 1.0) * 0.5
+        return (y.clamp(-1.0, 1.0) + 1.0) * 0.5, None
+
+    def lay_over(self, y: torch.Tensor, logit: torch.Tensor, last: torch.Tensor) -> torch.Tensor:
+        """The composite: last + m * (y - last)."""
+        d = y - last
+        return last + torch.sigmoid(self.mask(torch.cat([d, d.abs()], 1)) + logit) * d
+
+    def forward(self, z: torch.Tensor, last: torch.Tensor | None = None,
+                z_last: torch.Tensor | None = None) -> torch.Tensor:
+        """(b, C, S/4, S/4) -> (b, 3, S, S) in [0, 1]; a composite decoder lays
+        it over `last` (b, 3, S, S) in [0, 1], the frame whose (unscaled)
+        latents are `z_last`, when given."""
+        if self.composite and last is not None and z_last is not None:
+            y, logit = self.draw(z, z - z_last)
+            return self.lay_over(y, logit, last)
+        return self.draw(z)[0]
 
 
 class Vae(nn.Module):
@@ -128,5 +177,10 @@ class Vae(nn.Module):
         """Scaled latent means (the deterministic encoding used for diffusion)."""
         return self.encoder(x)[0] * self.cfg.scaling_factor
 
-    def decode(self, z: torch.Tensor) -> torch.Tensor:
-        return self.decoder(z / self.cfg.scaling_factor)
+    def decode(self, z: torch.Tensor, last: torch.Tensor | None = None,
+               z_last: torch.Tensor | None = None) -> torch.Tensor:
+        """Images from scaled latents; a composite decoder lays them over
+        `last` (the frame before, whose scaled latents are `z_last`), when
+        both are given."""
+        sf = self.cfg.scaling_factor
+        return self.decoder(z / sf, last, None if z_last is None else z_last / sf)

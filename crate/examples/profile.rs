@@ -67,7 +67,8 @@ fn main() -> Result<()> {
         let z = s2.vae.encode(&images.narrow(0, 1, 1)?)?;
         let maps = s2.box_maps(None, &out.action)?;
         timed(&mut t[5], || Ok(s2.unet.forward(&z, &[999.0], &cond, Some(&z), maps.as_ref())?))?;
-        timed(&mut t[6], || s2.vae.decode(&z))?;
+        let last = images.narrow(0, 1, 1)?; // what a composite decoder draws over
+        timed(&mut t[6], || s2.vae.decode_over(&z, Some((&last, &z))))?;
         if run < 5 {
             t.iter_mut().for_each(|v| v.clear());
         }

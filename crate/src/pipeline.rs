@@ -76,6 +76,9 @@ pub struct FrameRun {
     /// z_n: E(v_1) for t = 2 (encoded once, with the input), then t = 2's
     /// sampled latent itself for t = 3 (no decode-encode round trip).
     z_last: Tensor,
+    /// The frame before the one being drawn (v_1, then the drawn t = 2): a
+    /// composite decoder lays its frame over it.
+    last_image: Tensor,
     frame: usize,
     phase: Phase,
     outs: Vec<StepOutput>,
@@ -129,6 +132,7 @@ impl FrameRun {
             acts,
             zeros: feats.get(1)?.zeros_like()?,
             z_last: s2.vae.encode(&images.narrow(0, 1, 1)?)?,
+            last_image: images.narrow(0, 1, 1)?,
             frame: 0,
             phase: Phase::Stage1,
             outs: Vec::new(),
@@ -164,7 +168,8 @@ impl FrameRun {
     /// a viewer streams. After the last step of a frame this is the frame,
     /// and the run reuses it instead of decoding it again.
     pub fn preview(&mut self, s2: &StageTwo, x0: &Tensor) -> Result<Tensor> {
-        let img = s2.vae.decode(x0)?;
+        // a composite decoder draws over the frame before and reads the latents' change since it
+        let img = s2.vae.decode_over(x0, Some((&self.last_image, &self.z_last)))?;
         if matches!(self.phase, Phase::Decode(_)) {
             self.last_preview = Some(img.clone());
         }
@@ -229,7 +234,7 @@ impl FrameRun {
             Phase::Decode(z) => {
                 let frame = match self.last_preview.take() {
                     Some(img) => img,
-                    None => s2.vae.decode(&z)?,
+                    None => s2.vae.decode_over(&z, Some((&self.last_image, &self.z_last)))?,
                 };
                 let out = self.outs.last().ok_or_else(|| Error::Invalid("Stage I has not run".into()))?;
                 if f + 1 < 2 {
@@ -239,6 +244,7 @@ impl FrameRun {
                 }
                 self.acts = [self.acts[1], Some(out.action)];
                 self.z_last = z;
+                self.last_image = frame.clone();
                 self.frames.push(frame);
                 self.frame += 1;
                 self.phase = if self.frame == 2 { Phase::Done } else { Phase::Stage1 };

@@ -8,6 +8,17 @@
 //! are conv-SiLU-conv without normalization (as
 //! TAESD), so the decoder can draw a preview at every denoising step.
 //! `encode` returns the scaled latent mean; `decode` undoes the scaling.
+//!
+//! With `composite` (the student's decoder), the decoded frame is laid over
+//! the last observed frame through a per-pixel mask, as video predictors
+//! composite the previous frame (Finn et al. 2016, CDNA): out = last + m ⊙
+//! (y − last), m = σ(conv3x3([y − last, |y − last|]) + the decoder's own mask
+//! logit, pixel-shuffled beside its colours). The decoder also reads the
+//! latents' change z − z_last (its first convolution takes both), which
+//! says where something moved. What did not move is copied from the last
+//! frame. [`Vae::decode_over`] takes the last frame and its latents;
+//! [`Vae::decode`] (none: reconstructions) takes the change as zero and
+//! returns y.
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
@@ -30,6 +41,10 @@ pub struct VaeConfig {
     pub dec_channels: Vec<usize>,
     /// Latents are multiplied by this before diffusion.
     pub scaling_factor: f64,
+    /// The decoder composites over the last observed frame (pixel-shuffle
+    /// decoders only). Written only when true.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub composite: bool,
 }
 
 impl VaeConfig {
@@ -50,6 +65,9 @@ impl VaeConfig {
         }
         if !(self.scaling_factor > 0.0 && self.scaling_factor.is_finite()) {
             return bad("scaling_factor must be positive".into());
+        }
+        if self.composite && self.dec_channels[2] != 0 {
+            return bad("composite needs the pixel-shuffle decoder (dec_channels[2] = 0)".into());
         }
         Ok(())
     }
@@ -130,6 +148,8 @@ pub struct Decoder {
     /// The full-resolution stage (up2, block2), absent for a pixel-shuffle output.
     full: Option<(Conv3, ResBlock)>,
     conv_out: Conv3,
+    /// The composite's mask convolution (6 -> 1), for a composite decoder.
+    mask: Option<Conv3>,
 }
 
 impl Decoder {
@@ -140,28 +160,71 @@ impl Decoder {
         } else {
             Some((conv(c[1], c[2], 1, vb.pp("up2"))?, ResBlock::new(c[2], vb.pp("block2"))?))
         };
-        let (c_last, out) = if c[2] == 0 { (c[1], 12) } else { (c[2], 3) };
+        let (c_last, out) = match (c[2], cfg.composite) {
+            (0, true) => (c[1], 16), // 12 colours and 4 mask logits, pixel-shuffled
+            (0, false) => (c[1], 12),
+            _ => (c[2], 3),
+        };
+        let mask = cfg.composite.then(|| conv(6, 1, 1, vb.pp("mask"))).transpose()?;
         Ok(Decoder {
-            conv_in: conv(cfg.latent_channels, c[0], 1, vb.pp("conv_in"))?,
+            // a composite decoder reads [z, z - z_last]
+            conv_in: conv(cfg.latent_channels * if cfg.composite { 2 } else { 1 }, c[0], 1, vb.pp("conv_in"))?,
             block0: ResBlock::new(c[0], vb.pp("block0"))?,
             up1: conv(c[0], c[1], 1, vb.pp("up1"))?,
             block1: ResBlock::new(c[1], vb.pp("block1"))?,
             full,
             conv_out: conv(c_last, out, 1, vb.pp("conv_out"))?,
+            mask,
         })
     }
 
+    /// The frame in [0, 1] and, for a composite decoder, its mask logits;
+    /// `dz` the latents' change since the last frame (a composite decoder's
+    /// input; `None`: zero).
+    ///
     /// # Shapes
-    /// (b, C, S/4, S/4) -> (b, 3, S, S) in [0, 1].
-    pub fn forward(&self, z: &Tensor) -> Result<Tensor> {
+    /// (b, C, S/4, S/4) -> (b, 3, S, S), (b, 1, S, S).
+    pub fn draw(&self, z: &Tensor, dz: Option<&Tensor>) -> Result<(Tensor, Option<Tensor>)> {
+        let input = match (&self.mask, dz) {
+            (Some(_), Some(dz)) => Tensor::cat(&[z, dz], 1)?,
+            (Some(_), None) => Tensor::cat(&[z, &z.zeros_like()?], 1)?,
+            (None, _) => z.clone(),
+        };
         // SiLU, then each upsampling fused into the next convolution's input packing
-        let h = self.block0.forward(&self.conv_in.forward(z)?)?;
+        let h = self.block0.forward(&self.conv_in.forward(&input)?)?;
         let h = self.block1.forward(&self.up1.forward_upsampled(&h.silu()?)?)?;
         let y = match &self.full {
             Some((up2, block2)) => self.conv_out.forward(&block2.forward(&up2.forward_upsampled(&h.silu()?)?)?.silu()?)?,
             None => candle_nn::ops::pixel_shuffle(&self.conv_out.forward(&h.silu()?)?, 2)?,
         };
-        (y.clamp(-1.0, 1.0)? + 1.0)? * 0.5
+        let unit = |y: &Tensor| (y.clamp(-1.0, 1.0)? + 1.0)? * 0.5;
+        match &self.mask {
+            Some(_) => Ok((unit(&y.narrow(1, 0, 3)?)?, Some(y.narrow(1, 3, 1)?))),
+            None => Ok((unit(&y)?, None)),
+        }
+    }
+
+    /// # Shapes
+    /// (b, C, S/4, S/4) -> (b, 3, S, S) in [0, 1]; with `last` (the frame
+    /// before, (b, 3, S, S), and its unscaled latents) composited over it
+    /// when the decoder composites.
+    pub fn forward_over(&self, z: &Tensor, last: Option<(&Tensor, &Tensor)>) -> Result<Tensor> {
+        match (&self.mask, last) {
+            (Some(mask), Some((last, z_last))) => {
+                let (y, logit) = self.draw(z, Some(&(z - z_last)?))?;
+                let logit = logit.expect("a composite decoder draws mask logits");
+                let d = (&y - last)?;
+                let m = candle_nn::ops::sigmoid(&(mask.forward(&Tensor::cat(&[&d, &d.abs()?], 1)?)? + logit)?)?;
+                last + (m.broadcast_mul(&d))?
+            }
+            _ => Ok(self.draw(z, None)?.0),
+        }
+    }
+
+    /// # Shapes
+    /// (b, C, S/4, S/4) -> (b, 3, S, S) in [0, 1].
+    pub fn forward(&self, z: &Tensor) -> Result<Tensor> {
+        self.forward_over(z, None)
     }
 }
 
@@ -194,6 +257,27 @@ impl Vae {
 
     /// Images from scaled latents.
     pub fn decode(&self, z: &Tensor) -> EgoResult<Tensor> {
-        Ok(self.decoder.forward(&(z / self.cfg.scaling_factor)?)?)
+        self.decode_over(z, None)
+    }
+
+    /// Images from scaled latents, composited by a composite decoder over
+    /// `last`: the frame before ((b, 3, S, S) in [0, 1]) and its scaled
+    /// latents (b, C, S/4, S/4); other decoders ignore it.
+    pub fn decode_over(&self, z: &Tensor, last: Option<(&Tensor, &Tensor)>) -> EgoResult<Tensor> {
+        let sf = self.cfg.scaling_factor;
+        let Some((image, z_last)) = last else {
+            return Ok(self.decoder.forward(&(z / sf)?)?);
+        };
+        let (b, _, _, _) = z.dims4()?;
+        let want = [b, 3, self.cfg.image_size, self.cfg.image_size];
+        if image.dims() != want || z_last.dims() != z.dims() {
+            return Err(Error::Invalid(format!(
+                "decode_over: the last frame is {:?} and its latents {:?} for latents {:?}; expected {want:?} and the latents' shape",
+                image.dims(),
+                z_last.dims(),
+                z.dims()
+            )));
+        }
+        Ok(self.decoder.forward_over(&(z / sf)?, Some((image, &(z_last / sf)?)))?)
     }
 }

@@ -250,6 +250,47 @@ pub fn quantize(bytes: &[u8], name: &str, quant: Quant, tokenizer: Option<&[u8]>
     Ok((data, count))
 }
 
+/// Rewrites a quantized weight file (format 2) as f32 (format 1): every
+/// tensor dequantized, kind and config unchanged, a new checksum (the
+/// tokenizer reference kept). What the training side reads, so a shipped
+/// quantized model can be fine-tuned or inspected in PyTorch.
+/// -> the new file's bytes and how many tensors were dequantized.
+pub fn dequantize_file(bytes: &[u8], name: &str) -> Result<(Vec<u8>, usize)> {
+    let (_, meta) = SafeTensors::read_metadata(bytes)
+        .map_err(|e| Error::format(name, format!("not a readable safetensors file ({e}); truncated or corrupt?")))?;
+    let kind = meta
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get("egopm_kind").cloned())
+        .ok_or_else(|| Error::format(name, "no `egopm_kind` in the header; not an egopm weight file"))?;
+    let wf = WeightFile::parse(bytes, name, &kind)?;
+    if !wf.is_quantized() {
+        return Err(Error::Invalid(format!("{name} holds no quantized tensors; it is already f32")));
+    }
+    let count = wf.quantized.len();
+    let mut names: Vec<_> = wf.tensors(&Device::Cpu)?.into_iter().collect();
+    names.sort_by(|a, b| a.0.cmp(&b.0));
+    let mut meta: HashMap<String, String> = HashMap::from([
+        ("egopm_kind".into(), kind),
+        ("format_version".into(), WEIGHTS_VERSION.into()),
+        ("config".into(), wf.config.clone()),
+        ("sha256".into(), "0".repeat(64)),
+    ]);
+    if let Some(t) = &wf.tokenizer_sha256 {
+        meta.insert("tokenizer_sha256".into(), t.clone());
+    }
+    let ser = |meta: &HashMap<String, String>| {
+        safetensors::serialize(names.iter().map(|(k, t)| (k.as_str(), t)), Some(meta.clone()))
+            .map_err(|e| Error::Invalid(format!("writing {name}: {e}")))
+    };
+    let draft = ser(&meta)?;
+    let n = header_len(&draft, name)?;
+    meta.insert("sha256".into(), hex(&Sha256::digest(&draft[8 + n..])));
+    let data = ser(&meta)?;
+    debug_assert_eq!(header_len(&data, name)?, n);
+    Ok((data, count))
+}
+
 fn hex(b: &[u8]) -> String {
     b.iter().map(|x| format!("{x:02x}")).collect()
 }

@@ -15,9 +15,19 @@ use egopm::stage2::StageTwo;
 
 #[test]
 fn matches_pytorch_and_streams_every_step() {
+    check_against_pytorch("stage2_tiny.safetensors", "pipeline_tiny_io.safetensors");
+}
+
+#[test]
+fn a_composite_decoder_draws_over_the_frame_before_as_pytorch_does() {
+    // t = 2 over the input's last frame, t = 3 over the drawn t = 2; every preview as well
+    check_against_pytorch("stage2_tiny_composite.safetensors", "pipeline_tiny_composite_io.safetensors");
+}
+
+fn check_against_pytorch(stage2: &str, io: &str) {
     let s1 = StageOne::from_bytes(&fixture("stage1_tiny_cosmo.safetensors"), "s1").unwrap();
-    let s2 = StageTwo::from_bytes(&fixture("stage2_tiny.safetensors"), "s2").unwrap();
-    let io = common::tensors("pipeline_tiny_io.safetensors");
+    let s2 = StageTwo::from_bytes(&fixture(stage2), "s2").unwrap();
+    let io = common::tensors(io);
     let b = io["boxes"].to_vec2::<f32>().unwrap();
     let actions = [0, 1].map(|k| Action { boxes: vec![[b[k][0], b[k][1], b[k][2], b[k][3]]], robot_state: None });
     let prompt: Vec<u32> = io["prompt"].to_dtype(DType::I64).unwrap().to_vec1::<i64>().unwrap().into_iter().map(|v| v as u32).collect();

@@ -7,7 +7,7 @@ mod common;
 
 use candle_core::Device;
 use common::{fixture, max_abs_diff};
-use egopm::weights::{quantize, Quant, WeightFile, MIN_QUANTIZED};
+use egopm::weights::{dequantize_file, quantize, Quant, WeightFile, MIN_QUANTIZED};
 
 fn err<T>(r: egopm::Result<T>) -> String {
     match r {
@@ -94,4 +94,23 @@ fn the_header_names_its_tokenizer_and_another_is_refused() {
     assert!(err(wf.check_tokenizer(b"another tokenizer", "q")).contains("tokenizer.json shipped with them"));
     // files that name none (the f32 teachers) accept any: Stage I checks the vocabulary itself
     WeightFile::parse(&bytes, "f", "stage2").unwrap().check_tokenizer(b"anything", "f").unwrap();
+}
+
+#[test]
+fn a_quantized_file_dequantizes_to_an_f32_file_of_the_same_tensors() {
+    let bytes = fixture("stage2_tiny.safetensors");
+    let (q, n) = quantize(&bytes, "stage2_tiny", Quant::Q8_0, Some(b"the tokenizer")).unwrap();
+    let (f, m) = dequantize_file(&q, "q").unwrap();
+    assert_eq!(m, n);
+    let (wq, wf) = (WeightFile::parse(&q, "q", "stage2").unwrap(), WeightFile::parse(&f, "f", "stage2").unwrap());
+    assert!(!wf.is_quantized(), "the dequantized file is format 1");
+    assert_eq!(wf.config_json(), wq.config_json());
+    assert_eq!(wf.tokenizer_sha256(), wq.tokenizer_sha256());
+    let (a, b) = (wq.tensors(&Device::Cpu).unwrap(), wf.tensors(&Device::Cpu).unwrap());
+    assert_eq!(a.len(), b.len());
+    for (k, t) in &a {
+        assert_eq!(max_abs_diff(t, &b[k]), 0.0, "{k}: the f32 file holds exactly the dequantized values");
+    }
+    assert!(err(dequantize_file(&bytes, "f32")).contains("already f32"));
+    assert!(err(dequantize_file(&q[..q.len() / 2], "t")).contains("truncated"));
 }

@@ -37,6 +37,22 @@ fn pixel_shuffle_decoder_matches_pytorch() {
 }
 
 #[test]
+fn composite_decoder_matches_pytorch() {
+    // the student's composite decoder: its frame laid over a last frame through its mask
+    let m = Vae::from_bytes(&fixture("vae_tiny_composite.safetensors"), "vae_tiny_composite.safetensors").unwrap();
+    assert!(m.cfg.composite);
+    let io = common::tensors("vae_tiny_composite_io.safetensors");
+    for (name, ours) in [("decoded", m.decode(&io["z"]).unwrap()), ("composited", m.decode_over(&io["z"], Some((&io["last"], &io["z_last"]))).unwrap())] {
+        assert_eq!(ours.dims(), [2, 3, 16, 16]);
+        let d = max_abs_diff(&ours, &io[name]);
+        assert!(d < 1e-4, "{name}: max |candle - torch| = {d}");
+    }
+    // a last frame of another size is an error, not a panic
+    let small = io["last"].narrow(2, 0, 8).unwrap();
+    assert!(m.decode_over(&io["z"], Some((&small, &io["z_last"]))).unwrap_err().to_string().contains("last frame"));
+}
+
+#[test]
 fn wrong_kind_or_damaged_file_is_an_error() {
     let good = fixture("vae_tiny.safetensors");
     assert!(Vae::from_bytes(&fixture("cca_tiny.safetensors"), "x").unwrap_err().to_string().contains("expected `vae`"));

@@ -202,6 +202,20 @@ def test_ablations_x0_student_and_adversarial_decoder_smoke(tmp_path):
     assert distill.main(["decoder", *data, "--stage1", stage1, "--stage2", str(teacher), "--vae", str(vae_out / "vae.safetensors"),
                          "--dec-channels", "8", "8", "0", "--predicted", "0.5", "--trajectories", "5", "--steps", "1",
                          "--batch", "3", "--init-decoder", str(dec / "vae.safetensors"), "--out", str(tmp_path / "dec2")]) == 0
+    # a composite decoder from the plain one (its colours kept, a mask added), then a second round of it
+    comp = ["decoder", *data, "--stage1", stage1, "--stage2", str(teacher), "--vae", str(vae_out / "vae.safetensors"),
+            "--dec-channels", "8", "8", "0", "--predicted", "0.5", "--trajectories", "5", "--steps", "1", "--batch", "3",
+            "--composite"]
+    assert distill.main([*comp, "--init-decoder", str(dec / "vae.safetensors"), "--out", str(tmp_path / "comp")]) == 0
+    cw, cc = load_weights(tmp_path / "comp/vae.safetensors", "vae")
+    assert cc["composite"] is True and cw["decoder.conv_out.weight"].shape[0] == 16 and "decoder.mask.weight" in cw
+    assert distill.main([*comp, "--init-decoder", str(tmp_path / "comp/vae.safetensors"), "--out", str(tmp_path / "comp2")]) == 0
+    with pytest.raises(SystemExit, match="continue it with --composite"):
+        distill.main([*comp[:-1], "--init-decoder", str(tmp_path / "comp/vae.safetensors"), "--out", str(tmp_path / "c-bad")])
+    with pytest.raises(SystemExit, match="give --predicted"):
+        distill.main(["decoder", *data, "--composite", "--out", str(tmp_path / "c-bad2")])
+    with pytest.raises(SystemExit, match="composite decoder"):
+        distill.pixel_decoder(tmp_path / "comp/vae.safetensors", None)
     # a round with the student's x0 decoded by a frozen distilled decoder, against the frame's pixels
     px = ["stage2", "--to", "1", "--unet", "small", *data, "--stage1", stage1, "--student-stage1", stage1,
           "--stage2", str(teacher), "--vae", str(vae_out / "vae.safetensors"), "--steps", "2", "--batch", "3",

@@ -7,7 +7,8 @@ from train.vae import Vae, VaeConfig
 
 def test_fixture_is_current(tmp_path):
     parity.vae_fixture(tmp_path)
-    for f in ["vae_tiny_io.safetensors", "vae_tiny.safetensors"]:
+    for f in ["vae_tiny_io.safetensors", "vae_tiny.safetensors", "vae_tiny_shuffle.safetensors",
+              "vae_tiny_shuffle_io.safetensors", "vae_tiny_composite.safetensors", "vae_tiny_composite_io.safetensors"]:
         ours, shipped = load_file(str(tmp_path / f)), load_file(str(parity.FIXTURES / f))
         assert ours.keys() == shipped.keys() and all(torch.allclose(ours[k], shipped[k], atol=1e-5) for k in ours), \
             f"{f}: rerun python -m train.parity"
@@ -50,3 +51,34 @@ def test_psnr_and_ssim_by_hand():
 def test_metrics_fixture_is_current(tmp_path):
     parity.metrics_fixture(tmp_path)
     assert (tmp_path / "metrics_cases.json").read_text() == (parity.FIXTURES / "metrics_cases.json").read_text()
+
+
+def test_composite_decoder_copies_what_did_not_move():
+    import json
+
+    import pytest
+
+    from train.distill import composite_init
+
+    plain = Vae(VaeConfig(dec_channels=[32, 16, 0]))
+    comp = Vae(VaeConfig(dec_channels=[32, 16, 0], composite=True))
+    assert "composite" not in json.loads(plain.cfg.to_json()) and json.loads(comp.cfg.to_json())["composite"] is True
+    sd = {k[len("decoder."):]: v for k, v in plain.state_dict().items() if k.startswith("decoder.")}
+    comp.decoder.load_state_dict(composite_init(sd))
+    z = torch.randn(2, 4, 16, 16)
+    with torch.no_grad():
+        y = plain.decode(z)
+        assert torch.allclose(comp.decode(z), y, atol=1e-6)  # no last frame: the decoder's own frame, as before
+        # a last frame equal to the decoded one except in a patch: outside it the output is the last frame
+        last = y.clone()
+        last[:, :, 20:30, 20:30] = (last[:, :, 20:30, 20:30] + 0.5) % 1.0
+        assert torch.allclose(comp.decode(z, last), y, atol=1e-6)  # no last latents: no composite
+        out = comp.decode(z, last, z)  # the latents' change is zero: the colours are the plain decoder's
+        inside = torch.zeros_like(y, dtype=torch.bool)
+        inside[:, :, 20:30, 20:30] = True
+        assert torch.allclose(out[~inside], last[~inside], atol=1e-6)
+        # where it moved (by far more than the threshold) the decoded frame shows through
+        far = (y - last).abs().sum(1, keepdim=True).expand_as(y) > 0.5
+        assert (out[far & inside] - y[far & inside]).abs().max() < 0.05
+    with pytest.raises(ValueError, match="pixel-shuffle"):
+        VaeConfig(composite=True).validate()

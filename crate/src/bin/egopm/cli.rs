@@ -83,7 +83,8 @@ struct QuantizeArgs {
     /// An f32 weight file (stage1, stage2, vae, ...).
     #[arg(long)]
     weights: PathBuf,
-    /// q8_0, q4_0 or f16.
+    /// q8_0, q4_0 or f16; or f32 to turn a quantized file back into f32
+    /// (format 1, what the PyTorch side reads).
     #[arg(long, default_value = "q8_0")]
     dtype: String,
     /// The tokenizer the weights go with: its SHA-256 goes into the header
@@ -137,8 +138,17 @@ fn bench(a: BenchArgs) -> Result<()> {
 }
 
 fn quantize(a: QuantizeArgs) -> Result<()> {
-    let q = egopm::weights::Quant::parse(&a.dtype)?;
     let bytes = read(&a.weights)?;
+    if a.dtype == "f32" {
+        if a.tokenizer.is_some() {
+            return Err(Error::Invalid("--dtype f32 keeps the file's tokenizer reference; drop --tokenizer".into()));
+        }
+        let (out, n) = egopm::weights::dequantize_file(&bytes, &a.weights.display().to_string())?;
+        std::fs::write(&a.out, &out).map_err(|e| Error::Io { path: a.out.clone(), source: e })?;
+        println!("{}: {n} tensors dequantized to f32, {} -> {} bytes", a.out.display(), bytes.len(), out.len());
+        return Ok(());
+    }
+    let q = egopm::weights::Quant::parse(&a.dtype)?;
     let tok = a.tokenizer.as_deref().map(read).transpose()?;
     let (out, n) = egopm::weights::quantize(&bytes, &a.weights.display().to_string(), q, tok.as_deref())?;
     std::fs::write(&a.out, &out).map_err(|e| Error::Io { path: a.out.clone(), source: e })?;
