@@ -233,7 +233,8 @@ def distill_decoder(a) -> int:
     log = lambda m: print(m, flush=True)
     out = a.out or runs_dir("decoder", a.smoke)
     params = list(model.decoder.parameters())
-    run_args = {"steps": a.steps, "batch": a.batch, "lr": a.lr, "seed": a.seed, "teacher": str(a.stage2)}
+    run_args = {"steps": a.steps, "batch": a.batch, "lr": a.lr, "seed": a.seed, "teacher": str(a.stage2),
+                "frame_weight": a.frame_weight}
     pred = None
     if a.predicted:  # the teacher's own frames to draw, with the true next frame as the target
         tok = load_tokenizer()
@@ -292,7 +293,7 @@ def distill_decoder(a) -> int:
         if last is not None:  # the frame term on the composite over the last frame
             y = model.decoder.lay_over(y, logit, last)
         l_x = (y - x).abs().mean() + gradient_l1(y, x)
-        loss = l_t + 0.5 * l_x
+        loss = l_t + a.frame_weight * l_x
         if adv is None:
             run.train_step(loss, f"{l_t.item():.5f}", f"{l_x.item():.5f}", smoothing=0.95, every=20,
                            ckpt_every=a.ckpt_every)
@@ -719,6 +720,9 @@ def main(argv=None) -> int:
                         "against the true next frame (instead of perturbed latents; --trajectories windows)")
     p.add_argument("--init-decoder", type=Path, default=None,
                    help="decoder: start from this distilled VAE's decoder (a VAE file, or a Stage II file's VAE)")
+    p.add_argument("--frame-weight", type=float, default=0.5,
+                   help="decoder: the weight of the frame term (L1 + image-gradient L1 against the true frame) beside "
+                        "the teacher term's 1")
     p.add_argument("--composite", action="store_true",
                    help="decoder --predicted: a composite decoder, its frame laid over the last frame through a mask")
     p.add_argument("--adv", type=float, default=0.0,

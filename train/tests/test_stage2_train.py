@@ -136,7 +136,7 @@ def test_flops_counts_every_part_and_each_step():
     assert a["params_stage1"] == sum(p.numel() for p in s1.parameters())
 
 
-def test_ablations_x0_student_and_adversarial_decoder_smoke(tmp_path):
+def test_ablations_x0_student_and_adversarial_decoder_smoke(tmp_path, capsys):
     """The Table 5 ablation runs write their switches (and the no-action run
     has no box maps); a 1-step small student distils from an x0 teacher; the
     decoder-only adversarial fine-tune leaves the encoder, and so the latent
@@ -216,6 +216,16 @@ def test_ablations_x0_student_and_adversarial_decoder_smoke(tmp_path):
         distill.main(["decoder", *data, "--composite", "--out", str(tmp_path / "c-bad2")])
     with pytest.raises(SystemExit, match="composite decoder"):
         distill.pixel_decoder(tmp_path / "comp/vae.safetensors", None)
+    # the composite decoder in a Stage II, and the diagnosis that motivated it, on it
+    from train import composite_oracle
+
+    assert distill.assemble(tmp_path / "x0-student/stage2.safetensors", tmp_path / "comp/vae.safetensors",
+                            tmp_path / "comp-stage2.safetensors", 1) == 0
+    assert composite_oracle.main(["--stage1", stage1, "--stage2", str(teacher), "--student-stage1", stage1,
+                                  "--student-stage2", f"comp={tmp_path / 'comp-stage2.safetensors'}", "--data", subset,
+                                  "--split", "test", "--windows", "3", "--threads", "1"]) == 0
+    printed = capsys.readouterr().out
+    assert "comp: its composite" in printed and "teacher: over the last frame, the truth's mask" in printed
     # a round with the student's x0 decoded by a frozen distilled decoder, against the frame's pixels
     px = ["stage2", "--to", "1", "--unet", "small", *data, "--stage1", stage1, "--student-stage1", stage1,
           "--stage2", str(teacher), "--vae", str(vae_out / "vae.safetensors"), "--steps", "2", "--batch", "3",
