@@ -192,20 +192,41 @@ fn dequantize(raw: &Tensor, q: &QuantizedEntry, name: &str) -> Result<Tensor> {
     Ok(qt.dequantize(&Device::Cpu)?.reshape(q.shape.as_slice())?)
 }
 
+/// A weight file of whatever kind its header names.
+fn parse_any<'a>(bytes: &'a [u8], name: &str) -> Result<WeightFile<'a>> {
+    let (_, meta) = SafeTensors::read_metadata(bytes)
+        .map_err(|e| Error::format(name, format!("not a readable safetensors file ({e}); truncated or corrupt?")))?;
+    let kind = meta
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get("egopm_kind").cloned())
+        .ok_or_else(|| Error::format(name, "no `egopm_kind` in the header; not an egopm weight file"))?;
+    WeightFile::parse(bytes, name, &kind)
+}
+
+/// The file of `tensors` with the header `meta` and, in it, the SHA-256 of
+/// the tensor data.
+fn serialize_checked(tensors: &[(String, Tensor)], mut meta: HashMap<String, String>, name: &str) -> Result<Vec<u8>> {
+    meta.insert("sha256".into(), "0".repeat(64));
+    let ser = |meta: &HashMap<String, String>| {
+        safetensors::serialize(tensors.iter().map(|(k, t)| (k.as_str(), t)), Some(meta.clone()))
+            .map_err(|e| Error::Invalid(format!("writing {name}: {e}")))
+    };
+    let draft = ser(&meta)?;
+    let n = header_len(&draft, name)?;
+    meta.insert("sha256".into(), hex(&Sha256::digest(&draft[8 + n..])));
+    let data = ser(&meta)?;
+    debug_assert_eq!(header_len(&data, name)?, n);
+    Ok(data)
+}
+
 /// Rewrites an f32 weight file (format 1) with every tensor of at least
 /// [`MIN_QUANTIZED`] weights (and a whole number of blocks) stored as
 /// `quant` (format 2); kind, config and checksum semantics unchanged. With
 /// `tokenizer`, the header names its SHA-256 and loaders check it.
 /// -> the new file's bytes and how many tensors were quantized.
 pub fn quantize(bytes: &[u8], name: &str, quant: Quant, tokenizer: Option<&[u8]>) -> Result<(Vec<u8>, usize)> {
-    let (_, meta) = SafeTensors::read_metadata(bytes)
-        .map_err(|e| Error::format(name, format!("not a readable safetensors file ({e})")))?;
-    let kind = meta
-        .metadata()
-        .as_ref()
-        .and_then(|m| m.get("egopm_kind").cloned())
-        .ok_or_else(|| Error::format(name, "no `egopm_kind` in the header; not an egopm weight file"))?;
-    let wf = WeightFile::parse(bytes, name, &kind)?;
+    let wf = parse_any(bytes, name)?;
     if wf.is_quantized() {
         return Err(Error::Invalid(format!("{name} is already quantized; quantize the f32 file it came from")));
     }
@@ -226,28 +247,17 @@ pub fn quantize(bytes: &[u8], name: &str, quant: Quant, tokenizer: Option<&[u8]>
             out.push((k, t));
         }
     }
-    let count = entries.len();
     let quantized = serde_json::to_string(&entries).map_err(|e| Error::Invalid(e.to_string()))?;
     let mut meta: HashMap<String, String> = HashMap::from([
-        ("egopm_kind".into(), kind),
+        ("egopm_kind".into(), wf.kind.clone()),
         ("format_version".into(), QUANTIZED_VERSION.into()),
         ("config".into(), wf.config.clone()),
         ("quantized".into(), quantized),
-        ("sha256".into(), "0".repeat(64)),
     ]);
     if let Some(t) = tokenizer {
         meta.insert("tokenizer_sha256".into(), hex(&Sha256::digest(t)));
     }
-    let ser = |meta: &HashMap<String, String>| {
-        safetensors::serialize(out.iter().map(|(k, t)| (k.as_str(), t)), Some(meta.clone()))
-            .map_err(|e| Error::Invalid(format!("writing {name}: {e}")))
-    };
-    let draft = ser(&meta)?;
-    let n = header_len(&draft, name)?;
-    meta.insert("sha256".into(), hex(&Sha256::digest(&draft[8 + n..])));
-    let data = ser(&meta)?;
-    debug_assert_eq!(header_len(&data, name)?, n);
-    Ok((data, count))
+    Ok((serialize_checked(&out, meta, name)?, entries.len()))
 }
 
 /// Rewrites a quantized weight file (format 2) as f32 (format 1): every
@@ -256,39 +266,21 @@ pub fn quantize(bytes: &[u8], name: &str, quant: Quant, tokenizer: Option<&[u8]>
 /// quantized model can be fine-tuned or inspected in PyTorch.
 /// -> the new file's bytes and how many tensors were dequantized.
 pub fn dequantize_file(bytes: &[u8], name: &str) -> Result<(Vec<u8>, usize)> {
-    let (_, meta) = SafeTensors::read_metadata(bytes)
-        .map_err(|e| Error::format(name, format!("not a readable safetensors file ({e}); truncated or corrupt?")))?;
-    let kind = meta
-        .metadata()
-        .as_ref()
-        .and_then(|m| m.get("egopm_kind").cloned())
-        .ok_or_else(|| Error::format(name, "no `egopm_kind` in the header; not an egopm weight file"))?;
-    let wf = WeightFile::parse(bytes, name, &kind)?;
+    let wf = parse_any(bytes, name)?;
     if !wf.is_quantized() {
         return Err(Error::Invalid(format!("{name} holds no quantized tensors; it is already f32")));
     }
-    let count = wf.quantized.len();
-    let mut names: Vec<_> = wf.tensors(&Device::Cpu)?.into_iter().collect();
-    names.sort_by(|a, b| a.0.cmp(&b.0));
+    let mut tensors: Vec<_> = wf.tensors(&Device::Cpu)?.into_iter().collect();
+    tensors.sort_by(|a, b| a.0.cmp(&b.0));
     let mut meta: HashMap<String, String> = HashMap::from([
-        ("egopm_kind".into(), kind),
+        ("egopm_kind".into(), wf.kind.clone()),
         ("format_version".into(), WEIGHTS_VERSION.into()),
         ("config".into(), wf.config.clone()),
-        ("sha256".into(), "0".repeat(64)),
     ]);
     if let Some(t) = &wf.tokenizer_sha256 {
         meta.insert("tokenizer_sha256".into(), t.clone());
     }
-    let ser = |meta: &HashMap<String, String>| {
-        safetensors::serialize(names.iter().map(|(k, t)| (k.as_str(), t)), Some(meta.clone()))
-            .map_err(|e| Error::Invalid(format!("writing {name}: {e}")))
-    };
-    let draft = ser(&meta)?;
-    let n = header_len(&draft, name)?;
-    meta.insert("sha256".into(), hex(&Sha256::digest(&draft[8 + n..])));
-    let data = ser(&meta)?;
-    debug_assert_eq!(header_len(&data, name)?, n);
-    Ok((data, count))
+    Ok((serialize_checked(&tensors, meta, name)?, wf.quantized.len()))
 }
 
 fn hex(b: &[u8]) -> String {

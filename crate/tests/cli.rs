@@ -284,3 +284,22 @@ fn bench_times_the_shipped_student_per_stage() {
     let o = egopm(&["bench", "--stage1", &s1, "--stage2", &s2, "--tokenizer", &tok, "--examples", &ex, "--example", "nope"]);
     assert!(!o.status.success() && text(&o).contains("no example `nope`"), "{}", text(&o));
 }
+
+#[test]
+fn quantize_writes_q8_0_and_back_to_f32() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/stage2_tiny.safetensors");
+    let (q, f) = (dir.join("q8.safetensors"), dir.join("f32.safetensors"));
+    let o = egopm(&["quantize", "--weights", fixture.to_str().unwrap(), "--dtype", "q8_0", "--out", q.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", text(&o));
+    let o = egopm(&["quantize", "--weights", q.to_str().unwrap(), "--dtype", "f32", "--out", f.to_str().unwrap()]);
+    assert!(o.status.success() && text(&o).contains("dequantized to f32"), "{}", text(&o));
+    egopm::stage2::StageTwo::from_bytes(&std::fs::read(&f).unwrap(), "f32").unwrap();
+    // an f32 file cannot be dequantized, and --tokenizer has no place there
+    let o = egopm(&["quantize", "--weights", f.to_str().unwrap(), "--dtype", "f32", "--out", dir.join("x").to_str().unwrap()]);
+    assert!(!o.status.success() && text(&o).contains("already f32"), "{}", text(&o));
+    let o = egopm(&["quantize", "--weights", q.to_str().unwrap(), "--dtype", "f32", "--tokenizer", "x", "--out", "y"]);
+    assert!(!o.status.success() && text(&o).contains("drop --tokenizer"), "{}", text(&o));
+}
+
