@@ -209,15 +209,18 @@ impl Decoder {
     /// before, (b, 3, S, S), and its unscaled latents) composited over it
     /// when the decoder composites.
     pub fn forward_over(&self, z: &Tensor, last: Option<(&Tensor, &Tensor)>) -> Result<Tensor> {
-        match (&self.mask, last) {
-            (Some(mask), Some((last, z_last))) => {
-                let (y, logit) = self.draw(z, Some(&(z - z_last)?))?;
-                let logit = logit.expect("a composite decoder draws mask logits");
+        let dz = match last {
+            Some((_, z_last)) if self.mask.is_some() => Some((z - z_last)?),
+            _ => None,
+        };
+        let (y, logit) = self.draw(z, dz.as_ref())?;
+        match (&self.mask, logit, last) {
+            (Some(mask), Some(logit), Some((last, _))) => {
                 let d = (&y - last)?;
                 let m = candle_nn::ops::sigmoid(&(mask.forward(&Tensor::cat(&[&d, &d.abs()?], 1)?)? + logit)?)?;
                 last + (m.broadcast_mul(&d))?
             }
-            _ => Ok(self.draw(z, None)?.0),
+            _ => Ok(y),
         }
     }
 

@@ -212,6 +212,8 @@ def test_ablations_x0_student_and_adversarial_decoder_smoke(tmp_path, capsys):
     assert distill.main([*comp, "--init-decoder", str(tmp_path / "comp/vae.safetensors"), "--out", str(tmp_path / "comp2")]) == 0
     with pytest.raises(SystemExit, match="continue it with --composite"):
         distill.main([*comp[:-1], "--init-decoder", str(tmp_path / "comp/vae.safetensors"), "--out", str(tmp_path / "c-bad")])
+    with pytest.raises(SystemExit, match=r"has the decoder \[12, 8, 8\]"):  # a Stage II file's VAE, read as the start
+        distill.main([*comp, "--init-decoder", str(tmp_path / "x0-student/stage2.safetensors"), "--out", str(tmp_path / "c-bad3")])
     with pytest.raises(SystemExit, match="give --predicted"):
         distill.main(["decoder", *data, "--composite", "--out", str(tmp_path / "c-bad2")])
     with pytest.raises(SystemExit, match="composite decoder"):
