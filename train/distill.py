@@ -247,13 +247,19 @@ def distill_decoder(a) -> int:
             run_args["composite"] = True
     if a.init_decoder is not None:
         init, init_cfg = decoder_weights(a.init_decoder)
-        if init_cfg["dec_channels"] != cfg.dec_channels:
-            raise SystemExit(f"{a.init_decoder} has the decoder {init_cfg['dec_channels']}, not --dec-channels {cfg.dec_channels}")
+        narrower = init_cfg["dec_channels"] != cfg.dec_channels
+        if narrower and not (a.init_slice and all(n <= m for n, m in zip(cfg.dec_channels, init_cfg["dec_channels"]))
+                             and (cfg.dec_channels[2] == 0) == (init_cfg["dec_channels"][2] == 0)):
+            raise SystemExit(f"{a.init_decoder} has the decoder {init_cfg['dec_channels']}, not --dec-channels "
+                             f"{cfg.dec_channels}" + ("" if a.init_slice else " (--init-slice starts a narrower one from it)"))
         sd = {k[len("decoder."):]: v for k, v in init.items() if k.startswith("decoder.")}
         if a.composite and not init_cfg.get("composite"):
             sd = composite_init(sd)
         elif bool(init_cfg.get("composite")) != a.composite:
             raise SystemExit(f"{a.init_decoder} is a composite decoder: continue it with --composite")
+        if narrower:  # every width's first channels (one index kept through every layer and residual)
+            own = model.decoder.state_dict()
+            sd = {k: v[tuple(slice(0, n) for n in own[k].shape)] for k, v in sd.items()}
         model.decoder.load_state_dict(sd)
         run_args["init"] = hash_file(a.init_decoder)
     if a.adv:
@@ -720,6 +726,8 @@ def main(argv=None) -> int:
                         "against the true next frame (instead of perturbed latents; --trajectories windows)")
     p.add_argument("--init-decoder", type=Path, default=None,
                    help="decoder: start from this distilled VAE's decoder (a VAE file, or a Stage II file's VAE)")
+    p.add_argument("--init-slice", action="store_true",
+                   help="decoder: start a narrower --dec-channels from --init-decoder's first channels of each width")
     p.add_argument("--frame-weight", type=float, default=0.5,
                    help="decoder: the weight of the frame term (L1 + image-gradient L1 against the true frame) beside "
                         "the teacher term's 1")

@@ -212,6 +212,15 @@ def test_ablations_x0_student_and_adversarial_decoder_smoke(tmp_path, capsys):
     assert distill.main([*comp, "--init-decoder", str(tmp_path / "comp/vae.safetensors"), "--out", str(tmp_path / "comp2")]) == 0
     with pytest.raises(SystemExit, match="continue it with --composite"):
         distill.main([*comp[:-1], "--init-decoder", str(tmp_path / "comp/vae.safetensors"), "--out", str(tmp_path / "c-bad")])
+    # a narrower composite decoder started from the first channels of that one
+    narrow = list(comp)
+    narrow[narrow.index("--dec-channels") + 1] = "4"
+    assert distill.main([*narrow, "--init-slice", "--init-decoder", str(tmp_path / "comp/vae.safetensors"),
+                         "--out", str(tmp_path / "comp-narrow")]) == 0
+    nw, nc = load_weights(tmp_path / "comp-narrow/vae.safetensors", "vae")
+    assert nc["dec_channels"] == [4, 8, 0] and nw["decoder.block0.conv1.weight"].shape[:2] == (4, 4)
+    with pytest.raises(SystemExit, match="--init-slice starts a narrower one"):
+        distill.main([*narrow, "--init-decoder", str(tmp_path / "comp/vae.safetensors"), "--out", str(tmp_path / "c-bad4")])
     with pytest.raises(SystemExit, match=r"has the decoder \[12, 8, 8\]"):  # a Stage II file's VAE, read as the start
         distill.main([*comp, "--init-decoder", str(tmp_path / "x0-student/stage2.safetensors"), "--out", str(tmp_path / "c-bad3")])
     with pytest.raises(SystemExit, match="give --predicted"):
