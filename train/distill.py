@@ -272,11 +272,12 @@ def distill_decoder(a) -> int:
         f"{sum(x.numel() for x in params) / 1e6:.3f}M parameters, {a.steps} steps of {a.batch}"
         + (f", adversarial weight {a.adv}" if adv else ""))
     while not run.done:
-        idx = rng.integers(0, len(frames), a.batch)
-        x = images(frames, idx)
+        idx = rng.integers(0, len(frames), a.batch)  # drawn in every mode: the same random stream
         last = dz = None
+        if not a.composite:  # (a composite batch is all windows: these frames go unused)
+            x = images(frames, idx)
         with torch.no_grad():
-            z = z_all[idx].float()
+            z = None if a.composite else z_all[idx].float()
             off = torch.from_numpy(rng.random(a.batch) < (a.predicted if pred is not None else 0.5))
             if a.composite:
                 # predicted windows: the share P their predicted latent, the rest their true next latent
