@@ -126,28 +126,52 @@ fn gemm_plain(a: &[f32], lda: usize, m: usize, b: &Packed, bias: Option<&[f32]>,
     }
 }
 
+/// One tile of `MR` rows by `NR` columns, the sum over k split into `U`
+/// interleaved partial sums: an FMA waits ~4 cycles on its accumulator and
+/// two issue a cycle, so a tile needs about 8 independent chains to keep the
+/// units busy; `2 * MR * U` are in flight (U = 4 for a single row: the
+/// narration's one token at a time, else latency-bound at a quarter speed).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-unsafe fn tile_avx2<const MR: usize>(a: &[f32], lda: usize, panel: &[f32], k: usize) -> [[f32; NR]; MR] {
+unsafe fn tile_avx2<const MR: usize, const U: usize>(a: &[f32], lda: usize, panel: &[f32], k: usize) -> [[f32; NR]; MR] {
     use std::arch::x86_64::*;
     assert!(a.len() >= (MR - 1) * lda + k && panel.len() >= k * NR);
     let (ap, bp) = (a.as_ptr(), panel.as_ptr());
-    let mut c0 = [_mm256_setzero_ps(); MR];
-    let mut c1 = [_mm256_setzero_ps(); MR];
-    for kk in 0..k {
-        // SAFETY: kk < k, r < MR: in bounds by the assert.
+    let mut c0 = [[_mm256_setzero_ps(); MR]; U];
+    let mut c1 = [[_mm256_setzero_ps(); MR]; U];
+    let mut kk = 0;
+    while kk + U <= k {
+        for u in 0..U {
+            // SAFETY: kk + u < k, r < MR: in bounds by the assert.
+            let b0 = _mm256_loadu_ps(bp.add((kk + u) * NR));
+            let b1 = _mm256_loadu_ps(bp.add((kk + u) * NR + 8));
+            for r in 0..MR {
+                let av = _mm256_set1_ps(*ap.add(r * lda + kk + u));
+                c0[u][r] = _mm256_fmadd_ps(av, b0, c0[u][r]);
+                c1[u][r] = _mm256_fmadd_ps(av, b1, c1[u][r]);
+            }
+        }
+        kk += U;
+    }
+    while kk < k {
         let b0 = _mm256_loadu_ps(bp.add(kk * NR));
         let b1 = _mm256_loadu_ps(bp.add(kk * NR + 8));
         for r in 0..MR {
             let av = _mm256_set1_ps(*ap.add(r * lda + kk));
-            c0[r] = _mm256_fmadd_ps(av, b0, c0[r]);
-            c1[r] = _mm256_fmadd_ps(av, b1, c1[r]);
+            c0[0][r] = _mm256_fmadd_ps(av, b0, c0[0][r]);
+            c1[0][r] = _mm256_fmadd_ps(av, b1, c1[0][r]);
         }
+        kk += 1;
     }
     let mut t = [[0f32; NR]; MR];
     for r in 0..MR {
-        _mm256_storeu_ps(t[r].as_mut_ptr(), c0[r]);
-        _mm256_storeu_ps(t[r].as_mut_ptr().add(8), c1[r]);
+        let (mut s0, mut s1) = (c0[0][r], c1[0][r]);
+        for u in 1..U {
+            s0 = _mm256_add_ps(s0, c0[u][r]);
+            s1 = _mm256_add_ps(s1, c1[u][r]);
+        }
+        _mm256_storeu_ps(t[r].as_mut_ptr(), s0);
+        _mm256_storeu_ps(t[r].as_mut_ptr().add(8), s1);
     }
     t
 }
@@ -163,7 +187,7 @@ unsafe fn gemm_avx2(a: &[f32], lda: usize, m: usize, b: &Packed, bias: Option<&[
         let (c0, nc) = (pi * NR, NR.min(b.n - pi * NR));
         let mut i = 0;
         while i + MR <= m {
-            store(&tile_avx2::<MR>(&a[i * lda..], lda, panel, k), MR, i, c0, nc, bias, c, ldc, add);
+            store(&tile_avx2::<MR, 1>(&a[i * lda..], lda, panel, k), MR, i, c0, nc, bias, c, ldc, add);
             i += MR;
         }
         if i == m {
@@ -171,19 +195,123 @@ unsafe fn gemm_avx2(a: &[f32], lda: usize, m: usize, b: &Packed, bias: Option<&[
         }
         let a = &a[i * lda..];
         match m - i {
-            1 => store(&tile_avx2::<1>(a, lda, panel, k), 1, i, c0, nc, bias, c, ldc, add),
-            2 => store(&tile_avx2::<2>(a, lda, panel, k), 2, i, c0, nc, bias, c, ldc, add),
-            3 => store(&tile_avx2::<3>(a, lda, panel, k), 3, i, c0, nc, bias, c, ldc, add),
-            4 => store(&tile_avx2::<4>(a, lda, panel, k), 4, i, c0, nc, bias, c, ldc, add),
-            _ => store(&tile_avx2::<5>(a, lda, panel, k), 5, i, c0, nc, bias, c, ldc, add),
+            1 => store(&tile_avx2::<1, 4>(a, lda, panel, k), 1, i, c0, nc, bias, c, ldc, add),
+            2 => store(&tile_avx2::<2, 2>(a, lda, panel, k), 2, i, c0, nc, bias, c, ldc, add),
+            3 => store(&tile_avx2::<3, 2>(a, lda, panel, k), 3, i, c0, nc, bias, c, ldc, add),
+            4 => store(&tile_avx2::<4, 1>(a, lda, panel, k), 4, i, c0, nc, bias, c, ldc, add),
+            _ => store(&tile_avx2::<5, 1>(a, lda, panel, k), 5, i, c0, nc, bias, c, ldc, add),
         }
     }
 }
 
-/// `y = x W^T + b` of a candle [`Linear`], W packed.
+/// Weights per Q8_0 block (candle's `BlockQ8_0`: 32 int8 along the input
+/// dimension and one scale).
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+const QK: usize = 32;
+
+/// W (n, k) row-major as the Q8_0 blocks it was dequantized from, in
+/// [`Packed`]'s panel order: panel `pi` (16 output columns), block `kb` (32
+/// rows of k) holds `q[((pi * kbs + kb) * QK + kk) * NR + j]` and the scales
+/// `d[(pi * kbs + kb) * NR + j]`; w = q · d exactly. A quarter of the f32
+/// bytes: the one-row product (the narration a token at a time) reads every
+/// weight once per token, and the student's 2-block model in f32 (3.9 MB)
+/// does not fit this machine's 2 MB L2, so that product waits on memory.
+#[derive(Debug, Clone)]
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+struct QPanels {
+    q: Vec<i8>,
+    d: Vec<f32>,
+    k: usize,
+    n: usize,
+}
+
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+impl QPanels {
+    /// W (n, k) row-major, if every block of 32 along k is exactly q · d
+    /// with |q| <= 127 and d = max|w| / 127 (weights that were Q8_0, as a
+    /// quantized file's are after loading; candle rounds d to f16, and
+    /// 127 · d is then exact in f32, so requantizing finds the same q and d).
+    /// `None` for anything else (f32 weights, k not a multiple of 32).
+    fn exact(w: &[f32], n: usize, k: usize) -> Option<Self> {
+        #[cfg(target_arch = "x86_64")]
+        let avx2 = std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
+        #[cfg(not(target_arch = "x86_64"))]
+        let avx2 = false;
+        if !avx2 || k == 0 || k % QK != 0 || w.len() != n * k {
+            return None;
+        }
+        let (panels, kbs) = (n.div_ceil(NR), k / QK);
+        let mut p = QPanels { q: vec![0; panels * k * NR], d: vec![0.0; panels * kbs * NR], k, n };
+        for j in 0..n {
+            let (pi, jj) = (j / NR, j % NR);
+            for kb in 0..kbs {
+                let blk = &w[j * k + kb * QK..][..QK];
+                let d = blk.iter().fold(0f32, |m, v| m.max(v.abs())) / 127.0;
+                for (kk, &v) in blk.iter().enumerate() {
+                    let q = if d == 0.0 { 0.0 } else { (v / d).round() };
+                    if q.abs() > 127.0 || q * d != v {
+                        return None;
+                    }
+                    p.q[((pi * kbs + kb) * QK + kk) * NR + jj] = q as i8;
+                }
+                p.d[(pi * kbs + kb) * NR + jj] = d;
+            }
+        }
+        Some(p)
+    }
+}
+
+/// `c (+)= a · B (+ bias)` for one row `a` (k) of B as Q8_0 panels: per
+/// panel and block, the 32 products in f32 and then times the 16 scales.
+/// AVX2 only: [`QPanels::exact`] builds none elsewhere. In wasm (simd128, no
+/// FMA) the int8 widening costs more than the bytes it saves: the shipped
+/// student's Stage I took 9.5 ms a frame with it (written in wasm32
+/// intrinsics) and 9.0 with the f32 tiles (docs/RESULTS.md).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn gemv_q8(a: &[f32], b: &QPanels, bias: Option<&[f32]>, c: &mut [f32], add: bool) {
+    use std::arch::x86_64::*;
+    let kbs = b.k / QK;
+    assert!(b.q.len() >= b.n.div_ceil(NR) * kbs * QK * NR && b.d.len() >= b.n.div_ceil(NR) * kbs * NR);
+    for pi in 0..b.n.div_ceil(NR) {
+        let (mut acc0, mut acc1) = (_mm256_setzero_ps(), _mm256_setzero_ps());
+        for kb in 0..kbs {
+            let blk = pi * kbs + kb;
+            // SAFETY: blk < panels * kbs and kk < QK: in the buffers by the assert; a has k values.
+            let qp = b.q.as_ptr().add(blk * QK * NR);
+            let ap = a.as_ptr().add(kb * QK);
+            // four interleaved partial sums a half (see tile_avx2)
+            let mut s0 = [_mm256_setzero_ps(); 4];
+            let mut s1 = [_mm256_setzero_ps(); 4];
+            for kk in (0..QK).step_by(4) {
+                for u in 0..4 {
+                    let row = _mm_loadu_si128(qp.add((kk + u) * NR) as *const __m128i);
+                    let lo = _mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(row));
+                    let hi = _mm256_cvtepi32_ps(_mm256_cvtepi8_epi32(_mm_srli_si128::<8>(row)));
+                    let av = _mm256_set1_ps(*ap.add(kk + u));
+                    s0[u] = _mm256_fmadd_ps(av, lo, s0[u]);
+                    s1[u] = _mm256_fmadd_ps(av, hi, s1[u]);
+                }
+            }
+            let t0 = _mm256_add_ps(_mm256_add_ps(s0[0], s0[1]), _mm256_add_ps(s0[2], s0[3]));
+            let t1 = _mm256_add_ps(_mm256_add_ps(s1[0], s1[1]), _mm256_add_ps(s1[2], s1[3]));
+            let dp = b.d.as_ptr().add(blk * NR);
+            acc0 = _mm256_fmadd_ps(t0, _mm256_loadu_ps(dp), acc0);
+            acc1 = _mm256_fmadd_ps(t1, _mm256_loadu_ps(dp.add(8)), acc1);
+        }
+        let mut t = [[0f32; NR]; 1];
+        _mm256_storeu_ps(t[0].as_mut_ptr(), acc0);
+        _mm256_storeu_ps(t[0].as_mut_ptr().add(8), acc1);
+        store(&t, 1, 0, pi * NR, NR.min(b.n - pi * NR), bias, c, b.n, add);
+    }
+}
+
+/// `y = x W^T + b` of a candle [`Linear`], W packed; a W that was Q8_0 (a
+/// quantized file's) also as its int8 blocks, which one-row products read.
 #[derive(Debug, Clone)]
 pub struct Dense {
     w: Packed,
+    q: Option<QPanels>,
     b: Option<Vec<f32>>,
 }
 
@@ -192,7 +320,13 @@ impl Dense {
         let (d_out, d_in) = l.weight().dims2()?;
         let w = l.weight().flatten_all()?.to_vec1::<f32>()?;
         let b = l.bias().map(|b| b.to_vec1::<f32>()).transpose()?;
-        Ok(Dense { w: Packed::new(d_in, d_out, |kk, j| w[j * d_in + kk]), b })
+        let q = QPanels::exact(&w, d_out, d_in);
+        Ok(Dense { w: Packed::new(d_in, d_out, |kk, j| w[j * d_in + kk]), q, b })
+    }
+
+    /// Whether one-row products read the weights as Q8_0 blocks.
+    pub fn is_q8(&self) -> bool {
+        self.q.is_some()
     }
 
     pub fn d_in(&self) -> usize {
@@ -205,6 +339,13 @@ impl Dense {
 
     /// `m` rows of `x` (m, d_in) -> `out` (m, d_out), or added to it with `add`.
     pub fn forward(&self, x: &[f32], m: usize, out: &mut [f32], add: bool) {
+        #[cfg(target_arch = "x86_64")]
+        if let (Some(q), 1) = (&self.q, m) {
+            assert!(x.len() >= q.k && out.len() >= q.n, "Dense: buffers too small");
+            // SAFETY: a q exists only where the CPU has AVX2 and FMA (QPanels::exact); sizes checked.
+            unsafe { gemv_q8(x, q, self.b.as_deref(), out, add) };
+            return;
+        }
         gemm(x, self.w.k, m, &self.w, self.b.as_deref(), out, self.w.n, add)
     }
 }
@@ -573,63 +714,134 @@ impl CrossLayer {
     }
 }
 
-/// A 3x3 convolution, stride 1, zero padding 1, on one image `x` (cin, h, w)
-/// -> `out` (cout, h, w): the weights (cout, cin·9) row-major are the left
+/// How a 3x3 convolution samples its input (padding 1 in every case).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Sample {
+    /// Stride 1: the output is the input's size.
+    Same,
+    /// A nearest 2x upsampling first (fused into the packing): twice the size.
+    Up,
+    /// Stride 2: (h + 1) / 2 by (w + 1) / 2.
+    Down,
+}
+
+impl Sample {
+    /// The output size of an (h, w) input.
+    pub fn out_size(self, h: usize, w: usize) -> (usize, usize) {
+        match self {
+            Sample::Same => (h, w),
+            Sample::Up => (2 * h, 2 * w),
+            Sample::Down => (h.div_ceil(2), w.div_ceil(2)),
+        }
+    }
+}
+
+/// One image's 3x3 convolution: its input, how it is sampled, and what is
+/// fused around the product.
+#[derive(Debug, Clone, Copy)]
+pub struct Conv3In<'a> {
+    /// (cin, h, w), row-major.
+    pub x: &'a [f32],
+    pub cin: usize,
+    pub h: usize,
+    pub w: usize,
+    pub sample: Sample,
+    /// SiLU on the input first (what precedes most of the models' convolutions).
+    pub silu: bool,
+    /// Added to the bias, one a channel (the UNet's timestep embedding).
+    pub extra_bias: Option<&'a [f32]>,
+    /// Added to the output instead of overwriting it (a residual already in `out`).
+    pub add: bool,
+}
+
+/// Buffers a convolution reuses between calls.
+#[derive(Debug, Clone)]
+pub struct ConvScratch {
+    packed: Packed,
+    row: Vec<f32>,
+    plane: Vec<f32>,
+}
+
+impl Default for ConvScratch {
+    fn default() -> Self {
+        ConvScratch { packed: Packed { p: Vec::new(), k: 0, n: 0 }, row: Vec::new(), plane: Vec::new() }
+    }
+}
+
+/// A 3x3 convolution, zero padding 1, on one image -> `out` (cout, oh, ow)
+/// ([`Sample::out_size`]): the weights (cout, cin·9) row-major are the left
 /// operand of [`gemm`], and the input is packed straight into its panels
-/// (im2col in panel order: 16 output pixels a panel, one row a tap). With
-/// `upsample`, `x` is (cin, h/2, w/2) read at (y/2, x/2): a nearest 2x
-/// upsampling fused into the packing.
-#[allow(clippy::too_many_arguments)]
-pub fn conv3(x: &[f32], cin: usize, h: usize, w: usize, upsample: bool, weight: &[f32], bias: &[f32], out: &mut [f32],
-             packed: &mut Packed, row: &mut Vec<f32>) {
+/// (im2col in panel order: 16 output pixels a panel, one row a tap), with
+/// the SiLU and the upsampling applied a plane at a time on the way.
+pub fn conv3(c: Conv3In, weight: &[f32], bias: &[f32], out: &mut [f32], s: &mut ConvScratch) {
+    let Conv3In { x, cin, h: ih, w: iw, sample, silu: act, extra_bias, add } = c;
     let cout = bias.len();
+    let (h, w) = sample.out_size(ih, iw);
     let hw = h * w;
     let k = cin * 9;
-    let (sh, sw) = if upsample { (h / 2, w / 2) } else { (h, w) };
-    assert!(x.len() == cin * sh * sw && weight.len() == cout * k && out.len() == cout * hw, "conv3: bad sizes");
+    assert!(x.len() == cin * ih * iw && weight.len() == cout * k && out.len() == cout * hw, "conv3: bad sizes");
+    assert!(extra_bias.is_none_or(|e| e.len() == cout), "conv3: one extra bias a channel");
     let panels = hw.div_ceil(NR);
+    let packed = &mut s.packed;
     packed.p.clear();
     packed.p.resize(panels * k * NR, 0.0);
     packed.k = k;
     packed.n = hw;
-    row.clear();
-    row.resize(panels * NR + hw, 0.0);
-    let (row, up) = row.split_at_mut(panels * NR);
+    s.row.clear();
+    s.row.resize(panels * NR, 0.0);
+    let row = &mut s.row;
+    // the plane as the taps read it: (h, w) for Same and Up (upsampled), the input's (ih, iw) for Down
+    let (ph, pw) = if sample == Sample::Down { (ih, iw) } else { (h, w) };
+    s.plane.resize(ph * pw + ih * iw, 0.0);
+    let (plane_buf, act_buf) = s.plane.split_at_mut(ph * pw);
     for ci in 0..cin {
-        let mut plane = &x[ci * sh * sw..][..sh * sw];
-        if upsample {
-            // this channel upsampled (h, w), one plane at a time
+        let mut src = &x[ci * ih * iw..][..ih * iw];
+        if act {
+            act_buf.copy_from_slice(src);
+            silu(act_buf);
+            src = act_buf;
+        }
+        let plane: &[f32] = if sample == Sample::Up {
             for y in 0..h {
-                let src = &plane[(y / 2) * sw..][..sw];
-                for (pair, v) in up[y * w..][..w].chunks_exact_mut(2).zip(src) {
+                let srow = &src[(y / 2) * iw..][..iw];
+                for (pair, v) in plane_buf[y * w..][..w].chunks_exact_mut(2).zip(srow) {
                     pair[0] = *v;
                     pair[1] = *v;
                 }
                 if w % 2 == 1 {
-                    up[y * w + w - 1] = src[(w - 1) / 2];
+                    plane_buf[y * w + w - 1] = srow[(w - 1) / 2];
                 }
             }
-            plane = &up[..hw];
-        }
+            plane_buf
+        } else {
+            src
+        };
         for tap in 0..9 {
             let (ky, kx) = (tap / 3, tap % 3);
-            // the tap's im2col row: out pixel (y, xx) reads (y + ky - 1, xx + kx - 1), as whole-row copies
+            // the tap's im2col row: out pixel (y, xx) reads (st·y + ky - 1, st·xx + kx - 1)
             for y in 0..h {
                 let dst = &mut row[y * w..][..w];
-                let sy = y + ky;
-                if sy == 0 || sy > h {
+                let sy = if sample == Sample::Down { 2 * y + ky } else { y + ky };
+                if sy == 0 || sy > ph {
                     dst.fill(0.0);
                     continue;
                 }
-                let src = &plane[(sy - 1) * w..][..w];
+                let srow = &plane[(sy - 1) * pw..][..pw];
+                if sample == Sample::Down {
+                    for (xx, d) in dst.iter_mut().enumerate() {
+                        let sx = 2 * xx + kx;
+                        *d = if sx == 0 || sx > pw { 0.0 } else { srow[sx - 1] };
+                    }
+                    continue;
+                }
                 match kx {
                     0 => {
                         dst[0] = 0.0;
-                        dst[1..].copy_from_slice(&src[..w - 1]);
+                        dst[1..].copy_from_slice(&srow[..w - 1]);
                     }
-                    1 => dst.copy_from_slice(src),
+                    1 => dst.copy_from_slice(srow),
                     _ => {
-                        dst[..w - 1].copy_from_slice(&src[1..]);
+                        dst[..w - 1].copy_from_slice(&srow[1..]);
                         dst[w - 1] = 0.0;
                     }
                 }
@@ -640,8 +852,57 @@ pub fn conv3(x: &[f32], cin: usize, h: usize, w: usize, upsample: bool, weight: 
             }
         }
     }
-    for (o, b) in out.chunks_exact_mut(hw).zip(bias) {
-        o.iter_mut().for_each(|v| *v = *b);
+    for (co, (o, b)) in out.chunks_exact_mut(hw).zip(bias).enumerate() {
+        let b = b + extra_bias.map_or(0.0, |e| e[co]);
+        if add {
+            o.iter_mut().for_each(|v| *v += b);
+        } else {
+            o.iter_mut().for_each(|v| *v = b);
+        }
     }
     gemm(weight, k, cout, packed, None, out, hw, true);
+}
+
+/// A 1x1 convolution on one image: `out` (cout, hw) = W (cout, cin) · x
+/// (cin, hw) + bias, or added to `out` with `add`.
+#[allow(clippy::too_many_arguments)]
+pub fn conv1(x: &[f32], cin: usize, hw: usize, weight: &[f32], bias: &[f32], out: &mut [f32], add: bool, packed: &mut Packed) {
+    let cout = bias.len();
+    assert!(x.len() == cin * hw && weight.len() == cout * cin && out.len() == cout * hw, "conv1: bad sizes");
+    packed.refill(cin, hw, |k, j| x[k * hw + j]);
+    // the bias is a row's (an output channel's), not a column's as gemm's
+    for (o, b) in out.chunks_exact_mut(hw).zip(bias) {
+        if add {
+            o.iter_mut().for_each(|v| *v += b);
+        } else {
+            o.iter_mut().for_each(|v| *v = *b);
+        }
+    }
+    gemm(weight, cin, cout, packed, None, out, hw, true);
+}
+
+/// GroupNorm of one image `x` (c, hw) into `out` (candle's: over each
+/// group's channels and pixels, the biased variance, then the per-channel
+/// affine), then SiLU with `act`.
+#[allow(clippy::too_many_arguments)]
+pub fn group_norm(x: &[f32], c: usize, hw: usize, groups: usize, gamma: &[f32], beta: &[f32], eps: f32, act: bool,
+                  out: &mut [f32]) {
+    assert!(groups > 0 && c % groups == 0 && x.len() == c * hw && out.len() == c * hw && gamma.len() == c && beta.len() == c,
+            "group_norm: bad sizes");
+    let per = c / groups * hw;
+    for (g, (xg, og)) in x.chunks_exact(per).zip(out.chunks_exact_mut(per)).enumerate() {
+        let n = per as f32;
+        let mean = xg.iter().sum::<f32>() / n;
+        let var = xg.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
+        let inv = 1.0 / (var + eps).sqrt();
+        for (ch, (xc, oc)) in xg.chunks_exact(hw).zip(og.chunks_exact_mut(hw)).enumerate() {
+            let (ga, be) = (gamma[g * (c / groups) + ch], beta[g * (c / groups) + ch]);
+            for (o, v) in oc.iter_mut().zip(xc) {
+                *o = (v - mean) * inv * ga + be;
+            }
+        }
+        if act {
+            silu(og);
+        }
+    }
 }

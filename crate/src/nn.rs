@@ -167,26 +167,38 @@ pub fn var_builder(bytes: &[u8]) -> Result<VarBuilder<'static>> {
     Ok(VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu))
 }
 
-/// A 3x3 convolution with padding 1, the UNet's and the VAE's. Stride 1
-/// (all but the encoder's downsamplings) runs as [`crate::fast::conv3`]: one
-/// packed matrix product of the weights (cout, cin·9) with the input packed
-/// in im2col order, which measured faster than candle's convolution (which
-/// builds the im2col matrix element by element) and than a candle matmul
-/// over a row-copied one (docs/RESULTS.md). Stride 2 is candle's conv. The
-/// same weights either way (`weight`, `bias`), and the same result to float
-/// rounding (`crate/tests/conv.rs`).
+/// A 3x3 convolution with padding 1, the UNet's and the VAE's, stride 1
+/// or 2, as [`crate::fast::conv3`]: one packed matrix product of the
+/// weights (cout, cin·9) with the input packed in im2col order, which
+/// measured faster than candle's convolution (which builds the im2col matrix
+/// element by element) and than a candle matmul over a row-copied one
+/// (docs/RESULTS.md), with the SiLU before it, a 2x upsampling, an extra
+/// bias and a residual fused where asked ([`Conv3::forward_fused`]). The
+/// same weights as candle's `Conv2d` (`weight`, `bias`), and the same result
+/// to float rounding (`crate/tests/conv.rs`).
 #[derive(Debug, Clone)]
 pub struct Conv3 {
     conv: candle_nn::Conv2d,
-    /// (cout, cin·9) row-major and (cout), for stride 1.
+    stride: usize,
+    /// (cout, cin·9) row-major and (cout), for strides 1 and 2.
     fast: Option<(Vec<f32>, Vec<f32>)>,
+}
+
+/// What [`Conv3::forward_fused`] does around the convolution: SiLU on its
+/// input, an extra bias a channel (`(n, cout)`), a residual added to its
+/// output (`(n, cout, oh, ow)`).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Fuse<'a> {
+    pub silu: bool,
+    pub extra_bias: Option<&'a Tensor>,
+    pub residual: Option<&'a Tensor>,
 }
 
 impl Conv3 {
     pub fn new(cin: usize, cout: usize, stride: usize, vb: VarBuilder) -> candle_core::Result<Self> {
         let cfg = candle_nn::Conv2dConfig { padding: 1, stride, ..Default::default() };
         let conv = candle_nn::conv2d(cin, cout, 3, cfg, vb)?;
-        let fast = if stride == 1 {
+        let fast = if stride <= 2 {
             let b = match conv.bias() {
                 Some(b) => b.to_dtype(DType::F32)?.to_vec1::<f32>()?,
                 None => vec![0.0; cout],
@@ -195,7 +207,7 @@ impl Conv3 {
         } else {
             None
         };
-        Ok(Conv3 { conv, fast })
+        Ok(Conv3 { conv, stride, fast })
     }
 
     /// candle's convolution, the reference the fast path is tested against.
@@ -206,26 +218,62 @@ impl Conv3 {
     /// The convolution of `x` upsampled 2x (nearest) first, without the
     /// upsampled tensor: (n, cin, h, w) -> (n, cout, 2h, 2w).
     pub fn forward_upsampled(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        self.run(x, true)
+        self.forward_fused(x, true, Fuse::default())
     }
 
-    fn run(&self, x: &Tensor, upsample: bool) -> candle_core::Result<Tensor> {
+    /// `conv(up?(silu?(x))) + extra_bias + residual` in one pass over the
+    /// image (see [`Fuse`]); candle's ops where the fast path does not apply
+    /// (another dtype, an upsampling with stride 2), with the same result to
+    /// float rounding (`crate/tests/conv.rs`).
+    pub fn forward_fused(&self, x: &Tensor, upsample: bool, f: Fuse) -> candle_core::Result<Tensor> {
         let (n, cin, h, wd) = x.dims4()?;
-        let (oh, ow) = if upsample { (2 * h, 2 * wd) } else { (h, wd) };
-        let Some((w, b)) = &self.fast else {
-            let x = if upsample { x.upsample_nearest2d(oh, ow)? } else { x.clone() };
-            return self.conv.forward(&x);
+        let sample = match (upsample, self.stride) {
+            (false, 1) => crate::fast::Sample::Same,
+            (true, 1) => crate::fast::Sample::Up,
+            _ => crate::fast::Sample::Down,
         };
-        if cin * 9 * b.len() != w.len() || x.dtype() != DType::F32 || h == 0 || wd == 0 {
-            let x = if upsample { x.upsample_nearest2d(oh, ow)? } else { x.clone() };
-            return self.conv.forward(&x);
-        }
+        let (oh, ow) = sample.out_size(h, wd);
+        let fast = match &self.fast {
+            Some((w, b)) if cin * 9 * b.len() == w.len() && x.dtype() == DType::F32 && h > 0 && wd > 0
+                && !(upsample && self.stride != 1) => Some((w, b)),
+            _ => None,
+        };
+        let Some((w, b)) = fast else {
+            let x = if f.silu { x.silu()? } else { x.clone() };
+            let x = if upsample { x.upsample_nearest2d(2 * h, 2 * wd)? } else { x };
+            let mut y = self.conv.forward(&x)?;
+            if let Some(e) = f.extra_bias {
+                y = y.broadcast_add(&e.unsqueeze(2)?.unsqueeze(3)?)?;
+            }
+            return match f.residual {
+                Some(r) => y + r,
+                None => Ok(y),
+            };
+        };
         let cout = b.len();
+        if f.extra_bias.is_some_and(|e| e.dims() != [n, cout]) {
+            candle_core::bail!("an extra bias of {:?} for {n} images of {cout} channels", f.extra_bias.map(|e| e.dims()));
+        }
+        let extra = f.extra_bias.map(|e| e.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()).transpose()?;
+        let mut out = match f.residual {
+            Some(r) if r.dims() == [n, cout, oh, ow] => r.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?,
+            Some(r) => candle_core::bail!("a residual of {:?} for an output of {:?}", r.dims(), [n, cout, oh, ow]),
+            None => vec![0f32; n * cout * oh * ow],
+        };
         let xv = x.flatten_all()?.to_vec1::<f32>()?;
-        let mut out = vec![0f32; n * cout * oh * ow];
-        let (mut packed, mut row) = (crate::fast::Packed::new(0, 0, |_, _| 0.0), Vec::new());
-        for (img, o) in xv.chunks_exact(cin * h * wd).zip(out.chunks_exact_mut(cout * oh * ow)) {
-            crate::fast::conv3(img, cin, oh, ow, upsample, w, b, o, &mut packed, &mut row);
+        let mut s = crate::fast::ConvScratch::default();
+        for (i, (img, o)) in xv.chunks_exact(cin * h * wd).zip(out.chunks_exact_mut(cout * oh * ow)).enumerate() {
+            let c = crate::fast::Conv3In {
+                x: img,
+                cin,
+                h,
+                w: wd,
+                sample,
+                silu: f.silu,
+                extra_bias: extra.as_ref().map(|e| &e[i * cout..][..cout]),
+                add: f.residual.is_some(),
+            };
+            crate::fast::conv3(c, w, b, o, &mut s);
         }
         Tensor::from_vec(out, (n, cout, oh, ow), x.device())
     }
@@ -233,6 +281,6 @@ impl Conv3 {
 
 impl Module for Conv3 {
     fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        self.run(x, false)
+        self.forward_fused(x, false, Fuse::default())
     }
 }

@@ -110,34 +110,128 @@ fn conv3(cin: usize, cout: usize, stride: usize, vb: VarBuilder) -> Result<Conv3
     Conv3::new(cin, cout, stride, vb)
 }
 
+/// GroupNorm and the SiLU after it, in one pass ([`crate::fast::group_norm`])
+/// on f32; candle's `GroupNorm` is the reference and the fallback.
+#[derive(Debug, Clone)]
+pub struct NormAct {
+    norm: GroupNorm,
+    groups: usize,
+    gamma: Vec<f32>,
+    beta: Vec<f32>,
+}
+
+impl NormAct {
+    pub fn new(groups: usize, c: usize, vb: VarBuilder) -> Result<Self> {
+        let norm = group_norm(groups, c, GN_EPS, vb.clone())?;
+        let gamma = vb.get(c, "weight")?.to_dtype(DType::F32)?.to_vec1::<f32>()?;
+        let beta = vb.get(c, "bias")?.to_dtype(DType::F32)?.to_vec1::<f32>()?;
+        Ok(NormAct { norm, groups, gamma, beta })
+    }
+
+    /// silu(GroupNorm(x)) on (b, c, h, w).
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, c, h, w) = x.dims4()?;
+        if x.dtype() != DType::F32 || c != self.gamma.len() {
+            return self.reference(x);
+        }
+        let xv = x.flatten_all()?.to_vec1::<f32>()?;
+        let mut out = vec![0f32; xv.len()];
+        for (xi, oi) in xv.chunks_exact(c * h * w).zip(out.chunks_exact_mut(c * h * w)) {
+            crate::fast::group_norm(xi, c, h * w, self.groups, &self.gamma, &self.beta, GN_EPS as f32, true, oi);
+        }
+        Tensor::from_vec(out, (b, c, h, w), x.device())
+    }
+
+    /// [`NormAct::forward`] in candle's ops.
+    pub fn reference(&self, x: &Tensor) -> Result<Tensor> {
+        self.norm.forward(x)?.silu()
+    }
+}
+
+/// A 1x1 convolution (a residual block's skip when the width changes) as
+/// one packed matrix product ([`crate::fast::conv1`]); candle's `Conv2d` is
+/// the reference and the fallback.
+#[derive(Debug, Clone)]
+pub struct Conv1 {
+    conv: Conv2d,
+    weight: Vec<f32>,
+    bias: Vec<f32>,
+}
+
+impl Conv1 {
+    pub fn new(cin: usize, cout: usize, vb: VarBuilder) -> Result<Self> {
+        let conv = conv2d(cin, cout, 1, Default::default(), vb)?;
+        let weight = conv.weight().to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+        let bias = match conv.bias() {
+            Some(b) => b.to_dtype(DType::F32)?.to_vec1::<f32>()?,
+            None => vec![0.0; cout],
+        };
+        Ok(Conv1 { conv, weight, bias })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, cin, h, w) = x.dims4()?;
+        let cout = self.bias.len();
+        if x.dtype() != DType::F32 || cin * cout != self.weight.len() {
+            return self.conv.forward(x);
+        }
+        let xv = x.flatten_all()?.to_vec1::<f32>()?;
+        let mut out = vec![0f32; b * cout * h * w];
+        let mut packed = crate::fast::Packed::new(0, 0, |_, _| 0.0);
+        for (xi, oi) in xv.chunks_exact(cin * h * w).zip(out.chunks_exact_mut(cout * h * w)) {
+            crate::fast::conv1(xi, cin, h * w, &self.weight, &self.bias, oi, false, &mut packed);
+        }
+        Tensor::from_vec(out, (b, cout, h, w), x.device())
+    }
+
+    /// candle's convolution.
+    pub fn reference(&self, x: &Tensor) -> Result<Tensor> {
+        self.conv.forward(x)
+    }
+}
+
 #[derive(Debug, Clone)]
 pub struct ResBlock {
-    norm1: GroupNorm,
+    norm1: NormAct,
     conv1: Conv3,
     time: Linear,
-    norm2: GroupNorm,
+    norm2: NormAct,
     conv2: Conv3,
-    skip: Option<Conv2d>,
+    skip: Option<Conv1>,
 }
 
 impl ResBlock {
     pub fn new(cin: usize, cout: usize, time_dim: usize, groups: usize, vb: VarBuilder) -> Result<Self> {
         Ok(ResBlock {
-            norm1: group_norm(groups, cin, GN_EPS, vb.pp("norm1"))?,
+            norm1: NormAct::new(groups, cin, vb.pp("norm1"))?,
             conv1: conv3(cin, cout, 1, vb.pp("conv1"))?,
             time: linear(time_dim, cout, vb.pp("time"))?,
-            norm2: group_norm(groups, cout, GN_EPS, vb.pp("norm2"))?,
+            norm2: NormAct::new(groups, cout, vb.pp("norm2"))?,
             conv2: conv3(cout, cout, 1, vb.pp("conv2"))?,
-            skip: if cin != cout { Some(conv2d(cin, cout, 1, Default::default(), vb.pp("skip"))?) } else { None },
+            skip: if cin != cout { Some(Conv1::new(cin, cout, vb.pp("skip"))?) } else { None },
         })
     }
 
+    /// skip(x) + conv2(silu(norm2(conv1(silu(norm1 x)) + time(temb)))): the
+    /// norms with their SiLU, the timestep's bias and the residual fused.
     pub fn forward(&self, x: &Tensor, temb: &Tensor) -> Result<Tensor> {
+        let t = self.time.forward(temb)?;
+        let fuse = |extra_bias, residual| crate::nn::Fuse { silu: false, extra_bias, residual };
+        let h = self.conv1.forward_fused(&self.norm1.forward(x)?, false, fuse(Some(&t), None))?;
+        let skip = match &self.skip {
+            Some(s) => s.forward(x)?,
+            None => x.clone(),
+        };
+        self.conv2.forward_fused(&self.norm2.forward(&h)?, false, fuse(None, Some(&skip)))
+    }
+
+    /// [`ResBlock::forward`] in candle's ops.
+    pub fn forward_reference(&self, x: &Tensor, temb: &Tensor) -> Result<Tensor> {
         let t = self.time.forward(temb)?.unsqueeze(2)?.unsqueeze(3)?;
-        let h = self.conv1.forward(&self.norm1.forward(x)?.silu()?)?.broadcast_add(&t)?;
-        let h = self.conv2.forward(&self.norm2.forward(&h)?.silu()?)?;
+        let h = self.conv1.reference(&self.norm1.reference(x)?)?.broadcast_add(&t)?;
+        let h = self.conv2.reference(&self.norm2.reference(&h)?)?;
         match &self.skip {
-            Some(s) => s.forward(x)? + h,
+            Some(s) => s.reference(x)? + h,
             None => x + h,
         }
     }
@@ -262,7 +356,7 @@ pub struct Unet {
     up1_attn: TransformerBlock,
     upsample: Conv3,
     up0: ResBlock,
-    norm_out: GroupNorm,
+    norm_out: NormAct,
     conv_out: Conv3,
     pub cfg: UnetConfig,
 }
@@ -288,7 +382,7 @@ impl Unet {
             up1_attn: tb(c2, "up1_attn")?,
             upsample: conv3(c2, c, 1, vb.pp("upsample"))?,
             up0: ResBlock::new(2 * c, c, td, g, vb.pp("up0"))?,
-            norm_out: group_norm(g, c, GN_EPS, vb.pp("norm_out"))?,
+            norm_out: NormAct::new(g, c, vb.pp("norm_out"))?,
             conv_out: conv3(c, cfg.latent_channels, 1, vb.pp("conv_out"))?,
             cfg: cfg.clone(),
         })
@@ -328,6 +422,6 @@ impl Unet {
         let u1 = self.up1_attn.forward(&self.up1.forward(&Tensor::cat(&[&m, &h1], 1)?, &temb)?, cond)?;
         let u0 = self.upsample.forward_upsampled(&u1)?; // nearest 2x, fused into the convolution
         let u0 = self.up0.forward(&Tensor::cat(&[&u0, &h0], 1)?, &temb)?;
-        Ok(self.conv_out.forward(&self.norm_out.forward(&u0)?.silu()?)?)
+        Ok(self.conv_out.forward(&self.norm_out.forward(&u0)?)?)
     }
 }

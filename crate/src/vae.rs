@@ -23,7 +23,10 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::nn::Conv3;
+use crate::nn::{Conv3, Fuse};
+
+/// SiLU on a convolution's input, fused into its packing.
+const SILU: Fuse<'static> = Fuse { silu: true, extra_bias: None, residual: None };
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result as EgoResult};
@@ -96,7 +99,9 @@ impl ResBlock {
 
 impl Module for ResBlock {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        x + self.conv2.forward(&self.conv1.forward(&x.silu()?)?.silu()?)?
+        // each SiLU fused into the next convolution's packing, the residual into its output
+        let silu = |residual| Fuse { silu: true, extra_bias: None, residual };
+        self.conv2.forward_fused(&self.conv1.forward_fused(x, false, silu(None))?, false, silu(Some(x)))
     }
 }
 
@@ -130,9 +135,9 @@ impl Encoder {
     /// (b, 3, S, S) in [0, 1] -> (mean, logvar), each (b, C, S/4, S/4).
     pub fn forward(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
         let h = self.block0.forward(&self.conv_in.forward(&x.affine(2.0, -1.0)?)?)?;
-        let h = self.block1.forward(&self.down1.forward(&h.silu()?)?)?;
-        let h = self.block2.forward(&self.down2.forward(&h.silu()?)?)?;
-        let out = self.conv_out.forward(&h.silu()?)?;
+        let h = self.block1.forward(&self.down1.forward_fused(&h, false, SILU)?)?;
+        let h = self.block2.forward(&self.down2.forward_fused(&h, false, SILU)?)?;
+        let out = self.conv_out.forward_fused(&h, false, SILU)?;
         let c = out.dim(1)? / 2;
         Ok((out.narrow(1, 0, c)?, out.narrow(1, c, c)?.clamp(-30.0, 20.0)?))
     }
@@ -192,10 +197,12 @@ impl Decoder {
         };
         // SiLU, then each upsampling fused into the next convolution's input packing
         let h = self.block0.forward(&self.conv_in.forward(&input)?)?;
-        let h = self.block1.forward(&self.up1.forward_upsampled(&h.silu()?)?)?;
+        let h = self.block1.forward(&self.up1.forward_fused(&h, true, SILU)?)?;
         let y = match &self.full {
-            Some((up2, block2)) => self.conv_out.forward(&block2.forward(&up2.forward_upsampled(&h.silu()?)?)?.silu()?)?,
-            None => candle_nn::ops::pixel_shuffle(&self.conv_out.forward(&h.silu()?)?, 2)?,
+            Some((up2, block2)) => {
+                self.conv_out.forward_fused(&block2.forward(&up2.forward_fused(&h, true, SILU)?)?, false, SILU)?
+            }
+            None => candle_nn::ops::pixel_shuffle(&self.conv_out.forward_fused(&h, false, SILU)?, 2)?,
         };
         let unit = |y: &Tensor| (y.clamp(-1.0, 1.0)? + 1.0)? * 0.5;
         match &self.mask {

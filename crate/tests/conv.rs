@@ -1,6 +1,7 @@
-//! The 3x3 convolution's fast path (`egopm::nn::Conv3`, stride 1: one
-//! matmul over a row-copied im2col matrix) against candle's convolution on
-//! the same weights: batches, odd and one-pixel sizes, stride 2.
+//! The 3x3 convolution's fast path (`egopm::nn::Conv3`: one packed matmul
+//! over the im2col matrix) against candle's convolution on the same
+//! weights: batches, odd and one-pixel sizes, stride 2, the fused
+//! upsampling, SiLU, extra bias and residual.
 
 mod common;
 
@@ -9,7 +10,7 @@ use std::collections::HashMap;
 use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::VarBuilder;
 use common::max_abs_diff;
-use egopm::nn::Conv3;
+use egopm::nn::{Conv3, Fuse};
 
 fn conv(cin: usize, cout: usize, stride: usize, seed: u64) -> Conv3 {
     let dev = Device::Cpu;
@@ -47,12 +48,36 @@ fn the_fused_upsampling_matches_upsampling_first() {
 }
 
 #[test]
-fn stride_two_is_candles() {
-    let c = conv(4, 6, 2, 7);
-    let x = Tensor::randn(0f32, 1f32, (1, 4, 8, 8), &Device::Cpu).unwrap();
-    let y = c.forward(&x).unwrap();
-    assert_eq!(y.dims(), [1, 6, 4, 4]);
-    assert_eq!(max_abs_diff(&y, &c.reference(&x).unwrap()), 0.0);
+fn stride_two_matches_candles_convolution() {
+    for (n, cin, cout, h, w) in [(1, 4, 6, 8, 8), (1, 24, 24, 16, 16), (2, 3, 5, 7, 9), (1, 2, 3, 1, 1), (1, 5, 4, 2, 3)] {
+        let c = conv(cin, cout, 2, (cin * 13 + h) as u64);
+        let x = Tensor::randn(0f32, 1f32, (n, cin, h, w), &Device::Cpu).unwrap();
+        let (fast, reference) = (c.forward(&x).unwrap(), c.reference(&x).unwrap());
+        assert_eq!(fast.dims(), reference.dims(), "{n}x{cin}x{h}x{w} stride 2");
+        let d = max_abs_diff(&fast, &reference);
+        assert!(d < 1e-4, "{n}x{cin}x{h}x{w} stride 2 -> {cout}: {d}");
+    }
+}
+
+#[test]
+fn the_fused_silu_bias_and_residual_match_candles_ops() {
+    for (stride, up, (n, cin, cout, h, w)) in [(1, false, (2, 6, 8, 9, 7)), (1, true, (1, 4, 5, 4, 3)), (2, false, (2, 5, 3, 8, 5))] {
+        let c = conv(cin, cout, stride, (cin * 31 + h) as u64);
+        let x = Tensor::randn(0f32, 1f32, (n, cin, h, w), &Device::Cpu).unwrap();
+        let extra = Tensor::randn(0f32, 1f32, (n, cout), &Device::Cpu).unwrap();
+        let xs = x.silu().unwrap();
+        let xs = if up { xs.upsample_nearest2d(2 * h, 2 * w).unwrap() } else { xs };
+        let plain = c.reference(&xs).unwrap();
+        let residual = Tensor::randn(0f32, 1f32, plain.dims(), &Device::Cpu).unwrap();
+        let want = (plain.broadcast_add(&extra.unsqueeze(2).unwrap().unsqueeze(3).unwrap()).unwrap() + &residual).unwrap();
+        let fuse = Fuse { silu: true, extra_bias: Some(&extra), residual: Some(&residual) };
+        let got = c.forward_fused(&x, up, fuse).unwrap();
+        let d = max_abs_diff(&got, &want);
+        assert!(d < 1e-4, "stride {stride}, upsampled {up}, {n}x{cin}x{h}x{w}: {d}");
+        let bad = Tensor::zeros((n, cout + 1), DType::F32, &Device::Cpu).unwrap();
+        assert!(c.forward_fused(&x, up, Fuse { extra_bias: Some(&bad), ..Fuse::default() }).is_err());
+        assert!(c.forward_fused(&x, up, Fuse { residual: Some(&bad), ..Fuse::default() }).is_err());
+    }
 }
 
 #[test]

@@ -4,27 +4,16 @@
 //! to 70 positions, causal or not, batches; and the packed matrix product
 //! against a naive one with strides and accumulation.
 
+mod common;
+
 use std::collections::HashMap;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
+use common::rand;
 use egopm::fast::{gemm, Packed};
 use egopm::nn::Blocks;
 
-fn rand(shape: &[usize], seed: u64) -> Tensor {
-    // a fixed generator, so a failure reproduces
-    let n: usize = shape.iter().product();
-    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-    let v: Vec<f32> = (0..n)
-        .map(|_| {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-        })
-        .collect();
-    Tensor::from_vec(v, shape, &Device::Cpu).unwrap()
-}
 
 fn blocks(n: usize, width: usize, heads: usize, ratio: usize) -> Blocks {
     let mut t = HashMap::new();
@@ -135,4 +124,38 @@ fn unet_transformer_blocks_match_candle() {
         let bad = rand(&[1, 3, 17], 8); // a condition of the wrong width
         assert!(tb.forward(&rand(&[1, c, hw, hw], 9), &bad).is_err());
     }
+}
+
+#[test]
+fn q8_weights_take_the_int8_path_for_one_row_and_match() {
+    use candle_core::quantized::{GgmlDType, QTensor};
+    use candle_core::Module;
+    use egopm::fast::Dense;
+    for (d_out, d_in) in [(1, 32), (37, 64), (200, 192)] {
+        let w = rand(&[d_out, d_in], (d_out + d_in) as u64);
+        // what a quantized file's weights are after loading: Q8_0 blocks dequantized
+        let wq = QTensor::quantize(&w, GgmlDType::Q8_0).unwrap().dequantize(&Device::Cpu).unwrap();
+        let b = rand(&[d_out], 5);
+        let x = rand(&[d_in], 6);
+        for (weights, q8) in [(&wq, true), (&w, false)] {
+            let lin = candle_nn::Linear::new(weights.clone(), Some(b.clone()));
+            let dense = Dense::new(&lin).unwrap();
+            assert_eq!(dense.is_q8(), q8, "{d_out}x{d_in}: Q8_0 weights are found exactly, f32 ones are not");
+            let want: Vec<f32> = lin.forward(&x.unsqueeze(0).unwrap()).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+            let xv: Vec<f32> = x.to_vec1().unwrap();
+            for add in [false, true] {
+                let mut out = vec![1.0f32; d_out];
+                dense.forward(&xv, 1, &mut out, add);
+                for (j, (g, w)) in out.iter().zip(&want).enumerate() {
+                    let w = w + if add { 1.0 } else { 0.0 };
+                    assert!((g - w).abs() < 1e-4, "{d_out}x{d_in} add {add}, q8 {q8}, column {j}: {g} vs {w}");
+                }
+            }
+        }
+    }
+    // not a multiple of 32 along the input: the f32 path
+    let w = rand(&[4, 48], 9);
+    let wq = QTensor::quantize(&rand(&[4, 64], 9), GgmlDType::Q8_0).unwrap().dequantize(&Device::Cpu).unwrap();
+    assert!(!Dense::new(&candle_nn::Linear::new(w, None)).unwrap().is_q8());
+    assert!(Dense::new(&candle_nn::Linear::new(wq, None)).unwrap().is_q8());
 }

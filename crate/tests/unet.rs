@@ -53,3 +53,30 @@ fn box_maps_match_pytorch() {
     assert_eq!(box_map(None, 4, 2), vec![0.0; 16]);
     assert_eq!(box_map(Some(&[f32::NAN; 15]), 4, 2), vec![0.0; 16], "NaN presence paints nothing");
 }
+
+fn random_vb(shapes: &[(&str, Vec<usize>)], seed: u64) -> candle_nn::VarBuilder<'static> {
+    let t = shapes.iter().enumerate().map(|(i, (n, s))| (n.to_string(), (common::rand(s, seed + i as u64) * 0.5).unwrap()));
+    candle_nn::VarBuilder::from_tensors(t.collect(), DType::F32, &Device::Cpu)
+}
+
+#[test]
+fn fused_residual_blocks_match_candles_ops() {
+    use egopm::unet::ResBlock;
+    // (cin, cout, groups, size, batch): with and without the 1x1 skip, odd sizes
+    for (cin, cout, g, s, b) in [(8, 8, 4, 6, 1), (6, 12, 3, 5, 2), (24, 12, 4, 1, 1)] {
+        let td = 10;
+        let shapes = vec![
+            ("norm1.weight", vec![cin]), ("norm1.bias", vec![cin]), ("conv1.weight", vec![cout, cin, 3, 3]),
+            ("conv1.bias", vec![cout]), ("time.weight", vec![cout, td]), ("time.bias", vec![cout]),
+            ("norm2.weight", vec![cout]), ("norm2.bias", vec![cout]), ("conv2.weight", vec![cout, cout, 3, 3]),
+            ("conv2.bias", vec![cout]), ("skip.weight", vec![cout, cin, 1, 1]), ("skip.bias", vec![cout]),
+        ];
+        let r = ResBlock::new(cin, cout, td, g, random_vb(&shapes, (cin * 100 + cout) as u64)).unwrap();
+        let x = ((common::rand(&[b, cin, s, s], 7) * 2.0).unwrap() + 0.5).unwrap();
+        let temb = common::rand(&[b, td], 8);
+        let (fast, reference) = (r.forward(&x, &temb).unwrap(), r.forward_reference(&x, &temb).unwrap());
+        assert_eq!(fast.dims(), [b, cout, s, s]);
+        let d = max_abs_diff(&fast, &reference);
+        assert!(d < 1e-4, "{cin} -> {cout}, {g} groups, {s}x{s}, batch {b}: {d}");
+    }
+}
