@@ -4,17 +4,23 @@
 //! transformer block ([`crate::nn::Block`]: Φ_V, ψ, the Stage I prefix, the
 //! conditioner's self-attention, and through [`crate::decode::TokenDecoder`]
 //! one narration token at a time), the UNet's transformer block
-//! ([`CrossLayer`]), and the 3x3 convolution ([`conv3`], for
-//! [`crate::nn::Conv3`]). All of it is one packed, register-tiled matrix
-//! product ([`gemm`]: AVX2 and FMA picked at run time natively; plain loops
+//! ([`CrossLayer`]), the 3x3 convolution ([`conv3`], for [`crate::nn::Conv3`]:
+//! stride 1 or 2, a fused 2x upsampling, SiLU on its input, an extra bias and
+//! a residual), the 1x1 convolution ([`conv1`]) and GroupNorm with its SiLU
+//! ([`group_norm`]). All of it is one packed, register-tiled matrix product
+//! ([`gemm`]: AVX2 and FMA picked at run time natively; plain loops
 //! elsewhere, which the compiler vectorizes for wasm's `simd128`) and a few
-//! passes over the rows, with a branch-free `exp` for SiLU and softmax.
+//! passes over the rows, with a branch-free `exp` for SiLU and softmax. A
+//! one-row product over weights that were Q8_0 (a quantized file's) reads
+//! them as their int8 blocks instead (AVX2; [`Dense`]): a token of narration
+//! reads every weight once, and in f32 they do not fit this machine's L2.
 //!
 //! The same weights as the candle modules (packed once at load), the same
-//! math to float rounding: `crate/tests/fast.rs`, `conv.rs` and `cca.rs`
-//! compare every path with candle's reference on odd sizes, and the models'
-//! parity tests compare the results with PyTorch. Measured in
-//! docs/RESULTS.md ("The shorter prefix, the plain-loop kernels…").
+//! math to float rounding: `crate/tests/fast.rs`, `conv.rs`, `unet.rs` and
+//! `cca.rs` compare every path with candle's reference on odd sizes, and the
+//! models' parity tests compare the results with PyTorch. Measured in
+//! docs/RESULTS.md ("The shorter prefix, the plain-loop kernels…" and "The
+//! int8 narration and the fused kernels").
 
 use candle_core::{Result, Tensor};
 use candle_nn::{LayerNorm, Linear};
