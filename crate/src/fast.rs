@@ -233,17 +233,17 @@ struct QPanels {
 
 #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 impl QPanels {
-    /// W (n, k) row-major, if every block of 32 along k is exactly q · d
+    /// W (n, k) as `get(col, row)` (W's row `col` is C's column), if every block of 32 along k is exactly q · d
     /// with |q| <= 127 and d = max|w| / 127 (weights that were Q8_0, as a
     /// quantized file's are after loading; candle rounds d to f16, and
     /// 127 · d is then exact in f32, so requantizing finds the same q and d).
     /// `None` for anything else (f32 weights, k not a multiple of 32).
-    fn exact(w: &[f32], n: usize, k: usize) -> Option<Self> {
+    fn exact(n: usize, k: usize, get: impl Fn(usize, usize) -> f32) -> Option<Self> {
         #[cfg(target_arch = "x86_64")]
         let avx2 = std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
         #[cfg(not(target_arch = "x86_64"))]
         let avx2 = false;
-        if !avx2 || k == 0 || k % QK != 0 || w.len() != n * k {
+        if !avx2 || k == 0 || k % QK != 0 {
             return None;
         }
         let (panels, kbs) = (n.div_ceil(NR), k / QK);
@@ -251,7 +251,7 @@ impl QPanels {
         for j in 0..n {
             let (pi, jj) = (j / NR, j % NR);
             for kb in 0..kbs {
-                let blk = &w[j * k + kb * QK..][..QK];
+                let blk: [f32; QK] = std::array::from_fn(|kk| get(j, kb * QK + kk));
                 let d = blk.iter().fold(0f32, |m, v| m.max(v.abs())) / 127.0;
                 for (kk, &v) in blk.iter().enumerate() {
                     let q = if d == 0.0 { 0.0 } else { (v / d).round() };
@@ -313,11 +313,13 @@ unsafe fn gemv_q8(a: &[f32], b: &QPanels, bias: Option<&[f32]>, c: &mut [f32], a
 }
 
 /// `y = x W^T + b` of a candle [`Linear`], W packed; a W that was Q8_0 (a
-/// quantized file's) also as its int8 blocks, which one-row products read.
+/// quantized file's) also as its int8 blocks, which one-row products read,
+/// built at the first one (so the layers that only ever see many rows, Φ_V's
+/// and the UNet's, cost neither the memory nor the load time).
 #[derive(Debug, Clone)]
 pub struct Dense {
     w: Packed,
-    q: Option<QPanels>,
+    q: std::sync::OnceLock<Option<QPanels>>,
     b: Option<Vec<f32>>,
 }
 
@@ -326,13 +328,19 @@ impl Dense {
         let (d_out, d_in) = l.weight().dims2()?;
         let w = l.weight().flatten_all()?.to_vec1::<f32>()?;
         let b = l.bias().map(|b| b.to_vec1::<f32>()).transpose()?;
-        let q = QPanels::exact(&w, d_out, d_in);
-        Ok(Dense { w: Packed::new(d_in, d_out, |kk, j| w[j * d_in + kk]), q, b })
+        Ok(Dense { w: Packed::new(d_in, d_out, |kk, j| w[j * d_in + kk]), q: std::sync::OnceLock::new(), b })
+    }
+
+    /// The int8 blocks, found at the first call (`None`: not Q8_0 weights, or no AVX2).
+    fn q8(&self) -> Option<&QPanels> {
+        let (k, p) = (self.w.k, &self.w.p);
+        // Packed's panel order: W's row j, column kk at p[((j / NR) * k + kk) * NR + j % NR]
+        self.q.get_or_init(|| QPanels::exact(self.w.n, k, |j, kk| p[((j / NR) * k + kk) * NR + j % NR])).as_ref()
     }
 
     /// Whether one-row products read the weights as Q8_0 blocks.
     pub fn is_q8(&self) -> bool {
-        self.q.is_some()
+        self.q8().is_some()
     }
 
     pub fn d_in(&self) -> usize {
@@ -346,7 +354,7 @@ impl Dense {
     /// `m` rows of `x` (m, d_in) -> `out` (m, d_out), or added to it with `add`.
     pub fn forward(&self, x: &[f32], m: usize, out: &mut [f32], add: bool) {
         #[cfg(target_arch = "x86_64")]
-        if let (Some(q), 1) = (&self.q, m) {
+        if let Some(q) = if m == 1 { self.q8() } else { None } {
             assert!(x.len() >= q.k && out.len() >= q.n, "Dense: buffers too small");
             // SAFETY: a q exists only where the CPU has AVX2 and FMA (QPanels::exact); sizes checked.
             unsafe { gemv_q8(x, q, self.b.as_deref(), out, add) };
