@@ -100,8 +100,7 @@ impl ResBlock {
 impl Module for ResBlock {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         // each SiLU fused into the next convolution's packing, the residual into its output
-        let silu = |residual| Fuse { silu: true, extra_bias: None, residual };
-        self.conv2.forward_fused(&self.conv1.forward_fused(x, false, silu(None))?, false, silu(Some(x)))
+        self.conv2.forward_fused(&self.conv1.forward_fused(x, false, SILU)?, false, Fuse { residual: Some(x), ..SILU })
     }
 }
 
