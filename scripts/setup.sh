@@ -90,11 +90,16 @@ setup_web() {
   fi
 }
 
-# Builds pkg/ (the wasm package the page and the worker import).
+# Builds pkg/ (the wasm package the page and the worker import): without
+# the `native` feature, so the dataset reader and the evaluations are not in
+# it (checked: the dataset's format name must not appear in the module).
 build_wasm() {
   setup_web
-  say "building the wasm package into pkg/ (release, simd128)"
-  (cd "$ROOT" && wasm-pack --quiet build --release --target web --no-pack crate --out-dir ../pkg)
+  say "building the wasm package into pkg/ (release, simd128, no native feature)"
+  (cd "$ROOT" && wasm-pack --quiet build --release --target web --no-pack crate --out-dir ../pkg -- --no-default-features)
+  if grep -q "egopm-episodes" "$ROOT/pkg/egopm_bg.wasm"; then
+    say "pkg/egopm_bg.wasm holds the dataset reader: the native feature leaked into the wasm build"; exit 1
+  fi
 }
 
 setup_browser_tests() {

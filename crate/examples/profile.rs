@@ -10,8 +10,8 @@
 use std::time::Instant;
 
 use candle_core::{Device, IndexOp, Tensor};
-use egopm::stage1::{Sampling, StageOne, StateInput};
-use egopm::stage2::StageTwo;
+use egopm::model::stage1::{Sampling, StageOne, StateInput};
+use egopm::model::stage2::StageTwo;
 use egopm::{Error, Result};
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -37,13 +37,13 @@ fn main() -> Result<()> {
     };
     let s1 = StageOne::from_bytes(&read(f1)?, f1)?;
     let s2 = StageTwo::from_bytes(&read(f2)?, f2)?;
-    let tok = egopm::tokenizer::TextTokenizer::from_bytes(&read("assets/tokenizer.json")?)?;
+    let tok = egopm::model::tokenizer::TextTokenizer::from_bytes(&read("assets/tokenizer.json")?)?;
     let frame = |p: &str| -> Result<Vec<u8>> {
         Ok(image::load_from_memory(&read(p)?).map_err(|e| Error::Invalid(format!("{p}: {e}")))?.to_rgb8().into_raw())
     };
     let (v0, v1) = (frame("assets/examples/push-t0.png")?, frame("assets/examples/push-t1.png")?);
     let size = s1.cfg.clip.image_size;
-    let images = egopm::clip::frames_to_tensor(&[&v0, &v1], size)?;
+    let images = egopm::model::clip::frames_to_tensor(&[&v0, &v1], size)?;
     let prompt = "push the puck to the goal";
     let enc = tok.encode_prompt(prompt, s1.cfg.max_prompt_tokens)?;
     let text_ids = egopm::pipeline::text_ids(&s2, &tok, prompt)?;

@@ -3,33 +3,33 @@
 //! Given two past frames of a first-person or robot scene, a text prompt and
 //! the past hand boxes, Ego-PM predicts the next hand boxes, a narration of
 //! the next action and the next frames (paper: `shared/seed/ego-pm-paper.tex`).
-//! This crate holds the data pipeline ([`data`]), drawing ([`draw`]) and,
-//! as they land, the Stage I and Stage II models; the same code runs natively
-//! (CLI, evaluation, tests) and in WebAssembly.
+//! The same code runs natively (CLI, evaluation, tests) and in WebAssembly.
+//!
+//! - [`model`]: the networks of the paper's Figure 2 (Stage I, Stage II,
+//!   the encoders), built of [`model::layers`] over [`kernels`];
+//! - [`diffusion`]: the noise schedule and its steps, no network inside;
+//! - [`pipeline`]: Algorithm 1 at inference, the one prediction loop that
+//!   the CLI, the browser worker, the benchmark and the evaluation drive;
+//! - [`io`]: weight files, safetensors, frames; [`render`]: the viewer;
+//!   [`web`]: the worker's session and the wasm bindings;
+//! - with the `native` feature (on by default, off in the wasm build): the
+//!   dataset reader ([`data`]) and the evaluations ([`eval`]).
 
 pub mod bench;
-pub mod blind;
-pub mod cca;
-pub mod clip;
-pub mod data;
-pub mod decode;
-pub mod draw;
+pub mod diffusion;
 pub mod error;
-pub mod eval;
-pub mod fast;
-pub mod frames;
-pub mod gpu;
-pub mod metrics;
-pub mod nn;
+pub mod geometry;
+pub mod io;
+pub mod kernels;
+pub mod model;
 pub mod pipeline;
-pub mod scene;
-pub mod scheduler;
-pub mod stage1;
-pub mod stage2;
-pub mod tokenizer;
-pub mod unet;
-pub mod vae;
-pub mod weights;
+pub mod render;
+pub mod rng;
 pub mod web;
+
+#[cfg(feature = "native")]
+pub mod data;
+#[cfg(feature = "native")]
+pub mod eval;
 
 pub use error::{Error, Result};

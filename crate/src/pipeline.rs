@@ -1,53 +1,261 @@
-//! The whole Ego-PM prediction, Algorithm 1 at inference: Stage I predicts
-//! the action and narration of t = 2, Stage II draws frame t = 2, Stage I
-//! predicts t = 3 from (t = 1, t̂ = 2) with the drawn frame, Stage II draws
-//! t = 3. Mirror: `train/pipeline.py` (whose doc comment lists Stage II's
-//! inputs). The loop lives here, not in the networks; `on_step` sees every
-//! denoising step's predicted clean latent, decoded, so a viewer can stream it.
+//! The whole Ego-PM prediction, Algorithm 1 at inference, written once:
+//! Stage I predicts the action and narration of t = 2, Stage II draws frame
+//! t = 2 by denoising its latent, Stage I predicts t = 3 from (t = 1,
+//! t̂ = 2) with the drawn frame, Stage II draws t = 3. Without Stage II,
+//! t̂ = 2 enters the second step as a `[MASK]` frame with its predicted action
+//! (Stage I's CoSMo rollout). Mirror: `train/pipeline.py` (whose doc comment
+//! lists Stage II's inputs).
+//!
+//! [`Pipeline`] owns the models; [`Pipeline::start`] turns a [`Request`] into
+//! a [`Run`], a state machine whose [`Run::next`] does one unit of work
+//! (Stage I for a frame, one denoising step, one decode) and says what it
+//! did as an [`Event`] with its time, so a caller can stream every step and
+//! stop between any two (the browser worker yields to its message loop
+//! there, which is how a cancel gets through). The CLI, the worker session,
+//! the benchmark and the evaluations all drive a `Run`; no other loop over
+//! Algorithm 1 or the denoising steps exists.
 
 use candle_core::{Device, Tensor};
 
+use crate::diffusion::{gaussian_noise, Scheduler};
 use crate::error::{Error, Result};
-use crate::stage1::{Action, ActionMode, StageOne, StateInput, StepOutput};
-use crate::stage2::StageTwo;
+use crate::geometry::BBox;
+use crate::model::clip::frames_to_tensor;
+use crate::model::stage1::{box_digits, Action, ActionMode, Prediction, Sampling, StageOne, StateInput, StatePrediction,
+                           StepOutput, ACTION_DIM, N_BOXES, TEXT_DIGITS};
+use crate::model::stage2::StageTwo;
+use crate::model::tokenizer::TextTokenizer;
 
-/// One denoising step, as the callback sees it.
-pub struct FrameStep<'a> {
-    /// 0 for t = 2, 1 for t = 3.
-    pub frame: usize,
-    /// Step index and diffusion timestep.
-    pub index: usize,
-    pub timestep: usize,
-    /// The predicted clean frame at this step, decoded: (1, 3, S, S) in [0, 1].
-    pub preview: &'a Tensor,
+/// Milliseconds on a monotonic clock (`performance.now()` in the browser).
+pub fn now_ms() -> f64 {
+    #[cfg(not(target_arch = "wasm32"))]
+    {
+        static START: std::sync::OnceLock<std::time::Instant> = std::sync::OnceLock::new();
+        START.get_or_init(std::time::Instant::now).elapsed().as_secs_f64() * 1e3
+    }
+    #[cfg(target_arch = "wasm32")]
+    {
+        use wasm_bindgen::{JsCast, JsValue};
+        js_sys::Reflect::get(&js_sys::global(), &JsValue::from_str("performance"))
+            .ok()
+            .and_then(|p| p.dyn_into::<web_sys::Performance>().ok())
+            .map(|p| p.now())
+            .unwrap_or_else(js_sys::Date::now)
+    }
 }
 
-/// Stage I's outputs and Stage II's frames for t = 2 and t = 3.
-pub struct FrameRollout {
-    pub steps: [StepOutput; 2],
-    /// (2, 3, S, S) in [0, 1].
-    pub frames: Tensor,
+/// Stage I, its tokenizer and (optionally) Stage II: one model.
+pub struct Pipeline {
+    pub stage1: StageOne,
+    pub tokenizer: TextTokenizer,
+    pub stage2: Option<StageTwo>,
 }
 
-/// What one [`FrameRun::next`] call did.
+/// One prediction to make.
 #[derive(Debug, Clone)]
-pub enum RunEvent {
-    /// Stage I predicted the action and narration of frame `frame`
-    /// (0: t = 2, 1: t = 3); [`FrameRun::outputs`] holds it.
-    Action { frame: usize },
-    /// One denoising step of frame `frame`: `index` of `total`, at diffusion
-    /// timestep `timestep`, with the predicted clean latent `x0` (1, C, s, s).
-    Step { frame: usize, index: usize, total: usize, timestep: usize, x0: Tensor },
-    /// Frame `frame` is drawn; [`FrameRun::frames`] holds it.
-    Frame { frame: usize },
+pub struct Request<'a> {
+    /// The two input frames, oldest first, (S, S, 3) RGB at the model's resolution.
+    pub frames: [&'a [u8]; 2],
+    /// Their hand boxes (normalized xyxy, up to two a frame), or none.
+    pub boxes: Option<[Vec<BBox>; 2]>,
+    pub prompt: &'a str,
+    /// Denoising steps (default: the Stage II file's).
+    pub steps: Option<usize>,
+    /// The starting noise's seed (and Stage I's, where it samples).
+    pub seed: u64,
+    /// How Stage I chooses narration tokens; a temperature needs Stage I alone.
+    pub sampling: Sampling,
+    /// Decode every step's predicted clean frame ([`Event::Step`]'s preview).
+    pub previews: bool,
+}
+
+impl<'a> Request<'a> {
+    /// Greedy narration, the file's steps, previews on.
+    pub fn new(frames: [&'a [u8]; 2], boxes: Option<[Vec<BBox>; 2]>, prompt: &'a str, seed: u64) -> Self {
+        Request { frames, boxes, prompt, steps: None, seed, sampling: Sampling::Greedy, previews: true }
+    }
+}
+
+impl Pipeline {
+    /// Checks that the parts are one model (the tokenizer, the frame size).
+    pub fn new(stage1: StageOne, tokenizer: TextTokenizer, stage2: Option<StageTwo>) -> Result<Self> {
+        stage1.check_tokenizer(&tokenizer)?;
+        if let Some(s2) = &stage2 {
+            if s2.cfg.vae.image_size != stage1.cfg.clip.image_size {
+                return Err(Error::Invalid(format!(
+                    "stage2 draws {}x{0} frames but stage1 reads {}x{1}: the two files are not one model",
+                    s2.cfg.vae.image_size, stage1.cfg.clip.image_size
+                )));
+            }
+        }
+        Ok(Pipeline { stage1, tokenizer, stage2 })
+    }
+
+    /// From the files' bytes; weights that name their tokenizer refuse another.
+    pub fn from_bytes(stage1: &[u8], tokenizer: &[u8], stage2: Option<&[u8]>) -> Result<Self> {
+        use crate::io::weights::WeightFile;
+        let wf1 = WeightFile::parse(stage1, "stage1", StageOne::KIND)?;
+        wf1.check_tokenizer(tokenizer, "stage1")?;
+        let s1 = StageOne::from_weights(&wf1, "stage1")?;
+        let tok = TextTokenizer::from_bytes(tokenizer)?;
+        let s2 = match stage2 {
+            Some(b) => {
+                let wf2 = WeightFile::parse(b, "stage2", StageTwo::KIND)?;
+                wf2.check_tokenizer(tokenizer, "stage2")?;
+                Some(StageTwo::from_weights(&wf2, "stage2")?)
+            }
+            None => None,
+        };
+        Pipeline::new(s1, tok, s2)
+    }
+
+    /// The frame edge both stages read and draw.
+    pub fn resolution(&self) -> u32 {
+        self.stage1.cfg.clip.image_size as u32
+    }
+
+    /// Starts a prediction: the prompt tokenized once (for Stage I and ψ),
+    /// the frames encoded, the noise drawn from the seed.
+    pub fn start(&self, req: &Request) -> Result<Run> {
+        let (s1, tok) = (&self.stage1, &self.tokenizer);
+        let enc = tok.encode_prompt(req.prompt, s1.cfg.max_prompt_tokens)?;
+        let size = s1.cfg.clip.image_size;
+        let images = frames_to_tensor(&req.frames, size)?;
+        let actions = req.boxes.clone().map(|[a, b]| [Action { boxes: a, robot_state: None }, Action { boxes: b, robot_state: None }]);
+        let stage2 = match &self.stage2 {
+            Some(s2) => {
+                if req.sampling != Sampling::Greedy {
+                    return Err(Error::Invalid("a narration temperature applies to Stage I alone; with Stage II the narration is greedy".into()));
+                }
+                let steps = req.steps.unwrap_or(s2.cfg.steps);
+                if !(1..=1000).contains(&steps) {
+                    return Err(Error::Invalid(format!("steps must be between 1 and 1000, got {steps}")));
+                }
+                let ls = s2.cfg.vae.latent_size();
+                Some(Denoising {
+                    text_ids: text_ids(s2, tok, req.prompt)?,
+                    noise: gaussian_noise(req.seed, (2, s2.cfg.vae.latent_channels, ls, ls))?,
+                    steps,
+                    strength: s2.cfg.strength,
+                    previews: req.previews,
+                })
+            }
+            None => None,
+        };
+        let spec = RunSpec { frames: Frames::Images(images), actions, first_masked: false, prompt_ids: enc.ids, stage2,
+                             sampling: req.sampling };
+        let mut run = Run::new(s1, self.stage2.as_ref(), spec)?;
+        run.prompt_truncated = enc.truncated;
+        Ok(run)
+    }
+
+    /// [`Run::next`] with this pipeline's models.
+    pub fn next(&self, run: &mut Run) -> Result<Option<Event>> {
+        run.next(&self.stage1, self.stage2.as_ref())
+    }
+
+    /// A finished run's readable prediction and frames.
+    pub fn finish(&self, run: Run) -> Result<FramePrediction> {
+        let size = self.resolution() as usize;
+        let truncated = run.prompt_truncated;
+        let r = run.finish()?;
+        let [o1, o2] = r.steps;
+        let states = vec![self.state(o1)?, self.state(o2)?];
+        let frames = r.frames.map(|f| -> Result<[Vec<u8>; 2]> {
+            Ok([tensor_to_rgb(&f.narrow(0, 0, 1)?)?, tensor_to_rgb(&f.narrow(0, 1, 1)?)?])
+        });
+        Ok(FramePrediction { prediction: Prediction { states, prompt_truncated: truncated }, frames: frames.transpose()?, size })
+    }
+
+    /// Stage I's readable prediction of one step.
+    pub fn state(&self, o: StepOutput) -> Result<StatePrediction> {
+        self.stage1.state_prediction(&self.tokenizer, o)
+    }
+
+    /// A whole prediction, run to its end; `on_step(frame, index, preview
+    /// RGB)` after every denoising step (with previews on).
+    pub fn predict(&self, req: &Request, mut on_step: impl FnMut(usize, usize, &[u8]) -> Result<()>) -> Result<FramePrediction> {
+        let mut run = self.start(req)?;
+        while let Some(ev) = self.next(&mut run)? {
+            if let Event::Step { frame, index, preview: Some(p), .. } = &ev {
+                on_step(*frame, *index, &tensor_to_rgb(p)?)?;
+            }
+        }
+        self.finish(run)
+    }
+}
+
+/// What the frames of a run are given as.
+pub enum Frames {
+    /// (2, 3, S, S) in [0, 1], oldest first.
+    Images(Tensor),
+    /// Stage I's pooled Φ_V features of t = 0 (`None`: a `[MASK]` frame) and
+    /// t = 1 (Stage I alone; an evaluation computes them once an episode).
+    Features([Option<Tensor>; 2]),
+}
+
+/// Stage II's part of a run.
+#[derive(Debug, Clone)]
+pub struct Denoising {
+    /// ψ's input ids of the prompt (1, L) ([`text_ids`]).
+    pub text_ids: Tensor,
+    /// (2, C, s, s): each frame's starting noise.
+    pub noise: Tensor,
+    pub steps: usize,
+    /// Image-to-image strength: the fraction of the schedule run from the noised z_n.
+    pub strength: f64,
+    /// Decode every step's predicted clean latent ([`Event::Step`]).
+    pub previews: bool,
+}
+
+/// A run's inputs below the request: tensors and ids.
+pub struct RunSpec {
+    pub frames: Frames,
+    /// The two input frames' actions, or `None` (no history).
+    pub actions: Option<[Action; 2]>,
+    /// t = 0 is the `[MASK]` state (no frame, no action).
+    pub first_masked: bool,
+    /// Stage I's prompt ids (already cut to its `max_prompt_tokens`).
+    pub prompt_ids: Vec<u32>,
+    /// With Stage II: how its frames are drawn.
+    pub stage2: Option<Denoising>,
+    pub sampling: Sampling,
+}
+
+/// What one [`Run::next`] did, with the milliseconds it took.
+#[derive(Debug, Clone)]
+pub enum Event {
+    /// Stage I predicted the action and narration of frame `frame` (0: t = 2,
+    /// 1: t = 3), with Stage II's conditions; [`Run::outputs`] holds it.
+    Action { frame: usize, ms: f64 },
+    /// One denoising step of frame `frame`, `index` of `total`, at diffusion
+    /// timestep `timestep`; with previews, the predicted clean frame decoded
+    /// ((1, 3, S, S) in [0, 1]; [`tensor_to_rgb`] makes it bytes) and the
+    /// milliseconds its decode took.
+    Step { frame: usize, index: usize, total: usize, timestep: usize, ms: f64, preview: Option<Tensor>, decode_ms: f64 },
+    /// Frame `frame` is drawn (its decode unless the last preview was it,
+    /// and Φ_V of it for the next Stage I); [`Run::frames`] holds it.
+    Frame { frame: usize, ms: f64 },
+}
+
+/// Milliseconds a run spent, by stage.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct RunTimes {
+    /// Φ_V of the input frames, ψ, the first latent.
+    pub input: f64,
+    /// Stage I for both frames, with Stage II's conditions and Φ_V of the drawn t = 2.
+    pub stage1: f64,
+    /// Every denoising step (UNet and scheduler).
+    pub denoise: f64,
+    /// Decoding latents to images: the previews and the frames.
+    pub decode: f64,
 }
 
 struct Denoise {
-    sched: crate::scheduler::Scheduler,
+    sched: Scheduler,
     ts: Vec<usize>,
     i: usize,
     x: Tensor,
-    z_last: Tensor,
     cond: Tensor,
     maps: Option<Tensor>,
 }
@@ -59,19 +267,10 @@ enum Phase {
     Done,
 }
 
-/// Algorithm 1 at inference as a state machine: each [`FrameRun::next`]
-/// does one unit of work (Stage I for a frame, one denoising step, one
-/// decode), so a caller can stream every step and stop between any two
-/// (the browser worker yields to its message loop there, which is how a
-/// cancel gets through). [`rollout_frames`] drives it to the end.
-pub struct FrameRun {
-    prompt_ids: Vec<u32>,
+/// Stage II's state between frames.
+struct Drawing {
+    spec: Denoising,
     psi: Tensor,
-    noise: Tensor,
-    steps: usize,
-    strength: f64,
-    state_feats: [Option<Tensor>; 2],
-    acts: [Option<[f32; crate::stage1::ACTION_DIM]>; 2],
     zeros: Tensor,
     /// z_n: E(v_1) for t = 2 (encoded once, with the input), then t = 2's
     /// sampled latent itself for t = 3 (no decode-encode round trip).
@@ -79,67 +278,85 @@ pub struct FrameRun {
     /// The frame before the one being drawn (v_1, then the drawn t = 2): a
     /// composite decoder lays its frame over it.
     last_image: Tensor,
-    frame: usize,
-    phase: Phase,
-    outs: Vec<StepOutput>,
     frames: Vec<Tensor>,
-    steer: Option<[f32; 2]>,
     /// The last step's preview, which is the frame itself (DDIM's last step
     /// returns x0), kept so the frame is not decoded twice.
     last_preview: Option<Tensor>,
 }
 
-impl FrameRun {
-    /// Starts a run; the arguments are those of [`rollout_frames`].
-    #[allow(clippy::too_many_arguments)]
-    pub fn new(
-        s1: &StageOne,
-        s2: &StageTwo,
-        images: &Tensor,
-        actions: Option<[Action; 2]>,
-        first_masked: bool,
-        prompt_ids: &[u32],
-        text_ids: &Tensor,
-        noise: &Tensor,
-        steps: usize,
-        strength: f64,
-    ) -> Result<Self> {
+/// Algorithm 1 as a state machine (see the module docs).
+pub struct Run {
+    prompt_ids: Vec<u32>,
+    sampling: Sampling,
+    /// The two states Stage I reads next: features, action vectors, digits.
+    feats: [Option<Tensor>; 2],
+    acts: [Option<[f32; ACTION_DIM]>; 2],
+    digits: [Option<[u32; TEXT_DIGITS]>; 2],
+    frame: usize,
+    phase: Phase,
+    outs: Vec<StepOutput>,
+    drawing: Option<Drawing>,
+    steer: Option<[f32; 2]>,
+    times: RunTimes,
+    prompt_truncated: bool,
+}
+
+impl Run {
+    /// Starts a run of `s1` and, with `spec.stage2`, `s2` (which must then be given).
+    pub fn new(s1: &StageOne, s2: Option<&StageTwo>, spec: RunSpec) -> Result<Self> {
+        let t0 = now_ms();
         let c = &s1.cfg;
-        if c.states != 2 || c.action_mode != ActionMode::Embedding {
+        let RunSpec { frames, actions, first_masked, prompt_ids, stage2, sampling } = spec;
+        let s2 = match (&stage2, s2) {
+            (Some(_), Some(s2)) => Some(s2),
+            (Some(_), None) => return Err(Error::Invalid("a run that draws frames needs the Stage II model".into())),
+            (None, _) => None,
+        };
+        if s2.is_some() && (c.states != 2 || c.action_mode != ActionMode::Embedding) {
             return Err(Error::Invalid("frame prediction needs the CoSMo Stage I with action embeddings".into()));
         }
-        if steps == 0 {
-            return Err(Error::Invalid("the number of denoising steps must be at least 1".into()));
+        if let Some(a) = &actions {
+            a[0].validate()?;
+            a[1].validate()?;
         }
-        // (2, K, Cv) at the conditioner's pooling, which Stage I pools again if it reads fewer tokens
-        let feats = s1.features_at(images, s2.cfg.cond.vision_pool)?;
-        let psi = s2.text.forward(text_ids)?.squeeze(0)?;
         let acts = match &actions {
-            Some(a) => {
-                a[0].validate()?;
-                a[1].validate()?;
-                [(!first_masked).then(|| a[0].vector(c)), Some(a[1].vector(c))]
-            }
+            Some(a) => [(!first_masked).then(|| a[0].vector(c)), Some(a[1].vector(c))],
             None => [None, None],
         };
-        Ok(FrameRun {
-            prompt_ids: prompt_ids.to_vec(),
-            psi,
-            noise: noise.clone(),
-            steps,
-            strength,
-            state_feats: [(!first_masked).then(|| feats.get(0)).transpose()?, Some(feats.get(1)?)],
-            acts,
-            zeros: feats.get(1)?.zeros_like()?,
-            z_last: s2.vae.encode(&images.narrow(0, 1, 1)?)?,
-            last_image: images.narrow(0, 1, 1)?,
-            frame: 0,
-            phase: Phase::Stage1,
-            outs: Vec::new(),
-            frames: Vec::new(),
-            steer: None,
-            last_preview: None,
-        })
+        let digits = match &actions {
+            Some(a) => [a[0].boxes.first().map(box_digits), a[1].boxes.first().map(box_digits)],
+            None => [None, None],
+        };
+        let (feats, drawing) = match (frames, s2, stage2) {
+            (Frames::Images(images), Some(s2), Some(spec)) => {
+                if spec.steps == 0 {
+                    return Err(Error::Invalid("the number of denoising steps must be at least 1".into()));
+                }
+                // (2, K, Cv) at the conditioner's pooling, which Stage I pools again if it reads fewer tokens
+                let f = s1.features_at(&images, s2.cfg.cond.vision_pool)?;
+                let last_image = images.narrow(0, 1, 1)?;
+                let drawing = Drawing {
+                    psi: s2.text.forward(&spec.text_ids)?.squeeze(0)?,
+                    zeros: f.get(1)?.zeros_like()?,
+                    z_last: s2.vae.encode(&last_image)?,
+                    last_image,
+                    frames: Vec::new(),
+                    last_preview: None,
+                    spec,
+                };
+                ([(!first_masked).then(|| f.get(0)).transpose()?, Some(f.get(1)?)], Some(drawing))
+            }
+            (Frames::Images(images), None, None) => {
+                let f = s1.features(&images)?;
+                ([(!first_masked).then(|| f.get(0)).transpose()?, Some(f.get(1)?)], None)
+            }
+            (Frames::Features([f0, f1]), None, None) => ([f0.filter(|_| !first_masked), f1], None),
+            (Frames::Features(_), _, _) => return Err(Error::Invalid("drawing frames needs the input frames, not their features".into())),
+            _ => unreachable!("stage2 and its model are both given or both absent"),
+        };
+        let times = RunTimes { input: now_ms() - t0, ..RunTimes::default() };
+        Ok(Run { prompt_ids, sampling, feats, acts, digits, frame: 0, phase: Phase::Stage1, outs: Vec::new(), drawing, steer: None,
+                 times, prompt_truncated: false })
     }
 
     /// Moves Stage I's predicted boxes of t = 2 by `(dx, dy)` (normalized,
@@ -149,9 +366,9 @@ impl FrameRun {
         self.steer = Some(shift);
     }
 
-    /// Denoising steps per frame.
-    pub fn steps_per_frame(&self, s2: &StageTwo) -> usize {
-        s2.scheduler_steps(self.steps, self.strength)
+    /// Denoising steps per frame (0 without Stage II).
+    pub fn steps_per_frame(&self) -> usize {
+        self.drawing.as_ref().map_or(0, |d| scheduler_steps(d.spec.steps, d.spec.strength))
     }
 
     /// Stage I's outputs so far (t = 2, then t = 3).
@@ -161,159 +378,163 @@ impl FrameRun {
 
     /// The frames drawn so far, each (1, 3, S, S) in [0, 1].
     pub fn frames(&self) -> &[Tensor] {
-        &self.frames
+        self.drawing.as_ref().map_or(&[], |d| &d.frames)
     }
 
-    /// A step's predicted clean latent decoded to an image (1, 3, S, S): what
-    /// a viewer streams. After the last step of a frame this is the frame,
-    /// and the run reuses it instead of decoding it again.
-    pub fn preview(&mut self, s2: &StageTwo, x0: &Tensor) -> Result<Tensor> {
-        // a composite decoder draws over the frame before and reads the latents' change since it
-        let img = s2.vae.decode_over(x0, Some((&self.last_image, &self.z_last)))?;
-        if matches!(self.phase, Phase::Decode(_)) {
-            self.last_preview = Some(img.clone());
-        }
-        Ok(img)
+    /// Milliseconds spent so far, by stage.
+    pub fn times(&self) -> RunTimes {
+        self.times
     }
 
-    /// Does the next unit of work; `None` once both frames are drawn.
-    pub fn next(&mut self, s1: &StageOne, s2: &StageTwo) -> Result<Option<RunEvent>> {
+    /// The prompt was longer than Stage I reads and was cut.
+    pub fn prompt_truncated(&self) -> bool {
+        self.prompt_truncated
+    }
+
+    /// The two states Stage I reads now, as many as it reads (the last one for the no-CoSMo ablation).
+    fn states(&self, s1: &StageOne) -> Vec<StateInput> {
+        let all: Vec<StateInput> = (0..2)
+            .map(|s| StateInput { features: self.feats[s].clone(), action: self.acts[s], digits: self.digits[s] })
+            .collect();
+        all[2 - s1.cfg.states.min(2)..].to_vec()
+    }
+
+    /// Does the next unit of work; `None` once both frames are predicted.
+    pub fn next(&mut self, s1: &StageOne, s2: Option<&StageTwo>) -> Result<Option<Event>> {
         let f = self.frame;
+        let t0 = now_ms();
+        let ms = || now_ms() - t0;
         match std::mem::replace(&mut self.phase, Phase::Done) {
             Phase::Done => Ok(None),
             Phase::Stage1 => {
-                let states: Vec<StateInput> = (0..2)
-                    .map(|s| StateInput { features: self.state_feats[s].clone(), action: self.acts[s], digits: None })
-                    .collect();
-                let mut out = s1.step(&states, &self.prompt_ids, crate::stage1::Sampling::Greedy)?;
+                let sampling = match self.sampling {
+                    Sampling::Seeded { seed, temperature } => Sampling::Seeded { seed: seed.wrapping_add(f as u64), temperature },
+                    g => g,
+                };
+                let mut out = s1.step(&self.states(s1), &self.prompt_ids, sampling)?;
                 if let (0, Some([dx, dy])) = (f, self.steer) {
-                    for b in 0..crate::stage1::N_BOXES {
+                    for b in 0..N_BOXES {
                         for (k, d) in [dx, dy, dx, dy].into_iter().enumerate() {
                             out.action[4 * b + k] = (out.action[4 * b + k] + d).clamp(0.0, 1.0);
                         }
                     }
                 }
-                let mut slots = Vec::new();
-                for a in &self.acts {
-                    slots.push(s1.slot_embedding(a.as_ref())?);
+                match (&self.drawing, s2) {
+                    (Some(d), Some(s2)) => {
+                        let (cond, maps) = s2.conditions(s1, &self.feats, &d.zeros, &d.psi, &self.acts, &out)?;
+                        let mut sched = Scheduler::new(s2.cfg.scheduler.clone())?;
+                        let ts = sched.set_timesteps(d.spec.steps, d.spec.strength)?.to_vec();
+                        let x = sched.add_noise(&d.z_last, &d.spec.noise.narrow(0, f, 1)?, ts[0])?;
+                        self.phase = Phase::Denoise(Box::new(Denoise { sched, ts, i: 0, x, cond, maps }));
+                    }
+                    _ => {
+                        // Stage I alone: t̂ = 2 enters the next step as a [MASK] frame with its predicted action
+                        self.feats = [self.feats[1].take(), None];
+                        self.acts = [self.acts[1], Some(out.action)];
+                        self.digits = [self.digits[1], out.digits];
+                        self.frame += 1;
+                        self.phase = if self.frame == 2 { Phase::Done } else { Phase::Stage1 };
+                    }
                 }
-                slots.push(s1.slot_embedding(Some(&out.action))?);
-                let width = s1.cfg.width;
-                let mut ta: Vec<f32> = out.text_embedding.iter().flatten().copied().collect();
-                ta.extend(&out.action_embedding);
-                let ta = Tensor::from_vec(ta, (out.text_embedding.len() + 1, width), &Device::Cpu)?;
-                let vis = Tensor::stack(
-                    &[
-                        self.state_feats[0].clone().unwrap_or(self.zeros.clone()),
-                        self.state_feats[1].clone().unwrap_or(self.zeros.clone()),
-                    ],
-                    0,
-                )?;
-                let cond = s2.cond.forward(&vis, &self.psi, &ta, &Tensor::stack(&slots, 0)?)?;
-                let z_last = self.z_last.clone();
-                let maps = s2.box_maps(self.acts[1].as_ref().map(|a| a.as_slice()), &out.action)?;
-                let mut sched = crate::scheduler::Scheduler::new(s2.cfg.scheduler.clone())?;
-                let ts = sched.set_timesteps(self.steps, self.strength)?.to_vec();
-                let x = sched.add_noise(&z_last, &self.noise.narrow(0, f, 1)?, ts[0])?;
                 self.outs.push(out);
-                self.phase = Phase::Denoise(Box::new(Denoise { sched, ts, i: 0, x, z_last, cond, maps }));
-                Ok(Some(RunEvent::Action { frame: f }))
+                let ms = ms();
+                self.times.stage1 += ms;
+                Ok(Some(Event::Action { frame: f, ms }))
             }
-            Phase::Denoise(mut d) => {
-                let (i, t) = (d.i, d.ts[d.i]);
-                let out = s2.unet.forward(&d.x, &[t as f32], &d.cond, Some(&d.z_last), d.maps.as_ref())?;
-                let (next, x0) = d.sched.step(&out, t, &d.x)?;
-                let total = d.ts.len();
-                d.i += 1;
-                self.phase = if d.i == total { Phase::Decode(next) } else {
-                    d.x = next;
-                    Phase::Denoise(d)
+            Phase::Denoise(mut dn) => {
+                let (s2, d) = drawing(s2, &mut self.drawing)?;
+                let (i, t) = (dn.i, dn.ts[dn.i]);
+                let out = s2.unet.forward(&dn.x, &[t as f32], &dn.cond, Some(&d.z_last), dn.maps.as_ref())?;
+                let (next, x0) = dn.sched.step(&out, t, &dn.x)?;
+                let total = dn.ts.len();
+                dn.i += 1;
+                let last = dn.i == total;
+                self.phase = if last { Phase::Decode(next) } else {
+                    dn.x = next;
+                    Phase::Denoise(dn)
                 };
-                Ok(Some(RunEvent::Step { frame: f, index: i, total, timestep: t, x0 }))
+                let step_ms = ms();
+                self.times.denoise += step_ms;
+                let (mut preview, mut decode_ms) = (None, 0.0);
+                if d.spec.previews {
+                    let t1 = now_ms();
+                    // a composite decoder draws over the frame before and reads the latents' change since it
+                    let img = s2.vae.decode_over(&x0, Some((&d.last_image, &d.z_last)))?;
+                    if last {
+                        d.last_preview = Some(img.clone());
+                    }
+                    preview = Some(img);
+                    decode_ms = now_ms() - t1;
+                    self.times.decode += decode_ms;
+                }
+                Ok(Some(Event::Step { frame: f, index: i, total, timestep: t, ms: step_ms, preview, decode_ms }))
             }
             Phase::Decode(z) => {
-                let frame = match self.last_preview.take() {
+                let (s2, d) = drawing(s2, &mut self.drawing)?;
+                let t1 = now_ms();
+                let frame = match d.last_preview.take() {
                     Some(img) => img,
-                    None => s2.vae.decode_over(&z, Some((&self.last_image, &self.z_last)))?,
+                    None => s2.vae.decode_over(&z, Some((&d.last_image, &d.z_last)))?,
                 };
+                self.times.decode += now_ms() - t1;
                 let out = self.outs.last().ok_or_else(|| Error::Invalid("Stage I has not run".into()))?;
+                let t2 = now_ms();
                 if f + 1 < 2 {
                     // Φ_V of the drawn frame is the next Stage I's input; after the last frame there is none
                     let f2 = s1.features_at(&frame, s2.cfg.cond.vision_pool)?.get(0)?;
-                    self.state_feats = [self.state_feats[1].take(), Some(f2)];
+                    self.feats = [self.feats[1].take(), Some(f2)];
                 }
+                self.times.stage1 += now_ms() - t2;
                 self.acts = [self.acts[1], Some(out.action)];
-                self.z_last = z;
-                self.last_image = frame.clone();
-                self.frames.push(frame);
+                self.digits = [self.digits[1], out.digits];
+                d.z_last = z;
+                d.last_image = frame.clone();
+                d.frames.push(frame);
                 self.frame += 1;
                 self.phase = if self.frame == 2 { Phase::Done } else { Phase::Stage1 };
-                Ok(Some(RunEvent::Frame { frame: f }))
+                Ok(Some(Event::Frame { frame: f, ms: ms() }))
             }
         }
     }
 
-    /// The finished rollout (an error before both frames are drawn).
-    pub fn finish(self) -> Result<FrameRollout> {
-        if self.frames.len() != 2 {
-            return Err(Error::Invalid("the run has not finished both frames".into()));
+    /// Runs to the end.
+    pub fn run_to_end(&mut self, s1: &StageOne, s2: Option<&StageTwo>) -> Result<()> {
+        while self.next(s1, s2)?.is_some() {}
+        Ok(())
+    }
+
+    /// The finished run (an error before both states are predicted).
+    pub fn finish(self) -> Result<Rollout> {
+        if self.outs.len() != 2 || !matches!(self.phase, Phase::Done) {
+            return Err(Error::Invalid("the run has not predicted both states".into()));
         }
+        let frames = match self.drawing {
+            Some(d) => Some(Tensor::cat(&d.frames, 0)?),
+            None => None,
+        };
         let steps: [StepOutput; 2] = self.outs.try_into().map_err(|_| Error::Invalid("two steps expected".into()))?;
-        Ok(FrameRollout { steps, frames: Tensor::cat(&self.frames, 0)? })
+        Ok(Rollout { steps, frames })
     }
 }
 
-/// Predicts t = 2 and t = 3 with both stages.
-///
-/// `images`: (2, 3, S, S) in [0, 1], oldest first; `actions`: the two input
-/// frames' actions or `None`; `first_masked`: t = 0 is the `[MASK]` state;
-/// `text_ids`: ψ's ids of the prompt (1, L); `noise`: (2, C, s, s), the
-/// starting noise of each frame.
-#[allow(clippy::too_many_arguments)]
-pub fn rollout_frames(
-    s1: &StageOne,
-    s2: &StageTwo,
-    images: &Tensor,
-    actions: Option<[Action; 2]>,
-    first_masked: bool,
-    prompt_ids: &[u32],
-    text_ids: &Tensor,
-    noise: &Tensor,
-    steps: usize,
-    strength: f64,
-    mut on_step: impl FnMut(FrameStep) -> Result<()>,
-) -> Result<FrameRollout> {
-    let mut run = FrameRun::new(s1, s2, images, actions, first_masked, prompt_ids, text_ids, noise, steps, strength)?;
-    while let Some(ev) = run.next(s1, s2)? {
-        if let RunEvent::Step { frame, index, timestep, x0, .. } = ev {
-            let preview = run.preview(s2, &x0)?;
-            on_step(FrameStep { frame, index, timestep, preview: &preview })?;
-        }
+/// The Stage II model and the run's drawing state (an error without the model).
+fn drawing<'s, 'd>(s2: Option<&'s StageTwo>, d: &'d mut Option<Drawing>) -> Result<(&'s StageTwo, &'d mut Drawing)> {
+    match (s2, d.as_mut()) {
+        (Some(s2), Some(d)) => Ok((s2, d)),
+        _ => Err(Error::Invalid("this run draws frames: give it the Stage II model".into())),
     }
-    run.finish()
 }
 
-/// Standard normal noise from a seed (splitmix64 and Box-Muller), the same
-/// on every platform, so a seed names one prediction natively and in wasm.
-pub fn gaussian_noise(seed: u64, shape: (usize, usize, usize, usize)) -> Result<Tensor> {
-    let n = shape.0 * shape.1 * shape.2 * shape.3;
-    let mut state = seed ^ 0x5DEE_CE66_D1CE_4E5B;
-    let mut uniform = || {
-        state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = state;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        (((z ^ (z >> 31)) >> 11) as f64 + 0.5) / (1u64 << 53) as f64 // in (0, 1)
-    };
-    let mut v = Vec::with_capacity(n + 1);
-    while v.len() < n {
-        let (u1, u2) = (uniform(), uniform());
-        let r = (-2.0 * u1.ln()).sqrt();
-        v.push((r * (std::f64::consts::TAU * u2).cos()) as f32);
-        v.push((r * (std::f64::consts::TAU * u2).sin()) as f32);
-    }
-    v.truncate(n);
-    Ok(Tensor::from_vec(v, shape, &Device::Cpu)?)
+/// How many steps a frame takes for `steps` and `strength`.
+pub fn scheduler_steps(steps: usize, strength: f64) -> usize {
+    ((steps as f64 * strength).ceil() as usize).clamp(1, steps.max(1))
+}
+
+/// Stage I's outputs for t = 2 and t = 3 and, with Stage II, the frames.
+pub struct Rollout {
+    pub steps: [StepOutput; 2],
+    /// (2, 3, S, S) in [0, 1].
+    pub frames: Option<Tensor>,
 }
 
 /// (1, 3, S, S) in [0, 1] -> (S, S, 3) RGB bytes.
@@ -322,16 +543,16 @@ pub fn tensor_to_rgb(img: &Tensor) -> Result<Vec<u8>> {
     Ok(t.flatten_all()?.to_vec1::<f32>()?.into_iter().map(|v| v as u8).collect())
 }
 
-/// Stage I's readable predictions and Stage II's frames for t = 2 and t = 3.
+/// Stage I's readable predictions and, with Stage II, the frames for t = 2 and t = 3.
 pub struct FramePrediction {
-    pub prediction: crate::stage1::Prediction,
+    pub prediction: Prediction,
     /// (S, S, 3) RGB frames for t = 2 and t = 3.
-    pub frames: [Vec<u8>; 2],
+    pub frames: Option<[Vec<u8>; 2]>,
     pub size: usize,
 }
 
 /// ψ's input ids of a prompt (1, L): `[BOS]` ids `[EOS]`, padded, cut to fit.
-pub fn text_ids(s2: &StageTwo, tok: &crate::tokenizer::TextTokenizer, prompt: &str) -> Result<Tensor> {
+pub fn text_ids(s2: &StageTwo, tok: &TextTokenizer, prompt: &str) -> Result<Tensor> {
     let clip = &s2.cfg.clip;
     let mut ids = tok.encode(prompt)?;
     ids.truncate(clip.max_text_len - 2);
@@ -340,93 +561,4 @@ pub fn text_ids(s2: &StageTwo, tok: &crate::tokenizer::TextTokenizer, prompt: &s
     row.push(clip.eos_id);
     row.resize(clip.max_text_len, clip.pad_id);
     Ok(Tensor::from_vec(row, (1, clip.max_text_len), &Device::Cpu)?)
-}
-
-/// A whole prediction from frame bytes ((S, S, 3) u8 at the model's
-/// resolution), boxes and a prompt, with the starting noise drawn from
-/// `seed`, run one unit of work at a time ([`FrameRun`]); the CLI and the
-/// browser worker both drive it.
-pub struct PredictRun {
-    pub run: FrameRun,
-    prompt_truncated: bool,
-    size: usize,
-}
-
-impl PredictRun {
-    #[allow(clippy::too_many_arguments)]
-    pub fn new(
-        s1: &StageOne,
-        s2: &StageTwo,
-        tok: &crate::tokenizer::TextTokenizer,
-        frames: [&[u8]; 2],
-        boxes: Option<[Vec<[f32; 4]>; 2]>,
-        prompt: &str,
-        steps: usize,
-        seed: u64,
-    ) -> Result<Self> {
-        s1.check_tokenizer(tok)?;
-        if prompt.trim().is_empty() {
-            return Err(Error::Invalid("the prompt is empty; say what the hand should do".into()));
-        }
-        let size = s1.cfg.clip.image_size;
-        if s2.cfg.vae.image_size != size {
-            return Err(Error::Invalid(format!("Stage II draws {}x{0} frames, Stage I reads {size}x{size}", s2.cfg.vae.image_size)));
-        }
-        let enc = tok.encode_prompt(prompt, s1.cfg.max_prompt_tokens)?;
-        let text_ids = text_ids(s2, tok, prompt)?;
-        let images = crate::clip::frames_to_tensor(&frames, size)?;
-        let actions = boxes.map(|[a, b]| [Action { boxes: a, robot_state: None }, Action { boxes: b, robot_state: None }]);
-        let ls = s2.cfg.vae.latent_size();
-        let noise = gaussian_noise(seed, (2, s2.cfg.vae.latent_channels, ls, ls))?;
-        let run = FrameRun::new(s1, s2, &images, actions, false, &enc.ids, &text_ids, &noise, steps, s2.cfg.strength)?;
-        Ok(PredictRun { run, prompt_truncated: enc.truncated, size })
-    }
-
-    /// See [`FrameRun::next`].
-    pub fn next(&mut self, s1: &StageOne, s2: &StageTwo) -> Result<Option<RunEvent>> {
-        self.run.next(s1, s2)
-    }
-
-    /// Stage I's readable prediction of a frame Stage I has run for.
-    pub fn state(&self, s1: &StageOne, tok: &crate::tokenizer::TextTokenizer, frame: usize) -> Result<crate::stage1::StatePrediction> {
-        let o = self.run.outputs().get(frame).ok_or_else(|| Error::Invalid(format!("Stage I has not run for frame {frame}")))?;
-        s1.state_prediction(tok, o.clone())
-    }
-
-    pub fn finish(self, s1: &StageOne, tok: &crate::tokenizer::TextTokenizer) -> Result<FramePrediction> {
-        let r = self.run.finish()?;
-        let [o1, o2] = r.steps;
-        let states = vec![s1.state_prediction(tok, o1)?, s1.state_prediction(tok, o2)?];
-        let f2 = tensor_to_rgb(&r.frames.narrow(0, 0, 1)?)?;
-        let f3 = tensor_to_rgb(&r.frames.narrow(0, 1, 1)?)?;
-        Ok(FramePrediction {
-            prediction: crate::stage1::Prediction { states, prompt_truncated: self.prompt_truncated },
-            frames: [f2, f3],
-            size: self.size,
-        })
-    }
-}
-
-/// [`PredictRun`] to the end; `on_step(frame, index, timestep, preview RGB)`
-/// after every denoising step.
-#[allow(clippy::too_many_arguments)]
-pub fn predict_frames(
-    s1: &StageOne,
-    s2: &StageTwo,
-    tok: &crate::tokenizer::TextTokenizer,
-    frames: [&[u8]; 2],
-    boxes: Option<[Vec<[f32; 4]>; 2]>,
-    prompt: &str,
-    steps: usize,
-    seed: u64,
-    mut on_step: impl FnMut(usize, usize, usize, &[u8]) -> Result<()>,
-) -> Result<FramePrediction> {
-    let mut run = PredictRun::new(s1, s2, tok, frames, boxes, prompt, steps, seed)?;
-    while let Some(ev) = run.next(s1, s2)? {
-        if let RunEvent::Step { frame, index, timestep, x0, .. } = ev {
-            let preview = run.run.preview(s2, &x0)?;
-            on_step(frame, index, timestep, &tensor_to_rgb(&preview)?)?;
-        }
-    }
-    run.finish(s1, tok)
 }

@@ -7,7 +7,7 @@ use common::{fixture, max_abs_diff};
 
 
 use candle_core::{DType, Device, IndexOp, Tensor};
-use egopm::cca::{block_mask, CausalCrossAttention};
+use egopm::model::stage2::cca::{block_mask, CausalCrossAttention};
 
 fn times(t: &Tensor) -> Vec<usize> {
     t.to_dtype(DType::I64).unwrap().to_vec1::<i64>().unwrap().into_iter().map(|v| v as usize).collect()
@@ -17,12 +17,13 @@ fn times(t: &Tensor) -> Vec<usize> {
 fn matches_pytorch() {
     let io = common::tensors("cca_tiny_io.safetensors");
     let bytes = fixture("cca_tiny.safetensors");
-    let w = egopm::weights::WeightFile::parse(&bytes, "cca_tiny.safetensors", "cca").unwrap();
-    let m = CausalCrossAttention::new(16, 12, 2, w.var_builder(&Device::Cpu).unwrap()).unwrap();
+    let w = egopm::io::weights::WeightFile::parse(&bytes, "cca_tiny.safetensors", "cca").unwrap();
+    let m = CausalCrossAttention::new(16, 12, 2, &w.vars().unwrap()).unwrap();
     let y = m.forward(&io["queries"], &io["tokens"], &times(&io["q_time"]), &times(&io["kv_time"])).unwrap();
     let d = max_abs_diff(&y, &io["out"]);
     assert!(d < 1e-5, "max |plain loops - torch| = {d}");
-    let r = m.reference(&io["queries"], &io["tokens"], &times(&io["q_time"]), &times(&io["kv_time"])).unwrap();
+    let vb = candle_nn::VarBuilder::from_tensors(w.tensors(&Device::Cpu).unwrap(), DType::F32, &Device::Cpu);
+    let r = common::reference::cca(&vb, 16, 12, 2, &io["queries"], &io["tokens"], &times(&io["q_time"]), &times(&io["kv_time"]));
     assert!(max_abs_diff(&r, &io["out"]) < 1e-5, "candle's ops against torch");
     // the query at t = 4 has no token at its time or later: only out's bias remains, equal in both rows
     let last = y.i((.., 3)).unwrap().to_vec2::<f32>().unwrap();
@@ -40,8 +41,8 @@ fn each_query_sees_its_own_and_later_time_steps_only() {
 #[test]
 fn tokens_before_the_query_time_do_not_change_its_output() {
     let bytes = fixture("cca_tiny.safetensors");
-    let w = egopm::weights::WeightFile::parse(&bytes, "cca_tiny.safetensors", "cca").unwrap();
-    let m = CausalCrossAttention::new(16, 12, 2, w.var_builder(&Device::Cpu).unwrap()).unwrap();
+    let w = egopm::io::weights::WeightFile::parse(&bytes, "cca_tiny.safetensors", "cca").unwrap();
+    let m = CausalCrossAttention::new(16, 12, 2, &w.vars().unwrap()).unwrap();
     let q = Tensor::randn(0f32, 1.0, (1, 3, 16), &Device::Cpu).unwrap();
     let a = Tensor::randn(0f32, 1.0, (1, 6, 12), &Device::Cpu).unwrap();
     // change only the t = 1 tokens

@@ -273,7 +273,7 @@ fn bench_times_the_shipped_student_per_stage() {
     assert!(o.status.success(), "{}", text(&o));
     let j: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     let bytes = std::fs::read(&s2).unwrap();
-    let cfg: egopm::stage2::StageTwoConfig = egopm::weights::WeightFile::parse(&bytes, "s2", "stage2").unwrap().config("s2").unwrap();
+    let cfg: egopm::model::stage2::StageTwoConfig = egopm::io::weights::WeightFile::parse(&bytes, "s2", "stage2").unwrap().config("s2").unwrap();
     assert_eq!(j["steps"], cfg.steps, "the student's own step count");
     let (f, n) = (|k: &str| j[k].as_f64().unwrap(), cfg.steps as f64);
     assert!(f("stage1") > 0.0 && f("step") > 0.0 && f("decode") > 0.0, "{j}");
@@ -295,7 +295,7 @@ fn quantize_writes_q8_0_and_back_to_f32() {
     assert!(o.status.success(), "{}", text(&o));
     let o = egopm(&["quantize", "--weights", q.to_str().unwrap(), "--dtype", "f32", "--out", f.to_str().unwrap()]);
     assert!(o.status.success() && text(&o).contains("dequantized to f32"), "{}", text(&o));
-    egopm::stage2::StageTwo::from_bytes(&std::fs::read(&f).unwrap(), "f32").unwrap();
+    egopm::model::stage2::StageTwo::from_bytes(&std::fs::read(&f).unwrap(), "f32").unwrap();
     // an f32 file cannot be dequantized, and --tokenizer has no place there
     let o = egopm(&["quantize", "--weights", f.to_str().unwrap(), "--dtype", "f32", "--out", dir.join("x").to_str().unwrap()]);
     assert!(!o.status.success() && text(&o).contains("already f32"), "{}", text(&o));

@@ -10,7 +10,7 @@ use common::{fixture, max_abs_diff};
 use std::path::Path;
 
 use candle_core::{Device, Tensor};
-use egopm::clip::{frames_to_tensor, patchify, Clip};
+use egopm::model::clip::{frames_to_tensor, patchify, Clip};
 
 const TOL: f32 = 1e-4;
 
@@ -85,7 +85,7 @@ fn shipped_clip_recognizes_the_tasks_of_the_subset() {
     // it must recognize the task from a single frame far above chance (10%).
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     let model = Clip::from_bytes(&std::fs::read(root.join("assets/clip.safetensors")).unwrap(), "clip.safetensors").unwrap();
-    let tok = egopm::tokenizer::TextTokenizer::from_file(root.join("assets/tokenizer.json")).unwrap();
+    let tok = egopm::model::tokenizer::TextTokenizer::from_file(root.join("assets/tokenizer.json")).unwrap();
     let ds = egopm::data::Dataset::open(root.join("assets/episodes")).unwrap();
     let zs = egopm::eval::clip_zero_shot(&model, &tok, &ds, "test", |_, _| {}).unwrap();
     assert!(zs.accuracy() > 0.8, "zero-shot accuracy {:.3}\n{zs}", zs.accuracy());

@@ -5,9 +5,10 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use egopm::data::shard::header_len;
+use egopm::io::safetensors::header_len;
 use egopm::data::stats::dataset_stats;
-use egopm::data::window::{sample, window_states, SplitMix64};
+use egopm::data::window::{sample, window_states};
+use egopm::rng::SplitMix64;
 use egopm::data::{Dataset, MaskPolicy, Shard, State, WindowSpec};
 use egopm::Error;
 use safetensors::tensor::TensorView;

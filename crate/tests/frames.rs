@@ -1,7 +1,7 @@
 //! Input frames from image files: sizes, colour conversion and refusals.
 #![cfg(not(target_arch = "wasm32"))] // native: files, processes, the dataset
 
-use egopm::frames::{decode_frame, decode_pair, MAX_PIXELS};
+use egopm::io::frames::{decode_frame, decode_pair, MAX_PIXELS};
 
 fn png(img: &image::DynamicImage) -> Vec<u8> {
     let mut out = std::io::Cursor::new(Vec::new());

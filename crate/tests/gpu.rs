@@ -5,7 +5,7 @@
 //! machine without a GPU, see scripts/setup.sh) must equal
 //! `Scene::rasterize` byte for byte.
 
-use egopm::scene::{Image, Overlay, Scene, CYAN, WHITE};
+use egopm::render::scene::{Image, Overlay, Scene, CYAN, WHITE};
 
 fn frame(size: u32, seed: u32) -> Image {
     let rgb: Vec<u8> = (0..size * size * 3).map(|i: u32| (i.wrapping_mul(2654435761).wrapping_add(seed) >> 13) as u8).collect();
@@ -14,7 +14,7 @@ fn frame(size: u32, seed: u32) -> Image {
 
 fn compare(sc: &Scene) {
     let cpu = sc.rasterize();
-    let (gpu, adapter) = egopm::gpu::render_offscreen(sc).expect("wgpu renders offscreen");
+    let (gpu, adapter) = egopm::render::gpu::render_offscreen(sc).expect("wgpu renders offscreen");
     assert_eq!(gpu.len(), cpu.len());
     let diff: Vec<usize> = (0..cpu.len()).filter(|&i| cpu[i] != gpu[i]).collect();
     assert!(

@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use egopm::metrics::{box_mask, frechet_distance, mean_gradient, psnr, sharpness_ratio, ssim};
+use egopm::eval::metrics::{box_mask, frechet_distance, mean_gradient, psnr, sharpness_ratio, ssim};
 
 #[test]
 fn psnr_and_ssim_match_pytorch() {

@@ -9,9 +9,9 @@ use common::{fixture, max_abs_diff};
 
 
 use candle_core::{DType, IndexOp};
-use egopm::pipeline::rollout_frames;
-use egopm::stage1::{first_box, Action, StageOne};
-use egopm::stage2::StageTwo;
+use egopm::pipeline::{Denoising, Event, Frames, Run, RunSpec};
+use egopm::model::stage1::{first_box, Action, StageOne};
+use egopm::model::stage2::StageTwo;
 
 #[test]
 fn matches_pytorch_and_streams_every_step() {
@@ -34,11 +34,17 @@ fn check_against_pytorch(stage2: &str, io: &str) {
     let text_ids = io["text_ids"].to_dtype(DType::U32).unwrap();
     let mut previews = Vec::new();
     let (steps, strength) = (s2.cfg.steps, s2.cfg.strength);
-    let r = rollout_frames(&s1, &s2, &io["images"], Some(actions), false, &prompt, &text_ids, &io["noise"], steps, strength, |s| {
-        previews.push((s.frame, s.index, s.preview.clone()));
-        Ok(())
-    })
-    .unwrap();
+    let stage2 = Denoising { text_ids, noise: io["noise"].clone(), steps, strength, previews: true };
+    let spec = RunSpec { frames: Frames::Images(io["images"].clone()), actions: Some(actions), first_masked: false, prompt_ids: prompt,
+                         stage2: Some(stage2), sampling: egopm::model::stage1::Sampling::Greedy };
+    let mut run = Run::new(&s1, Some(&s2), spec).unwrap();
+    while let Some(ev) = run.next(&s1, Some(&s2)).unwrap() {
+        if let Event::Step { frame, index, preview: Some(p), .. } = ev {
+            previews.push((frame, index, p));
+        }
+    }
+    let r = run.finish().unwrap();
+    let frames = r.frames.clone().unwrap();
     let want_boxes = io["pred_boxes"].to_vec2::<f32>().unwrap();
     let want_narr = io["pred_narr"].to_dtype(DType::I64).unwrap().to_vec2::<i64>().unwrap();
     for k in 0..2 {
@@ -47,9 +53,9 @@ fn check_against_pytorch(stage2: &str, io: &str) {
         let narr: Vec<u32> = want_narr[k].iter().filter(|&&v| v >= 0).map(|&v| v as u32).collect();
         assert_eq!(r.steps[k].narration_ids, narr);
     }
-    let d = max_abs_diff(&r.frames, &io["frames"]);
+    let d = max_abs_diff(&frames, &io["frames"]);
     assert!(d < 1e-3, "frames differ by {d}");
-    assert_eq!(previews.len(), 2 * s2.scheduler_steps(steps, strength));
+    assert_eq!(previews.len(), 2 * egopm::pipeline::scheduler_steps(steps, strength));
     for (i, (f, _, p)) in previews.iter().enumerate() {
         let d = max_abs_diff(p, &io["previews"].i(i).unwrap().unsqueeze(0).unwrap());
         assert!(d < 1e-3, "preview {i} (frame {f}) differs by {d}");
@@ -58,7 +64,7 @@ fn check_against_pytorch(stage2: &str, io: &str) {
 
 #[test]
 fn seeded_noise_is_standard_normal_and_reproducible() {
-    use egopm::pipeline::gaussian_noise;
+    use egopm::diffusion::gaussian_noise;
     let a = gaussian_noise(3, (2, 4, 16, 16)).unwrap();
     let b = gaussian_noise(3, (2, 4, 16, 16)).unwrap();
     let c = gaussian_noise(4, (2, 4, 16, 16)).unwrap();

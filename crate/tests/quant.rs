@@ -1,4 +1,4 @@
-//! Quantized weight files (format 2, `egopm::weights::quantize`): every
+//! Quantized weight files (format 2, `egopm::io::weights::quantize`): every
 //! tensor comes back within its block format's rounding, the model built
 //! from them runs, and a corrupt, truncated or mislabelled file is a clear
 //! error.
@@ -7,7 +7,7 @@ mod common;
 
 use candle_core::Device;
 use common::{fixture, max_abs_diff};
-use egopm::weights::{dequantize_file, quantize, Quant, WeightFile, MIN_QUANTIZED};
+use egopm::io::weights::{dequantize_file, quantize, Quant, WeightFile, MIN_QUANTIZED};
 
 fn err<T>(r: egopm::Result<T>) -> String {
     match r {
@@ -54,15 +54,15 @@ fn a_quantized_model_loads_and_runs_close_to_f32() {
     use candle_core::Tensor;
     let bytes = fixture("stage2_tiny.safetensors");
     let (qbytes, _) = quantize(&bytes, "stage2_tiny", Quant::Q8_0, None).unwrap();
-    let a = egopm::stage2::StageTwo::from_bytes(&bytes, "f32").unwrap();
-    let b = egopm::stage2::StageTwo::from_bytes(&qbytes, "q8").unwrap();
+    let a = egopm::model::stage2::StageTwo::from_bytes(&bytes, "f32").unwrap();
+    let b = egopm::model::stage2::StageTwo::from_bytes(&qbytes, "q8").unwrap();
     let s = a.cfg.vae.latent_size();
     let c = a.cfg.vae.latent_channels;
     let z = Tensor::randn(0f32, 1f32, (1, c, s, s), &Device::Cpu).unwrap();
     let cond = Tensor::randn(0f32, 1f32, (1, 5, a.cfg.unet.cond_width), &Device::Cpu).unwrap();
     let maps = (a.cfg.unet.box_maps > 0)
         .then(|| Tensor::rand(0f32, 1f32, (1, a.cfg.unet.box_maps, s, s), &Device::Cpu).unwrap());
-    let run = |m: &egopm::stage2::StageTwo| m.unet.forward(&z, &[500.0], &cond, Some(&z), maps.as_ref()).unwrap();
+    let run = |m: &egopm::model::stage2::StageTwo| m.unet.forward(&z, &[500.0], &cond, Some(&z), maps.as_ref()).unwrap();
     let (ya, yb) = (run(&a), run(&b));
     let d = max_abs_diff(&ya, &yb);
     let scale = ya.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();

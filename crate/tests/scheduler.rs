@@ -8,7 +8,7 @@ use common::max_abs_diff;
 
 
 use candle_core::{Device, IndexOp, Tensor};
-use egopm::scheduler::{BetaSchedule, Prediction, Scheduler, SchedulerConfig};
+use egopm::diffusion::scheduler::{BetaSchedule, Prediction, Scheduler, SchedulerConfig};
 
 fn io() -> std::collections::HashMap<String, Tensor> {
     common::tensors("scheduler_io.safetensors")

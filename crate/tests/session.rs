@@ -86,17 +86,20 @@ fn streams_every_step_then_the_prediction_matching_the_native_pipeline() {
     let Some(Response::Prediction { id, states, frames, steps: Some(k), timings_ms, .. }) = out.last() else { panic!("{:?}", out.last()) };
     assert_eq!((*id, *k), (1, n));
     assert!(timings_ms.total >= timings_ms.denoise && timings_ms.denoise > 0.0);
-    // the same as the CLI's path (predict_frames) on the same input
+    // the same as the CLI's path (Pipeline::predict) on the same input
     let m = s.models().unwrap();
     let size = m.resolution();
-    let fr = egopm::frames::decode_pair((&read("assets/examples/push-t0.png"), "a"), (&read("assets/examples/push-t1.png"), "b"), size).unwrap();
+    let fr = egopm::io::frames::decode_pair((&read("assets/examples/push-t0.png"), "a"), (&read("assets/examples/push-t1.png"), "b"), size).unwrap();
     let Request::Predict { boxes, .. } = push_request(1, None) else { unreachable!() };
-    let native = egopm::pipeline::predict_frames(&m.stage1, m.stage2.as_ref().unwrap(), &m.tokenizer, [&fr[0].rgb, &fr[1].rgb], boxes, "push the puck to the goal", 4, 5, |_, _, _, _| Ok(())).unwrap();
+    let mut req = egopm::pipeline::Request::new([&fr[0].rgb, &fr[1].rgb], boxes, "push the puck to the goal", 5);
+    req.steps = Some(4);
+    let native = m.pipeline.predict(&req, |_, _, _| Ok(())).unwrap();
+    let native_frames = native.frames.unwrap();
     assert_eq!(states, &native.prediction.states);
     let frames = frames.as_ref().unwrap();
     for k in 0..2 {
         let rgb: Vec<u8> = frames[k].chunks_exact(4).flat_map(|p| [p[0], p[1], p[2]]).collect();
-        assert_eq!(rgb, native.frames[k]);
+        assert_eq!(rgb, native_frames[k]);
     }
 }
 
@@ -251,7 +254,7 @@ fn requests_parse_from_the_json_the_page_sends() {
 /// Each message type with its field names, from serializing one of each.
 fn rust_messages() -> BTreeMap<String, BTreeSet<String>> {
     let info = ModelInfo { bytes: 1, sha256: "x".into() };
-    let state = egopm::stage1::StatePrediction {
+    let state = egopm::model::stage1::StatePrediction {
         boxes: vec![], box_presence: vec![], robot_state: [0.0; 4], narration: String::new(),
         narration_ids: vec![], action_embedding: vec![], text_embedding: vec![],
     };

@@ -13,11 +13,11 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use candle_core::{DType, Device, IndexOp, Tensor};
-use egopm::blind::Blind;
-use egopm::stage1::{
+use egopm::model::stage1::blind::Blind;
+use egopm::model::stage1::{
     box_digits, decode_action, digits_box, first_box, Action, Sampling, StageOne, StateInput, ACTION_DIM, TEXT_DIGITS,
 };
-use egopm::tokenizer::TextTokenizer;
+use egopm::model::tokenizer::TextTokenizer;
 
 const TOL: f32 = 1e-4;
 
@@ -106,7 +106,7 @@ fn features_and_teacher_forced_forward_match_pytorch() {
 }
 
 /// Generation feeds the narration a token at a time through the token
-/// decoder (plain loops, `egopm::decode`), not candle's blocks: its hidden
+/// decoder (plain loops, `egopm::model::stage1::decoder`), not candle's blocks: its hidden
 /// states and logits must be PyTorch's teacher-forced rows, and a token past
 /// the sequence an error.
 #[test]
@@ -149,7 +149,17 @@ fn rollout_matches_pytorch_for_cosmo_and_ablations() {
                 let actions = with_boxes.then(|| {
                     [0, 1].map(|s| Action { boxes: vec![vec4(&boxes.i((r, s)).unwrap())], robot_state: None })
                 });
-                let out = m.rollout([f0, Some(feats.i((r, 1)).unwrap())], actions, &prompt, None, Sampling::Greedy).unwrap();
+                let spec = egopm::pipeline::RunSpec {
+                    first_masked: f0.is_none(),
+                    frames: egopm::pipeline::Frames::Features([f0, Some(feats.i((r, 1)).unwrap())]),
+                    actions,
+                    prompt_ids: prompt.clone(),
+                    stage2: None,
+                    sampling: Sampling::Greedy,
+                };
+                let mut run = egopm::pipeline::Run::new(&m, None, spec).unwrap();
+                run.run_to_end(&m, None).unwrap();
+                let out = run.finish().unwrap().steps;
                 for k in 0..2 {
                     let want = vec4(&pb.i((r, k)).unwrap());
                     let got = first_box(&out[k].action);
@@ -274,7 +284,7 @@ fn save_load_round_trip_keeps_every_tensor() {
     let b = StageOne::from_bytes(&bytes, "b").unwrap();
     assert_eq!(a.cfg, b.cfg);
     let json = serde_json::to_string(&a.cfg).unwrap();
-    let back: egopm::stage1::StageOneConfig = serde_json::from_str(&json).unwrap();
+    let back: egopm::model::stage1::StageOneConfig = serde_json::from_str(&json).unwrap();
     assert_eq!(back, a.cfg);
 }
 
@@ -315,7 +325,8 @@ fn eval_matches_the_python_evaluation_and_baselines() {
 
 #[test]
 fn baseline_geometry_by_hand() {
-    use egopm::eval::{box_giou, box_iou, constant_velocity};
+    use egopm::eval::constant_velocity;
+    use egopm::geometry::{box_giou, box_iou};
     let a = [0.0, 0.0, 0.2, 0.2];
     let b = [0.1, 0.1, 0.3, 0.3];
     assert!((box_iou(&a, &b) - 0.01 / 0.07).abs() < 1e-6);
@@ -343,7 +354,7 @@ fn shipped_weights_load_and_predict_the_examples() {
     for e in ex["examples"].as_array().unwrap() {
         let frame = |k: usize| {
             let p = root().join("../assets/examples").join(e["frames"][k].as_str().unwrap());
-            egopm::frames::decode_frame(&std::fs::read(p).unwrap(), "f", 64).unwrap().rgb
+            egopm::io::frames::decode_frame(&std::fs::read(p).unwrap(), "f", 64).unwrap().rgb
         };
         let (f0, f1) = (frame(0), frame(1));
         let bx = |v: &serde_json::Value| {
@@ -351,10 +362,10 @@ fn shipped_weights_load_and_predict_the_examples() {
             [v[0], v[1], v[2], v[3]]
         };
         let boxes = [vec![bx(&e["boxes"][0])], vec![bx(&e["boxes"][1])]];
-        let p = m.predict(&tok, [&f0, &f1], Some(boxes), e["prompt"].as_str().unwrap(), Sampling::Greedy).unwrap();
+        let p = predict(&m, &tok, [&f0, &f1], Some(boxes), e["prompt"].as_str().unwrap(), Sampling::Greedy).unwrap();
         assert_eq!(p.states.len(), 2);
         for k in 0..2 {
-            ious.push(egopm::eval::box_iou(&p.states[k].boxes[0], &bx(&e["truth"]["boxes"][k])));
+            ious.push(egopm::geometry::box_iou(&p.states[k].boxes[0], &bx(&e["truth"]["boxes"][k])));
             assert!(!p.states[k].narration.is_empty());
         }
     }
@@ -368,7 +379,7 @@ fn bad_api_input_is_an_error_not_a_panic() {
     let s = m.cfg.clip.image_size;
     let frame = vec![128u8; s * s * 3];
     let ok = [Vec::from([[0.4f32, 0.4, 0.5, 0.5]]), Vec::from([[0.41f32, 0.4, 0.51, 0.5]])];
-    let p = |boxes: Option<[Vec<[f32; 4]>; 2]>, prompt: &str, f: &[u8]| m.predict(&tok, [f, &frame], boxes, prompt, Sampling::Greedy);
+    let p = |boxes: Option<[Vec<[f32; 4]>; 2]>, prompt: &str, f: &[u8]| predict(&m, &tok, [f, &frame], boxes, prompt, Sampling::Greedy);
     assert!(p(Some(ok.clone()), "push the puck", &frame).is_ok());
     let msg = |r: egopm::Result<_>| r.err().map(|e: egopm::Error| e.to_string()).unwrap_or_default();
     assert!(msg(p(Some(ok.clone()), "   ", &frame)).contains("prompt is empty"));
@@ -387,8 +398,17 @@ fn bad_api_input_is_an_error_not_a_panic() {
     assert!(r.prompt_truncated);
     assert!(!p(Some(ok), "push the puck", &frame).unwrap().prompt_truncated);
     // seeded sampling is reproducible
-    let a = m.predict(&tok, [&frame, &frame], None, "open the drawer", Sampling::Seeded { seed: 7, temperature: 1.0 }).unwrap();
-    let b = m.predict(&tok, [&frame, &frame], None, "open the drawer", Sampling::Seeded { seed: 7, temperature: 1.0 }).unwrap();
+    let a = predict(&m, &tok, [&frame, &frame], None, "open the drawer", Sampling::Seeded { seed: 7, temperature: 1.0 }).unwrap();
+    let b = predict(&m, &tok, [&frame, &frame], None, "open the drawer", Sampling::Seeded { seed: 7, temperature: 1.0 }).unwrap();
     assert_eq!(a.states[0].narration, b.states[0].narration);
     assert_eq!(a.states[1].boxes, b.states[1].boxes);
+}
+
+/// Stage I alone through the pipeline, as the CLI and the worker run it.
+fn predict(m: &StageOne, tok: &egopm::model::tokenizer::TextTokenizer, frames: [&[u8]; 2], boxes: Option<[Vec<[f32; 4]>; 2]>,
+           prompt: &str, sampling: Sampling) -> egopm::Result<egopm::model::stage1::Prediction> {
+    let p = egopm::pipeline::Pipeline::new(m.clone(), tok.clone(), None)?;
+    let mut req = egopm::pipeline::Request::new(frames, boxes, prompt, 0);
+    req.sampling = sampling;
+    Ok(p.predict(&req, |_, _, _| Ok(()))?.prediction)
 }

@@ -6,16 +6,16 @@ mod common;
 use common::{fixture, max_abs_diff};
 
 
-use candle_core::{DType, Device, IndexOp};
-use egopm::stage2::{ConditionConfig, Conditioner};
-use egopm::weights::WeightFile;
+use candle_core::{DType, IndexOp};
+use egopm::model::stage2::{ConditionConfig, Conditioner};
+use egopm::io::weights::WeightFile;
 
 #[test]
 fn matches_pytorch_and_padding_is_ignored() {
     let bytes = fixture("cond_tiny.safetensors");
     let wf = WeightFile::parse(&bytes, "cond_tiny", "conditioner").unwrap();
     let cfg: ConditionConfig = wf.config("cond_tiny").unwrap();
-    let m = Conditioner::new(&cfg, wf.var_builder(&Device::Cpu).unwrap()).unwrap();
+    let m = Conditioner::new(&cfg, &wf.vars().unwrap()).unwrap();
     let io = common::tensors("cond_tiny_io.safetensors");
     let lens: Vec<i64> = io["narr_len"].to_dtype(DType::I64).unwrap().to_vec1().unwrap();
     for r in 0..2 {
@@ -43,7 +43,7 @@ fn ablations_match_pytorch() {
     let lens: Vec<i64> = io["narr_len"].to_dtype(DType::I64).unwrap().to_vec1().unwrap();
     for (name, cfg) in [("no_causal", ConditionConfig { causal: false, ..base.clone() }),
                         ("no_action", ConditionConfig { action: false, ..base.clone() })] {
-        let m = Conditioner::new(&cfg, wf.var_builder(&Device::Cpu).unwrap()).unwrap();
+        let m = Conditioner::new(&cfg, &wf.vars().unwrap()).unwrap();
         for r in 0..2 {
             let narr = io["narr"].i(r).unwrap().narrow(0, 0, lens[r] as usize).unwrap();
             let c = m.forward(&io["vis"].i(r).unwrap(), &io["text"].i(r).unwrap(), &narr, &io["actions"].i(r).unwrap()).unwrap();

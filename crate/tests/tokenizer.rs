@@ -5,7 +5,7 @@
 
 use std::path::Path;
 
-use egopm::tokenizer::{TextTokenizer, SPECIAL_TOKENS};
+use egopm::model::tokenizer::{TextTokenizer, SPECIAL_TOKENS};
 
 fn root() -> &'static Path {
     Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/.."))

@@ -6,7 +6,7 @@ mod common;
 use common::{fixture, max_abs_diff};
 
 
-use egopm::vae::Vae;
+use egopm::model::stage2::vae::Vae;
 
 #[test]
 fn matches_pytorch() {

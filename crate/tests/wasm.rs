@@ -60,7 +60,7 @@ fn shipped_model_in_the_browser_matches_native() {
         let want = image::load_from_memory(native).unwrap().to_rgb8().into_raw();
         let got: Vec<u8> = frames[k].chunks_exact(4).flat_map(|p| [p[0], p[1], p[2]]).collect();
         if got != want {
-            let p = egopm::metrics::psnr(&got, &want, size as usize, None).unwrap();
+            let p = egopm::eval::metrics::psnr(&got, &want, size as usize, None).unwrap();
             assert!(p >= 40.0, "t={}: {p:.1} dB against the native frame", k + 2);
         }
     }

@@ -73,7 +73,7 @@ impl Dataset {
         let mut f = std::fs::File::open(&path).map_err(|e| Error::io(&path, e))?;
         let mut head = vec![0u8; 8];
         f.read_exact(&mut head).map_err(|_| Error::format(&name, "shorter than a safetensors header; truncated file?"))?;
-        let n = crate::data::shard::header_len(&head, &name)?;
+        let n = crate::io::safetensors::header_len(&head, &name)?;
         head.resize(8 + n, 0);
         f.read_exact(&mut head[8..]).map_err(|_| Error::format(&name, "header is cut short; truncated file?"))?;
         crate::data::shard::episodes_from_header(&head, &name)

@@ -17,7 +17,7 @@ pub mod window;
 
 pub use dataset::Dataset;
 pub use manifest::{Manifest, FORMAT_VERSION};
-pub use shard::{BBox, EpisodeMeta, Shard};
+pub use shard::{EpisodeMeta, Shard};
 pub use window::{window_states, MaskPolicy, State, Window, WindowSpec};
 
 /// The dataset directory when none is given: `$EGOPM_DATA`, else

@@ -25,9 +25,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::data::manifest::FORMAT_VERSION;
 use crate::error::{Error, Result};
+use crate::io::safetensors::header_len;
 
-/// A normalized xyxy box: `[x0, y0, x1, y1]` in [0, 1], (0, 0) top-left.
-pub type BBox = [f32; 4];
+use crate::geometry::BBox;
 
 /// One episode's metadata, from the shard header.
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -134,19 +134,6 @@ fn parse_meta(json: Option<&str>, name: &str) -> Result<ShardMeta> {
     }
     serde_json::from_value(value)
         .map_err(|e| Error::format(name, format!("`egopm` metadata does not match the format: {e}")))
-}
-
-/// Length of the JSON header of a safetensors file, from its first 8 bytes.
-pub fn header_len(head: &[u8], name: &str) -> Result<usize> {
-    let b: [u8; 8] = head
-        .get(..8)
-        .and_then(|b| b.try_into().ok())
-        .ok_or_else(|| Error::format(name, "shorter than a safetensors header; truncated file?"))?;
-    let n = u64::from_le_bytes(b);
-    if n > 100_000_000 {
-        return Err(Error::format(name, format!("header length {n} is implausible; not a safetensors file")));
-    }
-    Ok(n as usize)
 }
 
 impl Shard {

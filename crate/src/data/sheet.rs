@@ -6,7 +6,7 @@ use image::RgbImage;
 use crate::data::dataset::Dataset;
 use crate::data::shard::Shard;
 use crate::data::window::{window_states, Window};
-use crate::draw::{self, draw_box, draw_line, draw_text, fill_rect, frame_image, wrap, LINE_HEIGHT};
+use crate::render::draw::{self, draw_box, draw_line, draw_text, fill_rect, frame_image, wrap, LINE_HEIGHT};
 use crate::error::{Error, Result};
 
 /// Tile edge in pixels (frames are scaled up to it, nearest neighbour).

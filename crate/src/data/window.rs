@@ -10,7 +10,8 @@
 //! (two at the defaults). With [`MaskPolicy::Always`] every window masks
 //! `t = 0`, as Algorithm 1 writes it.
 
-use crate::data::shard::{BBox, EpisodeMeta, Shard};
+use crate::data::shard::{EpisodeMeta, Shard};
+use crate::geometry::BBox;
 use crate::error::{Error, Result};
 
 /// When `t = 0` is replaced by the `[MASK]` state.
@@ -153,41 +154,11 @@ pub fn window_states(shard: &Shard, w: &Window, size: u32) -> Result<[State; 4]>
     Ok([state(w.frames[0])?, state(w.frames[1])?, state(w.frames[2])?, state(w.frames[3])?])
 }
 
-/// A small seeded generator (SplitMix64) so sampling is reproducible
-/// everywhere, wasm included, without a dependency.
-#[derive(Debug, Clone)]
-pub struct SplitMix64(u64);
-
-impl SplitMix64 {
-    pub fn new(seed: u64) -> Self {
-        SplitMix64(seed)
-    }
-
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in `0..n` (n > 0), without modulo bias.
-    pub fn below(&mut self, n: u64) -> u64 {
-        let zone = u64::MAX - u64::MAX % n;
-        loop {
-            let x = self.next_u64();
-            if x < zone {
-                return x % n;
-            }
-        }
-    }
-}
-
 /// Picks `n` of `items` without replacement (all of them if fewer), seeded;
 /// the order of the pick is random too.
 pub fn sample<T: Clone>(items: &[T], n: usize, seed: u64) -> Vec<T> {
     let mut idx: Vec<usize> = (0..items.len()).collect();
-    let mut rng = SplitMix64::new(seed);
+    let mut rng = crate::rng::SplitMix64::new(seed);
     let n = n.min(items.len());
     for i in 0..n {
         let j = i + rng.below((idx.len() - i) as u64) as usize;

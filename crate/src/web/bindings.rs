@@ -74,7 +74,7 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
     super::session::sha256_hex(bytes)
 }
 
-fn boxes_from(v: JsValue, what: &str) -> Result<Vec<crate::data::shard::BBox>, JsError> {
+fn boxes_from(v: JsValue, what: &str) -> Result<Vec<crate::geometry::BBox>, JsError> {
     if v.is_null() || v.is_undefined() {
         return Ok(Vec::new());
     }
@@ -85,25 +85,25 @@ fn err(e: crate::Error) -> JsError {
     JsError::new(&e.to_string())
 }
 
-/// What the page's viewer shows (`egopm::scene::Overlay`), filled in as the
+/// What the page's viewer shows (`egopm::render::scene::Overlay`), filled in as the
 /// worker's messages arrive; drawn by [`GpuViewer`] or, on a 2D canvas,
 /// from [`ViewerScene::rasterize`]. The CLI's overlay.png is the same
 /// layout drawn on the CPU.
 #[wasm_bindgen]
 pub struct ViewerScene {
-    inner: crate::scene::Overlay,
+    inner: crate::render::scene::Overlay,
 }
 
 #[wasm_bindgen]
 impl ViewerScene {
     #[wasm_bindgen(constructor)]
     pub fn new(size: u32, has_frames: bool) -> Result<ViewerScene, JsError> {
-        Ok(ViewerScene { inner: crate::scene::Overlay::new(size, has_frames).map_err(err)? })
+        Ok(ViewerScene { inner: crate::render::scene::Overlay::new(size, has_frames).map_err(err)? })
     }
 
     /// A new model's resolution; clears everything shown.
     pub fn reset(&mut self, size: u32, has_frames: bool) -> Result<(), JsError> {
-        self.inner = crate::scene::Overlay::new(size, has_frames).map_err(err)?;
+        self.inner = crate::render::scene::Overlay::new(size, has_frames).map_err(err)?;
         Ok(())
     }
 
@@ -123,7 +123,7 @@ impl ViewerScene {
 
     /// The last input frame as RGBA, any size.
     pub fn set_input(&mut self, width: u32, height: u32, rgba: Vec<u8>) -> Result<(), JsError> {
-        self.inner.input = Some(crate::scene::Image::new(width, height, rgba).map_err(err)?);
+        self.inner.input = Some(crate::render::scene::Image::new(width, height, rgba).map_err(err)?);
         Ok(())
     }
 
@@ -152,7 +152,7 @@ impl ViewerScene {
         if frame > 1 {
             return Err(JsError::new("frame is 0 (t = 2) or 1 (t = 3)"));
         }
-        self.inner.frames[frame] = Some(crate::scene::Image::new(size, size, rgba).map_err(err)?);
+        self.inner.frames[frame] = Some(crate::render::scene::Image::new(size, size, rgba).map_err(err)?);
         self.inner.labels[frame + 1] = label;
         Ok(())
     }
@@ -166,7 +166,7 @@ impl ViewerScene {
 /// The viewer's GPU renderer on a canvas: WebGPU or WebGL2 through wgpu.
 #[wasm_bindgen]
 pub struct GpuViewer {
-    inner: crate::gpu::SurfaceViewer,
+    inner: crate::render::gpu::SurfaceViewer,
 }
 
 #[wasm_bindgen]
@@ -175,7 +175,7 @@ impl GpuViewer {
     /// message if it does not start (then use a fresh canvas for the next).
     pub async fn create(canvas: web_sys::HtmlCanvasElement, backend: String) -> Result<GpuViewer, JsError> {
         console_error_panic_hook::set_once();
-        Ok(GpuViewer { inner: crate::gpu::SurfaceViewer::new(canvas, &backend).await.map_err(err)? })
+        Ok(GpuViewer { inner: crate::render::gpu::SurfaceViewer::new(canvas, &backend).await.map_err(err)? })
     }
 
     #[wasm_bindgen(getter)]

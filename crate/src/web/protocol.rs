@@ -10,7 +10,7 @@
 use serde::{Deserialize, Serialize};
 use serde_bytes::ByteBuf;
 
-use crate::stage1::StatePrediction;
+use crate::model::stage1::StatePrediction;
 
 /// Page → worker.
 #[derive(Debug, Clone, Deserialize, Serialize, PartialEq)]

@@ -7,61 +7,35 @@ use sha2::{Digest, Sha256};
 
 use super::protocol::{ErrorKind, FrameInput, ModelInfo, ProgressPhase, Request, Response, Timings};
 use crate::error::{Error, Result};
-use crate::frames::{self, Frame};
-use crate::pipeline::{PredictRun, RunEvent};
-use crate::stage1::{Sampling, StageOne};
-use crate::stage2::StageTwo;
-use crate::tokenizer::TextTokenizer;
+use crate::io::frames::{self, Frame};
+use crate::pipeline::{Event, Pipeline, Run};
 
 /// Hex SHA-256 of bytes (what the model manifest lists for each file).
 pub fn sha256_hex(bytes: &[u8]) -> String {
     Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
 }
 
-/// Stage I, its tokenizer and (optionally) Stage II, loaded from bytes.
+/// The loaded model and the sizes and hashes of its files.
 pub struct Models {
-    pub stage1: StageOne,
-    pub tokenizer: TextTokenizer,
-    pub stage2: Option<StageTwo>,
+    pub pipeline: Pipeline,
     info: (ModelInfo, Option<ModelInfo>),
 }
 
 impl Models {
     pub fn from_bytes(stage1: &[u8], tokenizer: &[u8], stage2: Option<&[u8]>) -> Result<Self> {
-        use crate::weights::WeightFile;
-        let wf1 = WeightFile::parse(stage1, "stage1", StageOne::KIND)?;
-        wf1.check_tokenizer(tokenizer, "stage1")?;
-        let s1 = StageOne::from_weights(&wf1, "stage1")?;
-        let tok = TextTokenizer::from_bytes(tokenizer)?;
-        s1.check_tokenizer(&tok)?;
-        let s2 = match stage2 {
-            Some(b) => {
-                let wf2 = WeightFile::parse(b, "stage2", StageTwo::KIND)?;
-                wf2.check_tokenizer(tokenizer, "stage2")?;
-                Some(StageTwo::from_weights(&wf2, "stage2")?)
-            }
-            None => None,
-        };
-        if let Some(s2) = &s2 {
-            if s2.cfg.vae.image_size != s1.cfg.clip.image_size {
-                return Err(Error::Invalid(format!(
-                    "stage2 draws {}x{0} frames but stage1 reads {}x{1}: the two files are not one model",
-                    s2.cfg.vae.image_size, s1.cfg.clip.image_size
-                )));
-            }
-        }
+        let pipeline = Pipeline::from_bytes(stage1, tokenizer, stage2)?;
         let info = |b: &[u8]| ModelInfo { bytes: b.len(), sha256: sha256_hex(b) };
-        Ok(Models { stage1: s1, tokenizer: tok, stage2: s2, info: (info(stage1), stage2.map(info)) })
+        Ok(Models { pipeline, info: (info(stage1), stage2.map(info)) })
     }
 
     pub fn resolution(&self) -> u32 {
-        self.stage1.cfg.clip.image_size as u32
+        self.pipeline.resolution()
     }
 }
 
 struct Active {
     id: u32,
-    run: PredictRun,
+    run: Run,
     seed: u32,
     notes: Vec<String>,
     timings: Timings,
@@ -116,7 +90,7 @@ impl<C: Fn() -> f64> Session<C> {
         self.active = None;
         match Models::from_bytes(stage1, tokenizer, stage2) {
             Ok(m) => {
-                let default_steps = m.stage2.as_ref().map(|s| s.cfg.steps).unwrap_or(0);
+                let default_steps = m.pipeline.stage2.as_ref().map(|s| s.cfg.steps).unwrap_or(0);
                 let r = Response::Load {
                     stage1: m.info.0.clone(),
                     stage2: m.info.1.clone(),
@@ -185,32 +159,34 @@ impl<C: Fn() -> f64> Session<C> {
             })
             .collect();
         let mut timings = Timings { input: (self.clock)() - start, ..Timings::default() };
-        let Some(s2) = &m.stage2 else {
-            let t = (self.clock)();
-            let p = m.stage1.predict(&m.tokenizer, [&fr[0].rgb, &fr[1].rgb], boxes, prompt, Sampling::Greedy)?;
-            timings.stage1 = (self.clock)() - t;
+        let p = &m.pipeline;
+        if let Some(n) = steps.filter(|n| !(1..=1000).contains(n)) {
+            return Err(Error::Invalid(format!("steps must be between 1 and 1000, got {n}")));
+        }
+        let mut req = crate::pipeline::Request::new([&fr[0].rgb, &fr[1].rgb], boxes, prompt, seed as u64);
+        req.steps = steps;
+        let mut run = p.start(&req)?;
+        timings.input += run.times().input;
+        if p.stage2.is_none() {
+            // Stage I alone: both states at once (two units of work, a few milliseconds)
+            run.run_to_end(&p.stage1, None)?;
+            timings.stage1 = run.times().stage1;
+            let fp = p.finish(run)?;
             timings.total = (self.clock)() - start;
             let r = Response::Prediction {
                 id,
-                states: p.states,
+                states: fp.prediction.states,
                 frames: None,
                 size,
                 steps: None,
                 seed,
-                prompt_truncated: p.prompt_truncated,
+                prompt_truncated: fp.prediction.prompt_truncated,
                 notes,
                 timings_ms: timings,
             };
             return Ok((None, r));
-        };
-        let n = steps.unwrap_or(s2.cfg.steps);
-        if !(1..=1000).contains(&n) {
-            return Err(Error::Invalid(format!("steps must be between 1 and 1000, got {n}")));
         }
-        let t = (self.clock)();
-        let run = PredictRun::new(&m.stage1, s2, &m.tokenizer, [&fr[0].rgb, &fr[1].rgb], boxes, prompt, n, seed as u64)?;
-        timings.input += (self.clock)() - t;
-        let total_steps = 2 * run.run.steps_per_frame(s2) as u64;
+        let total_steps = 2 * run.steps_per_frame() as u64;
         let r = Response::Progress { phase: ProgressPhase::Steps, loaded: 0, total: total_steps, file: None };
         Ok((Some(Active { id, run, seed, notes, timings, start, done_steps: 0, total_steps }), r))
     }
@@ -220,52 +196,46 @@ impl<C: Fn() -> f64> Session<C> {
     pub fn next(&mut self) -> Vec<Response> {
         let Some(mut a) = self.active.take() else { return vec![] };
         let Some(m) = &self.models else { return vec![] };
-        let Some(s2) = &m.stage2 else { return vec![] };
         let id = a.id;
-        let t = (self.clock)();
-        let ev = match a.run.next(&m.stage1, s2) {
+        let p = &m.pipeline;
+        let ev = match p.next(&mut a.run) {
             Ok(ev) => ev,
             Err(e) => return vec![error(Some(id), ErrorKind::Model, e)],
         };
         let out = match ev {
-            Some(RunEvent::Action { frame }) => {
-                let ms = (self.clock)() - t;
-                a.timings.stage1 += ms;
-                match a.run.state(&m.stage1, &m.tokenizer, frame) {
+            Some(Event::Action { frame, ms }) => {
+                let state = a.run.outputs().get(frame).cloned().ok_or_else(|| Error::Invalid("no Stage I output".into()));
+                match state.and_then(|o| p.state(o)) {
                     Ok(s) => vec![Response::Action { id, frame, boxes: s.boxes, narration: s.narration, ms }],
                     Err(e) => return vec![error(Some(id), ErrorKind::Model, e)],
                 }
             }
-            Some(RunEvent::Step { frame, index, total, timestep, x0 }) => {
-                let ms = (self.clock)() - t;
-                a.timings.denoise += ms;
-                let t2 = (self.clock)();
-                let preview = match a.run.run.preview(s2, &x0).and_then(|p| crate::pipeline::tensor_to_rgb(&p)) {
-                    Ok(p) => p,
-                    Err(e) => return vec![error(Some(id), ErrorKind::Model, e)],
-                };
-                a.timings.decode += (self.clock)() - t2;
+            Some(Event::Step { frame, index, total, timestep, ms, preview, .. }) => {
                 a.done_steps += 1;
+                let preview = match preview.map(|p| crate::pipeline::tensor_to_rgb(&p)) {
+                    Some(Ok(p)) => p,
+                    Some(Err(e)) => return vec![error(Some(id), ErrorKind::Model, e)],
+                    None => return vec![error(Some(id), ErrorKind::Model, "a step without its preview")],
+                };
                 vec![
                     Response::Step { id, frame, index, total, timestep, ms, size: m.resolution(), rgba: rgba(&preview).into() },
                     Response::Progress { phase: ProgressPhase::Steps, loaded: a.done_steps, total: a.total_steps, file: None },
                 ]
             }
-            Some(RunEvent::Frame { .. }) => {
-                // Φ_V of the drawn frame (its decode is the last preview's): Stage I's input for t = 3
-                a.timings.stage1 += (self.clock)() - t;
-                vec![]
-            }
+            Some(Event::Frame { .. }) => vec![],
             None => {
                 let Active { run, seed, notes, mut timings, start, .. } = a;
-                let steps = Some(run.run.steps_per_frame(s2));
-                return match run.finish(&m.stage1, &m.tokenizer) {
+                let steps = Some(run.steps_per_frame());
+                let t = run.times();
+                (timings.stage1, timings.denoise, timings.decode) = (t.stage1, t.denoise, t.decode);
+                return match p.finish(run) {
                     Ok(fp) => {
                         timings.total = (self.clock)() - start;
+                        let Some(frames) = fp.frames else { return vec![error(Some(id), ErrorKind::Model, "no frames were drawn")] };
                         vec![Response::Prediction {
                             id,
                             states: fp.prediction.states,
-                            frames: Some([rgba(&fp.frames[0]).into(), rgba(&fp.frames[1]).into()]),
+                            frames: Some([rgba(&frames[0]).into(), rgba(&frames[1]).into()]),
                             size: fp.size as u32,
                             steps,
                             seed,

@@ -2,6 +2,8 @@
 //! `python -m train.parity`) and tensor comparison.
 #![allow(dead_code)]
 
+pub mod reference;
+
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 

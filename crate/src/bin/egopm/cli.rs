@@ -143,14 +143,14 @@ fn quantize(a: QuantizeArgs) -> Result<()> {
         if a.tokenizer.is_some() {
             return Err(Error::Invalid("--dtype f32 keeps the file's tokenizer reference; drop --tokenizer".into()));
         }
-        let (out, n) = egopm::weights::dequantize_file(&bytes, &a.weights.display().to_string())?;
+        let (out, n) = egopm::io::weights::dequantize_file(&bytes, &a.weights.display().to_string())?;
         std::fs::write(&a.out, &out).map_err(|e| Error::Io { path: a.out.clone(), source: e })?;
         println!("{}: {n} tensors dequantized to f32, {} -> {} bytes", a.out.display(), bytes.len(), out.len());
         return Ok(());
     }
-    let q = egopm::weights::Quant::parse(&a.dtype)?;
+    let q = egopm::io::weights::Quant::parse(&a.dtype)?;
     let tok = a.tokenizer.as_deref().map(read).transpose()?;
-    let (out, n) = egopm::weights::quantize(&bytes, &a.weights.display().to_string(), q, tok.as_deref())?;
+    let (out, n) = egopm::io::weights::quantize(&bytes, &a.weights.display().to_string(), q, tok.as_deref())?;
     std::fs::write(&a.out, &out).map_err(|e| Error::Io { path: a.out.clone(), source: e })?;
     println!("{}: {n} tensors as {}, {} -> {} bytes", a.out.display(), q.name(), bytes.len(), out.len());
     Ok(())
@@ -448,7 +448,7 @@ fn parse_boxes(s: &str) -> Result<[Vec<[f32; 4]>; 2]> {
         }
         out[k] = v.chunks(4).map(|c| [c[0], c[1], c[2], c[3]]).collect();
         for b in &out[k] {
-            egopm::stage1::Action { boxes: vec![*b], robot_state: None }
+            egopm::model::stage1::Action { boxes: vec![*b], robot_state: None }
                 .validate()
                 .map_err(|e| Error::Invalid(format!("--boxes: frame {}: {e}", k + 1)))?;
         }
@@ -457,91 +457,75 @@ fn parse_boxes(s: &str) -> Result<[Vec<[f32; 4]>; 2]> {
 }
 
 fn predict(a: PredictArgs) -> Result<()> {
-    use egopm::stage1::{Sampling, StageOne};
+    use egopm::model::stage1::{Sampling, StageOne};
     use std::time::Instant;
     let t_all = Instant::now();
     if a.frames.len() != 2 {
         return Err(Error::Invalid(format!("--frames takes exactly two images (PREV LAST), got {}", a.frames.len())));
     }
     let boxes = a.boxes.as_deref().map(parse_boxes).transpose()?;
-    let tok = egopm::tokenizer::TextTokenizer::from_file(&a.tokenizer)?;
+    let tok = egopm::model::tokenizer::TextTokenizer::from_file(&a.tokenizer)?;
     let model = StageOne::from_bytes(&read(&a.weights)?, &a.weights.display().to_string())?;
-    let load_ms = t_all.elapsed().as_secs_f64() * 1e3;
-    let size = model.cfg.clip.image_size as u32;
-    let bytes: Vec<Vec<u8>> = a.frames.iter().map(|p| read(p)).collect::<Result<_>>()?;
-    let names: Vec<String> = a.frames.iter().map(|p| p.display().to_string()).collect();
-    let frames = egopm::frames::decode_pair((&bytes[0], &names[0]), (&bytes[1], &names[1]), size)?;
-    for (f, n) in frames.iter().zip(&names) {
-        for note in &f.notes {
-            eprintln!("note: {n}: {note}");
-        }
+    if !(a.temperature >= 0.0 && a.temperature.is_finite()) {
+        return Err(Error::Invalid(format!("--temperature must be a finite number >= 0, not {}", a.temperature)));
     }
     let sampling = if a.temperature > 0.0 {
         Sampling::Seeded { seed: a.seed, temperature: a.temperature }
     } else {
         Sampling::Greedy
     };
-    let t = Instant::now();
-    std::fs::create_dir_all(&a.out).map_err(|e| Error::Io { path: a.out.clone(), source: e })?;
-    let mut drawn: Option<[Vec<u8>; 2]> = None;
-    let mut steps_run = None;
-    let mut stage_times: Option<[f64; 4]> = None;
     let stage2: Option<PathBuf> = match a.stage2.as_deref() {
         Some("none") => None,
         Some(p) => Some(PathBuf::from(p)),
-        None => Some(PathBuf::from(SHIPPED_STAGE2)).filter(|p| p.exists() && a.temperature == 0.0),
+        None => Some(PathBuf::from(SHIPPED_STAGE2)).filter(|p| p.exists() && sampling == Sampling::Greedy),
     };
-    let pred = match &stage2 {
-        None => model.predict(&tok, [&frames[0].rgb, &frames[1].rgb], boxes.clone(), &a.prompt, sampling)?,
-        Some(p) => {
-            if sampling != Sampling::Greedy {
-                return Err(Error::Invalid("--temperature applies to Stage I alone; with --stage2 the narration is greedy".into()));
-            }
-            let s2 = egopm::stage2::StageTwo::from_bytes(&read(p)?, &p.display().to_string())?;
-            let n = a.steps.unwrap_or(s2.cfg.steps);
-            let dir = a.out.join("steps");
-            std::fs::create_dir_all(&dir).map_err(|e| Error::Io { path: dir.clone(), source: e })?;
-            use egopm::pipeline::{tensor_to_rgb, PredictRun, RunEvent};
-            let ms = |t: Instant| t.elapsed().as_secs_f64() * 1e3;
-            let t_in = Instant::now();
-            let mut run = PredictRun::new(&model, &s2, &tok, [&frames[0].rgb, &frames[1].rgb], boxes.clone(), &a.prompt, n, a.seed)?;
-            let mut times = [ms(t_in), 0.0, 0.0, 0.0]; // input (Φ_V, ψ), Stage I, denoising, decoding
-            loop {
-                let t0 = Instant::now();
-                let Some(ev) = run.next(&model, &s2)? else { break };
-                match ev {
-                    RunEvent::Action { .. } => times[1] += ms(t0),
-                    RunEvent::Frame { .. } => times[3] += ms(t0),
-                    RunEvent::Step { frame, index, x0, .. } => {
-                        times[2] += ms(t0);
-                        let t1 = Instant::now();
-                        let rgb = tensor_to_rgb(&run.run.preview(&s2, &x0)?)?;
-                        times[3] += ms(t1);
-                        let img = image::RgbImage::from_raw(size, size, rgb).ok_or_else(|| Error::Invalid("bad preview size".into()))?;
-                        img.save(dir.join(format!("t{}_{index:02}.png", frame + 2)))?;
-                    }
-                }
-            }
-            stage_times = Some(times);
-            let fp = run.finish(&model, &tok)?;
-            for (k, f) in fp.frames.iter().enumerate() {
-                let img = image::RgbImage::from_raw(size, size, f.clone()).ok_or_else(|| Error::Invalid("bad frame size".into()))?;
-                img.save(a.out.join(format!("t{}.png", k + 2)))?;
-            }
-            steps_run = Some(s2.scheduler_steps(n, s2.cfg.strength));
-            drawn = Some(fp.frames);
-            fp.prediction
+    let s2 = stage2.as_ref().map(|p| egopm::model::stage2::StageTwo::from_bytes(&read(p)?, &p.display().to_string())).transpose()?;
+    let pipeline = egopm::pipeline::Pipeline::new(model, tok, s2)?;
+    let load_ms = t_all.elapsed().as_secs_f64() * 1e3;
+    let size = pipeline.resolution();
+    let bytes: Vec<Vec<u8>> = a.frames.iter().map(|p| read(p)).collect::<Result<_>>()?;
+    let names: Vec<String> = a.frames.iter().map(|p| p.display().to_string()).collect();
+    let frames = egopm::io::frames::decode_pair((&bytes[0], &names[0]), (&bytes[1], &names[1]), size)?;
+    for (f, n) in frames.iter().zip(&names) {
+        for note in &f.notes {
+            eprintln!("note: {n}: {note}");
         }
-    };
+    }
+    let t = Instant::now();
+    std::fs::create_dir_all(&a.out).map_err(|e| Error::Io { path: a.out.clone(), source: e })?;
+    let dir = a.out.join("steps");
+    if pipeline.stage2.is_some() {
+        std::fs::create_dir_all(&dir).map_err(|e| Error::Io { path: dir.clone(), source: e })?;
+    }
+    let mut req = egopm::pipeline::Request::new([&frames[0].rgb, &frames[1].rgb], boxes.clone(), &a.prompt, a.seed);
+    (req.steps, req.sampling) = (a.steps, sampling);
+    let mut run = pipeline.start(&req)?;
+    while let Some(ev) = pipeline.next(&mut run)? {
+        if let egopm::pipeline::Event::Step { frame, index, preview: Some(p), .. } = ev {
+            let rgb = egopm::pipeline::tensor_to_rgb(&p)?;
+            let img = image::RgbImage::from_raw(size, size, rgb).ok_or_else(|| Error::Invalid("bad preview size".into()))?;
+            img.save(dir.join(format!("t{}_{index:02}.png", frame + 2)))?;
+        }
+    }
+    let (times, steps_run) = (run.times(), pipeline.stage2.as_ref().map(|_| run.steps_per_frame()));
+    let fp = pipeline.finish(run)?;
+    if let Some(f) = &fp.frames {
+        for (k, f) in f.iter().enumerate() {
+            let img = image::RgbImage::from_raw(size, size, f.clone()).ok_or_else(|| Error::Invalid("bad frame size".into()))?;
+            img.save(a.out.join(format!("t{}.png", k + 2)))?;
+        }
+    }
+    let drawn = fp.frames;
+    let pred = fp.prediction;
     let stage1_ms = t.elapsed().as_secs_f64() * 1e3;
     if pred.prompt_truncated {
-        eprintln!("warning: the prompt is longer than the model reads ({} tokens); it was cut", model.cfg.max_prompt_tokens);
+        eprintln!("warning: the prompt is longer than the model reads ({} tokens); it was cut", pipeline.stage1.cfg.max_prompt_tokens);
     }
-    let first = |s: &egopm::stage1::StatePrediction| s.boxes[0];
+    let first = |s: &egopm::model::stage1::StatePrediction| s.boxes[0];
     let inputs = boxes.clone().unwrap_or_default();
     let predicted: Vec<Vec<[f32; 4]>> = pred.states.iter().map(|s| s.boxes.clone()).collect();
     let narr: Vec<String> = pred.states.iter().map(|s| s.narration.clone()).collect();
-    let picture = egopm::draw::overlay(
+    let picture = egopm::render::draw::overlay(
         &frames[1].rgb,
         drawn.as_ref().map(|d| [d[0].as_slice(), d[1].as_slice()]),
         size,
@@ -551,7 +535,7 @@ fn predict(a: PredictArgs) -> Result<()> {
     )?
     .scene()?;
     let rgba = match a.render.as_str() {
-        "gpu" => egopm::gpu::render_offscreen(&picture)?.0,
+        "gpu" => egopm::render::gpu::render_offscreen(&picture)?.0,
         _ => picture.rasterize(),
     };
     let rgb: Vec<u8> = rgba.chunks_exact(4).flat_map(|p| [p[0], p[1], p[2]]).collect();
@@ -573,12 +557,9 @@ fn predict(a: PredictArgs) -> Result<()> {
         "weights": a.weights.display().to_string(),
         "stage2": stage2.as_ref().map(|p| p.display().to_string()),
         "steps": steps_run,
-        "timings_ms": match stage_times {
-            // the per-stage split of the browser's `prediction` message (decoding = every step's preview and the frames)
-            Some([input, s1, denoise, decode]) => serde_json::json!({"load": load_ms, "input": input, "stage1": s1,
-                "denoise": denoise, "decode": decode, "stages": stage1_ms, "total": t_all.elapsed().as_secs_f64() * 1e3}),
-            None => serde_json::json!({"load": load_ms, "stage1": stage1_ms, "total": t_all.elapsed().as_secs_f64() * 1e3}),
-        },
+        // the per-stage split of the browser's `prediction` message (decoding = every step's preview and the frames)
+        "timings_ms": serde_json::json!({"load": load_ms, "input": times.input, "stage1": times.stage1,
+            "denoise": times.denoise, "decode": times.decode, "stages": stage1_ms, "total": t_all.elapsed().as_secs_f64() * 1e3}),
     });
     let path = a.out.join("prediction.json");
     std::fs::write(&path, serde_json::to_string_pretty(&json).unwrap_or_default() + "\n")
@@ -600,7 +581,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Eval(EvalCommand::Stage1 { data, split, weights, blind, tokenizer, max_windows, window }) => {
             let ds = Dataset::open(&data.data)?;
             check_splits(&ds, std::slice::from_ref(&split))?;
-            let tok = egopm::tokenizer::TextTokenizer::from_file(&tokenizer)?;
+            let tok = egopm::model::tokenizer::TextTokenizer::from_file(&tokenizer)?;
             let mut models = Vec::new();
             for w in &weights {
                 let (name, file) = match w.split_once('=') {
@@ -611,13 +592,13 @@ fn run(cli: Cli) -> Result<()> {
                         (stem, f)
                     }
                 };
-                models.push((name, egopm::stage1::StageOne::from_bytes(&read(&file)?, &file.display().to_string())?));
+                models.push((name, egopm::model::stage1::StageOne::from_bytes(&read(&file)?, &file.display().to_string())?));
             }
             let blind_model = if blind == "none" {
                 None
             } else {
                 let p = PathBuf::from(&blind);
-                Some(egopm::blind::Blind::from_bytes(&read(&p)?, &blind)?)
+                Some(egopm::model::stage1::blind::Blind::from_bytes(&read(&p)?, &blind)?)
             };
             let n = ds.manifest.shards_of(&split).count();
             let pb = bar(n, "evaluating");
@@ -632,10 +613,10 @@ fn run(cli: Cli) -> Result<()> {
         Command::Eval(EvalCommand::Stage2 { data, split, stage1, weights, clip, tokenizer, max_windows, sheet, sheet_windows, steer_windows, steer_sheet, strength, no_metrics, window }) => {
             let ds = Dataset::open(&data.data)?;
             check_splits(&ds, std::slice::from_ref(&split))?;
-            let tok = egopm::tokenizer::TextTokenizer::from_file(&tokenizer)?;
-            let s1 = egopm::stage1::StageOne::from_bytes(&read(&stage1)?, &stage1.display().to_string())?;
+            let tok = egopm::model::tokenizer::TextTokenizer::from_file(&tokenizer)?;
+            let s1 = egopm::model::stage1::StageOne::from_bytes(&read(&stage1)?, &stage1.display().to_string())?;
             s1.check_tokenizer(&tok)?;
-            let clip_m = egopm::clip::Clip::from_bytes(&read(&clip)?, &clip.display().to_string())?;
+            let clip_m = egopm::model::clip::Clip::from_bytes(&read(&clip)?, &clip.display().to_string())?;
             let mut models = Vec::new();
             for w in &weights {
                 let (name, rest) = match w.split_once('=') {
@@ -646,7 +627,7 @@ fn run(cli: Cli) -> Result<()> {
                     Some((f, k)) => (PathBuf::from(f), Some(k.parse::<usize>().map_err(|_| Error::Invalid(format!("--weights {w}: STEPS after @ must be a number")))?)),
                     None => (PathBuf::from(&rest), None),
                 };
-                let mut s2 = egopm::stage2::StageTwo::from_bytes(&read(&file)?, &file.display().to_string())?;
+                let mut s2 = egopm::model::stage2::StageTwo::from_bytes(&read(&file)?, &file.display().to_string())?;
                 if let Some(x) = strength {
                     if !(x > 0.0 && x <= 1.0) {
                         return Err(Error::Invalid(format!("--strength {x}: give a fraction in (0, 1]")));
@@ -655,10 +636,10 @@ fn run(cli: Cli) -> Result<()> {
                 }
                 let steps = steps.unwrap_or(s2.cfg.steps);
                 let name = name.unwrap_or_else(|| file.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default());
-                let k = s2.scheduler_steps(steps, s2.cfg.strength);
+                let k = egopm::pipeline::scheduler_steps(steps, s2.cfg.strength);
                 models.push((name, s2, steps, k));
             }
-            let rows: Vec<(String, egopm::stage2::StageTwo, usize)> = models.into_iter().map(|(n, s, steps, _)| (n, s, steps)).collect();
+            let rows: Vec<(String, egopm::model::stage2::StageTwo, usize)> = models.into_iter().map(|(n, s, steps, _)| (n, s, steps)).collect();
             let (_, first, steps0) = rows.first().ok_or_else(|| Error::Invalid("give --weights".into()))?;
             if let Some(p) = &sheet {
                 let img = egopm::eval::stage2_sheet(&s1, first, *steps0, &tok, &ds, &split, window.spec(), sheet_windows)?;
@@ -689,8 +670,8 @@ fn run(cli: Cli) -> Result<()> {
         Command::Eval(EvalCommand::Clip { data, split, weights, tokenizer }) => {
             let ds = Dataset::open(&data.data)?;
             check_splits(&ds, std::slice::from_ref(&split))?;
-            let model = egopm::clip::Clip::from_bytes(&read(&weights)?, &weights.display().to_string())?;
-            let tok = egopm::tokenizer::TextTokenizer::from_file(&tokenizer)?;
+            let model = egopm::model::clip::Clip::from_bytes(&read(&weights)?, &weights.display().to_string())?;
+            let tok = egopm::model::tokenizer::TextTokenizer::from_file(&tokenizer)?;
             let n = ds.manifest.shards_of(&split).count();
             let pb = bar(n, "evaluating");
             let zs = egopm::eval::clip_zero_shot(&model, &tok, &ds, &split, |d, _| pb.set_position(d as u64))?;

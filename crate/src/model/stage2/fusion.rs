@@ -1,7 +1,7 @@
 //! Stage II's condition fusion (paper, Method, "Action-Enhanced Frame
 //! Prediction"): C = [C_V, C_T, C_A] for the UNet's cross-attention.
-//! Mirror: `train/stage2.py` (whose doc comment gives our reading of the
-//! paper's CCA in full).
+//! Mirror: `train/model/stage2/fusion.py` (whose doc comment gives our
+//! reading of the paper's CCA in full).
 //!
 //! - C_V = CCA(SelfAttn(F(Φ_V(V_0..n)))): queries are the Stage I action
 //!   embeddings of t = 0..n+1, keys the frames' tokens; a query sees the
@@ -14,12 +14,12 @@
 //!   ablation run goes through the same pipeline and `egopm eval`.
 
 use candle_core::{Device, Module, Tensor};
-use candle_nn::{linear, Linear, VarBuilder};
+use candle_nn::Linear;
 use serde::{Deserialize, Serialize};
 
-use crate::cca::CausalCrossAttention;
+use super::cca::CausalCrossAttention;
 use crate::error::{Error, Result};
-use crate::nn::Block;
+use crate::model::layers::{linear, Block, Vars};
 
 /// The same JSON schema as `train/stage2.py`'s `ConditionConfig`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -80,22 +80,22 @@ pub struct Conditioner {
 }
 
 impl Conditioner {
-    pub fn new(cfg: &ConditionConfig, vb: VarBuilder) -> Result<Self> {
+    pub fn new(cfg: &ConditionConfig, vb: &Vars) -> Result<Self> {
         let w = cfg.width;
         if cfg.heads == 0 || w % cfg.heads != 0 || cfg.states == 0 || cfg.states > 64 || cfg.vision_pool == 0 {
             return Err(Error::Invalid(format!("condition config: bad sizes {cfg:?}")));
         }
         Ok(Conditioner {
-            vis_proj: linear(cfg.vision_width, w, vb.pp("vis_proj"))?,
-            text_proj: linear(cfg.text_width, w, vb.pp("text_proj"))?,
-            narr_proj: linear(cfg.stage1_width, w, vb.pp("narr_proj"))?,
-            act_proj: linear(cfg.stage1_width, w, vb.pp("act_proj"))?,
-            query_proj: linear(cfg.stage1_width, w, vb.pp("query_proj"))?,
+            vis_proj: linear(cfg.vision_width, w, &vb.pp("vis_proj"))?,
+            text_proj: linear(cfg.text_width, w, &vb.pp("text_proj"))?,
+            narr_proj: linear(cfg.stage1_width, w, &vb.pp("narr_proj"))?,
+            act_proj: linear(cfg.stage1_width, w, &vb.pp("act_proj"))?,
+            query_proj: linear(cfg.stage1_width, w, &vb.pp("query_proj"))?,
             time_embed: vb.get((cfg.states + 1, w), "time_embed")?,
-            vis_attn: Block::new(w, cfg.heads, 4, vb.pp("vis_attn"))?,
-            text_attn: Block::new(w, cfg.heads, 4, vb.pp("text_attn"))?,
-            vis_cca: CausalCrossAttention::new(w, w, cfg.heads, vb.pp("vis_cca"))?,
-            text_cca: CausalCrossAttention::new(w, w, cfg.heads, vb.pp("text_cca"))?,
+            vis_attn: Block::new(w, cfg.heads, 4, &vb.pp("vis_attn"))?,
+            text_attn: Block::new(w, cfg.heads, 4, &vb.pp("text_attn"))?,
+            vis_cca: CausalCrossAttention::new(w, w, cfg.heads, &vb.pp("vis_cca"))?,
+            text_cca: CausalCrossAttention::new(w, w, cfg.heads, &vb.pp("text_cca"))?,
             cfg: cfg.clone(),
         })
     }
@@ -138,98 +138,5 @@ impl Conditioner {
         let c_t = self.text_cca.forward(&q, &tt, &q_time, &t_time)?;
         let c_a = self.act_proj.forward(&actions.narrow(0, 1, s)?)?.unsqueeze(0)?;
         Ok(Tensor::cat(&[&c_v, &c_t, &c_a], 1)?.to_device(&Device::Cpu)?)
-    }
-}
-
-/// The whole Stage II model's configuration; the same JSON schema as
-/// `train/stage2.py`'s `StageTwoConfig`. `clip` configures ψ.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct StageTwoConfig {
-    pub clip: crate::clip::ClipConfig,
-    pub vae: crate::vae::VaeConfig,
-    pub unet: crate::unet::UnetConfig,
-    pub cond: ConditionConfig,
-    pub scheduler: crate::scheduler::SchedulerConfig,
-    /// Default denoising steps.
-    pub steps: usize,
-    /// Image-to-image strength: the fraction of the schedule run from the noised z_n.
-    pub strength: f64,
-}
-
-/// ψ, the conditioner, the VAE and the UNet.
-#[derive(Debug, Clone)]
-pub struct StageTwo {
-    pub text: crate::clip::TextEncoder,
-    pub cond: Conditioner,
-    pub vae: crate::vae::Vae,
-    pub unet: crate::unet::Unet,
-    pub cfg: StageTwoConfig,
-}
-
-impl StageTwo {
-    pub const KIND: &'static str = "stage2";
-
-    pub fn new(cfg: &StageTwoConfig, vb: VarBuilder) -> Result<Self> {
-        cfg.clip.validate()?;
-        if cfg.unet.cond_width != cfg.cond.width || cfg.unet.latent_channels != cfg.vae.latent_channels {
-            return Err(Error::Invalid("stage2 config: the UNet's cond_width/latent_channels must match the conditioner's width and the VAE's".into()));
-        }
-        Ok(StageTwo {
-            text: crate::clip::TextEncoder::new(&cfg.clip, vb.pp("text"))?,
-            cond: Conditioner::new(&cfg.cond, vb.pp("cond"))?,
-            vae: crate::vae::Vae::new(&cfg.vae, vb.pp("vae"))?,
-            unet: crate::unet::Unet::new(&cfg.unet, vb.pp("unet"))?,
-            cfg: cfg.clone(),
-        })
-    }
-
-    pub fn from_bytes(bytes: &[u8], name: &str) -> Result<Self> {
-        Self::from_weights(&crate::weights::WeightFile::parse(bytes, name, Self::KIND)?, name)
-    }
-
-    /// From a parsed (checked) weight file.
-    pub fn from_weights(wf: &crate::weights::WeightFile, name: &str) -> Result<Self> {
-        let cfg: StageTwoConfig = wf.config(name)?;
-        StageTwo::new(&cfg, wf.var_builder(&Device::Cpu)?)
-    }
-
-    /// The UNet's box maps (1, 2, s, s) from the last and the next action
-    /// vectors (`None`: unknown), or `None` if it takes none.
-    pub fn box_maps(&self, last: Option<&[f32]>, next: &[f32]) -> Result<Option<Tensor>> {
-        if self.unet.cfg.box_maps == 0 {
-            return Ok(None);
-        }
-        let s = self.cfg.vae.latent_size();
-        let n = crate::stage1::N_BOXES;
-        let mut v = crate::unet::box_map(last, s, n);
-        v.extend(crate::unet::box_map(Some(next), s, n));
-        Ok(Some(Tensor::from_vec(v, (1, 2, s, s), &Device::Cpu)?))
-    }
-
-    /// How many steps `sample` runs for `steps` and `strength`.
-    pub fn scheduler_steps(&self, steps: usize, strength: f64) -> usize {
-        ((steps as f64 * strength).ceil() as usize).clamp(1, steps.max(1))
-    }
-
-    /// DDIM from `z_last` noised to the first scheduled timestep (the
-    /// paper's start from the last observed frame); `on_step(i, t, x0)`
-    /// after every step with the predicted clean latent. -> the latent.
-    ///
-    /// # Shapes
-    /// `z_last`, `noise`: (1, C, s, s); `c`: (1, n_c, width).
-    #[allow(clippy::too_many_arguments)]
-    pub fn sample(&self, z_last: &Tensor, c: &Tensor, maps: Option<&Tensor>, noise: &Tensor, steps: usize,
-                  strength: f64, mut on_step: impl FnMut(usize, usize, &Tensor) -> Result<()>) -> Result<Tensor> {
-        let mut sched = crate::scheduler::Scheduler::new(self.cfg.scheduler.clone())?;
-        let ts = sched.set_timesteps(steps, strength)?.to_vec();
-        let mut x = sched.add_noise(z_last, noise, ts[0])?;
-        for (i, &t) in ts.iter().enumerate() {
-            let out = self.unet.forward(&x, &[t as f32], c, Some(z_last), maps)?;
-            let (next, x0) = sched.step(&out, t, &x)?;
-            on_step(i, t, &x0)?;
-            x = next;
-        }
-        Ok(x)
     }
 }

@@ -11,12 +11,12 @@
 //! - [`Clip::score`]: cosine similarity of the two, our CLIP-score.
 
 use candle_core::{Device, IndexOp, Module, Tensor};
-use candle_nn::{embedding, layer_norm, linear, linear_no_bias, Embedding, LayerNorm, Linear, VarBuilder};
+use candle_nn::{Embedding, LayerNorm, Linear};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::nn::{l2_normalize, Blocks, LN_EPS};
-use crate::weights::WeightFile;
+use crate::model::layers::{embedding, l2_normalize, layer_norm_module, linear, linear_no_bias, Blocks, Vars};
+use crate::io::weights::WeightFile;
 
 /// The CLIP's configuration; the same JSON schema as `train/clip.py`'s `ClipConfig`.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -101,15 +101,15 @@ pub struct VisionEncoder {
 }
 
 impl VisionEncoder {
-    pub fn new(cfg: &ClipConfig, vb: VarBuilder) -> candle_core::Result<Self> {
+    pub fn new(cfg: &ClipConfig, vb: &Vars) -> candle_core::Result<Self> {
         let w = cfg.vision_width;
         Ok(VisionEncoder {
-            patch_embed: linear(3 * cfg.patch_size * cfg.patch_size, w, vb.pp("patch_embed"))?,
+            patch_embed: linear(3 * cfg.patch_size * cfg.patch_size, w, &vb.pp("patch_embed"))?,
             cls: vb.get(w, "cls")?,
             pos_embed: vb.get((cfg.n_patches() + 1, w), "pos_embed")?,
-            blocks: Blocks::new(cfg.vision_layers, w, cfg.vision_heads, cfg.mlp_ratio, vb.clone())?,
-            ln_post: layer_norm(w, LN_EPS, vb.pp("ln_post"))?,
-            proj: linear_no_bias(w, cfg.embed_dim, vb.pp("proj"))?,
+            blocks: Blocks::new(cfg.vision_layers, w, cfg.vision_heads, cfg.mlp_ratio, vb)?,
+            ln_post: layer_norm_module(w, &vb.pp("ln_post"))?,
+            proj: linear_no_bias(w, cfg.embed_dim, &vb.pp("proj"))?,
             cfg: cfg.clone(),
         })
     }
@@ -143,14 +143,14 @@ pub struct TextEncoder {
 }
 
 impl TextEncoder {
-    pub fn new(cfg: &ClipConfig, vb: VarBuilder) -> candle_core::Result<Self> {
+    pub fn new(cfg: &ClipConfig, vb: &Vars) -> candle_core::Result<Self> {
         let w = cfg.text_width;
         Ok(TextEncoder {
-            token_embed: embedding(cfg.vocab_size, w, vb.pp("token_embed"))?,
+            token_embed: embedding(cfg.vocab_size, w, &vb.pp("token_embed"))?,
             pos_embed: vb.get((cfg.max_text_len, w), "pos_embed")?,
-            blocks: Blocks::new(cfg.text_layers, w, cfg.text_heads, cfg.mlp_ratio, vb.clone())?,
-            ln_final: layer_norm(w, LN_EPS, vb.pp("ln_final"))?,
-            proj: linear_no_bias(w, cfg.embed_dim, vb.pp("proj"))?,
+            blocks: Blocks::new(cfg.text_layers, w, cfg.text_heads, cfg.mlp_ratio, vb)?,
+            ln_final: layer_norm_module(w, &vb.pp("ln_final"))?,
+            proj: linear_no_bias(w, cfg.embed_dim, &vb.pp("proj"))?,
             cfg: cfg.clone(),
         })
     }
@@ -193,11 +193,11 @@ impl Clip {
     /// Weight-file kind written by `train/clip.py`'s export.
     pub const KIND: &'static str = "clip";
 
-    pub fn new(cfg: &ClipConfig, vb: VarBuilder) -> Result<Self> {
+    pub fn new(cfg: &ClipConfig, vb: &Vars) -> Result<Self> {
         cfg.validate()?;
         Ok(Clip {
-            vision: VisionEncoder::new(cfg, vb.pp("vision"))?,
-            text: TextEncoder::new(cfg, vb.pp("text"))?,
+            vision: VisionEncoder::new(cfg, &vb.pp("vision"))?,
+            text: TextEncoder::new(cfg, &vb.pp("text"))?,
             logit_scale: vb.get(1, "logit_scale")?,
             cfg: cfg.clone(),
         })
@@ -207,11 +207,11 @@ impl Clip {
     pub fn from_bytes(bytes: &[u8], name: &str) -> Result<Self> {
         let wf = WeightFile::parse(bytes, name, Self::KIND)?;
         let cfg: ClipConfig = wf.config(name)?;
-        Clip::new(&cfg, wf.var_builder(&Device::Cpu)?)
+        Clip::new(&cfg, &wf.vars()?)
     }
 
     /// Checks that `tok` is the tokenizer these weights were trained with.
-    pub fn check_tokenizer(&self, tok: &crate::tokenizer::TextTokenizer) -> Result<()> {
+    pub fn check_tokenizer(&self, tok: &crate::model::tokenizer::TextTokenizer) -> Result<()> {
         let (c, s) = (&self.cfg, tok.special());
         if tok.vocab_size() != c.vocab_size || (s.bos, s.eos, s.pad) != (c.bos_id, c.eos_id, c.pad_id) {
             return Err(Error::Invalid(format!(
@@ -223,7 +223,7 @@ impl Clip {
     }
 
     /// Text ids for `texts`: `[BOS] ids [EOS] [PAD]…`, cut to `max_text_len`.
-    pub fn text_ids(&self, tok: &crate::tokenizer::TextTokenizer, texts: &[&str]) -> Result<Tensor> {
+    pub fn text_ids(&self, tok: &crate::model::tokenizer::TextTokenizer, texts: &[&str]) -> Result<Tensor> {
         self.check_tokenizer(tok)?;
         let c = &self.cfg;
         let mut rows = Vec::with_capacity(texts.len() * c.max_text_len);

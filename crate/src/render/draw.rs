@@ -6,22 +6,22 @@
 use font8x8::{UnicodeFonts, BASIC_FONTS};
 use image::{Rgb, RgbImage};
 
-use crate::data::shard::BBox;
+use crate::geometry::BBox;
 use crate::error::{Error, Result};
-use crate::scene::{Image, Overlay};
+use crate::render::scene::{Image, Overlay};
 
-/// The viewer's palette ([`crate::scene`]) as RGB.
-const fn rgb(c: crate::scene::Rgba) -> Rgb<u8> {
+/// The viewer's palette ([`crate::render::scene`]) as RGB.
+const fn rgb(c: crate::render::scene::Rgba) -> Rgb<u8> {
     Rgb([c[0], c[1], c[2]])
 }
 
-pub const WHITE: Rgb<u8> = rgb(crate::scene::WHITE);
+pub const WHITE: Rgb<u8> = rgb(crate::render::scene::WHITE);
 pub const BLACK: Rgb<u8> = Rgb([0, 0, 0]);
-pub const YELLOW: Rgb<u8> = rgb(crate::scene::YELLOW);
-pub const CYAN: Rgb<u8> = rgb(crate::scene::CYAN);
-pub const MAGENTA: Rgb<u8> = rgb(crate::scene::MAGENTA);
-pub const GRAY: Rgb<u8> = rgb(crate::scene::GRAY);
-pub use crate::scene::LINE_HEIGHT;
+pub const YELLOW: Rgb<u8> = rgb(crate::render::scene::YELLOW);
+pub const CYAN: Rgb<u8> = rgb(crate::render::scene::CYAN);
+pub const MAGENTA: Rgb<u8> = rgb(crate::render::scene::MAGENTA);
+pub const GRAY: Rgb<u8> = rgb(crate::render::scene::GRAY);
+pub use crate::render::scene::LINE_HEIGHT;
 
 /// A (size, size, 3) u8 frame as an image, scaled up `factor` times (nearest).
 pub fn frame_image(rgb: &[u8], size: u32, factor: u32) -> Result<RgbImage> {
@@ -100,7 +100,7 @@ pub fn draw_text(img: &mut RgbImage, x: i64, y: i64, text: &str, scale: u32, c: 
     }
 }
 
-pub use crate::scene::wrap;
+pub use crate::render::scene::wrap;
 
 /// Encodes an image as PNG bytes.
 pub fn png_bytes(img: &RgbImage) -> Result<Vec<u8>> {
@@ -145,7 +145,7 @@ mod tests {
     }
 }
 
-/// What `overlay.png` shows, as a [`crate::scene::Overlay`]: the last input
+/// What `overlay.png` shows, as a [`crate::render::scene::Overlay`]: the last input
 /// frame, the predicted frames if any, the boxes, and "t=2: …" narrations.
 pub fn overlay(
     last_frame: &[u8],

@@ -1,13 +1,16 @@
 //! Evaluation on the dataset's splits.
 
+pub mod metrics;
+
 use std::collections::BTreeMap;
 use std::fmt;
 
-use crate::clip::{frames_to_tensor, Clip};
+use crate::model::clip::{frames_to_tensor, Clip};
 use crate::data::Dataset;
 use crate::error::{Error, Result};
-use crate::nn::l2_normalize;
-use crate::tokenizer::TextTokenizer;
+use crate::geometry::{box_giou, box_iou};
+use crate::model::layers::l2_normalize;
+use crate::model::tokenizer::TextTokenizer;
 
 /// Zero-shot task recognition by the CLIP: for each frame, which of the
 /// tasks' canonical instructions (the first paraphrase) scores highest.
@@ -82,26 +85,6 @@ pub fn clip_zero_shot(
     }
     let order = m.tasks.iter().map(|t| t.name.clone()).filter(|t| per_task.contains_key(t)).collect();
     Ok(ZeroShot { per_task, order })
-}
-
-/// Box IoU of two xyxy boxes.
-pub fn box_iou(a: &[f32; 4], b: &[f32; 4]) -> f32 {
-    let iw = (a[2].min(b[2]) - a[0].max(b[0])).max(0.0);
-    let ih = (a[3].min(b[3]) - a[1].max(b[1])).max(0.0);
-    let inter = iw * ih;
-    let area = |x: &[f32; 4]| (x[2] - x[0]).max(0.0) * (x[3] - x[1]).max(0.0);
-    inter / (area(a) + area(b) - inter).max(1e-9)
-}
-
-/// Generalized IoU of two xyxy boxes (1 for equal boxes, in (-1, 1]).
-pub fn box_giou(a: &[f32; 4], b: &[f32; 4]) -> f32 {
-    let iw = (a[2].min(b[2]) - a[0].max(b[0])).max(0.0);
-    let ih = (a[3].min(b[3]) - a[1].max(b[1])).max(0.0);
-    let inter = iw * ih;
-    let area = |x: &[f32; 4]| (x[2] - x[0]).max(0.0) * (x[3] - x[1]).max(0.0);
-    let union = area(a) + area(b) - inter;
-    let hull = (a[2].max(b[2]) - a[0].min(b[0])) * (a[3].max(b[3]) - a[1].min(b[1]));
-    inter / (union + 1e-7) - (hull - union) / (hull + 1e-7)
 }
 
 /// Constant-velocity extrapolation `s` states past `b1`: the centre and the
@@ -233,8 +216,8 @@ fn chosen_windows(ds: &Dataset, split: &str, spec: crate::data::WindowSpec, max_
 /// instruction, and roll out greedily; t = 0 is `[MASK]` where the episode
 /// has no history. `progress(done, total)` after each shard.
 pub fn stage1_eval(
-    models: &[(String, crate::stage1::StageOne)],
-    blind: Option<&crate::blind::Blind>,
+    models: &[(String, crate::model::stage1::StageOne)],
+    blind: Option<&crate::model::stage1::blind::Blind>,
     tok: &TextTokenizer,
     ds: &Dataset,
     split: &str,
@@ -242,8 +225,8 @@ pub fn stage1_eval(
     max_windows: Option<usize>,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<Stage1Eval> {
-    use crate::clip::frames_to_tensor;
-    use crate::stage1::{first_box, Action, Sampling};
+    use crate::model::clip::frames_to_tensor;
+    use crate::model::stage1::{first_box, Action, Sampling};
     use candle_core::IndexOp;
 
     let m = &ds.manifest;
@@ -317,7 +300,7 @@ pub fn stage1_eval(
                 pt[2].add(p, truth, None);
                 rows[2].1.add(p, truth, None);
             }
-            let narr_of = |model: &crate::stage1::StageOne, f: usize| -> Result<Vec<u32>> {
+            let narr_of = |model: &crate::model::stage1::StageOne, f: usize| -> Result<Vec<u32>> {
                 let mut ids = tok.encode(&ep.narrations[f - ep.frame_start])?;
                 ids.truncate(model.cfg.max_narration_tokens);
                 Ok(ids)
@@ -336,7 +319,17 @@ pub fn stage1_eval(
                     None => Some([Action { boxes: vec![b1], robot_state: None }, Action { boxes: vec![b1], robot_state: None }]),
                 };
                 let f0t = f0.filter(|_| b0.is_some()).map(|f| feats[k].i(f)).transpose()?;
-                let out = model.rollout([f0t, Some(feats[k].i(f1)?)], boxes, &prompt, None, Sampling::Greedy)?;
+                let spec = crate::pipeline::RunSpec {
+                    first_masked: f0t.is_none(),
+                    frames: crate::pipeline::Frames::Features([f0t, Some(feats[k].i(f1)?)]),
+                    actions: boxes,
+                    prompt_ids: prompt,
+                    stage2: None,
+                    sampling: Sampling::Greedy,
+                };
+                let mut run = crate::pipeline::Run::new(model, None, spec)?;
+                run.run_to_end(model, None)?;
+                let out = run.finish()?.steps;
                 let pred = [first_box(&out[0].action), first_box(&out[1].action)];
                 let narr = Some(([&out[0].narration_ids[..], &out[1].narration_ids[..]], [&g2[..], &g3[..]]));
                 per_task[task].1[base + k].add(pred, truth, narr);
@@ -356,21 +349,29 @@ pub fn stage1_eval(
 /// `[MASK]` state) and t = 1 with their first boxes, the episode's
 /// instruction, and starting noise from `seed`.
 #[allow(clippy::too_many_arguments)]
-fn window_run(s1: &crate::stage1::StageOne, s2: &crate::stage2::StageTwo, tok: &TextTokenizer, instruction: &str,
+fn window_run(s1: &crate::model::stage1::StageOne, s2: &crate::model::stage2::StageTwo, tok: &TextTokenizer, instruction: &str,
               prev: Option<(&[u8], [f32; 4])>, last: (&[u8], [f32; 4]), steps: usize, seed: u64)
-              -> Result<crate::pipeline::FrameRun> {
-    use crate::pipeline::{gaussian_noise, text_ids, FrameRun};
-    use crate::stage1::Action;
+              -> Result<crate::pipeline::Run> {
+    use crate::diffusion::gaussian_noise;
+    use crate::model::stage1::Action;
+    use crate::pipeline::{text_ids, Denoising, Frames, Run, RunSpec};
     let size = s1.cfg.clip.image_size;
     let images = frames_to_tensor(&[prev.map(|p| p.0).unwrap_or(last.0), last.0], size)?;
     let b0 = prev.map(|p| p.1).unwrap_or(last.1);
     let actions = [Action { boxes: vec![b0], robot_state: None }, Action { boxes: vec![last.1], robot_state: None }];
     let mut prompt = tok.encode(instruction)?;
     prompt.truncate(s1.cfg.max_prompt_tokens);
-    let tid = text_ids(s2, tok, instruction)?;
     let ls = s2.cfg.vae.latent_size();
-    let noise = gaussian_noise(seed, (2, s2.cfg.vae.latent_channels, ls, ls))?;
-    FrameRun::new(s1, s2, &images, Some(actions), prev.is_none(), &prompt, &tid, &noise, steps, s2.cfg.strength)
+    let stage2 = Denoising {
+        text_ids: text_ids(s2, tok, instruction)?,
+        noise: gaussian_noise(seed, (2, s2.cfg.vae.latent_channels, ls, ls))?,
+        steps,
+        strength: s2.cfg.strength,
+        previews: false,
+    };
+    let spec = RunSpec { frames: Frames::Images(images), actions: Some(actions), first_masked: prev.is_none(), prompt_ids: prompt,
+                         stage2: Some(stage2), sampling: crate::model::stage1::Sampling::Greedy };
+    Run::new(s1, Some(s2), spec)
 }
 
 /// Frame-prediction scores of one model (or baseline) at t = 2 and t = 3.
@@ -409,7 +410,7 @@ pub struct Stage2Eval {
 
 impl Stage2Eval {
     pub fn frechet(&self, row: usize) -> Result<f64> {
-        crate::metrics::frechet_distance(&self.rows[row].1.embeddings, &self.truth_embeddings)
+        crate::eval::metrics::frechet_distance(&self.rows[row].1.embeddings, &self.truth_embeddings)
     }
 }
 
@@ -447,8 +448,8 @@ impl fmt::Display for Stage2Eval {
 /// 2 pixels.
 #[allow(clippy::too_many_arguments)]
 pub fn stage2_eval(
-    s1: &crate::stage1::StageOne,
-    models: &[(String, crate::stage2::StageTwo, usize)],
+    s1: &crate::model::stage1::StageOne,
+    models: &[(String, crate::model::stage2::StageTwo, usize)],
     clip: &Clip,
     tok: &TextTokenizer,
     ds: &Dataset,
@@ -457,9 +458,9 @@ pub fn stage2_eval(
     max_windows: Option<usize>,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<Stage2Eval> {
-    use crate::metrics::{box_mask, psnr, sharpness_ratio, ssim};
+    use crate::eval::metrics::{box_mask, psnr, sharpness_ratio, ssim};
     use crate::pipeline::tensor_to_rgb;
-    use crate::stage1::first_box;
+    use crate::model::stage1::first_box;
 
     let m = &ds.manifest;
     let size = s1.cfg.clip.image_size;
@@ -525,10 +526,10 @@ pub fn stage2_eval(
             let prev = prev.zip(b0);
             for (k, (_, s2, steps)) in models.iter().enumerate() {
                 let mut run = window_run(s1, s2, tok, &ep.instruction, prev, (last, b1), *steps, idx)?;
-                while run.next(s1, s2)?.is_some() {}
+                run.run_to_end(s1, Some(s2))?;
                 let r = run.finish()?;
-                let p2 = tensor_to_rgb(&r.frames.narrow(0, 0, 1)?)?;
-                let p3 = tensor_to_rgb(&r.frames.narrow(0, 1, 1)?)?;
+                let f = r.frames.ok_or_else(|| Error::Invalid("no frames were drawn".into()))?;
+                let (p2, p3) = (tensor_to_rgb(&f.narrow(0, 0, 1)?)?, tensor_to_rgb(&f.narrow(0, 1, 1)?)?);
                 let boxes = [first_box(&r.steps[0].action), first_box(&r.steps[1].action)];
                 score(&mut rows[1 + k].1, [&p2, &p3], Some(boxes))?;
             }
@@ -617,8 +618,8 @@ fn full_windows(ds: &Dataset, split: &str, spec: crate::data::WindowSpec, n: usi
 /// Runs the steering test on `n` windows (seeded) with `shifts`.
 #[allow(clippy::too_many_arguments)]
 pub fn steering(
-    s1: &crate::stage1::StageOne,
-    s2: &crate::stage2::StageTwo,
+    s1: &crate::model::stage1::StageOne,
+    s2: &crate::model::stage2::StageTwo,
     steps: usize,
     tok: &TextTokenizer,
     ds: &Dataset,
@@ -636,12 +637,12 @@ pub fn steering(
     let (factor, ps) = (4u32, size as u32 * 4);
     let cols = 1 + shifts.len() as u32;
     let rows = sheet_rows.min(windows.len()) as u32;
-    let mut sheet = image::RgbImage::from_pixel(cols * (ps + 4), rows * (ps + 4) + 14, crate::draw::BLACK);
+    let mut sheet = image::RgbImage::from_pixel(cols * (ps + 4), rows * (ps + 4) + 14, crate::render::draw::BLACK);
     for (k, s) in shifts.iter().enumerate() {
         let x = ((k as u32 + 1) * (ps + 4)) as i64;
-        crate::draw::draw_text(&mut sheet, x, 2, &format!("shift {:+.2},{:+.2}", s[0], s[1]), 1, crate::draw::WHITE);
+        crate::render::draw::draw_text(&mut sheet, x, 2, &format!("shift {:+.2},{:+.2}", s[0], s[1]), 1, crate::render::draw::WHITE);
     }
-    crate::draw::draw_text(&mut sheet, 0, 2, "t=1 (input)", 1, crate::draw::WHITE);
+    crate::render::draw::draw_text(&mut sheet, 0, 2, "t=1 (input)", 1, crate::render::draw::WHITE);
     let mut shard_cache: Option<(usize, crate::data::shard::Shard)> = None;
     for (wi, (si, w)) in windows.iter().enumerate() {
         if shard_cache.as_ref().map(|c| c.0) != Some(*si) {
@@ -658,8 +659,8 @@ pub fn steering(
         used += 1;
         let row = wi as u32;
         if row < rows {
-            let mut p = crate::draw::frame_image(last, size as u32, factor)?;
-            crate::draw::draw_box(&mut p, &b1, 0, 0, ps, 2, crate::draw::WHITE);
+            let mut p = crate::render::draw::frame_image(last, size as u32, factor)?;
+            crate::render::draw::draw_box(&mut p, &b1, 0, 0, ps, 2, crate::render::draw::WHITE);
             image::imageops::overlay(&mut sheet, &p, 0, (14 + row * (ps + 4)) as i64);
         }
         let mut base = None;
@@ -668,12 +669,12 @@ pub fn steering(
             run.steer(*shift);
             // Stage I, t = 2's denoising, its decode: stop once t = 2 is drawn
             while run.frames().is_empty() {
-                if run.next(s1, s2)?.is_none() {
+                if run.next(s1, Some(s2))?.is_none() {
                     break;
                 }
             }
             let drawn = tensor_to_rgb(&run.frames()[0])?;
-            let commanded = crate::stage1::first_box(&run.outputs()[0].action);
+            let commanded = crate::model::stage1::first_box(&run.outputs()[0].action);
             let c = locate(&drawn, last, &b1, size, 0.3);
             if k == 0 {
                 base = Some(c);
@@ -687,8 +688,8 @@ pub fn steering(
                 sums[k].1 += 1;
             }
             if row < rows {
-                let mut p = crate::draw::frame_image(&drawn, size as u32, factor)?;
-                crate::draw::draw_box(&mut p, &commanded, 0, 0, ps, 2, crate::draw::YELLOW);
+                let mut p = crate::render::draw::frame_image(&drawn, size as u32, factor)?;
+                crate::render::draw::draw_box(&mut p, &commanded, 0, 0, ps, 2, crate::render::draw::YELLOW);
                 image::imageops::overlay(&mut sheet, &p, ((k as u32 + 1) * (ps + 4)) as i64, (14 + row * (ps + 4)) as i64);
             }
         }
@@ -703,8 +704,8 @@ pub fn steering(
 /// (Stage I's boxes yellow and magenta).
 #[allow(clippy::too_many_arguments)]
 pub fn stage2_sheet(
-    s1: &crate::stage1::StageOne,
-    s2: &crate::stage2::StageTwo,
+    s1: &crate::model::stage1::StageOne,
+    s2: &crate::model::stage2::StageTwo,
     steps: usize,
     tok: &TextTokenizer,
     ds: &Dataset,
@@ -712,9 +713,9 @@ pub fn stage2_sheet(
     spec: crate::data::WindowSpec,
     n: usize,
 ) -> Result<image::RgbImage> {
-    use crate::draw::{draw_box, draw_text, frame_image, BLACK, MAGENTA, WHITE, YELLOW};
+    use crate::render::draw::{draw_box, draw_text, frame_image, BLACK, MAGENTA, WHITE, YELLOW};
     use crate::pipeline::tensor_to_rgb;
-    use crate::stage1::first_box;
+    use crate::model::stage1::first_box;
     let size = s1.cfg.clip.image_size;
     let windows = full_windows(ds, split, spec, n)?;
     let (factor, ps) = (3u32, size as u32 * 3);
@@ -731,9 +732,10 @@ pub fn stage2_sheet(
         let ep = &shard.episodes[w.episode];
         let fr: Vec<&[u8]> = [f0, f1, f2, f3].iter().map(|&f| shard.frame(size as u32, f)).collect::<Result<_>>()?;
         let mut run = window_run(s1, s2, tok, &ep.instruction, Some((fr[0], b0)), (fr[1], b1), steps, wi as u64)?;
-        while run.next(s1, s2)?.is_some() {}
+        run.run_to_end(s1, Some(s2))?;
         let r = run.finish()?;
-        let drawn = [tensor_to_rgb(&r.frames.narrow(0, 0, 1)?)?, tensor_to_rgb(&r.frames.narrow(0, 1, 1)?)?];
+        let f = r.frames.ok_or_else(|| Error::Invalid("no frames were drawn".into()))?;
+        let drawn = [tensor_to_rgb(&f.narrow(0, 0, 1)?)?, tensor_to_rgb(&f.narrow(0, 1, 1)?)?];
         let pred = [first_box(&r.steps[0].action), first_box(&r.steps[1].action)];
         let y = (14 + wi as u32 * (ps + 4)) as i64;
         let panels: [(&[u8], Option<([f32; 4], image::Rgb<u8>)>); 6] = [

@@ -27,16 +27,19 @@
 //!   no-CoSMo ablation. `action_mode = text` is the action-as-text ablation:
 //!   the first box as eight digit tokens instead of Φ_A.
 
+pub mod blind;
+pub mod decoder;
+
 use candle_core::{Device, IndexOp, Module, Tensor};
-use candle_nn::{embedding, layer_norm, linear, linear_no_bias, Embedding, LayerNorm, Linear, VarBuilder};
+use candle_nn::{Embedding, Linear};
 use serde::{Deserialize, Serialize};
 
-use crate::clip::{frames_to_tensor, ClipConfig, VisionEncoder};
+use crate::model::clip::{ClipConfig, VisionEncoder};
 use crate::error::{Error, Result};
-use crate::decode::{TokenCache, TokenDecoder};
-use crate::nn::{Blocks, LN_EPS};
-use crate::tokenizer::TextTokenizer;
-use crate::weights::WeightFile;
+use decoder::{TokenCache, TokenDecoder};
+use crate::model::layers::{embedding, linear, Blocks, Vars};
+use crate::model::tokenizer::TextTokenizer;
+use crate::io::weights::WeightFile;
 
 /// Hand boxes per state (human video has up to two hands).
 pub const N_BOXES: usize = 2;
@@ -191,11 +194,11 @@ pub struct Mlp3 {
 }
 
 impl Mlp3 {
-    pub fn new(d_in: usize, hidden: usize, d_out: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+    pub fn new(d_in: usize, hidden: usize, d_out: usize, vb: &Vars) -> candle_core::Result<Self> {
         Ok(Mlp3 {
-            fc1: linear(d_in, hidden, vb.pp("fc1"))?,
-            fc2: linear(hidden, hidden, vb.pp("fc2"))?,
-            fc3: linear(hidden, d_out, vb.pp("fc3"))?,
+            fc1: linear(d_in, hidden, &vb.pp("fc1"))?,
+            fc2: linear(hidden, hidden, &vb.pp("fc2"))?,
+            fc3: linear(hidden, d_out, &vb.pp("fc3"))?,
         })
     }
 }
@@ -411,8 +414,6 @@ pub struct StageOne {
     token_embed: Embedding,
     pos_embed: Tensor,
     blocks: Blocks,
-    ln_final: LayerNorm,
-    lm_head: Linear,
     act_enc: Option<Mlp3>,
     act_dec: Option<Mlp3>,
     /// The blocks, `ln_final` and `lm_head` for token-at-a-time generation.
@@ -422,20 +423,7 @@ pub struct StageOne {
     pub cfg: StageOneConfig,
 }
 
-/// A tiny deterministic generator (splitmix64) for seeded sampling.
-struct SplitMix(u64);
-
-impl SplitMix {
-    fn next_f32(&mut self) -> f32 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        ((z ^ (z >> 31)) >> 40) as f32 / (1u64 << 24) as f32
-    }
-}
-
-fn choose(logits: &[f32], allowed: Option<&[u32]>, sampling: Sampling, rng: &mut SplitMix) -> u32 {
+fn choose(logits: &[f32], allowed: Option<&[u32]>, sampling: Sampling, rng: &mut crate::rng::SplitMix64) -> u32 {
     let cand: Vec<(u32, f32)> = match allowed {
         Some(ids) => ids.iter().map(|&i| (i, logits[i as usize])).collect(),
         None => logits.iter().enumerate().map(|(i, &l)| (i as u32, l)).collect(),
@@ -464,34 +452,30 @@ impl StageOne {
     /// Weight-file kind written by `train/stage1_train.py`.
     pub const KIND: &'static str = "stage1";
 
-    pub fn new(cfg: &StageOneConfig, vb: VarBuilder) -> Result<Self> {
+    pub fn new(cfg: &StageOneConfig, vb: &Vars) -> Result<Self> {
         cfg.validate()?;
         let w = cfg.width;
         let (act_enc, act_dec) = match cfg.action_mode {
             ActionMode::Embedding => (
-                Some(Mlp3::new(ACTION_DIM, cfg.action_hidden, w, vb.pp("act_enc"))?),
-                Some(Mlp3::new(w, cfg.action_hidden, ACTION_DIM - 1, vb.pp("act_dec"))?),
+                Some(Mlp3::new(ACTION_DIM, cfg.action_hidden, w, &vb.pp("act_enc"))?),
+                Some(Mlp3::new(w, cfg.action_hidden, ACTION_DIM - 1, &vb.pp("act_dec"))?),
             ),
             ActionMode::Text => (None, None),
         };
-        let token_embed = embedding(cfg.vocab_size, w, vb.pp("token_embed"))?;
+        let token_embed = embedding(cfg.vocab_size, w, &vb.pp("token_embed"))?;
         let pos_embed = vb.get((cfg.max_seq(), w), "pos_embed")?;
-        let blocks = Blocks::new(cfg.layers, w, cfg.heads, cfg.mlp_ratio, vb.clone())?;
-        let ln_final = layer_norm(w, LN_EPS, vb.pp("ln_final"))?;
-        let lm_head = linear_no_bias(w, cfg.vocab_size, vb.pp("lm_head"))?;
-        let decoder = TokenDecoder::new(blocks.blocks(), &ln_final, &lm_head)?;
+        let blocks = Blocks::new(cfg.layers, w, cfg.heads, cfg.mlp_ratio, vb)?;
+        let decoder = TokenDecoder::new(blocks.clone(), w, cfg.vocab_size, vb)?;
         let rows = (
             token_embed.embeddings().flatten_all()?.to_vec1::<f32>()?,
             pos_embed.flatten_all()?.to_vec1::<f32>()?,
         );
         Ok(StageOne {
-            vision: VisionEncoder::new(&cfg.clip, vb.pp("vision"))?,
-            proj: linear(cfg.clip.vision_width, w, vb.pp("proj"))?,
+            vision: VisionEncoder::new(&cfg.clip, &vb.pp("vision"))?,
+            proj: linear(cfg.clip.vision_width, w, &vb.pp("proj"))?,
             token_embed,
             pos_embed,
             blocks,
-            ln_final,
-            lm_head,
             act_enc,
             act_dec,
             decoder,
@@ -508,7 +492,7 @@ impl StageOne {
     /// From a parsed (checked) weight file.
     pub fn from_weights(wf: &WeightFile, name: &str) -> Result<Self> {
         let cfg: StageOneConfig = wf.config(name)?;
-        StageOne::new(&cfg, wf.var_builder(&Device::Cpu)?)
+        StageOne::new(&cfg, &wf.vars()?)
     }
 
     /// Checks that `tok` is the tokenizer these weights were trained with.
@@ -676,11 +660,14 @@ impl StageOne {
             let t = (t + self.pos_embed.narrow(0, n, tail.len())?)?.unsqueeze(0)?;
             Tensor::cat(&[&pre, &t], 1)?
         };
-        let h = self.ln_final.forward(&self.blocks.forward(&x, true)?)?.squeeze(0)?;
-        Ok((self.lm_head.forward(&h)?, h))
+        let rows = x.dim(1)?;
+        let h = self.decoder.norm(&self.blocks.forward(&x, true)?.flatten_all()?.to_vec1::<f32>()?);
+        let logits = self.decoder.logits(&h)?;
+        let v = self.decoder.vocab();
+        Ok((Tensor::from_vec(logits, (rows, v), &Device::Cpu)?, Tensor::from_vec(h, (rows, self.cfg.width), &Device::Cpu)?))
     }
 
-    /// The prefix through the blocks (all positions at once, then a token at a time: `crate::decode`): the
+    /// The prefix through the blocks (all positions at once, then a token at a time: `crate::model::stage1::decoder`): the
     /// token cache for generation and the last position's hidden state.
     fn start(&self, states: &[StateInput], prompt: &[u32]) -> Result<(TokenCache, usize, Vec<f32>)> {
         let (x, pos) = self.embed_prefix(states, prompt)?;
@@ -730,7 +717,7 @@ impl StageOne {
             Sampling::Seeded { seed, .. } => seed,
             Sampling::Greedy => 0,
         };
-        let mut rng = SplitMix(seed);
+        let mut rng = crate::rng::SplitMix64::new(seed);
         let mut narration_ids = Vec::new();
         let mut text_embedding = Vec::new();
         loop {
@@ -775,69 +762,6 @@ impl StageOne {
             }
         };
         Ok(StepOutput { narration_ids, action, digits, action_embedding, text_embedding })
-    }
-
-    /// The two-step CoSMo rollout from pooled features of the two input
-    /// frames (t = 0 may be `None`: the `[MASK]` state) and their actions
-    /// (`None`: no action history). The predicted t = 2 enters step 2 with
-    /// its predicted action and `frame2` (Stage II's predicted frame
-    /// features) or a `[MASK]` frame.
-    pub fn rollout(&self, feats: [Option<Tensor>; 2], actions: Option<[Action; 2]>, prompt: &[u32],
-                   frame2: Option<Tensor>, sampling: Sampling) -> Result<[StepOutput; 2]> {
-        let c = &self.cfg;
-        let [f0, f1] = feats;
-        let first_masked = f0.is_none();
-        let (a0, a1) = match &actions {
-            Some([a, b]) => {
-                a.validate()?;
-                b.validate()?;
-                (Some(a.clone()), Some(b.clone()))
-            }
-            None => (None, None),
-        };
-        let input = |f: Option<Tensor>, a: &Option<Action>, masked: bool| StateInput {
-            features: f,
-            action: if masked { None } else { a.as_ref().map(|a| a.vector(c)) },
-            digits: a.as_ref().and_then(|a| a.boxes.first()).map(box_digits),
-        };
-        let s1 = input(f1.clone(), &a1, false);
-        let first: Vec<StateInput> = if c.states == 2 {
-            vec![input(f0, &a0, first_masked), s1.clone()]
-        } else {
-            vec![s1.clone()]
-        };
-        let out1 = self.step(&first, prompt, sampling)?;
-        let hat = StateInput { features: frame2, action: Some(out1.action), digits: out1.digits };
-        let second = if c.states == 2 { vec![s1, hat] } else { vec![hat] };
-        let sampling2 = match sampling {
-            Sampling::Seeded { seed, temperature } => Sampling::Seeded { seed: seed.wrapping_add(1), temperature },
-            g => g,
-        };
-        let out2 = self.step(&second, prompt, sampling2)?;
-        Ok([out1, out2])
-    }
-
-    /// Predicts t = 2 and t = 3 from two frames ((S, S, 3) u8 at the model's
-    /// resolution, oldest first), their hand boxes (or none) and a prompt.
-    /// An empty prompt is refused; one longer than `max_prompt_tokens` is cut
-    /// (`prompt_truncated` says so).
-    pub fn predict(&self, tok: &TextTokenizer, frames: [&[u8]; 2], boxes: Option<[Vec<[f32; 4]>; 2]>, prompt: &str,
-                   sampling: Sampling) -> Result<Prediction> {
-        self.check_tokenizer(tok)?;
-        if prompt.trim().is_empty() {
-            return Err(Error::Invalid("the prompt is empty; say what the hand should do".into()));
-        }
-        let enc = tok.encode_prompt(prompt, self.cfg.max_prompt_tokens)?;
-        let s = self.cfg.clip.image_size;
-        let images = frames_to_tensor(&frames, s)?;
-        let feats = self.features(&images)?;
-        let actions = boxes.map(|[a, b]| [Action { boxes: a, robot_state: None }, Action { boxes: b, robot_state: None }]);
-        let out = self.rollout([Some(feats.i(0)?), Some(feats.i(1)?)], actions, &enc.ids, None, sampling)?;
-        let states = out
-            .into_iter()
-            .map(|o| self.state_prediction(tok, o))
-            .collect::<Result<Vec<_>>>()?;
-        Ok(Prediction { states, prompt_truncated: enc.truncated })
     }
 
     /// Readable form of a step's output.

@@ -11,7 +11,7 @@
 //! fragment shader undoes the encoding (off by at most one level).
 
 use crate::error::{Error, Result};
-use crate::scene::{Paint, Scene};
+use crate::render::scene::{Paint, Scene};
 
 const SHADER: &str = r#"
 struct VOut {

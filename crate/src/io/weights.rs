@@ -7,10 +7,11 @@
 //! quantize`): such a tensor is stored as a flat `U8` tensor of candle's
 //! GGML blocks (Q8_0: 32 weights in 34 bytes; Q4_0: 32 in 18; F16), its
 //! type and shape in the header's `quantized` map, and is dequantized to
-//! f32 when loaded. Compute stays f32: measured in issue 6, candle's
-//! quantized matmul is slower in wasm than f32 (it quantizes activations
-//! per call and wasm has no int8 dot product), so quantization buys the
-//! download size, not speed.
+//! f32 when loaded; Q8_0 tensors also keep their blocks as stored, which
+//! the narration's one-row products read as int8 natively
+//! ([`crate::kernels::q8`]). Elsewhere compute stays f32: candle's quantized
+//! matmul is slower in wasm than f32 (it quantizes activations per call and
+//! wasm has no int8 dot product), so quantization buys the download size.
 
 use std::collections::{BTreeMap, HashMap};
 
@@ -20,8 +21,9 @@ use candle_nn::VarBuilder;
 use safetensors::SafeTensors;
 use sha2::{Digest, Sha256};
 
-use crate::data::shard::header_len;
 use crate::error::{Error, Result};
+use crate::io::safetensors::header_len;
+use crate::model::layers::Vars;
 
 /// The weight-file format version written for f32 files.
 pub const WEIGHTS_VERSION: &str = "1";
@@ -153,7 +155,7 @@ impl<'a> WeightFile<'a> {
             let raw = tensors.remove(name).ok_or_else(|| {
                 Error::format(&self.kind, format!("the header lists a quantized `{name}` that the file lacks"))
             })?;
-            let t = dequantize(&raw, q, name)?;
+            let (t, _) = dequantize(&raw, q, name)?;
             tensors.insert(name.clone(), t);
         }
         Ok(tensors)
@@ -165,13 +167,37 @@ impl<'a> WeightFile<'a> {
             .map_err(|e| Error::format(name, format!("config does not match this egopm's schema: {e}")))
     }
 
-    /// A VarBuilder over the tensors, in f32.
-    pub fn var_builder(&self, device: &Device) -> Result<VarBuilder<'static>> {
-        Ok(VarBuilder::from_tensors(self.tensors(device)?, DType::F32, device))
+    /// The weights a model is built from, on the CPU: every tensor as f32
+    /// and, for tensors stored as Q8_0, their blocks as stored (the layers
+    /// that run one-row products read those).
+    pub fn vars(&self) -> Result<Vars> {
+        let device = Device::Cpu;
+        let tensors = candle_core::safetensors::load_buffer(self.bytes, &device)?;
+        let mut q8 = HashMap::new();
+        let mut all = HashMap::new();
+        for (name, t) in tensors {
+            match self.quantized.get(&name) {
+                Some(q) => {
+                    let (dequantized, blocks) = dequantize(&t, q, &name)?;
+                    if q.dtype == Quant::Q8_0.name() {
+                        q8.insert(name.clone(), blocks);
+                    }
+                    all.insert(name, dequantized);
+                }
+                None => {
+                    all.insert(name, t);
+                }
+            }
+        }
+        if let Some(name) = self.quantized.keys().find(|n| !all.contains_key(*n)) {
+            return Err(Error::format(&self.kind, format!("the header lists a quantized `{name}` that the file lacks")));
+        }
+        Ok(Vars::new(VarBuilder::from_tensors(all, DType::F32, &device), q8))
     }
 }
 
-fn dequantize(raw: &Tensor, q: &QuantizedEntry, name: &str) -> Result<Tensor> {
+/// A stored quantized tensor -> f32 (its header shape) and its raw blocks.
+fn dequantize(raw: &Tensor, q: &QuantizedEntry, name: &str) -> Result<(Tensor, Vec<u8>)> {
     let bad = |m: String| Error::format(name, m);
     let quant = Quant::parse(&q.dtype).map_err(|e| bad(e.to_string()))?;
     let n: usize = q.shape.iter().product();
@@ -189,7 +215,7 @@ fn dequantize(raw: &Tensor, q: &QuantizedEntry, name: &str) -> Result<Tensor> {
     let view = unsafe { std::slice::from_raw_parts_mut(aligned.as_mut_ptr() as *mut u8, want) };
     view.copy_from_slice(&bytes);
     let qt = qtensor_from_ggml(g, view, vec![n], &Device::Cpu)?;
-    Ok(qt.dequantize(&Device::Cpu)?.reshape(q.shape.as_slice())?)
+    Ok((qt.dequantize(&Device::Cpu)?.reshape(q.shape.as_slice())?, bytes))
 }
 
 /// A weight file of whatever kind its header names.

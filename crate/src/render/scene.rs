@@ -1,7 +1,7 @@
 //! The viewer's picture as a list of axis-aligned quads, drawn three ways
 //! from the same [`Scene`]: on the CPU ([`Scene::rasterize`], the CLI's
 //! `overlay.png` and the browser's 2D-canvas fallback) and on the GPU by
-//! [`crate::gpu`] (WebGPU or WebGL2 in the browser, Vulkan or GL natively).
+//! [`crate::render::gpu`] (WebGPU or WebGL2 in the browser, Vulkan or GL natively).
 //!
 //! [`Overlay`] is what there is to show — the last input frame, its boxes,
 //! the predicted boxes and frames, labels and narrations — and
@@ -19,7 +19,7 @@
 
 use font8x8::{UnicodeFonts, BASIC_FONTS};
 
-use crate::data::shard::BBox;
+use crate::geometry::BBox;
 use crate::error::{Error, Result};
 
 pub type Rgba = [u8; 4];

@@ -4,12 +4,12 @@
 //! at t = 1. Mirror: `train/blind.py`.
 
 use candle_core::{Device, Module, Tensor};
-use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::stage1::Mlp3;
-use crate::weights::WeightFile;
+use crate::model::layers::Vars;
+use crate::model::stage1::Mlp3;
+use crate::io::weights::WeightFile;
 
 /// The same JSON schema as `train/blind.py`'s `BlindConfig`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -37,17 +37,17 @@ pub struct Blind {
 impl Blind {
     pub const KIND: &'static str = "blind";
 
-    pub fn new(cfg: &BlindConfig, vb: VarBuilder) -> Result<Self> {
+    pub fn new(cfg: &BlindConfig, vb: &Vars) -> Result<Self> {
         if cfg.n_tasks == 0 || cfg.hidden == 0 || cfg.n_tasks > 4096 || cfg.hidden > 1 << 16 {
             return Err(Error::Invalid(format!("blind config: bad sizes {cfg:?}")));
         }
-        Ok(Blind { mlp: Mlp3::new(cfg.d_in(), cfg.hidden, 8, vb.pp("mlp"))?, cfg: cfg.clone() })
+        Ok(Blind { mlp: Mlp3::new(cfg.d_in(), cfg.hidden, 8, &vb.pp("mlp"))?, cfg: cfg.clone() })
     }
 
     pub fn from_bytes(bytes: &[u8], name: &str) -> Result<Self> {
         let wf = WeightFile::parse(bytes, name, Self::KIND)?;
         let cfg: BlindConfig = wf.config(name)?;
-        Blind::new(&cfg, wf.var_builder(&Device::Cpu)?)
+        Blind::new(&cfg, &wf.vars()?)
     }
 
     /// Boxes at t = 2 and t = 3 from the box at t = 0 (if any), the box at

@@ -1,8 +1,8 @@
-//! The plain-loop transformer blocks (`egopm::fast`) against candle's ops
-//! (`Block::forward_reference`) on sizes that exercise every edge of the
-//! tiles: widths that are no multiple of a panel, heads of 8, sequences of 1
-//! to 70 positions, causal or not, batches; and the packed matrix product
-//! against a naive one with strides and accumulation.
+//! The layers' one forward (over `egopm::kernels`) against the same layers
+//! in candle's ops (`common::reference`) on sizes that exercise every edge
+//! of the tiles: widths that are no multiple of a panel, sequences of 1 to 70
+//! positions, causal or not, batches; and the int8 path of a dense layer
+//! whose weights a quantized file stores as Q8_0.
 
 mod common;
 
@@ -11,11 +11,10 @@ use std::collections::HashMap;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use common::rand;
-use egopm::fast::{gemm, Packed};
-use egopm::nn::Blocks;
+use egopm::model::layers::{Blocks, Vars};
 
 
-fn blocks(n: usize, width: usize, heads: usize, ratio: usize) -> Blocks {
+fn blocks(n: usize, width: usize, heads: usize, ratio: usize) -> (Blocks, VarBuilder<'static>) {
     let mut t = HashMap::new();
     let mut seed = 1;
     let mut put = |name: String, shape: &[usize], scale: f64| {
@@ -34,7 +33,8 @@ fn blocks(n: usize, width: usize, heads: usize, ratio: usize) -> Blocks {
             put(format!("{p}.{name}.bias"), &[o], 0.1);
         }
     }
-    Blocks::new(n, width, heads, ratio, VarBuilder::from_tensors(t, DType::F32, &Device::Cpu)).unwrap()
+    let vb = VarBuilder::from_tensors(t, DType::F32, &Device::Cpu);
+    (Blocks::new(n, width, heads, ratio, &Vars::from(vb.clone())).unwrap(), vb)
 }
 
 fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
@@ -44,12 +44,12 @@ fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
 #[test]
 fn blocks_match_candle_on_odd_sizes() {
     for (width, heads, ratio) in [(24, 3, 2), (40, 5, 4), (64, 4, 4)] {
-        let b = blocks(2, width, heads, ratio);
+        let (b, vb) = blocks(2, width, heads, ratio);
         for (batch, t) in [(1, 1), (2, 5), (1, 7), (2, 12), (3, 13), (1, 70)] {
             for causal in [false, true] {
                 let x = rand(&[batch, t, width], (t * 31 + width) as u64);
                 let fast = b.forward(&x, causal).unwrap();
-                let reference = b.forward_reference(&x, causal).unwrap();
+                let reference = common::reference::blocks(&vb, 2, width, heads, ratio, &x, causal);
                 let d = max_diff(&fast, &reference);
                 assert!(d < 1e-4, "width {width}, {heads} heads, batch {batch}, {t} positions, causal {causal}: {d}");
             }
@@ -59,7 +59,7 @@ fn blocks_match_candle_on_odd_sizes() {
 
 #[test]
 fn causal_blocks_do_not_look_ahead() {
-    let b = blocks(2, 24, 3, 2);
+    let (b, _) = blocks(2, 24, 3, 2);
     let x = rand(&[1, 9, 24], 5);
     let y = b.forward(&x, true).unwrap();
     let mut v = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
@@ -70,55 +70,15 @@ fn causal_blocks_do_not_look_ahead() {
 }
 
 #[test]
-fn packed_product_matches_a_naive_one() {
-    for (m, k, n) in [(1, 1, 1), (5, 7, 37), (13, 16, 16), (6, 33, 17), (20, 3, 50)] {
-        let (lda, ldc) = (k + 3, n + 2);
-        let a: Vec<f32> = rand(&[m * lda], 1).to_vec1().unwrap();
-        let bm: Vec<f32> = rand(&[k * n], 2).to_vec1().unwrap();
-        let bias: Vec<f32> = rand(&[n], 3).to_vec1().unwrap();
-        let packed = Packed::new(k, n, |r, c| bm[r * n + c]);
-        for add in [false, true] {
-            let init: Vec<f32> = rand(&[m * ldc], 4).to_vec1().unwrap();
-            let mut c = init.clone();
-            gemm(&a, lda, m, &packed, Some(&bias), &mut c, ldc, add);
-            for i in 0..m {
-                for j in 0..ldc {
-                    let got = c[i * ldc + j];
-                    if j >= n {
-                        assert_eq!(got, init[i * ldc + j], "column {j} past n is left alone");
-                        continue;
-                    }
-                    let want = (0..k).map(|r| a[i * lda + r] * bm[r * n + j]).sum::<f32>() + bias[j]
-                        + if add { init[i * ldc + j] } else { 0.0 };
-                    assert!((got - want).abs() < 1e-4, "{m}x{k}x{n} add {add} at ({i}, {j}): {got} vs {want}");
-                }
-            }
-        }
-    }
-}
-
-#[test]
-fn the_fast_exponential_is_close_to_libm() {
-    // through SiLU: x / (1 + e^-x), over the range activations take and past it
-    let xs: Vec<f32> = (-2000..=2000).map(|i| i as f32 * 0.05).collect();
-    let mut got = xs.clone();
-    egopm::fast::silu(&mut got);
-    for (x, g) in xs.iter().zip(&got) {
-        let want = x / (1.0 + (-x).exp());
-        assert!((g - want).abs() <= 1e-6 * want.abs().max(1.0), "silu({x}) = {g}, libm {want}");
-    }
-}
-
-#[test]
 fn unet_transformer_blocks_match_candle() {
     for (c, heads, hw, n_c) in [(24, 4, 4, 8), (48, 4, 8, 3), (40, 5, 5, 1)] {
         let vm = candle_nn::VarMap::new();
         let vb = VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu);
-        let tb = egopm::unet::TransformerBlock::new(c, 16, heads, vb).unwrap();
+        let tb = egopm::model::layers::CrossBlock::new(c, 16, heads, &Vars::from(vb.clone())).unwrap();
         for b in [1, 2] {
             let x = rand(&[b, c, hw, hw], (c + hw) as u64);
             let cond = rand(&[b, n_c, 16], 7);
-            let d = max_diff(&tb.forward(&x, &cond).unwrap(), &tb.forward_reference(&x, &cond).unwrap());
+            let d = max_diff(&tb.forward(&x, &cond).unwrap(), &common::reference::cross_block(&vb, c, 16, heads, &x, &cond));
             assert!(d < 1e-4, "c {c}, {heads} heads, {hw}x{hw}, {n_c} conditions, batch {b}: {d}");
         }
         let bad = rand(&[1, 3, 17], 8); // a condition of the wrong width
@@ -130,17 +90,20 @@ fn unet_transformer_blocks_match_candle() {
 fn q8_weights_take_the_int8_path_for_one_row_and_match() {
     use candle_core::quantized::{GgmlDType, QTensor};
     use candle_core::Module;
-    use egopm::fast::Dense;
+    use egopm::kernels::q8::QPanels;
+    use egopm::model::layers::Dense;
     for (d_out, d_in) in [(1, 32), (37, 64), (200, 192)] {
         let w = rand(&[d_out, d_in], (d_out + d_in) as u64);
-        // what a quantized file's weights are after loading: Q8_0 blocks dequantized
-        let wq = QTensor::quantize(&w, GgmlDType::Q8_0).unwrap().dequantize(&Device::Cpu).unwrap();
+        // what a quantized file holds: the Q8_0 blocks, and the f32 weights they dequantize to
+        let qt = QTensor::quantize(&w, GgmlDType::Q8_0).unwrap();
+        let (blocks, wq) = (qt.data().unwrap().to_vec(), qt.dequantize(&Device::Cpu).unwrap());
         let b = rand(&[d_out], 5);
         let x = rand(&[d_in], 6);
-        for (weights, q8) in [(&wq, true), (&w, false)] {
+        for (weights, stored) in [(&wq, Some(blocks.as_slice())), (&w, None)] {
+            let dense = Dense::new(weights, Some(&b), stored).unwrap();
+            let q8 = stored.is_some() && QPanels::supported();
+            assert_eq!(dense.is_q8(), q8, "{d_out}x{d_in}: stored blocks take the int8 path where the CPU has it");
             let lin = candle_nn::Linear::new(weights.clone(), Some(b.clone()));
-            let dense = Dense::new(&lin).unwrap();
-            assert_eq!(dense.is_q8(), q8, "{d_out}x{d_in}: Q8_0 weights are found exactly, f32 ones are not");
             let want: Vec<f32> = lin.forward(&x.unsqueeze(0).unwrap()).unwrap().flatten_all().unwrap().to_vec1().unwrap();
             let xv: Vec<f32> = x.to_vec1().unwrap();
             for add in [false, true] {
@@ -153,9 +116,13 @@ fn q8_weights_take_the_int8_path_for_one_row_and_match() {
             }
         }
     }
-    // not a multiple of 32 along the input: the f32 path
+    // blocks that straddle rows (the input is not a multiple of 32), or too few bytes: the f32 path
     let w = rand(&[4, 48], 9);
-    let wq = QTensor::quantize(&rand(&[4, 64], 9), GgmlDType::Q8_0).unwrap().dequantize(&Device::Cpu).unwrap();
-    assert!(!Dense::new(&candle_nn::Linear::new(w, None)).unwrap().is_q8());
-    assert!(Dense::new(&candle_nn::Linear::new(wq, None)).unwrap().is_q8());
+    let qt = QTensor::quantize(&w.flatten_all().unwrap(), GgmlDType::Q8_0).unwrap(); // as a file stores it: flat
+    let blocks = qt.data().unwrap().to_vec();
+    assert!(!Dense::new(&w, None, Some(&blocks)).unwrap().is_q8());
+    let w = rand(&[4, 64], 9);
+    let blocks = QTensor::quantize(&w, GgmlDType::Q8_0).unwrap().data().unwrap().to_vec();
+    assert!(!Dense::new(&w, None, Some(&blocks[..blocks.len() - 1])).unwrap().is_q8());
+    assert_eq!(Dense::new(&w, None, Some(&blocks)).unwrap().is_q8(), QPanels::supported());
 }

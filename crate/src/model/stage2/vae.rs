@@ -21,16 +21,11 @@
 //! returns y.
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::VarBuilder;
-
-use crate::nn::{Conv3, Fuse};
-
-/// SiLU on a convolution's input, fused into its packing.
-const SILU: Fuse<'static> = Fuse { silu: true, extra_bias: None, residual: None };
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result as EgoResult};
-use crate::weights::WeightFile;
+use crate::io::weights::WeightFile;
+use crate::model::layers::{Conv3, Fuse, Vars, SILU};
 
 /// The same JSON schema as `train/vae.py`'s `VaeConfig`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -80,8 +75,8 @@ impl VaeConfig {
     }
 }
 
-fn conv(cin: usize, cout: usize, stride: usize, vb: VarBuilder) -> Result<Conv3> {
-    Conv3::new(cin, cout, stride, vb)
+fn conv(cin: usize, cout: usize, stride: usize, vb: &Vars) -> Result<Conv3> {
+    Conv3::new(cin, cout, stride, &vb)
 }
 
 /// x + conv2(silu(conv1(silu(x)))).
@@ -92,8 +87,8 @@ pub struct ResBlock {
 }
 
 impl ResBlock {
-    pub fn new(c: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(ResBlock { conv1: conv(c, c, 1, vb.pp("conv1"))?, conv2: conv(c, c, 1, vb.pp("conv2"))? })
+    pub fn new(c: usize, vb: &Vars) -> Result<Self> {
+        Ok(ResBlock { conv1: conv(c, c, 1, &vb.pp("conv1"))?, conv2: conv(c, c, 1, &vb.pp("conv2"))? })
     }
 }
 
@@ -117,16 +112,16 @@ pub struct Encoder {
 }
 
 impl Encoder {
-    pub fn new(cfg: &VaeConfig, vb: VarBuilder) -> Result<Self> {
+    pub fn new(cfg: &VaeConfig, vb: &Vars) -> Result<Self> {
         let c = &cfg.enc_channels;
         Ok(Encoder {
-            conv_in: conv(3, c[0], 1, vb.pp("conv_in"))?,
-            block0: ResBlock::new(c[0], vb.pp("block0"))?,
-            down1: conv(c[0], c[1], 2, vb.pp("down1"))?,
-            block1: ResBlock::new(c[1], vb.pp("block1"))?,
-            down2: conv(c[1], c[2], 2, vb.pp("down2"))?,
-            block2: ResBlock::new(c[2], vb.pp("block2"))?,
-            conv_out: conv(c[2], 2 * cfg.latent_channels, 1, vb.pp("conv_out"))?,
+            conv_in: conv(3, c[0], 1, &vb.pp("conv_in"))?,
+            block0: ResBlock::new(c[0], &vb.pp("block0"))?,
+            down1: conv(c[0], c[1], 2, &vb.pp("down1"))?,
+            block1: ResBlock::new(c[1], &vb.pp("block1"))?,
+            down2: conv(c[1], c[2], 2, &vb.pp("down2"))?,
+            block2: ResBlock::new(c[2], &vb.pp("block2"))?,
+            conv_out: conv(c[2], 2 * cfg.latent_channels, 1, &vb.pp("conv_out"))?,
         })
     }
 
@@ -157,27 +152,27 @@ pub struct Decoder {
 }
 
 impl Decoder {
-    pub fn new(cfg: &VaeConfig, vb: VarBuilder) -> Result<Self> {
+    pub fn new(cfg: &VaeConfig, vb: &Vars) -> Result<Self> {
         let c = &cfg.dec_channels;
         let full = if c[2] == 0 {
             None
         } else {
-            Some((conv(c[1], c[2], 1, vb.pp("up2"))?, ResBlock::new(c[2], vb.pp("block2"))?))
+            Some((conv(c[1], c[2], 1, &vb.pp("up2"))?, ResBlock::new(c[2], &vb.pp("block2"))?))
         };
         let (c_last, out) = match (c[2], cfg.composite) {
             (0, true) => (c[1], 16), // 12 colours and 4 mask logits, pixel-shuffled
             (0, false) => (c[1], 12),
             _ => (c[2], 3),
         };
-        let mask = cfg.composite.then(|| conv(6, 1, 1, vb.pp("mask"))).transpose()?;
+        let mask = cfg.composite.then(|| conv(6, 1, 1, &vb.pp("mask"))).transpose()?;
         Ok(Decoder {
             // a composite decoder reads [z, z - z_last]
-            conv_in: conv(cfg.latent_channels * if cfg.composite { 2 } else { 1 }, c[0], 1, vb.pp("conv_in"))?,
-            block0: ResBlock::new(c[0], vb.pp("block0"))?,
-            up1: conv(c[0], c[1], 1, vb.pp("up1"))?,
-            block1: ResBlock::new(c[1], vb.pp("block1"))?,
+            conv_in: conv(cfg.latent_channels * if cfg.composite { 2 } else { 1 }, c[0], 1, &vb.pp("conv_in"))?,
+            block0: ResBlock::new(c[0], &vb.pp("block0"))?,
+            up1: conv(c[0], c[1], 1, &vb.pp("up1"))?,
+            block1: ResBlock::new(c[1], &vb.pp("block1"))?,
             full,
-            conv_out: conv(c_last, out, 1, vb.pp("conv_out"))?,
+            conv_out: conv(c_last, out, 1, &vb.pp("conv_out"))?,
             mask,
         })
     }
@@ -248,15 +243,15 @@ pub struct Vae {
 impl Vae {
     pub const KIND: &'static str = "vae";
 
-    pub fn new(cfg: &VaeConfig, vb: VarBuilder) -> EgoResult<Self> {
+    pub fn new(cfg: &VaeConfig, vb: &Vars) -> EgoResult<Self> {
         cfg.validate()?;
-        Ok(Vae { encoder: Encoder::new(cfg, vb.pp("encoder"))?, decoder: Decoder::new(cfg, vb.pp("decoder"))?, cfg: cfg.clone() })
+        Ok(Vae { encoder: Encoder::new(cfg, &vb.pp("encoder"))?, decoder: Decoder::new(cfg, &vb.pp("decoder"))?, cfg: cfg.clone() })
     }
 
     pub fn from_bytes(bytes: &[u8], name: &str) -> EgoResult<Self> {
         let wf = WeightFile::parse(bytes, name, Self::KIND)?;
         let cfg: VaeConfig = wf.config(name)?;
-        Vae::new(&cfg, wf.var_builder(&candle_core::Device::Cpu)?)
+        Vae::new(&cfg, &wf.vars()?)
     }
 
     /// Scaled latent means.
