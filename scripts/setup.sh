@@ -45,10 +45,10 @@ if ! rustup target list --installed | grep -qx wasm32-unknown-unknown; then
   rustup target add wasm32-unknown-unknown >/dev/null || { say "rustup could not add wasm32-unknown-unknown"; exit 1; }
 fi
 
-# One Python venv for tools/metaworld and train/, updated only when their
+# One Python venv for tools/metaworld, tools/egohand and train/, updated only when their
 # requirements change.
 VENV=$EGOPM_CACHE/venv
-REQS=("$ROOT/tools/metaworld/requirements.txt" "$ROOT/train/requirements.txt")
+REQS=("$ROOT/tools/metaworld/requirements.txt" "$ROOT/tools/egohand/requirements.txt" "$ROOT/train/requirements.txt")
 want=$(cat "${REQS[@]}" | sha256sum | cut -d' ' -f1)
 if [ ! -x "$VENV/bin/python" ] || [ "$(cat "$VENV/.requirements.sha256" 2>/dev/null)" != "$want" ]; then
   say "setting up the Python venv in $VENV (${REQS[*]#$ROOT/})"

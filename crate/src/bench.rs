@@ -4,7 +4,7 @@
 //! predictions through the worker's [`Session`], and reports the median of
 //! every stage. `clock` returns milliseconds.
 //!
-//! "Per predicted frame" is what issue 6 budgets: Stage I for the frame,
+//! "Per predicted frame" is what the speed budget counts: Stage I for the frame,
 //! every denoising step and one decode (the frame). Streaming a preview at
 //! every step adds a decode per step; that figure is reported beside it.
 

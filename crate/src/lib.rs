@@ -12,8 +12,9 @@
 //!   the CLI, the browser worker, the benchmark and the evaluation drive;
 //! - [`io`]: weight files, safetensors, frames; [`render`]: the viewer;
 //!   [`web`]: the worker's session and the wasm bindings;
-//! - with the `native` feature (on by default, off in the wasm build): the
-//!   dataset reader ([`data`]) and the evaluations ([`eval`]).
+//! - [`eval`]: the image metrics and, with the `native` feature (on by
+//!   default, off in the wasm build), the evaluations on the dataset's
+//!   splits; the dataset reader ([`data`]) is native only too.
 
 pub mod bench;
 pub mod diffusion;
@@ -27,9 +28,9 @@ pub mod render;
 pub mod rng;
 pub mod web;
 
+pub mod eval;
+
 #[cfg(feature = "native")]
 pub mod data;
-#[cfg(feature = "native")]
-pub mod eval;
 
 pub use error::{Error, Result};
