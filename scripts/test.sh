@@ -4,7 +4,7 @@
 # mirror's fixtures), the wasm build and its tests in headless Chromium, the
 # end-to-end browser tests of the demo page and the embed snippet, the
 # training-side Python (train/: modules, fixtures current, smoke trainings)
-# and the data tools (tools/metaworld).
+# and the data tools (tools/metaworld, tools/egohand).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 . scripts/setup.sh
@@ -14,7 +14,7 @@ cargo test --workspace --locked
 
 echo "== wasm-pack test --headless --chrome (the shipped model in the browser vs native)"
 setup_browser_tests
-(cd crate && wasm-pack test --headless --chrome --release . --locked --test wasm)
+(cd crate && wasm-pack test --headless --chrome --release . --locked --no-default-features --test wasm)
 
 echo "== build pkg/ and run the end-to-end browser tests (node --test tests/e2e/)"
 build_wasm
@@ -27,3 +27,6 @@ echo "== pytest train (the PyTorch mirrors, fixtures, smoke trainings)"
 echo "== pytest tools/metaworld (projection vs segmentation, determinism, generator)"
 export LP_NUM_THREADS=1
 "$EGOPM_PY" -m pytest -q -p no:cacheprovider tools/metaworld/tests
+
+echo "== pytest tools/egohand (hand boxes vs segmentation, task success, determinism, the shard format)"
+EGOHAND_TEST_WORKERS=1 "$EGOPM_PY" -m pytest -q -p no:cacheprovider tools/egohand/tests

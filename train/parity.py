@@ -1,21 +1,23 @@
 """Parity fixtures: fixed inputs and PyTorch outputs of each module at a
 small config, for the candle tests in `crate/tests/` (tolerance stated there).
 
-    python -m train.parity          # rewrites crate/tests/fixtures/*_tiny*.safetensors
+    python -m train.parity              # rewrites crate/tests/fixtures/*_tiny*.safetensors
+    python -m train.parity --out DIR    # writes them into DIR instead (to compare)
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 from pathlib import Path
 
 import torch
 from safetensors.torch import save_file
 
-from .clip import PRESETS, Clip
-from .weights import save_weights
+from train import ROOT
+from train.io.weights import save_weights
+from train.model.clip import PRESETS, Clip
 
-ROOT = Path(__file__).resolve().parents[1]
 FIXTURES = ROOT / "crate/tests/fixtures"
 
 
@@ -64,9 +66,8 @@ def stage1_fixture(out: Path = FIXTURES) -> None:
     """Stage I at the tiny config: the teacher-forced forward (logits, hidden
     states, action decoder) and the end-to-end greedy rollout, for CoSMo and
     the two ablations (predict only)."""
-    from .stage1 import PRESETS as S1, StageOne, StageOneConfig, predict
-    from .stage1_train import tail_and_targets
-    from .stage1 import prefix_ids, prompt_pad_mask, ACTION_DIM
+    from train.model.stage1 import PRESETS as S1, ACTION_DIM, StageOne, StageOneConfig, predict, prefix_ids, prompt_pad_mask
+    from train.model.stage1.train import tail_and_targets
 
     io = {}
     # "packed": the student's shorter prefix (a coarser pooling, fed the finer
@@ -116,20 +117,20 @@ def stage1_fixture(out: Path = FIXTURES) -> None:
 
 
 def stage1_eval_fixture(out: Path = FIXTURES) -> None:
-    """`python -m train.stage1_train`'s evaluation and the baselines on every
+    """`train.eval.stage1`'s evaluation and the baselines on every
     window of the committed subset, with the tiny fixture models and float32
     features: `egopm eval stage1` must print the same numbers."""
     import json
     import os
     import tempfile
 
-    from .blind import Blind, BlindConfig
-    from .data import Dataset
-    from .stage1 import StageOne, StageOneConfig
-    from .stage1_data import Split
-    from .stage1_train import baselines, evaluate
-    from .tokenizer import load as load_tokenizer
-    from .weights import load_weights
+    from train.data import Dataset
+    from train.eval.stage1 import baselines, evaluate
+    from train.io.weights import load_weights
+    from train.model.stage1 import StageOne, StageOneConfig
+    from train.model.stage1.blind import Blind, BlindConfig
+    from train.model.stage1.data import Split
+    from train.model.tokenizer import load as load_tokenizer
 
     tensors, cfg = load_weights(out / "stage1_tiny_cosmo.safetensors", "stage1")
     cfg = StageOneConfig.from_dict(cfg)
@@ -153,7 +154,7 @@ def stage1_eval_fixture(out: Path = FIXTURES) -> None:
 
 def scheduler_fixture(out: Path = FIXTURES) -> None:
     """Schedules, DDIM timesteps and one step per prediction type."""
-    from .scheduler import Scheduler, SchedulerConfig
+    from train.diffusion.scheduler import Scheduler, SchedulerConfig
 
     io = {}
     g = torch.Generator().manual_seed(4)
@@ -179,7 +180,7 @@ def scheduler_fixture(out: Path = FIXTURES) -> None:
 def cca_fixture(out: Path = FIXTURES) -> None:
     """Block-wise causal cross-attention: 3 action queries (t = 1..3) over 3
     blocks of 4 visual tokens, plus a query at t = 4 that no token allows."""
-    from .cca import CausalCrossAttention
+    from train.model.stage2.cca import CausalCrossAttention
 
     torch.manual_seed(0)
     m = CausalCrossAttention(16, 12, 2).eval()
@@ -197,7 +198,7 @@ def cca_fixture(out: Path = FIXTURES) -> None:
 
 
 def vae_fixture(out: Path = FIXTURES) -> None:
-    from .vae import Vae, VaeConfig
+    from train.model.stage2.vae import Vae, VaeConfig
 
     torch.manual_seed(0)
     cfg = VaeConfig(image_size=16, enc_channels=[8, 12, 12], dec_channels=[12, 8, 8], scaling_factor=0.7)
@@ -232,7 +233,7 @@ def vae_fixture(out: Path = FIXTURES) -> None:
 
 
 def unet_fixture(out: Path = FIXTURES) -> None:
-    from .unet import Unet, UnetConfig
+    from train.model.stage2.unet import Unet, UnetConfig
 
     torch.manual_seed(0)
     cfg = UnetConfig(channels=16, cond_width=12, heads=2, groups=4, time_dim=24)
@@ -253,8 +254,8 @@ def unet_fixture(out: Path = FIXTURES) -> None:
     save_file({"z": z, "z_last": z_last, "cond": cond, "t": t, "out": y.contiguous()},
               str(out / "unet_tiny_io.safetensors"))
     # with the two box maps, painted from action vectors (box_map's parity too)
-    from .stage1 import ACTION_DIM, N_BOXES
-    from .unet import box_map
+    from train.model.stage1 import ACTION_DIM, N_BOXES
+    from train.model.stage2.unet import box_map
 
     torch.manual_seed(1)
     cfg = UnetConfig(channels=16, cond_width=12, heads=2, groups=4, time_dim=24, box_maps=2)
@@ -278,7 +279,7 @@ def unet_fixture(out: Path = FIXTURES) -> None:
 
 def stage2_fixture(out: Path = FIXTURES) -> None:
     """Condition fusion at a tiny config: two rows with different narration lengths."""
-    from .stage2 import ConditionConfig, Conditioner
+    from train.model.stage2 import ConditionConfig, Conditioner
 
     torch.manual_seed(0)
     cfg = ConditionConfig(vision_width=12, text_width=10, stage1_width=14, width=16, heads=2, states=2)
@@ -300,9 +301,8 @@ def stage2_fixture(out: Path = FIXTURES) -> None:
 def cond_ablation_fixture(out: Path = FIXTURES) -> None:
     """The Table 5 ablations of the conditioner: cond_tiny's weights and
     inputs with `causal` off, then with `action` off."""
-    from .stage2 import ConditionConfig, Conditioner
-
-    from .weights import load_weights
+    from train.io.weights import load_weights
+    from train.model.stage2 import ConditionConfig, Conditioner
 
     state, cfg = load_weights(out / "cond_tiny.safetensors", "conditioner")
     io = load_file_io(out / "cond_tiny_io.safetensors")
@@ -320,14 +320,14 @@ def pipeline_fixture(out: Path = FIXTURES) -> None:
     CoSMo Stage I fixture and a tiny random Stage II, fixed noise."""
     from dataclasses import asdict
 
-    from .clip import Clip
-    from .pipeline import predict
-    from .scheduler import SchedulerConfig
-    from .stage1 import StageOne, StageOneConfig
-    from .stage2 import ConditionConfig, StageTwo, StageTwoConfig
-    from .unet import UnetConfig
-    from .vae import VaeConfig
-    from .weights import load_weights
+    from train.diffusion.scheduler import SchedulerConfig
+    from train.io.weights import load_weights
+    from train.model.clip import Clip
+    from train.model.stage1 import StageOne, StageOneConfig
+    from train.model.stage2 import ConditionConfig, StageTwo, StageTwoConfig
+    from train.model.stage2.unet import UnetConfig
+    from train.model.stage2.vae import VaeConfig
+    from train.pipeline import predict
 
     tensors, c1 = load_weights(out / "stage1_tiny_cosmo.safetensors", "stage1")
     s1 = StageOne(StageOneConfig.from_dict(c1)).eval()
@@ -380,10 +380,8 @@ def text_ids_fixed(cfg, prompt: list) -> torch.Tensor:
 
 
 def metrics_fixture(out: Path = FIXTURES) -> None:
-    """PSNR and SSIM of `train/vae_train.py` on two fixed 16x16 frames."""
-    import json
-
-    from .vae_train import psnr, ssim
+    """PSNR and SSIM of `train.eval.metrics` on two fixed 16x16 frames."""
+    from train.eval.metrics import psnr, ssim
 
     g = torch.Generator().manual_seed(10)
     a = (torch.rand(16, 16, 3, generator=g) * 255).round()
@@ -395,7 +393,7 @@ def metrics_fixture(out: Path = FIXTURES) -> None:
 
 
 def blind_fixture(out: Path = FIXTURES) -> None:
-    from .blind import Blind, BlindConfig
+    from train.model.stage1.blind import Blind, BlindConfig
 
     torch.manual_seed(0)
     cfg = BlindConfig(n_tasks=10, hidden=16)
@@ -414,21 +412,15 @@ def blind_fixture(out: Path = FIXTURES) -> None:
               str(out / "blind_tiny_io.safetensors"))
 
 
-def main() -> int:
-    FIXTURES.mkdir(parents=True, exist_ok=True)
-    clip_fixture()
-    stage1_fixture()
-    blind_fixture()
-    stage1_eval_fixture()
-    scheduler_fixture()
-    cca_fixture()
-    vae_fixture()
-    unet_fixture()
-    stage2_fixture()
-    cond_ablation_fixture()
-    pipeline_fixture()
-    metrics_fixture()
-    print(f"wrote parity fixtures to {FIXTURES}")
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, default=FIXTURES, help="the fixtures' directory (default crate/tests/fixtures)")
+    out = p.parse_args(argv).out
+    out.mkdir(parents=True, exist_ok=True)
+    for fixture in (clip_fixture, stage1_fixture, blind_fixture, stage1_eval_fixture, scheduler_fixture, cca_fixture,
+                    vae_fixture, unet_fixture, stage2_fixture, cond_ablation_fixture, pipeline_fixture, metrics_fixture):
+        fixture(out)
+    print(f"wrote parity fixtures to {out}")
     return 0
 
 

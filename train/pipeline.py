@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import torch
 
-from .stage1 import N_BOXES, StageOne, action_vector, prefix_ids
-from .stage2 import StageTwo
+from train.model.stage1 import N_BOXES, StageOne, action_vector, prefix_ids
+from train.model.stage2 import StageTwo
 
 
 @torch.no_grad()
@@ -63,7 +63,7 @@ def predict(s1: StageOne, s2: StageTwo, images: torch.Tensor, boxes: torch.Tenso
         z_last = s2.vae.encode(images[1:2]) if step == 0 else latents[-1]
         last = images[1:2] if step == 0 else frames[-1]  # what a composite decoder lays its frames over
         z = s2.sample(z_last, c, noise[step:step + 1], steps, strength,
-                      None if callback is None else (lambda i, t, x0, s=step, l=last, zl=z_last: callback(s, i, t, x0, l, zl)),
+                      None if callback is None else (lambda i, t, x0, x, s=step, l=last, zl=z_last: callback(s, i, t, x0, l, zl)),
                       s2.box_maps(acts[1], nxt))
         frame = s2.vae.decode(z, last, z_last)
         frames.append(frame)

@@ -1,4 +1,4 @@
-//! Block-wise causal cross-attention against `train/cca.py` (fixture by
+//! Block-wise causal cross-attention against `train/model/stage2/cca.py` (fixture by
 //! `python -m train.parity`), and the mask rule as the paper writes it.
 #![cfg(not(target_arch = "wasm32"))] // native: files, processes, the dataset
 

@@ -1,4 +1,4 @@
-//! Parity of the candle CLIP with the PyTorch one (`train/clip.py`) on the
+//! Parity of the candle CLIP with the PyTorch one (`train/model/clip.py`) on the
 //! fixtures `python -m train.parity` wrote: the "tiny" config with seeded
 //! random weights, fixed images and ids, and PyTorch's outputs. Tolerance:
 //! 1e-4 absolute (f32, a few thousand accumulations).
@@ -80,7 +80,7 @@ fn damaged_weight_files_are_refused() {
 
 #[test]
 fn shipped_clip_recognizes_the_tasks_of_the_subset() {
-    // assets/clip.safetensors from `python -m train.clip_train --config base`; docs/RESULTS.md has its
+    // assets/clip.safetensors from `python -m train.model.clip_train --config base`; docs/RESULTS.md has its
     // accuracy on the full test split. On the committed subset (its first two test episodes per task)
     // it must recognize the task from a single frame far above chance (10%).
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");

@@ -1,4 +1,4 @@
-//! Frame metrics: PSNR and SSIM against `train/vae_train.py` (fixture by
+//! Frame metrics: PSNR and SSIM against `train/model/stage2/vae_train.py` (fixture by
 //! `python -m train.parity`), the others by hand.
 #![cfg(not(target_arch = "wasm32"))] // native: files, processes, the dataset
 

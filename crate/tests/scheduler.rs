@@ -1,4 +1,4 @@
-//! The DDPM/DDIM scheduler against `train/scheduler.py` (fixture written by
+//! The DDPM/DDIM scheduler against `train/diffusion/scheduler.py` (fixture written by
 //! `python -m train.parity`): schedules, timesteps, noising and DDIM steps
 //! for ε-, v- and x0 ("sample") prediction. Tolerance 1e-5.
 #![cfg(not(target_arch = "wasm32"))] // native: files, processes, the dataset

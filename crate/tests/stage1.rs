@@ -1,5 +1,5 @@
 //! Stage I: parity of the candle model with the PyTorch one
-//! (`train/stage1.py`) on the fixtures `python -m train.parity` wrote (the
+//! (`train/model/stage1/__init__.py`) on the fixtures `python -m train.parity` wrote (the
 //! "tiny" config with seeded random weights), module shapes, `[MASK]`
 //! handling, the end-to-end rollout, the blind baseline, bad input, and the
 //! shipped weights. Tolerance: 1e-4 absolute on activations (f32); generated

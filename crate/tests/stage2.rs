@@ -1,4 +1,4 @@
-//! Stage II condition fusion against `train/stage2.py` (fixture by
+//! Stage II condition fusion against `train/model/stage2/__init__.py` (fixture by
 //! `python -m train.parity`). Tolerance 1e-4.
 #![cfg(not(target_arch = "wasm32"))] // native: files, processes, the dataset
 

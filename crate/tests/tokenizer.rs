@@ -1,5 +1,5 @@
 //! The tokenizer against the Python side: `crate/tests/fixtures/tokenizer_cases.json`
-//! holds the ids and decodings that `python -m train.tokenizer` produced with
+//! holds the ids and decodings that `python -m train.model.tokenizer` produced with
 //! the `tokenizers` Python package for the same `assets/tokenizer.json`.
 #![cfg(not(target_arch = "wasm32"))] // native: files, processes, the dataset
 

@@ -1,4 +1,4 @@
-//! The UNet against `train/unet.py` (fixture by `python -m train.parity`,
+//! The UNet against `train/model/stage2/unet.py` (fixture by `python -m train.parity`,
 //! a tiny config on 8x8 latents). Tolerance 1e-4.
 #![cfg(not(target_arch = "wasm32"))] // native: files, processes, the dataset
 

@@ -1,4 +1,4 @@
-//! The VAE against `train/vae.py` (fixture by `python -m train.parity`, a
+//! The VAE against `train/model/stage2/vae.py` (fixture by `python -m train.parity`, a
 //! tiny config at 16x16). Tolerance 1e-4.
 #![cfg(not(target_arch = "wasm32"))] // native: files, processes, the dataset
 

@@ -2,7 +2,7 @@ import torch
 from safetensors.torch import load_file
 
 from train import parity
-from train.cca import CausalCrossAttention, block_mask
+from train.model.stage2.cca import CausalCrossAttention, block_mask
 
 
 def test_fixture_is_current(tmp_path):

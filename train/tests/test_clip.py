@@ -1,10 +1,11 @@
 import torch
 from torch.nn import functional as F
 
-from train import clip as C
-from train import clip_train, parity
-from train.tokenizer import load as load_tokenizer
-from train.weights import load_weights
+from train import parity
+from train.io.weights import load_weights
+from train.model import clip as C
+from train.model import clip_train
+from train.model.tokenizer import load as load_tokenizer
 
 
 def test_parity_fixture_is_current(tmp_path):

@@ -2,15 +2,17 @@ import json
 
 import pytest
 
+from train import ROOT
 from train import data as D
+from train.data.__main__ import main as write_fixture
 
-SUBSET = D.ROOT / "assets/episodes"
+SUBSET = ROOT / "assets/episodes"
 
 
 def test_window_fixture_is_current(tmp_path):
     out = tmp_path / "w.json"
-    assert D.main(["--fixtures", str(out)]) == 0
-    assert out.read_text() == (D.ROOT / "crate/tests/fixtures/subset_windows.json").read_text(), \
+    assert write_fixture(["--fixtures", str(out)]) == 0
+    assert out.read_text() == (ROOT / "crate/tests/fixtures/subset_windows.json").read_text(), \
         "regenerate: python -m train.data"
 
 
@@ -30,7 +32,7 @@ def test_windows_mask_t0_before_the_episode_and_follow_the_stride():
     assert first[2].frames[0] == 0
     assert all(w.masked for w in ds.windows("test", 8, "always"))
     total = sum(e["n_frames"] - 4 for i in ds.shards() for e in D.shard_episodes(ds.shard_path(i)))
-    assert len(ws) == total == json.loads((D.ROOT / "crate/tests/fixtures/subset_windows.json").read_text())[
+    assert len(ws) == total == json.loads((ROOT / "crate/tests/fixtures/subset_windows.json").read_text())[
         "stride8_when_missing"].__len__()
 
 

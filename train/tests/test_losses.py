@@ -2,7 +2,8 @@
 
 import torch
 
-from train.losses import LAMBDA1, LAMBDA2, action_loss, cosmo_loss, giou
+from train.geometry import giou
+from train.model.stage1.losses import LAMBDA1, LAMBDA2, action_loss, cosmo_loss
 
 
 def test_giou_by_hand():

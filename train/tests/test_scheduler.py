@@ -3,7 +3,7 @@ import torch
 from safetensors.torch import load_file
 
 from train import parity
-from train.scheduler import Scheduler, SchedulerConfig
+from train.diffusion.scheduler import Scheduler, SchedulerConfig
 
 
 def test_fixture_is_current(tmp_path):

@@ -2,14 +2,17 @@ import numpy as np
 import pytest
 import torch
 
-from train import blind, parity, stage1_train
-from train import stage1 as S
-from train.clip import PRESETS as CLIP
+from train import parity
 from train.data import Dataset
-from train.losses import LAMBDA1
-from train.stage1_data import Split, load_vision
-from train.tokenizer import load as load_tokenizer
-from train.weights import load_weights
+from train.eval import stage1 as stage1_eval
+from train.io.weights import load_weights
+from train.model import stage1 as S
+from train.model.clip import PRESETS as CLIP
+from train.model.stage1 import blind
+from train.model.stage1 import train as stage1_train
+from train.model.stage1.data import Split, load_vision
+from train.model.stage1.losses import LAMBDA1
+from train.model.tokenizer import load as load_tokenizer
 
 SUBSET = parity.ROOT / "assets/episodes"
 
@@ -180,7 +183,7 @@ def test_predict_rollout_shapes_for_every_config(subset):
         c = S.StageOneConfig.from_dict({**__import__("json").loads(cfg.to_json()), **extra})
         m = S.StageOne(c).eval()
         W = sp.windows[:3]
-        boxes, narr = stage1_train.predict_windows(m, sp, W)
+        boxes, narr = stage1_eval.predict_windows(m, sp, W)
         assert boxes.shape == (3, 2, 4) and len(narr) == 2 and len(narr[0]) == 3
         assert all(len(r) <= c.max_narration_tokens for r in narr[0])
 
@@ -196,7 +199,7 @@ def test_blind_inputs_and_residual_output():
 
 
 def test_save_load_round_trip(tmp_path):
-    from train.weights import save_weights
+    from train.io.weights import save_weights
 
     torch.manual_seed(0)
     cfg = tiny()

@@ -2,7 +2,7 @@ import torch
 from safetensors.torch import load_file
 
 from train import parity
-from train.stage2 import ConditionConfig, Conditioner
+from train.model.stage2.fusion import ConditionConfig, Conditioner
 
 
 def test_fixture_is_current(tmp_path):

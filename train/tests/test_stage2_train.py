@@ -2,8 +2,14 @@ import pytest
 import os
 from pathlib import Path
 
-from train import parity, stage2_train, vae_train
-from train.weights import load_weights
+from train import parity
+from train.distill import assemble as distill_assemble
+from train.distill import stage1 as distill_stage1
+from train.distill import stage2 as distill_stage2
+from train.distill.cli import main as distill
+from train.io.weights import load_weights
+from train.model.stage2 import train as stage2_train
+from train.model.stage2 import vae_train
 
 
 def test_smoke_training_runs_and_exports(tmp_path):
@@ -12,8 +18,8 @@ def test_smoke_training_runs_and_exports(tmp_path):
     1-step schedule's timestep, exported as a 1-step x0 ("sample") model."""
     import torch
 
-    from train.scheduler import Scheduler, SchedulerConfig
-    from train.stage2 import StageTwo, StageTwoConfig
+    from train.diffusion.scheduler import Scheduler, SchedulerConfig
+    from train.model.stage2 import StageTwo, StageTwoConfig
 
     os.environ["EGOPM_CACHE"] = str(tmp_path / "cache")
     subset = str(parity.ROOT / "assets/episodes")
@@ -47,7 +53,7 @@ def test_smoke_training_runs_and_exports(tmp_path):
 
 
 def test_distillation_smoke_runs_every_part(tmp_path):
-    """The student's distillation (train/distill.py) on smoke teachers: Stage I
+    """The student's distillation (train/distill/) on smoke teachers: Stage I
     with half the layers, a narrower decoder, Stage II's warm start and a
     one-step student from the teacher's trajectories; the
     exported configs are the teacher's with the student's changes."""
@@ -55,7 +61,6 @@ def test_distillation_smoke_runs_every_part(tmp_path):
 
     import torch
 
-    from train import distill
 
     os.environ["EGOPM_CACHE"] = str(tmp_path / "cache")
     subset = str(parity.ROOT / "assets/episodes")
@@ -68,7 +73,7 @@ def test_distillation_smoke_runs_every_part(tmp_path):
                               str(parity.FIXTURES / "clip_tiny.safetensors"), "--out", str(s2_out)]) == 0
     teacher = s2_out / "stage2.safetensors"
     before = teacher.read_bytes()
-    assert distill.main(["smoke", *common, "--stage1", stage1, "--stage2", str(teacher),
+    assert distill(["smoke", *common, "--stage1", stage1, "--stage2", str(teacher),
                          "--vae", str(vae_out / "vae.safetensors")]) == 0
     assert teacher.read_bytes() == before
     runs = tmp_path / "cache/runs"
@@ -77,20 +82,20 @@ def test_distillation_smoke_runs_every_part(tmp_path):
     assert s1 == {**t1, "layers": max(1, t1["layers"] // 2)}
     # the student with the shorter prefix: a coarser pooling and the prompt's padding masked
     out = tmp_path / "s1-packed"
-    assert distill.main(["stage1", *common, "--stage1", stage1, "--vision-pool", "4", "--mask-prompt-pad",
+    assert distill(["stage1", *common, "--stage1", stage1, "--vision-pool", "4", "--mask-prompt-pad",
                          "--steps", "2", "--batch", "4", "--out", str(out)]) == 0
     wp, sp = load_weights(out / "stage1.safetensors", "stage1")
     assert sp == {**t1, "layers": max(1, t1["layers"] // 2), "vision_pool": 4, "mask_prompt_pad": True}
-    tc, pc = (distill.StageOneConfig.from_dict(c) for c in (t1, sp))
-    lm = distill.layout_map(tc, pc)
+    tc, pc = (distill_stage1.StageOneConfig.from_dict(c) for c in (t1, sp))
+    lm = distill_stage1.layout_map(tc, pc)
     assert len(lm) == pc.max_seq and lm[0] == [0] and lm[-1] == [tc.max_seq - 1]
     assert wp["pos_embed"].shape[0] == pc.max_seq
     with pytest.raises(SystemExit):
-        distill.main(["decoder", *common, "--vision-pool", "4"])
+        distill(["decoder", *common, "--vision-pool", "4"])
     _, t2 = load_weights(teacher, "stage2")
     _, r0 = load_weights(runs / "student-smoke-stage2-r0/stage2.safetensors", "stage2")
     _, r1 = load_weights(runs / "student-smoke-stage2-n1/stage2.safetensors", "stage2")
-    assert r0["unet"] == {**t2["unet"], **distill.SMOKE_UNET} and r0["vae"] == t2["vae"] and r0["cond"] == t2["cond"]
+    assert r0["unet"] == {**t2["unet"], **distill_stage2.SMOKE_UNET} and r0["vae"] == t2["vae"] and r0["cond"] == t2["cond"]
     assert (r0["steps"], r1["steps"]) == (t2["steps"], 1)
     assert json.dumps(r1["unet"]) == json.dumps(r0["unet"])
     w1, _ = load_weights(runs / "student-smoke-stage2-n1/stage2.safetensors", "stage2")
@@ -100,32 +105,31 @@ def test_distillation_smoke_runs_every_part(tmp_path):
 
 
 def test_one_ddim_step_to_the_distillation_target_lands_on_the_two_step_result():
-    """x̃ (train/distill.py): the x0 for which one DDIM step from (z_t, t)
+    """x̃ (train/distill/): the x0 for which one DDIM step from (z_t, t)
     reaches the teacher's two-step z_next."""
     import torch
 
-    from train import distill
-    from train.scheduler import Scheduler, SchedulerConfig
+    from train.diffusion.scheduler import Scheduler, SchedulerConfig
 
     sched = Scheduler(SchedulerConfig())
     g = torch.Generator().manual_seed(0)
     z_t, z_next = torch.randn(3, 4, 2, 2, generator=g), torch.randn(3, 4, 2, 2, generator=g)
     t, t_next = torch.tensor([999, 749, 249]), torch.tensor([749, 499, -1])
-    x_tilde = distill.distillation_target(sched, z_t, t, z_next, t_next)
+    x_tilde = distill_stage2.distillation_target(sched, z_t, t, z_next, t_next)
     a_t = sched.abar(t)[:, None, None, None]
     eps = (z_t - a_t.sqrt() * x_tilde) / (1 - a_t).sqrt()
-    got, x0 = distill.ddim_step(sched, eps, t, t_next, z_t)
+    got, x0 = sched.step(eps, t, z_t, t_next)
     assert torch.allclose(x0, x_tilde, atol=1e-4)
     assert torch.allclose(got, z_next, atol=1e-4)
 
 
 def test_flops_counts_every_part_and_each_step():
-    """train/flops.py on the parity fixtures: every part does work, and each
+    """train/eval/flops.py on the parity fixtures: every part does work, and each
     denoising step adds one UNet pass."""
-    from train import flops
-    from train.stage1 import StageOne, StageOneConfig
-    from train.stage2 import StageTwo, StageTwoConfig
-    from train.stage2_train import load_module
+    from train.eval import flops
+    from train.io.weights import load_module
+    from train.model.stage1 import StageOne, StageOneConfig
+    from train.model.stage2 import StageTwo, StageTwoConfig
 
     s1, _ = load_module(StageOne, StageOneConfig, parity.FIXTURES / "stage1_tiny_cosmo.safetensors", "stage1")
     s2, _ = load_module(StageTwo, StageTwoConfig, parity.FIXTURES / "stage2_tiny.safetensors", "stage2")
@@ -143,7 +147,6 @@ def test_ablations_x0_student_and_adversarial_decoder_smoke(tmp_path, capsys):
     space and its scaling factor, untouched and resumes its discriminator."""
     import torch
 
-    from train import distill
 
     os.environ["EGOPM_CACHE"] = str(tmp_path / "cache")
     subset = str(parity.ROOT / "assets/episodes")
@@ -164,15 +167,15 @@ def test_ablations_x0_student_and_adversarial_decoder_smoke(tmp_path, capsys):
     assert cfgs[None]["unet"]["box_maps"] == 2 and cfgs["action"]["unet"]["box_maps"] == 0
 
     teacher = tmp_path / "abl-None/stage2.safetensors"
-    assert distill.main(["stage2", "--to", "1", "--unet", "small", *data, "--stage1", stage1, "--student-stage1", stage1,
+    assert distill(["stage2", "--to", "1", "--unet", "small", *data, "--stage1", stage1, "--student-stage1", stage1,
                          "--stage2", str(teacher), "--vae", str(vae_out / "vae.safetensors"), "--steps", "2",
                          "--batch", "3", "--out", str(tmp_path / "x0-student")]) == 0
     _, s = load_weights(tmp_path / "x0-student/stage2.safetensors", "stage2")
     assert s["steps"] == 1 and s["scheduler"]["prediction"] == "sample"
-    assert s["unet"] == {**cfgs[None]["unet"], **distill.UNET}
+    assert s["unet"] == {**cfgs[None]["unet"], **distill_stage2.UNET}
     # a second round starts from the first's UNet and conditioner (at lr ~0 it stays there)
     r1, _ = load_weights(tmp_path / "x0-student/stage2.safetensors", "stage2")
-    assert distill.main(["stage2", "--to", "1", "--unet", "small", *data, "--stage1", stage1, "--student-stage1", stage1,
+    assert distill(["stage2", "--to", "1", "--unet", "small", *data, "--stage1", stage1, "--student-stage1", stage1,
                          "--stage2", str(teacher), "--vae", str(vae_out / "vae.safetensors"), "--steps", "1", "--lr", "1e-12",
                          "--batch", "3", "--init-student", str(tmp_path / "x0-student/stage2.safetensors"),
                          "--out", str(tmp_path / "x0-student-r2")]) == 0
@@ -181,56 +184,58 @@ def test_ablations_x0_student_and_adversarial_decoder_smoke(tmp_path, capsys):
     import pytest
 
     with pytest.raises(SystemExit, match="has the UNet"):  # the teacher's UNet is not the small one
-        distill.main(["stage2", "--to", "1", "--unet", "small", *data, "--stage1", stage1, "--student-stage1", stage1,
+        distill(["stage2", "--to", "1", "--unet", "small", *data, "--stage1", stage1, "--student-stage1", stage1,
                       "--stage2", str(teacher), "--vae", str(vae_out / "vae.safetensors"), "--steps", "1",
                       "--init-student", str(teacher), "--out", str(tmp_path / "x0-bad")])
-    with pytest.raises(SystemExit, match="--init-student starts"):  # not silently ignored elsewhere
-        distill.main(["decoder", *data, "--init-student", str(tmp_path / "x0-student/stage2.safetensors")])
+    with pytest.raises(SystemExit, match="--init-student starts"):  # not silently ignored in another student
+        distill(["stage2", "--to", "0", "--unet", "small", *data, "--stage1", stage1, "--student-stage1", stage1,
+                 "--stage2", str(teacher), "--init-student", str(tmp_path / "x0-student/stage2.safetensors")])
+    refused(["decoder", *data, "--init-student", str(tmp_path / "x0-student/stage2.safetensors")], capsys)
     # a one-block Stage I student from a chosen teacher block
-    assert distill.main(["stage1", *data, "--stage1", stage1, "--stage1-layers", "1", "--steps", "1", "--batch", "2",
+    assert distill(["stage1", *data, "--stage1", stage1, "--stage1-layers", "1", "--steps", "1", "--batch", "2",
                          "--out", str(tmp_path / "s1-one")]) == 0
     one, c1 = load_weights(tmp_path / "s1-one/stage1.safetensors", "stage1")
     t1w, _ = load_weights(Path(stage1), "stage1")
     assert c1["layers"] == 1 and one["blocks.0.attn.qkv.weight"].shape == t1w["blocks.1.attn.qkv.weight"].shape
     with pytest.raises(SystemExit, match="blocks 0"):
-        distill.main(["stage1", *data, "--stage1", stage1, "--stage1-layers", "9", "--steps", "1", "--out", str(tmp_path / "s1-bad")])
+        distill(["stage1", *data, "--stage1", stage1, "--stage1-layers", "9", "--steps", "1", "--out", str(tmp_path / "s1-bad")])
     dec = tmp_path / "x0-decoder"
-    assert distill.main(["decoder", *data, "--stage1", stage1, "--stage2", str(teacher), "--vae", str(vae_out / "vae.safetensors"),
+    assert distill(["decoder", *data, "--stage1", stage1, "--stage2", str(teacher), "--vae", str(vae_out / "vae.safetensors"),
                          "--dec-channels", "8", "8", "0", "--predicted", "0.5", "--trajectories", "5", "--steps", "2",
                          "--batch", "3", "--out", str(dec)]) == 0
     assert load_weights(dec / "vae.safetensors", "vae")[1]["dec_channels"] == [8, 8, 0]
-    assert distill.main(["decoder", *data, "--stage1", stage1, "--stage2", str(teacher), "--vae", str(vae_out / "vae.safetensors"),
+    assert distill(["decoder", *data, "--stage1", stage1, "--stage2", str(teacher), "--vae", str(vae_out / "vae.safetensors"),
                          "--dec-channels", "8", "8", "0", "--predicted", "0.5", "--trajectories", "5", "--steps", "1",
                          "--batch", "3", "--init-decoder", str(dec / "vae.safetensors"), "--out", str(tmp_path / "dec2")]) == 0
     # a composite decoder from the plain one (its colours kept, a mask added), then a second round of it
     comp = ["decoder", *data, "--stage1", stage1, "--stage2", str(teacher), "--vae", str(vae_out / "vae.safetensors"),
             "--dec-channels", "8", "8", "0", "--predicted", "0.5", "--trajectories", "5", "--steps", "1", "--batch", "3",
             "--composite"]
-    assert distill.main([*comp, "--init-decoder", str(dec / "vae.safetensors"), "--out", str(tmp_path / "comp")]) == 0
+    assert distill([*comp, "--init-decoder", str(dec / "vae.safetensors"), "--out", str(tmp_path / "comp")]) == 0
     cw, cc = load_weights(tmp_path / "comp/vae.safetensors", "vae")
     assert cc["composite"] is True and cw["decoder.conv_out.weight"].shape[0] == 16 and "decoder.mask.weight" in cw
-    assert distill.main([*comp, "--init-decoder", str(tmp_path / "comp/vae.safetensors"), "--out", str(tmp_path / "comp2")]) == 0
+    assert distill([*comp, "--init-decoder", str(tmp_path / "comp/vae.safetensors"), "--out", str(tmp_path / "comp2")]) == 0
     with pytest.raises(SystemExit, match="continue it with --composite"):
-        distill.main([*comp[:-1], "--init-decoder", str(tmp_path / "comp/vae.safetensors"), "--out", str(tmp_path / "c-bad")])
+        distill([*comp[:-1], "--init-decoder", str(tmp_path / "comp/vae.safetensors"), "--out", str(tmp_path / "c-bad")])
     # a narrower composite decoder started from the first channels of that one
     narrow = list(comp)
     narrow[narrow.index("--dec-channels") + 1] = "4"
-    assert distill.main([*narrow, "--init-slice", "--init-decoder", str(tmp_path / "comp/vae.safetensors"),
+    assert distill([*narrow, "--init-slice", "--init-decoder", str(tmp_path / "comp/vae.safetensors"),
                          "--out", str(tmp_path / "comp-narrow")]) == 0
     nw, nc = load_weights(tmp_path / "comp-narrow/vae.safetensors", "vae")
     assert nc["dec_channels"] == [4, 8, 0] and nw["decoder.block0.conv1.weight"].shape[:2] == (4, 4)
     with pytest.raises(SystemExit, match="--init-slice starts a narrower one"):
-        distill.main([*narrow, "--init-decoder", str(tmp_path / "comp/vae.safetensors"), "--out", str(tmp_path / "c-bad4")])
+        distill([*narrow, "--init-decoder", str(tmp_path / "comp/vae.safetensors"), "--out", str(tmp_path / "c-bad4")])
     with pytest.raises(SystemExit, match=r"has the decoder \[12, 8, 8\]"):  # a Stage II file's VAE, read as the start
-        distill.main([*comp, "--init-decoder", str(tmp_path / "x0-student/stage2.safetensors"), "--out", str(tmp_path / "c-bad3")])
+        distill([*comp, "--init-decoder", str(tmp_path / "x0-student/stage2.safetensors"), "--out", str(tmp_path / "c-bad3")])
     with pytest.raises(SystemExit, match="give --predicted"):
-        distill.main(["decoder", *data, "--composite", "--out", str(tmp_path / "c-bad2")])
+        distill(["decoder", *data, "--composite", "--out", str(tmp_path / "c-bad2")])
     with pytest.raises(SystemExit, match="composite decoder"):
-        distill.pixel_decoder(tmp_path / "comp/vae.safetensors", None)
+        distill_stage2.pixel_decoder(tmp_path / "comp/vae.safetensors", None)
     # the composite decoder in a Stage II, and the diagnosis that motivated it, on it
-    from train import composite_oracle
+    from train.eval import composite_oracle
 
-    assert distill.assemble(tmp_path / "x0-student/stage2.safetensors", tmp_path / "comp/vae.safetensors",
+    assert distill_assemble.assemble(tmp_path / "x0-student/stage2.safetensors", tmp_path / "comp/vae.safetensors",
                             tmp_path / "comp-stage2.safetensors", 1) == 0
     assert composite_oracle.main(["--stage1", stage1, "--stage2", str(teacher), "--student-stage1", stage1,
                                   "--student-stage2", f"comp={tmp_path / 'comp-stage2.safetensors'}", "--data", subset,
@@ -241,15 +246,14 @@ def test_ablations_x0_student_and_adversarial_decoder_smoke(tmp_path, capsys):
     px = ["stage2", "--to", "1", "--unet", "small", *data, "--stage1", stage1, "--student-stage1", stage1,
           "--stage2", str(teacher), "--vae", str(vae_out / "vae.safetensors"), "--steps", "2", "--batch", "3",
           "--init-student", str(tmp_path / "x0-student/stage2.safetensors")]
-    assert distill.main([*px, "--pixel", "1", "--pixel-decoder", str(dec / "vae.safetensors"),
+    assert distill([*px, "--pixel", "1", "--pixel-decoder", str(dec / "vae.safetensors"),
                          "--out", str(tmp_path / "x0-pixel")]) == 0
     assert (tmp_path / "x0-pixel/loss.csv").read_text().splitlines()[0] == "step,loss,teacher,frame,pixels,lr"
     with pytest.raises(SystemExit, match="give --pixel-decoder"):
-        distill.main([*px, "--pixel", "1", "--out", str(tmp_path / "x0-pixel-bad")])
-    with pytest.raises(SystemExit, match="for the stage2 part"):
-        distill.main(["decoder", *data, "--pixel", "1"])
+        distill([*px, "--pixel", "1", "--out", str(tmp_path / "x0-pixel-bad")])
+    refused(["decoder", *data, "--pixel", "1"], capsys)
     with pytest.raises(SystemExit, match="distil it --to 1"):
-        distill.main(["stage2", "--to", "2", *data, "--stage1", stage1, "--student-stage1", stage1,
+        distill(["stage2", "--to", "2", *data, "--stage1", stage1, "--student-stage1", stage1,
                       "--stage2", str(teacher), "--vae", str(vae_out / "vae.safetensors"), "--steps", "1"])
 
     gan = tmp_path / "gan"
@@ -271,12 +275,19 @@ def test_ablations_x0_student_and_adversarial_decoder_smoke(tmp_path, capsys):
            "--dec-channels", "8", "8", "0", "--predicted", "0.5", "--trajectories", "5", "--batch", "3",
            "--init-decoder", str(dec / "vae.safetensors"), "--adv", "0.5", "--disc", str(gan / "disc.pt"),
            "--ckpt-every", "1", "--out", str(tmp_path / "dec-adv")]
-    assert distill.main([*adv, "--steps", "2"]) == 0
-    assert distill.main([*adv, "--steps", "3"]) == 0
+    assert distill([*adv, "--steps", "2"]) == 0
+    assert distill([*adv, "--steps", "3"]) == 0
     assert torch.load(tmp_path / "dec-adv/disc.pt", weights_only=False)["step"] == 3
     header = (tmp_path / "dec-adv/loss.csv").read_text().splitlines()[0]
     assert header == "step,loss,teacher,frame,gen,disc,lambda,lr"
     with pytest.raises(SystemExit, match="give --adv"):
-        distill.main(["decoder", *data, "--disc", str(gan / "disc.pt")])
-    with pytest.raises(SystemExit, match="for the decoder part"):
-        distill.main(["stage1", *data, "--adv", "1"])
+        distill(["decoder", *data, "--disc", str(gan / "disc.pt")])
+    refused(["stage1", *data, "--adv", "1"], capsys)
+
+
+def refused(argv, capsys):
+    """A part refuses another part's option (each subcommand has its own)."""
+    capsys.readouterr()
+    with pytest.raises(SystemExit):
+        distill(argv)
+    assert "unrecognized arguments" in capsys.readouterr().err

@@ -1,18 +1,19 @@
 import json
 
-from train import tokenizer as T
+from train import ROOT
+from train.model import tokenizer as T
 
 
 def test_training_reproduces_the_shipped_tokenizer_and_fixtures(tmp_path):
     out, fx = tmp_path / "tokenizer.json", tmp_path / "cases.json"
     assert T.main(["--out", str(out), "--fixtures", str(fx)]) == 0
-    assert out.read_text() == (T.ROOT / "assets/tokenizer.json").read_text(), "retrain: python -m train.tokenizer"
-    assert fx.read_text() == (T.ROOT / "crate/tests/fixtures/tokenizer_cases.json").read_text()
+    assert out.read_text() == (ROOT / "assets/tokenizer.json").read_text(), "retrain: python -m train.model.tokenizer"
+    assert fx.read_text() == (ROOT / "crate/tests/fixtures/tokenizer_cases.json").read_text()
 
 
 def test_every_dataset_sentence_round_trips_without_unknowns():
     tok = T.load()
-    manifest = json.loads((T.ROOT / "assets/episodes/manifest.json").read_text())
+    manifest = json.loads((ROOT / "assets/episodes/manifest.json").read_text())
     sentences = T.corpus(manifest)
     assert len(sentences) > 50
     for s in sentences:

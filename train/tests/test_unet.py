@@ -2,7 +2,7 @@ import torch
 from safetensors.torch import load_file
 
 from train import parity
-from train.unet import Unet, UnetConfig, timestep_embedding
+from train.model.stage2.unet import Unet, UnetConfig, timestep_embedding
 
 
 def test_fixture_is_current(tmp_path):

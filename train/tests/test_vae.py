@@ -2,7 +2,7 @@ import torch
 from safetensors.torch import load_file
 
 from train import parity
-from train.vae import Vae, VaeConfig
+from train.model.stage2.vae import Vae, VaeConfig
 
 
 def test_fixture_is_current(tmp_path):
@@ -26,8 +26,8 @@ def test_shapes_and_range():
 
 
 def test_smoke_training_learns_and_exports(tmp_path):
-    from train import vae_train
-    from train.weights import load_weights
+    from train.model.stage2 import vae_train
+    from train.io.weights import load_weights
 
     out = tmp_path / "run"
     args = ["--config", "smoke", "--data", str(parity.ROOT / "assets/episodes"), "--train-split", "test",
@@ -40,7 +40,7 @@ def test_smoke_training_learns_and_exports(tmp_path):
 
 
 def test_psnr_and_ssim_by_hand():
-    from train.vae_train import psnr, ssim
+    from train.eval.metrics import psnr, ssim
 
     a = torch.full((1, 3, 16, 16), 0.5)
     assert torch.isclose(psnr(a, a + 0.1), torch.tensor(20.0))  # mse 0.01
@@ -58,7 +58,7 @@ def test_composite_decoder_copies_what_did_not_move():
 
     import pytest
 
-    from train.distill import composite_init
+    from train.distill.decoder import composite_init
 
     plain = Vae(VaeConfig(dec_channels=[32, 16, 0]))
     comp = Vae(VaeConfig(dec_channels=[32, 16, 0], composite=True))

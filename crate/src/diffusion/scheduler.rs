@@ -1,6 +1,6 @@
 //! Diffusion noise schedules for Stage II, as their own small object (never
 //! inside the network): DDPM for training (`add_noise`), DDIM for sampling
-//! (`set_timesteps`, `step`). Mirror: `train/scheduler.py` (same schedule in
+//! (`set_timesteps`, `step`). Mirror: `train/diffusion/scheduler.py` (same schedule in
 //! f64, same leading timestep spacing, η = 0).
 //!
 //! `strength` < 1 starts from a noised image (image-to-image: the paper
@@ -34,7 +34,7 @@ pub enum Prediction {
     Sample,
 }
 
-/// The same JSON schema as `train/scheduler.py`'s `SchedulerConfig`.
+/// The same JSON schema as `train/diffusion/scheduler.py`'s `SchedulerConfig`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SchedulerConfig {

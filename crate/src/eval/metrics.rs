@@ -3,7 +3,7 @@
 //! union of gripper boxes, where copying the last frame is wrong), the
 //! sharpness ratio (mean absolute image gradient of a prediction over the
 //! ground truth's: below 1 is blur, above 1 noise) and a Fréchet distance
-//! between two sets of feature vectors. SSIM mirrors `train/vae_train.py`'s
+//! between two sets of feature vectors. SSIM mirrors `train/model/stage2/vae_train.py`'s
 //! (7x7 uniform windows, K1 = 0.01, K2 = 0.03, channel mean).
 
 use crate::error::{Error, Result};

@@ -1,6 +1,6 @@
 //! Weight files: safetensors whose tensor names are the module paths, with the
 //! config that built them and a SHA-256 of the tensor data in the header
-//! (written by `train/weights.py`). Loaded from bytes, so the browser can hand
+//! (written by `train/io/weights.py`). Loaded from bytes, so the browser can hand
 //! them over.
 //!
 //! Format 2 is format 1 with some tensors quantized ([`quantize`], `egopm

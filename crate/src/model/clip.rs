@@ -1,6 +1,6 @@
 //! Stage I vision encoder Φ_V and text encoder ψ: the small CLIP trained here
 //! (paper, Method, "Vision Encoder"; the paper freezes a pretrained CLIP).
-//! Mirror: `train/clip.py`; the module tree is the weight names.
+//! Mirror: `train/model/clip.py`; the module tree is the weight names.
 //!
 //! - [`VisionEncoder`]: 64x64 RGB in [0, 1] -> 8x8 patches -> linear patch
 //!   embedding, a class token and learned positions -> pre-LN transformer ->
@@ -18,7 +18,7 @@ use crate::error::{Error, Result};
 use crate::model::layers::{embedding, l2_normalize, layer_norm_module, linear, linear_no_bias, Blocks, Vars};
 use crate::io::weights::WeightFile;
 
-/// The CLIP's configuration; the same JSON schema as `train/clip.py`'s `ClipConfig`.
+/// The CLIP's configuration; the same JSON schema as `train/model/clip.py`'s `ClipConfig`.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ClipConfig {
@@ -190,7 +190,7 @@ pub struct Clip {
 }
 
 impl Clip {
-    /// Weight-file kind written by `train/clip.py`'s export.
+    /// Weight-file kind written by `train/model/clip.py`'s export.
     pub const KIND: &'static str = "clip";
 
     pub fn new(cfg: &ClipConfig, vb: &Vars) -> Result<Self> {

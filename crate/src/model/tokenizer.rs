@@ -4,7 +4,7 @@
 //! where an action embedding stands, `[MASK]` for CoSMo's empty t = 0 state,
 //! and the image / state / prompt / narration boundaries.
 //!
-//! Trained by `python -m train.tokenizer` (its Python mirror) and loaded here
+//! Trained by `python -m train.model.tokenizer` (its Python mirror) and loaded here
 //! from the same `assets/tokenizer.json`, as bytes so the browser can hand it
 //! over. User text is encoded with special-token strings taken literally: a
 //! prompt that says "<ACT>" gets the bytes of "<ACT>", never the action slot.
@@ -12,7 +12,7 @@
 use crate::error::{Error, Result};
 
 /// The special tokens, in id order (ids `0..SPECIAL_TOKENS.len()`), as
-/// `train/tokenizer.py` defines them.
+/// `train/model/tokenizer.py` defines them.
 pub const SPECIAL_TOKENS: [&str; 11] =
     ["[PAD]", "[BOS]", "[EOS]", "[MASK]", "<ACT>", "<IMG>", "</IMG>", "<STATE>", "</STATE>", "<PROMPT>", "<NARR>"];
 
@@ -69,7 +69,7 @@ impl TextTokenizer {
                 found => Err(Error::format(
                     "tokenizer.json",
                     format!(
-                        "special token {name} has id {found:?}, expected {i}; retrain it with `python -m train.tokenizer`"
+                        "special token {name} has id {found:?}, expected {i}; retrain it with `python -m train.model.tokenizer`"
                     ),
                 )),
             }

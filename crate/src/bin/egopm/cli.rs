@@ -254,7 +254,7 @@ enum EvalCommand {
         /// Stage I weights (repeatable: one row each; `NAME=FILE` names the row).
         #[arg(long = "weights", default_values = ["assets/stage1.safetensors"])]
         weights: Vec<String>,
-        /// The blind baseline's weights (`python -m train.blind`); "none" skips it.
+        /// The blind baseline's weights (`python -m train.model.stage1.blind`); "none" skips it.
         #[arg(long, default_value = "assets/blind.safetensors")]
         blind: String,
         /// Tokenizer.
@@ -318,7 +318,7 @@ enum EvalCommand {
         /// Split to evaluate on.
         #[arg(long, default_value = "test")]
         split: String,
-        /// CLIP weights (safetensors from `python -m train.clip_train`).
+        /// CLIP weights (safetensors from `python -m train.model.clip_train`).
         #[arg(long, default_value = "assets/clip.safetensors")]
         weights: PathBuf,
         /// Tokenizer.

@@ -1,7 +1,7 @@
 //! The blind baseline of the Stage I evaluation: an MLP that sees only the
 //! two past hand boxes, the task and the time index (no pixels, no prompt)
 //! and predicts the first hand box at t = 2 and t = 3 as offsets from the box
-//! at t = 1. Mirror: `train/blind.py`.
+//! at t = 1. Mirror: `train/model/stage1/blind.py`.
 
 use candle_core::{Device, Module, Tensor};
 use serde::{Deserialize, Serialize};
@@ -11,7 +11,7 @@ use crate::model::layers::Vars;
 use crate::model::stage1::Mlp3;
 use crate::io::weights::WeightFile;
 
-/// The same JSON schema as `train/blind.py`'s `BlindConfig`.
+/// The same JSON schema as `train/model/stage1/blind.py`'s `BlindConfig`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BlindConfig {

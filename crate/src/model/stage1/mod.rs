@@ -1,6 +1,6 @@
 //! Stage I: explicit action modeling with Consecutive State Modeling (paper,
 //! Method, "Stage I", "Consecutive State Modeling", Appendix Algorithm 1).
-//! Mirror: `train/stage1.py`; the module tree is the weight names.
+//! Mirror: `train/model/stage1/__init__.py`; the module tree is the weight names.
 //!
 //! A state is a frame and the hand action at that frame. The decoder-only
 //! transformer reads a fixed layout:
@@ -60,7 +60,7 @@ pub enum ActionMode {
     Text,
 }
 
-/// Stage I configuration; the same JSON schema as `train/stage1.py`'s `StageOneConfig`.
+/// Stage I configuration; the same JSON schema as `train/model/stage1/__init__.py`'s `StageOneConfig`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StageOneConfig {
@@ -449,7 +449,7 @@ fn choose(logits: &[f32], allowed: Option<&[u32]>, sampling: Sampling, rng: &mut
 }
 
 impl StageOne {
-    /// Weight-file kind written by `train/stage1_train.py`.
+    /// Weight-file kind written by `train/model/stage1/train.py`.
     pub const KIND: &'static str = "stage1";
 
     pub fn new(cfg: &StageOneConfig, vb: &Vars) -> Result<Self> {

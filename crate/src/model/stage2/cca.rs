@@ -1,5 +1,5 @@
 //! Block-wise causal cross-attention (CCA), Stage II's condition fusion
-//! (paper, Method, "Action-Enhanced Frame Prediction"). Mirror: `train/cca.py`.
+//! (paper, Method, "Action-Enhanced Frame Prediction"). Mirror: `train/model/stage2/cca.py`.
 //!
 //! The queries are Stage I's action embeddings, one per time step; the keys
 //! and values are the visual (or text) tokens in blocks of one time step.

@@ -21,7 +21,7 @@ use super::cca::CausalCrossAttention;
 use crate::error::{Error, Result};
 use crate::model::layers::{linear, Block, Vars};
 
-/// The same JSON schema as `train/stage2.py`'s `ConditionConfig`.
+/// The same JSON schema as `train/model/stage2/fusion.py`'s `ConditionConfig`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ConditionConfig {

@@ -19,7 +19,7 @@ use crate::model::stage1::{StageOne, StepOutput, ACTION_DIM};
 pub use fusion::{ConditionConfig, Conditioner};
 
 /// The whole Stage II model's configuration; the same JSON schema as
-/// `train/stage2.py`'s `StageTwoConfig`. `clip` configures ψ.
+/// `train/model/stage2/__init__.py`'s `StageTwoConfig`. `clip` configures ψ.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StageTwoConfig {

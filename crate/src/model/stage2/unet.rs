@@ -1,6 +1,6 @@
 //! Stage II's denoising UNet ε_θ over VAE latents, conditioned on the fused
 //! conditions C through cross-attention (paper, Method, "Frame Prediction").
-//! Mirror: `train/unet.py`; the module tree is the weight names.
+//! Mirror: `train/model/stage2/unet.py`; the module tree is the weight names.
 //!
 //! Input: the noisy latent z_t concatenated with the last observed frame's
 //! latent z_n, the timestep, and C (b, n_c, cond_width). Two resolutions:
@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::{Error, Result as EgoResult};
 use crate::model::layers::{linear, Conv1, Conv3, CrossBlock, Fuse, NormAct, Vars};
 
-/// The same JSON schema as `train/unet.py`'s `UnetConfig`.
+/// The same JSON schema as `train/model/stage2/unet.py`'s `UnetConfig`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct UnetConfig {

@@ -1,4 +1,4 @@
-//! Stage II's autoencoder (encoder E, decoder D). Mirror: `train/vae.py`.
+//! Stage II's autoencoder (encoder E, decoder D). Mirror: `train/model/stage2/vae.py`.
 //!
 //! 64x64 RGB in [0, 1] -> 16x16 x `latent_channels` latents through two
 //! stride-2 convolutions, and back through two nearest-neighbour
@@ -27,7 +27,7 @@ use crate::error::{Error, Result as EgoResult};
 use crate::io::weights::WeightFile;
 use crate::model::layers::{Conv3, Fuse, Vars, SILU};
 
-/// The same JSON schema as `train/vae.py`'s `VaeConfig`.
+/// The same JSON schema as `train/model/stage2/vae.py`'s `VaeConfig`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct VaeConfig {

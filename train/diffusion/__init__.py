@@ -1,0 +1,2 @@
+"""The diffusion schedules Stage II samples with (no network inside); the
+PyTorch mirror of `crate/src/diffusion/`."""

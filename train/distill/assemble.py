@@ -1,0 +1,68 @@
+"""A distilled Stage II with the distilled decoder in place of the
+teacher's (the encoder, and so the latent space, is the same).
+
+    python -m train.distill assemble --out RUN [--to N] [--decoder F] [--export F]
+
+RUN's `stage2.safetensors` with the VAE file --decoder (default: the
+decoder part's run) into --export (default RUN/student-stage2.safetensors);
+--to N with --out sets its default steps (an x0 teacher's UNet runs as a
+1-step student unchanged).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from train.distill.common import runs_dir
+from train.distill.stage2 import stage2_run
+from train.io.weights import load_weights, save_weights
+from train.model.stage2 import StageTwo, StageTwoConfig
+
+
+def add_args(p) -> None:
+    p.add_argument("--out", type=Path, default=None, help="the Stage II run to assemble (default: the --to N student's)")
+    p.add_argument("--to", type=int, default=0, help="the student's steps (with --out: written as its default)")
+    p.add_argument("--unet", default="teacher", choices=["small", "teacher"], help="without --out: which student's run")
+    p.add_argument("--decoder", type=Path, default=None, help="the distilled VAE (default: the decoder part's run)")
+    p.add_argument("--export", type=Path, default=None)
+
+
+def run(a) -> int:
+    d = a.out or runs_dir(stage2_run(a.to, a.unet), False)
+    decoder = a.decoder or runs_dir("decoder", False) / "vae.safetensors"
+    return assemble(d / "stage2.safetensors", decoder, a.export or d / "student-stage2.safetensors",
+                    a.to if a.out and a.to else None)
+
+
+def same_weights(a: torch.Tensor, b: torch.Tensor) -> bool:
+    """Equal, or equal within Q8_0's rounding (a block's step is at most its
+    max |w| / 127): a Stage II file dequantized from a shipped student
+    (`egopm quantize --dtype f32`) holds the teacher's encoder so rounded."""
+    if a.shape != b.shape:
+        return False
+    return torch.equal(a, b) or bool((a - b).abs().max() <= a.abs().max() / 127 + 1e-7)
+
+
+
+def assemble(stage2: Path, decoder: Path, export: Path, steps: int | None = None) -> int:
+    """A distilled Stage II with the distilled decoder in place of the
+    teacher's (the encoder, and so the latent space, is the same); `steps`
+    sets its default step count (an x0 teacher's UNet runs as a 1-step
+    student unchanged)."""
+    t2, cfg = load_weights(stage2, "stage2")
+    if steps:
+        cfg = {**cfg, "steps": steps}
+    v, vcfg = load_weights(decoder, "vae")
+    enc = {k: x for k, x in v.items() if k.startswith("encoder.")}
+    if any(not same_weights(x, t2[f"vae.{k}"]) for k, x in enc.items()) or len(enc) != sum(
+            k.startswith("vae.encoder.") for k in t2):
+        raise SystemExit(f"{decoder}'s encoder is not the one in {stage2}: distil the decoder from this teacher")
+    model = StageTwo(StageTwoConfig.from_dict({**cfg, "vae": vcfg}))
+    model.load_state_dict({**{k: x for k, x in t2.items() if not k.startswith("vae.")},
+                           **{f"vae.{k}": x for k, x in v.items()}})
+    save_weights(export, model.eval(), "stage2", model.cfg.to_json())
+    print(f"exported {export}: {stage2.parent.name} ({cfg['steps']} steps) with the decoder {vcfg['dec_channels']}",
+          flush=True)
+    return 0

@@ -1,0 +1,1 @@
+"""Weight files; the PyTorch side of `crate/src/io/`."""

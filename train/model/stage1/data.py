@@ -1,0 +1,103 @@
+"""Stage I's training data: every frame of a split with its frozen CLIP
+features (cached on disk), labels, and the CoSMo windows (t = 0..3, t = 0
+the `[MASK]` state where the episode has no history)."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from train import cache_dir, write_atomically
+from train.data import Dataset, shard_episodes, windows_of
+from train.io.weights import load_weights
+from train.model.clip import ClipConfig, VisionEncoder
+from train.model.stage1 import N_BOXES, StageOneConfig, pool_tokens
+from train.model.tokenizer import encode_text
+
+
+def load_vision(clip_path: Path) -> tuple[VisionEncoder, ClipConfig, str]:
+    """The frozen Φ_V from a CLIP weight file, with the file's SHA-256."""
+    tensors, cfg = load_weights(clip_path, "clip")
+    cfg = ClipConfig.from_dict(cfg)
+    enc = VisionEncoder(cfg)
+    enc.load_state_dict({k[len("vision."):]: v for k, v in tensors.items() if k.startswith("vision.")})
+    enc.eval()
+    return enc, cfg, hashlib.sha256(Path(clip_path).read_bytes()).hexdigest()
+
+
+class Split:
+    """All frames of one split: pooled Φ_V features, boxes, robot state,
+    narration ids per frame, prompt ids and task per episode, windows."""
+
+    def __init__(self, ds: Dataset, split: str, vision: VisionEncoder, cfg: StageOneConfig, tok,
+                 clip_sha: str, stride_steps: int = 8, log=print, half: bool = True):
+        """`half`: keep the features in float16 (half the memory; training
+        uses them so) or float32 (as `egopm eval stage1` computes them)."""
+        self.task_names = [t["name"] for t in ds.manifest["tasks"]]
+        self.instructions = [t["instructions"] for t in ds.manifest["tasks"]]
+        boxes, count, ee, grip, feats = [], [], [], [], []
+        self.narr_text, self.frame_task, self.frame_episode, self.frame_in_episode = [], [], [], []
+        self.episodes = []  # dicts: task, instruction, start, n
+        self.windows = []  # (episode, t0 | -1, t1, t2, t3) global frame indices
+        key = hashlib.sha256(f"{clip_sha}:{cfg.vision_pool}:{ds.manifest['generator_version']}:{split}:"
+                             f"{ds.root.resolve()}".encode()).hexdigest()[:16] + ("" if half else "-f32")
+        fpath = cache_dir() / "features" / f"stage1-{split}-{key}.npy"
+        have = fpath.exists()
+        offset = 0
+        shards = ds.shards(split)
+        for n_done, i in enumerate(shards):
+            t = ds.load_shard(i)
+            eps = shard_episodes(ds.shard_path(i))
+            boxes.append(t["boxes"])
+            count.append(t["box_count"])
+            ee.append(t["ee_xyz"])
+            grip.append(t["gripper"])
+            if not have:
+                with torch.no_grad():
+                    x = torch.from_numpy(t[f"rgb_{cfg.clip.image_size}"]).permute(0, 3, 1, 2).float() / 255.0
+                    f = torch.cat([pool_tokens(vision.tokens(x[s:s + 256]), cfg) for s in range(0, len(x), 256)])
+                feats.append((f.half() if half else f).numpy())
+                if n_done % 10 == 0:
+                    log(f"  features {split}: shard {n_done + 1}/{len(shards)}")
+            for e, ep in enumerate(eps):
+                k = self.task_names.index(ep["task"])
+                gi = len(self.episodes)
+                self.episodes.append({"task": k, "instruction": ep["instruction"], "start": offset + ep["frame_start"],
+                                      "n": ep["n_frames"], "id": ep["id"]})
+                self.narr_text += ep["narrations"]
+                self.frame_task += [k] * ep["n_frames"]
+                self.frame_episode += [gi] * ep["n_frames"]
+                self.frame_in_episode += list(range(ep["n_frames"]))
+            for w in windows_of(eps, i, ds.frame_skip, stride_steps):
+                gi = len(self.episodes) - len(eps) + w.episode
+                f0 = -1 if w.frames[0] is None else offset + w.frames[0]
+                self.windows.append((gi, f0, *(offset + f for f in w.frames[1:])))
+            offset += len(t["boxes"])
+        if have:
+            self.feats = torch.from_numpy(np.load(fpath))
+        else:
+            arr = np.concatenate(feats)
+            write_atomically(fpath, lambda tmp: np.save(tmp, arr))
+            self.feats = torch.from_numpy(arr)
+        self.boxes = torch.from_numpy(np.concatenate(boxes))
+        cnt = torch.from_numpy(np.concatenate(count)).long()
+        self.present = torch.arange(N_BOXES)[None, :] < cnt[:, None]
+        self.ee = torch.from_numpy(np.concatenate(ee))
+        self.grip = torch.from_numpy(np.concatenate(grip))
+        if len(self.feats) != len(self.boxes):
+            raise ValueError(f"feature cache {fpath} does not match the data; delete it")
+        uniq = sorted(set(self.narr_text))
+        ids = {s: encode_text(tok, s)[: cfg.max_narration_tokens] for s in uniq}
+        self.narr_ids = [ids[s] for s in self.narr_text]
+        self.prompt_ids = [encode_text(tok, ep["instruction"])[: cfg.max_prompt_tokens] for ep in self.episodes]
+        self.windows = np.array(self.windows, dtype=np.int64)
+        wt = np.array([self.episodes[w[0]]["task"] for w in self.windows])
+        self.windows_by_task = [np.nonzero(wt == k)[0] for k in range(len(self.task_names))]
+
+    def sample(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """n window indices, tasks balanced (each task equally likely)."""
+        tasks = rng.integers(0, len(self.task_names), n)
+        return np.array([self.windows_by_task[k][rng.integers(len(self.windows_by_task[k]))] for k in tasks])

@@ -1,0 +1,90 @@
+"""Stage II's training data: the VAE latents of every frame of a split
+(cached on disk) and the teacher-forced conditions of a batch of windows
+(what Stage I gives Stage II at inference, from the true frames, actions
+and narrations)."""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+import torch
+
+from train import cache_dir, write_atomically
+from train.data import Dataset
+from train.model.clip import ClipConfig, text_ids
+from train.model.stage1 import StageOne, action_vector, prefix_ids
+from train.model.stage1.data import Split
+from train.model.stage1.train import tail_and_targets
+from train.model.stage2 import StageTwo
+from train.model.stage2.vae import Vae
+
+
+def latents(ds: Dataset, split: str, vae: Vae, sha: str) -> torch.Tensor:
+    """E(v) of every frame of a split (scaled), cached on disk as float16."""
+    key = hashlib.sha256(f"{sha}:{ds.manifest['generator_version']}:{split}:{ds.root.resolve()}".encode()).hexdigest()[:16]
+    path = cache_dir() / "features" / f"latents-{split}-{key}.npy"
+    if path.exists():
+        return torch.from_numpy(np.load(path))
+    out = []
+    size = vae.cfg.image_size
+    with torch.no_grad():
+        for i in ds.shards(split):
+            x = torch.from_numpy(ds.load_shard(i)[f"rgb_{size}"]).permute(0, 3, 1, 2).float() / 255.0
+            out += [vae.encode(x[s:s + 256]).half() for s in range(0, len(x), 256)]
+    z = torch.cat(out)
+    write_atomically(path, lambda tmp: np.save(tmp, z.numpy()))
+    return z
+
+
+def keep_last_maps(s2: StageTwo, rng: np.random.Generator, b: int, drop_last_map: float) -> np.ndarray | None:
+    """(b,) bool: the rows whose last frame's box map stays (the others, a
+    `drop_last_map` share, are blanked: the CLI and the page may give no
+    input boxes); None where the UNet takes no maps or none is dropped (and
+    then nothing is drawn from `rng`)."""
+    if not s2.unet.cfg.box_maps or drop_last_map <= 0:
+        return None
+    return rng.random(b) >= drop_last_map
+
+
+def conditions(s1: StageOne, s2: StageTwo, sp: Split, W: np.ndarray, second: np.ndarray, tok, clip_cfg: ClipConfig,
+               keep_last: np.ndarray | None = None):
+    """C, z_n and z_{n+1} frame indices and the UNet's box maps (None if it
+    takes none) for windows W: rows with `second` draw t = 3 from (t = 1,
+    t = 2), the others t = 2 from (t = 0, t = 1). Where `keep_last` (b,)
+    is False the last frame's map is blanked (`keep_last_maps`)."""
+    cfg = s1.cfg
+    b = len(W)
+    f_prev = np.where(second, W[:, 2], W[:, 1])
+    f_last = np.where(second, W[:, 3], W[:, 2])
+    f_next = np.where(second, W[:, 4], W[:, 3])
+    masked0 = f_prev < 0
+    fp = torch.from_numpy(np.maximum(f_prev, 0))
+    fl, fn = torch.from_numpy(f_last), torch.from_numpy(f_next)
+    feats = torch.stack([sp.feats[fp].float(), sp.feats[fl].float()], 1)
+    no = torch.zeros(b, dtype=torch.bool)
+    act = lambda f: action_vector(sp.boxes[f], sp.present[f], sp.ee[f], sp.grip[f], cfg, no)
+    acts = torch.stack([act(fp), act(fl)], 1)
+    m0 = torch.from_numpy(masked0)
+    vm = torch.stack([m0, no], 1)
+    am = vm.clone()
+    prompts = [sp.prompt_ids[e] for e in W[:, 0]]
+    narr = [sp.narr_ids[int(t)] for t in f_next]
+    ids, _, act_pos = tail_and_targets(cfg, prefix_ids(cfg, prompts, None, am), narr, None)
+    with torch.no_grad():
+        _, h = s1(ids, feats, vm, acts, am)
+        slots = torch.stack([s1.slot_embedding(acts[:, 0], m0), s1.slot_embedding(acts[:, 1], no),
+                             s1.slot_embedding(act(fn), no)], 1)
+        L = cfg.max_narration_tokens + 1
+        t_a = torch.zeros(b, L, cfg.width)
+        lens = torch.tensor([len(n) + 1 for n in narr])
+        s0 = cfg.narr_start + 1
+        for r in range(b):
+            t_a[r, : lens[r]] = h[r, s0: s0 + lens[r]]  # narration positions, then the <ACT>
+        psi = s2.text(text_ids(tok, [sp.episodes[e]["instruction"] for e in W[:, 0]], clip_cfg))
+    vis = torch.where(vm[:, :, None, None], torch.zeros_like(feats), feats)
+    c = s2.cond(vis, psi, t_a, lens, slots)
+    maps = s2.box_maps(act(fl), act(fn), b)
+    if maps is not None and keep_last is not None:
+        maps[:, 0] *= torch.from_numpy(keep_last).float()[:, None, None]
+    return c, fl, fn, maps
