@@ -75,7 +75,7 @@ fn bad_tokenizer_files_are_refused() {
     let text = std::fs::read_to_string(root().join("assets/tokenizer.json")).unwrap();
     let swapped = text.replace("\"<ACT>\"", "\"<ACX>\"");
     let err = TextTokenizer::from_bytes(swapped.as_bytes()).unwrap_err().to_string();
-    assert!(err.contains("<ACT>") && err.contains("train.tokenizer"), "{err}");
+    assert!(err.contains("<ACT>") && err.contains("train.model.tokenizer"), "{err}");
     let missing = TextTokenizer::from_file("/nonexistent/tokenizer.json").unwrap_err().to_string();
     assert!(missing.contains("/nonexistent/tokenizer.json"), "{missing}");
 }
