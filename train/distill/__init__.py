@@ -42,7 +42,7 @@ only what is slow shrinks (measured: `egopm bench`, docs/RESULTS.md).
 - **Stage II**, step distillation. A warm start (`--to 0`) trains the small
   UNet and conditioner to output the teacher's ε at every timestep, on the
   student Stage I's conditions (the teacher sees its own). Alone it samples
-  badly (docs/RESULTS.md: errors in ε at high noise are amplified ~15x in
+  badly (docs/ARCHITECTURE.md: errors in ε at high noise are amplified ~15x in
   x0), so `--to N` then learns N steps from the teacher's own sampling:
   the teacher's DDIM trajectories over its 8 steps, from z_n noised as at
   inference (`teacher_trajectories`, cached), and for each student step
@@ -54,7 +54,7 @@ only what is slow shrinks (measured: `egopm bench`, docs/RESULTS.md).
   (what the rounds approximate), one run per N. From an x0 teacher the
   student is one step (`distill_stage2_x0`); `--pixel W --pixel-decoder F`
   adds its x0 decoded by a frozen decoder against the true frame (a round
-  of it gained nothing on the small UNet: docs/RESULTS.md).
+  of it gained nothing on the small UNet, measured in the commit that added it).
 
 Every run writes checkpoints and loss.csv under $EGOPM_CACHE/runs/student-*
 (or --out); the weights go to --export (default: the run directory). Each

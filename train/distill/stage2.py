@@ -1,7 +1,7 @@
 """The student's Stage II. From an ε teacher, step distillation: a warm
 start (`--to 0`) trains the small UNet and conditioner to output the
 teacher's ε at every timestep, on the student Stage I's conditions (the
-teacher sees its own); alone it samples badly (docs/RESULTS.md: errors in ε
+teacher sees its own); alone it samples badly (docs/ARCHITECTURE.md: errors in ε
 at high noise are amplified ~15x in x0), so `--to N` then learns N steps
 from the teacher's own sampling: its DDIM trajectories over its steps from
 z_n noised as at inference (`teacher_trajectories`, cached), and for each
