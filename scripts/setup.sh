@@ -90,16 +90,22 @@ setup_web() {
   fi
 }
 
-# Builds pkg/ (the wasm package the page and the worker import): without
-# the `native` feature, so the dataset reader and the evaluations are not in
-# it (checked: the dataset's format name must not appear in the module).
+# Builds the two wasm packages: pkg/ (the worker's: the models and the
+# pipeline, feature `model`) and pkg-viewer/ (the page's viewer alone, no
+# model). Neither has the `native` feature, so neither holds the dataset
+# reader and the evaluations (checked: the dataset's format name must not
+# appear in them).
 build_wasm() {
   setup_web
-  say "building the wasm package into pkg/ (release, simd128, no native feature)"
-  (cd "$ROOT" && wasm-pack --quiet build --release --target web --no-pack crate --out-dir ../pkg -- --no-default-features)
-  if grep -q "egopm-episodes" "$ROOT/pkg/egopm_bg.wasm"; then
-    say "pkg/egopm_bg.wasm holds the dataset reader: the native feature leaked into the wasm build"; exit 1
-  fi
+  say "building the wasm packages into pkg/ (the worker's) and pkg-viewer/ (the viewer's; release, simd128)"
+  (cd "$ROOT" && wasm-pack --quiet build --release --target web --no-pack crate --out-dir ../pkg -- --no-default-features --features model)
+  (cd "$ROOT" && wasm-pack --quiet build --release --target web --no-pack crate --out-dir ../pkg-viewer -- --no-default-features)
+  local m
+  for m in pkg/egopm_bg.wasm pkg-viewer/egopm_bg.wasm; do
+    if grep -q "egopm-episodes" "$ROOT/$m"; then
+      say "$m holds the dataset reader: the native feature leaked into the wasm build"; exit 1
+    fi
+  done
 }
 
 setup_browser_tests() {

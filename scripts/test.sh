@@ -14,7 +14,7 @@ cargo test --workspace --locked
 
 echo "== wasm-pack test --headless --chrome (the shipped model in the browser vs native)"
 setup_browser_tests
-(cd crate && wasm-pack test --headless --chrome --release . --locked --no-default-features --test wasm)
+(cd crate && wasm-pack test --headless --chrome --release . --locked --no-default-features --features model --test wasm)
 
 echo "== build pkg/ and run the end-to-end browser tests (node --test tests/e2e/)"
 build_wasm

@@ -9,7 +9,8 @@
 // browser has it, else on WebGL2, else on a plain 2D canvas from the CPU
 // raster of the same scene. The `renderer` option picks one ('webgpu',
 // 'webgl2', '2d'; default 'auto' tries them in that order).
-import init, { GpuViewer, ViewerScene } from '../pkg/egopm.js';
+// the viewer's own small module (no model): the worker loads the model's, pkg/
+import init, { GpuViewer, ViewerScene } from '../pkg-viewer/egopm.js';
 
 /** @typedef {[number, number, number, number]} Box */
 /** @typedef {'webgpu' | 'webgl2' | '2d'} Backend */

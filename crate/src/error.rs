@@ -30,9 +30,11 @@ pub enum Error {
     #[error("{0}")]
     Invalid(String),
     /// A tensor operation failed (a shape that does not fit, a missing weight).
+    #[cfg(feature = "model")]
     #[error("model: {0}")]
     Candle(#[from] candle_core::Error),
     /// An image could not be encoded or decoded.
+    #[cfg(feature = "model")]
     #[error("image: {0}")]
     Image(#[from] image::ImageError),
 }
@@ -50,6 +52,7 @@ impl Error {
         }
     }
 
+    #[cfg_attr(not(feature = "model"), allow(dead_code))]
     pub(crate) fn format(file: impl Into<String>, msg: impl Into<String>) -> Self {
         Error::Format { file: file.into(), msg: msg.into() }
     }

@@ -16,19 +16,26 @@
 //!   default, off in the wasm build), the evaluations on the dataset's
 //!   splits; the dataset reader ([`data`]) is native only too.
 
-pub mod bench;
-pub mod diffusion;
 pub mod error;
 pub mod geometry;
-pub mod io;
-pub mod kernels;
-pub mod model;
-pub mod pipeline;
 pub mod render;
 pub mod rng;
 pub mod web;
 
+#[cfg(feature = "model")]
+pub mod bench;
+#[cfg(feature = "model")]
+pub mod diffusion;
+#[cfg(feature = "model")]
 pub mod eval;
+#[cfg(feature = "model")]
+pub mod io;
+#[cfg(feature = "model")]
+pub mod kernels;
+#[cfg(feature = "model")]
+pub mod model;
+#[cfg(feature = "model")]
+pub mod pipeline;
 
 #[cfg(feature = "native")]
 pub mod data;

@@ -2,6 +2,7 @@
 //! tracks as coloured quads), its WebGPU/WebGL renderer ([`gpu`]) and the
 //! CPU drawing of frames, boxes and text into images ([`draw`]).
 
+#[cfg(feature = "model")]
 pub mod draw;
 pub mod gpu;
 pub mod scene;
