@@ -175,6 +175,18 @@ def scheduler_fixture(out: Path = FIXTURES) -> None:
             io[f"{k}.noised"] = s.add_noise(x, noise, torch.tensor([ts[0], ts[0]]))
     io.update({"x": x, "out": out_, "noise": noise})
     save_file({k: v.clone().contiguous() for k, v in io.items()}, str(out / "scheduler_io.safetensors"))
+    # rectified flow: the σ schedule with a time shift, from part-way (strength) and from pure noise
+    io = {}
+    for shift in (1.0, 3.0):
+        for strength in (1.0, 0.6):
+            s = Scheduler(SchedulerConfig(prediction="flow", shift=shift))
+            k = f"flow.{shift}.{strength}"
+            ts = s.set_timesteps(8, strength=strength)
+            io[f"{k}.timesteps"] = torch.tensor(ts, dtype=torch.float64)
+            io[f"{k}.prev"], io[f"{k}.x0"] = s.step(out_, ts[1], x)
+            io[f"{k}.last"] = s.step(out_, ts[-1], x)[0]
+            io[f"{k}.noised"] = s.add_noise(x, noise, torch.tensor([ts[0], ts[0]]))
+    save_file({k: v.clone().contiguous() for k, v in io.items()}, str(out / "scheduler_flow_io.safetensors"))
 
 
 def cca_fixture(out: Path = FIXTURES) -> None:
@@ -230,6 +242,19 @@ def vae_fixture(out: Path = FIXTURES) -> None:
     with torch.no_grad():
         io = {"z": z, "last": last, "z_last": z_last, "decoded": m.decode(z), "composited": m.decode(z, last, z_last)}
     save_file({k: v.contiguous() for k, v in io.items()}, str(out / "vae_tiny_composite_io.safetensors"))
+    # three downsamplings (the 128x128 autoencoder's shape: 8x), 8 latent channels, a pixel-shuffle output
+    torch.manual_seed(1)
+    cfg = VaeConfig(image_size=32, latent_channels=8, enc_channels=[4, 8, 12, 12], dec_channels=[12, 8, 8, 0],
+                    scaling_factor=0.9)
+    m = Vae(cfg).eval()
+    perturb(m)
+    save_weights(out / "vae_tiny_deep.safetensors", m, "vae", cfg.to_json())
+    g = torch.Generator().manual_seed(7)
+    x = torch.rand(2, 3, 32, 32, generator=g)
+    z = torch.randn(2, 8, 4, 4, generator=g)
+    with torch.no_grad():
+        io = {"x": x, "z": z, "encoded": m.encode(x), "decoded": m.decode(z)}
+    save_file({k: v.contiguous() for k, v in io.items()}, str(out / "vae_tiny_deep_io.safetensors"))
 
 
 def unet_fixture(out: Path = FIXTURES) -> None:
@@ -365,6 +390,29 @@ def pipeline_fixture(out: Path = FIXTURES) -> None:
                    "pred_narr": torch.tensor([pad(r) for r in res["narration"]]),
                    "frames": res["frames"], "previews": torch.cat(previews)},
                   str(out / f"pipeline_tiny{name}_io.safetensors"))
+    # rectified flow at twice Stage I's size (a three-downsampling VAE), both guidance scales on
+    cfg.vae = json.loads(VaeConfig(image_size=128, latent_channels=8, enc_channels=[8, 12, 12, 12],
+                                   dec_channels=[12, 8, 8, 0]).to_json())
+    cfg.unet = asdict(UnetConfig(latent_channels=8, channels=16, cond_width=16, heads=2, groups=4, time_dim=24,
+                                 box_maps=2))
+    cfg.scheduler = asdict(SchedulerConfig(prediction="flow", shift=2.0))
+    cfg.steps, cfg.strength, cfg.guidance_action, cfg.guidance_text = 3, 1.0, 2.0, 1.5
+    torch.manual_seed(0)
+    s2 = StageTwo(cfg).eval()
+    perturb(s2)
+    s2.text.load_state_dict(Clip(clip).text.state_dict())
+    save_weights(out / "stage2_tiny_flow.safetensors", s2, "stage2", cfg.to_json())
+    big = images.repeat_interleave(2, -1).repeat_interleave(2, -2)  # 128x128 frames whose means are the 64x64 ones
+    noise = torch.randn(2, 8, 16, 16, generator=g)
+    previews = []
+    res = predict(s1, s2, big, boxes, prompt, text_ids, noise, cfg.steps, cfg.strength,
+                  callback=lambda s, i, t, x0, last, z_last: previews.append(s2.vae.decode(x0, last, z_last)),
+                  guidance=(cfg.guidance_action, cfg.guidance_text))
+    save_file({"images": big, "boxes": boxes, "prompt": torch.tensor(prompt), "text_ids": text_ids,
+               "noise": noise, "pred_boxes": res["boxes"],
+               "pred_narr": torch.tensor([pad(r) for r in res["narration"]]),
+               "frames": res["frames"], "previews": torch.cat(previews)},
+              str(out / "pipeline_tiny_flow_io.safetensors"))
 
 
 def load_file_io(path: Path) -> dict:

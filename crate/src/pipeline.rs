@@ -67,24 +67,28 @@ pub struct Request<'a> {
     pub sampling: Sampling,
     /// Decode every step's predicted clean frame ([`Event::Step`]'s preview).
     pub previews: bool,
+    /// Classifier-free guidance scales (action, text); default: the Stage II file's.
+    pub guidance: Option<[f64; 2]>,
 }
 
 impl<'a> Request<'a> {
-    /// Greedy narration, the file's steps, previews on.
+    /// Greedy narration, the file's steps and guidance, previews on.
     pub fn new(frames: [&'a [u8]; 2], boxes: Option<[Vec<BBox>; 2]>, prompt: &'a str, seed: u64) -> Self {
-        Request { frames, boxes, prompt, steps: None, seed, sampling: Sampling::Greedy, previews: true }
+        Request { frames, boxes, prompt, steps: None, seed, sampling: Sampling::Greedy, previews: true, guidance: None }
     }
 }
 
 impl Pipeline {
-    /// Checks that the parts are one model (the tokenizer, the frame size).
+    /// Checks that the parts are one model (the tokenizer, the frame
+    /// sizes: Stage II draws Stage I's or a power-of-two multiple of it,
+    /// which Stage I reads averaged down, as the dataset's smaller frames are).
     pub fn new(stage1: StageOne, tokenizer: TextTokenizer, stage2: Option<StageTwo>) -> Result<Self> {
         stage1.check_tokenizer(&tokenizer)?;
         if let Some(s2) = &stage2 {
-            if s2.cfg.vae.image_size != stage1.cfg.clip.image_size {
+            let (drawn, read) = (s2.cfg.vae.image_size, stage1.cfg.clip.image_size);
+            if drawn < read || drawn % read != 0 || !(drawn / read).is_power_of_two() {
                 return Err(Error::Invalid(format!(
-                    "stage2 draws {}x{0} frames but stage1 reads {}x{1}: the two files are not one model",
-                    s2.cfg.vae.image_size, stage1.cfg.clip.image_size
+                    "stage2 draws {drawn}x{drawn} frames but stage1 reads {read}x{read}: the two files are not one model"
                 )));
             }
         }
@@ -109,9 +113,10 @@ impl Pipeline {
         Pipeline::new(s1, tok, s2)
     }
 
-    /// The frame edge both stages read and draw.
+    /// The frame edge the input frames are given at and the frames are
+    /// drawn at (Stage II's; Stage I alone: its own).
     pub fn resolution(&self) -> u32 {
-        self.stage1.cfg.clip.image_size as u32
+        self.stage2.as_ref().map_or(self.stage1.cfg.clip.image_size, |s2| s2.cfg.vae.image_size) as u32
     }
 
     /// Starts a prediction: the prompt tokenized once (for Stage I and ψ),
@@ -119,8 +124,7 @@ impl Pipeline {
     pub fn start(&self, req: &Request) -> Result<Run> {
         let (s1, tok) = (&self.stage1, &self.tokenizer);
         let enc = tok.encode_prompt(req.prompt, s1.cfg.max_prompt_tokens)?;
-        let size = s1.cfg.clip.image_size;
-        let images = frames_to_tensor(&req.frames, size)?;
+        let images = frames_to_tensor(&req.frames, self.resolution() as usize)?;
         let actions = req.boxes.clone().map(|[a, b]| [Action { boxes: a, robot_state: None }, Action { boxes: b, robot_state: None }]);
         let stage2 = match &self.stage2 {
             Some(s2) => {
@@ -132,12 +136,17 @@ impl Pipeline {
                     return Err(Error::Invalid(format!("steps must be between 1 and 1000, got {steps}")));
                 }
                 let ls = s2.cfg.vae.latent_size();
+                let guidance = req.guidance.unwrap_or([s2.cfg.guidance_action, s2.cfg.guidance_text]);
+                if guidance.iter().any(|g| !(g.is_finite() && (0.0..=20.0).contains(g))) {
+                    return Err(Error::Invalid(format!("guidance scales must be between 0 and 20, got {guidance:?}")));
+                }
                 Some(Denoising {
                     text_ids: text_ids(s2, tok, req.prompt)?,
                     noise: gaussian_noise(req.seed, (2, s2.cfg.vae.latent_channels, ls, ls))?,
                     steps,
                     strength: s2.cfg.strength,
                     previews: req.previews,
+                    guidance,
                 })
             }
             None => None,
@@ -206,6 +215,8 @@ pub struct Denoising {
     pub strength: f64,
     /// Decode every step's predicted clean latent ([`Event::Step`]).
     pub previews: bool,
+    /// Classifier-free guidance scales (action, text); 1: that condition unguided.
+    pub guidance: [f64; 2],
 }
 
 /// A run's inputs below the request: tensors and ids.
@@ -229,10 +240,10 @@ pub enum Event {
     /// 1: t = 3), with Stage II's conditions; [`Run::outputs`] holds it.
     Action { frame: usize, ms: f64 },
     /// One denoising step of frame `frame`, `index` of `total`, at diffusion
-    /// timestep `timestep`; with previews, the predicted clean frame decoded
+    /// model time `timestep` (DDPM's integer timestep, or σ·T for flow); with previews, the predicted clean frame decoded
     /// ((1, 3, S, S) in [0, 1]; [`tensor_to_rgb`] makes it bytes) and the
     /// milliseconds its decode took.
-    Step { frame: usize, index: usize, total: usize, timestep: usize, ms: f64, preview: Option<Tensor>, decode_ms: f64 },
+    Step { frame: usize, index: usize, total: usize, timestep: f64, ms: f64, preview: Option<Tensor>, decode_ms: f64 },
     /// Frame `frame` is drawn (its decode unless the last preview was it,
     /// and Φ_V of it for the next Stage I); [`Run::frames`] holds it.
     Frame { frame: usize, ms: f64 },
@@ -253,11 +264,15 @@ pub struct RunTimes {
 
 struct Denoise {
     sched: Scheduler,
-    ts: Vec<usize>,
+    ts: Vec<f64>,
     i: usize,
     x: Tensor,
+    /// Every pass's C, box maps and z_n, batched: the full conditions first,
+    /// then each guided condition's null ([`crate::model::stage2::Conditions`]).
     cond: Tensor,
     maps: Option<Tensor>,
+    z_last: Tensor,
+    scales: Vec<f64>,
 }
 
 enum Phase {
@@ -333,7 +348,7 @@ impl Run {
                     return Err(Error::Invalid("the number of denoising steps must be at least 1".into()));
                 }
                 // (2, K, Cv) at the conditioner's pooling, which Stage I pools again if it reads fewer tokens
-                let f = s1.features_at(&images, s2.cfg.cond.vision_pool)?;
+                let f = s1.features_at(&at_size(&images, c.clip.image_size)?, s2.cfg.cond.vision_pool)?;
                 let last_image = images.narrow(0, 1, 1)?;
                 let drawing = Drawing {
                     psi: s2.text.forward(&spec.text_ids)?.squeeze(0)?,
@@ -421,11 +436,19 @@ impl Run {
                 }
                 match (&self.drawing, s2) {
                     (Some(d), Some(s2)) => {
-                        let (cond, maps) = s2.conditions(s1, &self.feats, &d.zeros, &d.psi, &self.acts, &out)?;
+                        let c = s2.guided_conditions(s1, &self.feats, &d.zeros, &d.psi, &self.acts, &out, d.spec.guidance)?;
+                        let k = 1 + c.guide.len();
+                        let cond = Tensor::cat(&[&c.cond].into_iter().chain(c.guide.iter().map(|g| &g.1)).collect::<Vec<_>>(), 0)?;
+                        let maps = match &c.maps {
+                            Some(m) => Some(Tensor::cat(&[m].into_iter().chain(c.guide.iter().filter_map(|g| g.2.as_ref())).collect::<Vec<_>>(), 0)?),
+                            None => None,
+                        };
+                        let z_last = if k == 1 { d.z_last.clone() } else { d.z_last.repeat((k, 1, 1, 1))? };
                         let mut sched = Scheduler::new(s2.cfg.scheduler.clone())?;
                         let ts = sched.set_timesteps(d.spec.steps, d.spec.strength)?.to_vec();
                         let x = sched.add_noise(&d.z_last, &d.spec.noise.narrow(0, f, 1)?, ts[0])?;
-                        self.phase = Phase::Denoise(Box::new(Denoise { sched, ts, i: 0, x, cond, maps }));
+                        let scales = c.guide.iter().map(|g| g.0).collect();
+                        self.phase = Phase::Denoise(Box::new(Denoise { sched, ts, i: 0, x, cond, maps, z_last, scales }));
                     }
                     _ => {
                         // Stage I alone: t̂ = 2 enters the next step as a [MASK] frame with its predicted action
@@ -444,7 +467,15 @@ impl Run {
             Phase::Denoise(mut dn) => {
                 let (s2, d) = drawing(s2, &mut self.drawing)?;
                 let (i, t) = (dn.i, dn.ts[dn.i]);
-                let out = s2.unet.forward(&dn.x, &[t as f32], &dn.cond, Some(&d.z_last), dn.maps.as_ref())?;
+                let k = 1 + dn.scales.len();
+                let xs = if k == 1 { dn.x.clone() } else { dn.x.repeat((k, 1, 1, 1))? };
+                let o = s2.unet.forward(&xs, &vec![t as f32; k], &dn.cond, Some(&dn.z_last), dn.maps.as_ref())?;
+                // classifier-free guidance: out_c + Σ (scale − 1)(out_c − out_null)
+                let full = o.narrow(0, 0, 1)?;
+                let mut out = full.clone();
+                for (j, scale) in dn.scales.iter().enumerate() {
+                    out = (out + ((&full - o.narrow(0, j + 1, 1)?)? * (scale - 1.0))?)?;
+                }
                 let (next, x0) = dn.sched.step(&out, t, &dn.x)?;
                 let total = dn.ts.len();
                 dn.i += 1;
@@ -481,7 +512,7 @@ impl Run {
                 let t2 = now_ms();
                 if f + 1 < 2 {
                     // Φ_V of the drawn frame is the next Stage I's input; after the last frame there is none
-                    let f2 = s1.features_at(&frame, s2.cfg.cond.vision_pool)?.get(0)?;
+                    let f2 = s1.features_at(&at_size(&frame, s1.cfg.clip.image_size)?, s2.cfg.cond.vision_pool)?.get(0)?;
                     self.feats = [self.feats[1].take(), Some(f2)];
                 }
                 self.times.stage1 += now_ms() - t2;
@@ -523,6 +554,20 @@ fn drawing<'s, 'd>(s2: Option<&'s StageTwo>, d: &'d mut Option<Drawing>) -> Resu
         (Some(s2), Some(d)) => Ok((s2, d)),
         _ => Err(Error::Invalid("this run draws frames: give it the Stage II model".into())),
     }
+}
+
+/// Images (b, 3, S, S) at edge `size`: themselves, or averaged over k x k
+/// blocks where S = k·size (the dataset's smaller frames are such means of
+/// its larger ones).
+pub fn at_size(images: &Tensor, size: usize) -> Result<Tensor> {
+    let s = images.dim(3)?;
+    if s == size {
+        return Ok(images.clone());
+    }
+    if size == 0 || s % size != 0 {
+        return Err(Error::Invalid(format!("{s}x{s} frames cannot be averaged down to {size}x{size}")));
+    }
+    Ok(images.avg_pool2d(s / size)?)
 }
 
 /// How many steps a frame takes for `steps` and `strength`.

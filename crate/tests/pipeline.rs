@@ -24,6 +24,14 @@ fn a_composite_decoder_draws_over_the_frame_before_as_pytorch_does() {
     check_against_pytorch("stage2_tiny_composite.safetensors", "pipeline_tiny_composite_io.safetensors");
 }
 
+#[test]
+fn rectified_flow_with_guidance_at_twice_stage_one_size_matches_pytorch() {
+    // 128x128 frames drawn (Stage I reads their 2x2 means), flow's Euler steps, guided on the action and the text
+    let s2 = StageTwo::from_bytes(&fixture("stage2_tiny_flow.safetensors"), "s2").unwrap();
+    assert_eq!((s2.cfg.vae.image_size, s2.cfg.guidance_action, s2.cfg.guidance_text), (128, 2.0, 1.5));
+    check_against_pytorch("stage2_tiny_flow.safetensors", "pipeline_tiny_flow_io.safetensors");
+}
+
 fn check_against_pytorch(stage2: &str, io: &str) {
     let s1 = StageOne::from_bytes(&fixture("stage1_tiny_cosmo.safetensors"), "s1").unwrap();
     let s2 = StageTwo::from_bytes(&fixture(stage2), "s2").unwrap();
@@ -34,7 +42,8 @@ fn check_against_pytorch(stage2: &str, io: &str) {
     let text_ids = io["text_ids"].to_dtype(DType::U32).unwrap();
     let mut previews = Vec::new();
     let (steps, strength) = (s2.cfg.steps, s2.cfg.strength);
-    let stage2 = Denoising { text_ids, noise: io["noise"].clone(), steps, strength, previews: true };
+    let guidance = [s2.cfg.guidance_action, s2.cfg.guidance_text];
+    let stage2 = Denoising { text_ids, noise: io["noise"].clone(), steps, strength, previews: true, guidance };
     let spec = RunSpec { frames: Frames::Images(io["images"].clone()), actions: Some(actions), first_masked: false, prompt_ids: prompt,
                          stage2: Some(stage2), sampling: egopm::model::stage1::Sampling::Greedy };
     let mut run = Run::new(&s1, Some(&s2), spec).unwrap();

@@ -28,7 +28,7 @@ fn matches_pytorch() {
 fn pixel_shuffle_decoder_matches_pytorch() {
     // dec_channels [.., .., 0]: the student's decoder, no full-resolution stage
     let m = Vae::from_bytes(&fixture("vae_tiny_shuffle.safetensors"), "vae_tiny_shuffle.safetensors").unwrap();
-    assert_eq!(m.cfg.dec_channels[2], 0);
+    assert_eq!(m.cfg.dec_channels.last(), Some(&0));
     let io = common::tensors("vae_tiny_shuffle_io.safetensors");
     let ours = m.decode(&io["z"]).unwrap();
     assert_eq!(ours.dims(), [2, 3, 16, 16]);
@@ -57,4 +57,17 @@ fn wrong_kind_or_damaged_file_is_an_error() {
     let good = fixture("vae_tiny.safetensors");
     assert!(Vae::from_bytes(&fixture("cca_tiny.safetensors"), "x").unwrap_err().to_string().contains("expected `vae`"));
     assert!(Vae::from_bytes(&good[..100], "x").is_err());
+}
+
+#[test]
+fn three_downsamplings_match_pytorch() {
+    // the 128x128 autoencoder's shape: four widths, 8x down, a pixel-shuffle output
+    let m = Vae::from_bytes(&fixture("vae_tiny_deep.safetensors"), "vae_tiny_deep.safetensors").unwrap();
+    assert_eq!((m.cfg.levels(), m.cfg.latent_size()), (3, 4));
+    let io = common::tensors("vae_tiny_deep_io.safetensors");
+    for (name, ours) in [("encoded", m.encode(&io["x"]).unwrap()), ("decoded", m.decode(&io["z"]).unwrap())] {
+        assert_eq!(ours.dims(), io[name].dims());
+        let d = max_abs_diff(&ours, &io[name]);
+        assert!(d < 1e-4, "{name}: max |candle - torch| = {d}");
+    }
 }

@@ -10,6 +10,14 @@ sampling (`set_timesteps`, `step`, on one timestep or a batch of them). The PyTo
   amplified when x0 is recovered), or "sample" (the network predicts x0
   itself; with one step this is a one-step regression of the frame, the
   baseline Stage II's teacher is compared against).
+- "flow": rectified flow (flow matching; Liu et al. 2023, Esser et al.
+  2024): x_σ = (1 − σ) x0 + σ ε for σ in [0, 1], the network predicts the
+  velocity v = ε − x0 at model time σ·T (the timestep embedding's scale).
+  Training draws σ from a logit-normal (SD3's); sampling takes Euler steps
+  over σ_i = w(1 − i / n), w(s) = shift·s / (1 + (shift − 1)·s) (`shift` > 1
+  spends more steps at high noise). An Euler step is the DDIM step of this
+  path, x_σ' = (1 − σ') x̂0 + σ' ε̂, so `step` is one function for both.
+  The betas are unused.
 - DDIM (η = 0, deterministic) over `n` steps with "trailing" spacing
   (Lin et al. 2024, "Common Diffusion Noise Schedules and Sample Steps are
   Flawed"): t_i = floor(T - i T / n + 1/2) - 1, so even one step starts at
@@ -23,6 +31,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from train.config import JsonConfig
@@ -37,6 +46,7 @@ class SchedulerConfig(JsonConfig):
     beta_end: float = 0.012
     beta_schedule: str = "scaled_linear"
     prediction: str = "epsilon"
+    shift: float = 1.0  # flow only: the time shift of the sampling schedule
 
     def validate(self) -> "SchedulerConfig":
         if self.train_timesteps < 2:
@@ -45,8 +55,10 @@ class SchedulerConfig(JsonConfig):
             raise ValueError(f"need 0 < beta_start < beta_end < 1, got {self.beta_start}, {self.beta_end}")
         if self.beta_schedule not in ("scaled_linear", "linear"):
             raise ValueError(f"beta_schedule must be scaled_linear or linear, not {self.beta_schedule!r}")
-        if self.prediction not in ("epsilon", "v", "sample"):
-            raise ValueError(f"prediction must be epsilon, v or sample, not {self.prediction!r}")
+        if self.prediction not in ("epsilon", "v", "sample", "flow"):
+            raise ValueError(f"prediction must be epsilon, v, sample or flow, not {self.prediction!r}")
+        if not self.shift > 0:
+            raise ValueError(f"shift must be positive, got {self.shift}")
         return self
 
 
@@ -59,13 +71,31 @@ class Scheduler:
         else:
             betas = torch.linspace(cfg.beta_start, cfg.beta_end, T, dtype=torch.float64)
         self.alphas_cumprod = torch.cumprod(1.0 - betas, 0)  # float64, cast at use
-        self.timesteps: list[int] = []
+        self.flow = cfg.prediction == "flow"
+        self.timesteps: list = []  # model times: ints (DDPM) or floats σ·T (flow)
+
+    def sigma(self, t, x: torch.Tensor) -> torch.Tensor:
+        """Flow: σ = t / T shaped to broadcast over x (t = -1, the clean end: 0)."""
+        T = self.cfg.train_timesteps
+        if torch.is_tensor(t) and t.dim() > 0:
+            return (t.float() / T).clamp(min=0.0).view(-1, *([1] * (x.dim() - 1)))
+        return torch.tensor(max(float(t), 0.0) / T)
+
+    def draw_times(self, rng, b: int) -> torch.Tensor:
+        """Training times for a batch from a numpy Generator: uniform integer
+        timesteps (DDPM), or σ·T with σ logit-normal (flow)."""
+        if self.flow:
+            return torch.from_numpy(1.0 / (1.0 + np.exp(-rng.standard_normal(b))) * self.cfg.train_timesteps).float()
+        return torch.from_numpy(rng.integers(0, self.cfg.train_timesteps, b))
 
     def abar(self, t: torch.Tensor | int) -> torch.Tensor:
         return self.alphas_cumprod[t].float()
 
     def add_noise(self, x0: torch.Tensor, noise: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        """q(x_t | x0) for a batch: t (b,) long."""
+        """q(x_t | x0) for a batch: t (b,) long (flow: (b,) model times σ·T)."""
+        if self.flow:
+            s = self.sigma(t, x0)
+            return (1 - s) * x0 + s * noise
         a = self.abar(t).view(-1, *([1] * (x0.dim() - 1)))
         return a.sqrt() * x0 + (1 - a).sqrt() * noise
 
@@ -73,6 +103,8 @@ class Scheduler:
         """What the network is trained to output."""
         if self.cfg.prediction == "epsilon":
             return noise
+        if self.flow:
+            return noise - x0
         if self.cfg.prediction == "sample":
             return x0
         a = self.abar(t).view(-1, *([1] * (x0.dim() - 1)))
@@ -84,6 +116,11 @@ class Scheduler:
             raise ValueError(f"steps must be in 1..={T}, got {n}")
         if not 0 < strength <= 1:
             raise ValueError(f"strength must be in (0, 1], got {strength}")
+        if self.flow:  # strength < 1 starts part-way down from the noised z_n
+            sh = self.cfg.shift
+            u = [strength * (1 - i / n) for i in range(n)]
+            self.timesteps = [sh * x / (1 + (sh - 1) * x) * T for x in u]
+            return self.timesteps
         ts = [math.floor(T - i * T / n + 0.5) - 1 for i in range(n)]
         keep = max(1, min(n, math.ceil(n * strength)))
         self.timesteps = ts[n - keep:]
@@ -106,6 +143,9 @@ class Scheduler:
     def pred_x0(self, out: torch.Tensor, t, x_t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(x0, ε) implied by the network output at t (one timestep, or one per
         row of the batch as a (b,) tensor)."""
+        if self.flow:
+            s = self.sigma(t, x_t)
+            return x_t - s * out, x_t + (1 - s) * out
         a = self.abar_at(t, x_t)
         if self.cfg.prediction == "epsilon":
             eps = out
@@ -124,5 +164,8 @@ class Scheduler:
         or one per row of the batch ((b,) tensors: the distillation's steps).
         Returns (x_prev, predicted x0)."""
         x0, eps = self.pred_x0(out, t, x_t)
+        if self.flow:
+            s = self.sigma(self.prev_timestep(t) if t_prev is None else t_prev, x_t)
+            return (1 - s) * x0 + s * eps, x0
         a_prev = self.abar_at(self.prev_timestep(t) if t_prev is None else t_prev, x_t)
         return a_prev.sqrt() * x0 + (1 - a_prev).sqrt() * eps, x0

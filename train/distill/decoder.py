@@ -159,7 +159,7 @@ def run(a) -> int:
         init, init_cfg = decoder_weights(a.init_decoder)
         narrower = init_cfg["dec_channels"] != cfg.dec_channels
         if narrower and not (a.init_slice and all(n <= m for n, m in zip(cfg.dec_channels, init_cfg["dec_channels"]))
-                             and (cfg.dec_channels[2] == 0) == (init_cfg["dec_channels"][2] == 0)):
+                             and (cfg.dec_channels[-1] == 0) == (init_cfg["dec_channels"][-1] == 0)):
             raise SystemExit(f"{a.init_decoder} has the decoder {init_cfg['dec_channels']}, not --dec-channels "
                              f"{cfg.dec_channels}" + ("" if a.init_slice else " (--init-slice starts a narrower one from it)"))
         sd = {k[len("decoder."):]: v for k, v in init.items() if k.startswith("decoder.")}

@@ -47,10 +47,10 @@ def evaluate(s1: StageOne, s2: StageTwo, sp: Split, frames: np.ndarray, z_all: t
     for s in range(0, n, batch):
         W = sp.windows[idx[s:s + batch]]
         second = np.arange(s, s + len(W)) % 2 == 1
-        c, fl, fn, maps = conditions(s1, s2, sp, W, second, tok, clip_cfg)
+        (c, maps), fl, fn, guide = conditions(s1, s2, sp, W, second, tok, clip_cfg, guide=s2.cfg.guidance)
         z_last = z_all[fl].float()
         noise = torch.randn(z_last.shape, generator=g)
-        z = s2.sample(z_last, c, noise, steps, s2.cfg.strength, maps=maps)
+        z = s2.sample(z_last, c, noise, steps, s2.cfg.strength, maps=maps, guide=guide)
         last, true = images(frames, fl.numpy()), images(frames, fn.numpy())
         drawn.append(psnr(s2.vae.decode(z, last, z_last).clamp(0, 1), true))
         copied.append(psnr(last, true))

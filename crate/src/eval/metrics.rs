@@ -35,6 +35,36 @@ pub fn box_mask(boxes: &[[f32; 4]], size: usize, margin: f32) -> Mask {
     m
 }
 
+/// The changed region between two frames: pixels whose value moves by
+/// more than `threshold` (of 255) in any channel, dilated by `dilate`
+/// pixels (a square neighbourhood), united with `also` where given. The
+/// region the next frame has to get right: the arm, doors and drawers
+/// besides the hand.
+pub fn changed_mask(before: &[u8], after: &[u8], size: usize, threshold: u8, dilate: usize, also: Option<&Mask>) -> Result<Mask> {
+    check(before, after, size)?;
+    let moved: Vec<bool> = (0..size * size)
+        .map(|p| (0..3).any(|c| before[3 * p + c].abs_diff(after[3 * p + c]) > threshold))
+        .collect();
+    let mut m = vec![false; size * size];
+    for y in 0..size {
+        for x in 0..size {
+            if moved[y * size + x] {
+                for yy in y.saturating_sub(dilate)..(y + dilate + 1).min(size) {
+                    for xx in x.saturating_sub(dilate)..(x + dilate + 1).min(size) {
+                        m[yy * size + xx] = true;
+                    }
+                }
+            }
+        }
+    }
+    if let Some(a) = also {
+        for (v, &b) in m.iter_mut().zip(a) {
+            *v |= b;
+        }
+    }
+    Ok(m)
+}
+
 /// PSNR in dB over the pixels of `mask` (all pixels for `None`), values in [0, 255].
 pub fn psnr(a: &[u8], b: &[u8], size: usize, mask: Option<&Mask>) -> Result<f64> {
     check(a, b, size)?;

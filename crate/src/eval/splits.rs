@@ -346,16 +346,15 @@ pub fn stage1_eval(
 
 /// A two-stage run on one dataset window: the frames of t = 0 (`None`: the
 /// `[MASK]` state) and t = 1 with their first boxes, the episode's
-/// instruction, and starting noise from `seed`.
+/// instruction, and starting noise from `seed`; frames at Stage II's size.
 #[allow(clippy::too_many_arguments)]
 fn window_run(s1: &crate::model::stage1::StageOne, s2: &crate::model::stage2::StageTwo, tok: &TextTokenizer, instruction: &str,
-              prev: Option<(&[u8], [f32; 4])>, last: (&[u8], [f32; 4]), steps: usize, seed: u64)
+              prev: Option<(&[u8], [f32; 4])>, last: (&[u8], [f32; 4]), steps: usize, seed: u64, previews: bool)
               -> Result<crate::pipeline::Run> {
     use crate::diffusion::gaussian_noise;
     use crate::model::stage1::Action;
     use crate::pipeline::{text_ids, Denoising, Frames, Run, RunSpec};
-    let size = s1.cfg.clip.image_size;
-    let images = frames_to_tensor(&[prev.map(|p| p.0).unwrap_or(last.0), last.0], size)?;
+    let images = frames_to_tensor(&[prev.map(|p| p.0).unwrap_or(last.0), last.0], s2.cfg.vae.image_size)?;
     let b0 = prev.map(|p| p.1).unwrap_or(last.1);
     let actions = [Action { boxes: vec![b0], robot_state: None }, Action { boxes: vec![last.1], robot_state: None }];
     let mut prompt = tok.encode(instruction)?;
@@ -366,7 +365,8 @@ fn window_run(s1: &crate::model::stage1::StageOne, s2: &crate::model::stage2::St
         noise: gaussian_noise(seed, (2, s2.cfg.vae.latent_channels, ls, ls))?,
         steps,
         strength: s2.cfg.strength,
-        previews: false,
+        previews,
+        guidance: [s2.cfg.guidance_action, s2.cfg.guidance_text],
     };
     let spec = RunSpec { frames: Frames::Images(images), actions: Some(actions), first_masked: prev.is_none(), prompt_ids: prompt,
                          stage2: Some(stage2), sampling: crate::model::stage1::Sampling::Greedy };
@@ -390,12 +390,37 @@ pub struct FrameScores {
     pub iou: Option<[f64; 2]>,
     /// Φ_V embeddings of the predicted frames, for the Fréchet distance.
     pub embeddings: Vec<Vec<f32>>,
+    /// Sums over windows: [t2, t3] PSNR over the changed region
+    /// ([`crate::eval::metrics::changed_mask`] of the true frames, with the boxes)
+    /// and the sharpness ratio there.
+    pub psnr_changed: [f64; 2],
+    pub sharpness_changed: [f64; 2],
+    /// With several seeds (t = 2, the changed region): per window, the PSNR
+    /// between seed 0's and seed 1's frames, and the best and the mean of
+    /// the seeds' PSNRs against the truth.
+    pub seed_spread: Vec<f64>,
+    pub best_of: f64,
+    pub mean_of: f64,
+    /// The forming curve (t = 2, seed 0, the changed region): per step, per
+    /// window, the PSNR of the step's preview against the final frame.
+    pub forming: Vec<Vec<f64>>,
 }
 
 impl FrameScores {
     fn mean(&self, v: f64) -> f64 {
         v / self.windows.max(1) as f64
     }
+}
+
+/// The median of `v` (NaN for none).
+pub fn median(v: &[f64]) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    let mut v = v.to_vec();
+    v.sort_by(|a, b| a.total_cmp(b));
+    let n = v.len();
+    if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
 }
 
 /// `egopm eval stage2`: rows of [`FrameScores`] plus the ground truth's own
@@ -405,6 +430,10 @@ pub struct Stage2Eval {
     pub rows: Vec<(String, FrameScores)>,
     pub truth_clip_score: f64,
     pub truth_embeddings: Vec<Vec<f32>>,
+    /// Seeds each model drew per window.
+    pub seeds: usize,
+    /// Mean share of the frame the changed region covers (t = 2).
+    pub changed_share: f64,
 }
 
 impl Stage2Eval {
@@ -435,7 +464,27 @@ impl fmt::Display for Stage2Eval {
                 s.clip_score / (2 * s.windows.max(1)) as f64, fd, iou
             )?;
         }
-        writeln!(f, "{:<26} {:>83.3}", "ground truth (CLIP score)", self.truth_clip_score / (2 * n.max(1)) as f64)
+        writeln!(f, "{:<26} {:>83.3}", "ground truth (CLIP score)", self.truth_clip_score / (2 * n.max(1)) as f64)?;
+        writeln!(
+            f,
+            "\nchanged region (true pixels moving > 8/255 between frames, dilated 1 px, with the boxes; {:.1}% of the frame at t=2), {} seed(s):",
+            100.0 * self.changed_share,
+            self.seeds
+        )?;
+        writeln!(f, "{:<26} {:>15} {:>11} {:>12} {:>10} {:>10}  forming curve (median dB, preview k vs final)",
+                 "model", "PSNR t=2/t=3", "sharp 2/3", "seed spread", "best-of", "mean-of")?;
+        for (name, s) in &self.rows {
+            let gen = |v: f64| if s.seed_spread.is_empty() { "-".to_string() } else { format!("{:.2}", s.mean(v)) };
+            let spread = if s.seed_spread.is_empty() { "-".into() } else { format!("{:.2}", median(&s.seed_spread)) };
+            let curve: Vec<String> = s.forming.iter().map(|v| format!("{:.1}", median(v))).collect();
+            writeln!(
+                f,
+                "{:<26} {:>7.2}/{:<7.2} {:>5.2}/{:<5.2} {:>12} {:>10} {:>10}  {}",
+                name, s.mean(s.psnr_changed[0]), s.mean(s.psnr_changed[1]), s.mean(s.sharpness_changed[0]),
+                s.mean(s.sharpness_changed[1]), spread, gen(s.best_of), gen(s.mean_of), curve.join(" ")
+            )?;
+        }
+        Ok(())
     }
 }
 
@@ -444,7 +493,12 @@ impl fmt::Display for Stage2Eval {
 /// (Stage I predicts the actions, Algorithm 1), with seeded noise per
 /// window; copy-last-frame is the baseline on the same windows. The moving
 /// region is the union of the last and the next true gripper boxes, grown by
-/// 2 pixels.
+/// 1/32 of the frame; the changed region adds the pixels that change
+/// ([`crate::eval::metrics::changed_mask`]). With `seeds` > 1 each model
+/// draws every window with that many seeds (seed 0's frames are the ones
+/// scored), for the seed spread and best-of/mean-of; seed 0 streams its
+/// previews for the forming curve. Frames at Stage II's size (every model's
+/// the same); Φ_V reads them averaged down to its own.
 #[allow(clippy::too_many_arguments)]
 pub fn stage2_eval(
     s1: &crate::model::stage1::StageOne,
@@ -455,25 +509,31 @@ pub fn stage2_eval(
     split: &str,
     spec: crate::data::WindowSpec,
     max_windows: Option<usize>,
+    seeds: usize,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<Stage2Eval> {
-    use crate::eval::metrics::{box_mask, psnr, sharpness_ratio, ssim};
-    use crate::pipeline::tensor_to_rgb;
+    use crate::eval::metrics::{box_mask, changed_mask, psnr, sharpness_ratio, ssim};
+    use crate::pipeline::{at_size, tensor_to_rgb, Event};
     use crate::model::stage1::first_box;
 
     let m = &ds.manifest;
-    let size = s1.cfg.clip.image_size;
+    let size = models.first().map_or(s1.cfg.clip.image_size, |m| m.1.cfg.vae.image_size);
     for (name, s2, _) in models {
         if s2.cfg.vae.image_size != size {
-            return Err(Error::Invalid(format!("{name}: draws {}x{0} frames, Stage I reads {size}x{size}", s2.cfg.vae.image_size)));
+            return Err(Error::Invalid(format!("{name}: draws {}x{0} frames, the first model {size}x{size}", s2.cfg.vae.image_size)));
         }
     }
+    if seeds == 0 {
+        return Err(Error::Invalid("seeds must be at least 1".into()));
+    }
+    let margin = 2.0 * size as f32 / 64.0;
+    let mut changed_share = 0.0;
     let (shards, chosen) = chosen_windows(ds, split, spec, max_windows)?;
     let mut rows: Vec<(String, FrameScores)> = vec![("copy last frame".into(), FrameScores::default())];
     rows.extend(models.iter().map(|(n, _, k)| (format!("{n} ({k} steps)"), FrameScores { iou: Some([0.0; 2]), ..Default::default() })));
     let (mut truth_clip, mut truth_emb) = (0.0, Vec::new());
     let embed = |rgb: &[&[u8]]| -> Result<(Vec<Vec<f32>>, Tensor)> {
-        let e = l2_normalize(&clip.vision.forward(&frames_to_tensor(rgb, size)?)?)?;
+        let e = l2_normalize(&clip.vision.forward(&at_size(&frames_to_tensor(rgb, size)?, clip.cfg.image_size)?)?)?;
         Ok((e.to_vec2::<f32>()?, e))
     };
     use candle_core::Tensor;
@@ -496,7 +556,10 @@ pub fn stage2_eval(
             let ep = &shard.episodes[w.episode];
             let truth = [shard.frame(size as u32, f2)?, shard.frame(size as u32, f3)?];
             let last = shard.frame(size as u32, f1)?;
-            let masks = [box_mask(&[b1, b2], size, 2.0), box_mask(&[b2, b3], size, 2.0)];
+            let masks = [box_mask(&[b1, b2], size, margin), box_mask(&[b2, b3], size, margin)];
+            let changed = [changed_mask(last, truth[0], size, 8, 1, Some(&masks[0]))?,
+                           changed_mask(truth[0], truth[1], size, 8, 1, Some(&masks[1]))?];
+            changed_share += changed[0].iter().filter(|&&v| v).count() as f64 / (size * size) as f64;
             let ids = clip.text_ids(tok, &[ep.instruction.as_str()])?;
             let text = l2_normalize(&clip.text.forward(&ids)?)?; // (1, d)
             let (te, tt) = embed(&truth)?;
@@ -510,6 +573,8 @@ pub fn stage2_eval(
                     s.ssim[k] += ssim(pred[k], truth[k], size, None)?;
                     s.ssim_moving[k] += ssim(pred[k], truth[k], size, Some(&masks[k]))?;
                     s.sharpness[k] += sharpness_ratio(pred[k], truth[k], size, Some(&masks[k]))?;
+                    s.psnr_changed[k] += psnr(pred[k], truth[k], size, Some(&changed[k]))?;
+                    s.sharpness_changed[k] += sharpness_ratio(pred[k], truth[k], size, Some(&changed[k]))?;
                 }
                 let (pe, pt) = embed(&pred)?;
                 s.clip_score += pt.matmul(&text.t()?)?.sum_all()?.to_scalar::<f32>()? as f64;
@@ -524,19 +589,45 @@ pub fn stage2_eval(
             let prev = f0.filter(|_| b0.is_some()).map(|f| shard.frame(size as u32, f)).transpose()?;
             let prev = prev.zip(b0);
             for (k, (_, s2, steps)) in models.iter().enumerate() {
-                let mut run = window_run(s1, s2, tok, &ep.instruction, prev, (last, b1), *steps, idx)?;
-                run.run_to_end(s1, Some(s2))?;
-                let r = run.finish()?;
-                let f = r.frames.ok_or_else(|| Error::Invalid("no frames were drawn".into()))?;
-                let (p2, p3) = (tensor_to_rgb(&f.narrow(0, 0, 1)?)?, tensor_to_rgb(&f.narrow(0, 1, 1)?)?);
-                let boxes = [first_box(&r.steps[0].action), first_box(&r.steps[1].action)];
-                score(&mut rows[1 + k].1, [&p2, &p3], Some(boxes))?;
+                let mut drawn2 = Vec::new(); // each seed's t = 2
+                for seed in 0..seeds {
+                    // seed 0 is the window's own (as with one seed); the others far from every window's
+                    let noise_seed = if seed == 0 { idx } else { idx + 1_000_003 * seed as u64 };
+                    let mut run = window_run(s1, s2, tok, &ep.instruction, prev, (last, b1), *steps, noise_seed, seed == 0)?;
+                    let mut previews = Vec::new();
+                    while let Some(ev) = run.next(s1, Some(s2))? {
+                        if let Event::Step { frame: 0, preview: Some(p), .. } = ev {
+                            previews.push(tensor_to_rgb(&p)?);
+                        }
+                    }
+                    let r = run.finish()?;
+                    let f = r.frames.ok_or_else(|| Error::Invalid("no frames were drawn".into()))?;
+                    let (p2, p3) = (tensor_to_rgb(&f.narrow(0, 0, 1)?)?, tensor_to_rgb(&f.narrow(0, 1, 1)?)?);
+                    if seed == 0 {
+                        let boxes = [first_box(&r.steps[0].action), first_box(&r.steps[1].action)];
+                        score(&mut rows[1 + k].1, [&p2, &p3], Some(boxes))?;
+                        let s = &mut rows[1 + k].1;
+                        s.forming.resize(previews.len().max(s.forming.len()), Vec::new());
+                        for (i, p) in previews.iter().enumerate() {
+                            s.forming[i].push(psnr(p, &p2, size, Some(&changed[0]))?);
+                        }
+                    }
+                    drawn2.push(p2);
+                }
+                if seeds > 1 {
+                    let s = &mut rows[1 + k].1;
+                    s.seed_spread.push(psnr(&drawn2[0], &drawn2[1], size, Some(&changed[0]))?);
+                    let p: Vec<f64> = drawn2.iter().map(|d| psnr(d, truth[0], size, Some(&changed[0]))).collect::<Result<_>>()?;
+                    s.best_of += p.iter().cloned().fold(f64::MIN, f64::max);
+                    s.mean_of += p.iter().sum::<f64>() / p.len() as f64;
+                }
             }
             idx += 1;
         }
         progress(done + 1, shards.len());
     }
-    Ok(Stage2Eval { rows, truth_clip_score: truth_clip, truth_embeddings: truth_emb })
+    let n = rows[0].1.windows.max(1) as f64;
+    Ok(Stage2Eval { rows, truth_clip_score: truth_clip, truth_embeddings: truth_emb, seeds, changed_share: changed_share / n })
 }
 
 /// The gripper's centre in `frame`, found by matching the gripper's look in
@@ -629,7 +720,7 @@ pub fn steering(
     sheet_rows: usize,
 ) -> Result<Steering> {
     use crate::pipeline::tensor_to_rgb;
-    let size = s1.cfg.clip.image_size;
+    let size = s2.cfg.vae.image_size;
     let windows = full_windows(ds, split, spec, n)?;
     let mut sums = vec![([0f64; 2], 0usize); shifts.len()];
     let (mut loc_err, mut used) = (0.0, 0usize);
@@ -664,7 +755,7 @@ pub fn steering(
         }
         let mut base = None;
         for (k, shift) in shifts.iter().enumerate() {
-            let mut run = window_run(s1, s2, tok, &ep.instruction, Some((prev, b0)), (last, b1), steps, wi as u64)?;
+            let mut run = window_run(s1, s2, tok, &ep.instruction, Some((prev, b0)), (last, b1), steps, wi as u64, false)?;
             run.steer(*shift);
             // Stage I, t = 2's denoising, its decode: stop once t = 2 is drawn
             while run.frames().is_empty() {
@@ -715,7 +806,7 @@ pub fn stage2_sheet(
     use crate::render::draw::{draw_box, draw_text, frame_image, BLACK, MAGENTA, WHITE, YELLOW};
     use crate::pipeline::tensor_to_rgb;
     use crate::model::stage1::first_box;
-    let size = s1.cfg.clip.image_size;
+    let size = s2.cfg.vae.image_size;
     let windows = full_windows(ds, split, spec, n)?;
     let (factor, ps) = (3u32, size as u32 * 3);
     let heads = ["t=0", "t=1", "true t=2", "true t=3", "drawn t=2", "drawn t=3"];
@@ -730,7 +821,7 @@ pub fn stage2_sheet(
         let (Some(b0), Some(b1), Some(b2), Some(b3)) = (first(f0), first(f1), first(f2), first(f3)) else { continue };
         let ep = &shard.episodes[w.episode];
         let fr: Vec<&[u8]> = [f0, f1, f2, f3].iter().map(|&f| shard.frame(size as u32, f)).collect::<Result<_>>()?;
-        let mut run = window_run(s1, s2, tok, &ep.instruction, Some((fr[0], b0)), (fr[1], b1), steps, wi as u64)?;
+        let mut run = window_run(s1, s2, tok, &ep.instruction, Some((fr[0], b0)), (fr[1], b1), steps, wi as u64, false)?;
         run.run_to_end(s1, Some(s2))?;
         let r = run.finish()?;
         let f = r.frames.ok_or_else(|| Error::Invalid("no frames were drawn".into()))?;

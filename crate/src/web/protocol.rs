@@ -60,7 +60,7 @@ pub enum Response {
     Action { id: u32, frame: usize, boxes: Vec<[f32; 4]>, narration: String, ms: f64 },
     /// One denoising step of `frame`: `index` of `total`, its time, and the
     /// predicted clean frame decoded (`size` x `size` RGBA).
-    Step { id: u32, frame: usize, index: usize, total: usize, timestep: usize, ms: f64, size: u32, rgba: ByteBuf },
+    Step { id: u32, frame: usize, index: usize, total: usize, timestep: f64, ms: f64, size: u32, rgba: ByteBuf },
     /// The whole prediction: Stage I's states, Stage II's frames (RGBA; absent
     /// without a Stage II model), what was changed in the input, and timings.
     Prediction {

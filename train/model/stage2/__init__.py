@@ -29,6 +29,13 @@ class StageTwoConfig(JsonConfig):
     scheduler: dict
     steps: int = 8  # default denoising steps
     strength: float = 1.0  # image-to-image strength: start at this fraction of the schedule from noised z_n
+    # classifier-free guidance scales (1: none) of the action and the text conditions
+    guidance_action: float = 1.0
+    guidance_text: float = 1.0
+
+    @property
+    def guidance(self) -> dict:
+        return {"action": self.guidance_action, "text": self.guidance_text}
 
     def validate(self) -> "StageTwoConfig":
         self.parsed()
@@ -67,16 +74,27 @@ class StageTwo(nn.Module):
 
     @torch.no_grad()
     def sample(self, z_last: torch.Tensor, c: torch.Tensor, noise: torch.Tensor, steps: int, strength: float,
-               callback=None, maps: torch.Tensor | None = None) -> torch.Tensor:
-        """DDIM from z_last noised to the first scheduled timestep (the
-        paper's start from the last observed frame), `callback(i, t, x0, x)`
-        after every step with the predicted clean latent and the latent the
-        step reached. -> the latent."""
+               callback=None, maps: torch.Tensor | None = None, guide=()) -> torch.Tensor:
+        """DDIM (or flow's Euler steps) from z_last noised to the first
+        scheduled time (the paper's start from the last observed frame; pure
+        noise at strength 1 for flow), `callback(i, t, x0, x)` after every
+        step with the predicted clean latent and the latent the step
+        reached. `guide`: classifier-free guidance, (scale, c_null,
+        maps_null) per dropped condition: out = out_c + Σ (scale − 1)(out_c −
+        out_null), all passes batched. -> the latent."""
         ts = self.scheduler.set_timesteps(steps, strength)
         b = z_last.shape[0]
-        x = self.scheduler.add_noise(z_last, noise, torch.full((b,), ts[0], dtype=torch.long))
+        dt = torch.float32 if self.scheduler.flow else torch.long
+        x = self.scheduler.add_noise(z_last, noise, torch.full((b,), ts[0], dtype=dt))
+        k = 1 + len(guide)
+        cs = torch.cat([c, *(g[1] for g in guide)])
+        ms = None if maps is None else torch.cat([maps, *(g[2] for g in guide)])
+        zl = z_last.repeat(k, 1, 1, 1)
         for i, t in enumerate(ts):
-            out = self.unet(x, torch.full((b,), t, dtype=torch.long), c, z_last, maps)
+            o = self.unet(x.repeat(k, 1, 1, 1), torch.full((k * b,), t, dtype=dt), cs, zl, ms)
+            out = o[:b]
+            for j, g in enumerate(guide, 1):
+                out = out + (g[0] - 1.0) * (o[:b] - o[j * b:(j + 1) * b])
             x, x0 = self.scheduler.step(out, t, x)
             if callback is not None:
                 callback(i, t, x0, x)

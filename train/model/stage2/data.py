@@ -47,12 +47,24 @@ def keep_last_maps(s2: StageTwo, rng: np.random.Generator, b: int, drop_last_map
     return rng.random(b) >= drop_last_map
 
 
+def drop_rows(rng: np.random.Generator, b: int, p: float) -> np.ndarray | None:
+    """(b,) bool: the rows whose condition is dropped (classifier-free
+    guidance's training), a `p` share; None (nothing drawn) when p is 0."""
+    return rng.random(b) < p if p > 0 else None
+
+
 def conditions(s1: StageOne, s2: StageTwo, sp: Split, W: np.ndarray, second: np.ndarray, tok, clip_cfg: ClipConfig,
-               keep_last: np.ndarray | None = None):
+               keep_last: np.ndarray | None = None, drop_text: np.ndarray | None = None,
+               drop_action: np.ndarray | None = None, guide: dict | None = None):
     """C, z_n and z_{n+1} frame indices and the UNet's box maps (None if it
     takes none) for windows W: rows with `second` draw t = 3 from (t = 1,
     t = 2), the others t = 2 from (t = 0, t = 1). Where `keep_last` (b,)
-    is False the last frame's map is blanked (`keep_last_maps`)."""
+    is False the last frame's map is blanked (`keep_last_maps`). The null
+    conditions of classifier-free guidance: where `drop_text` is True the
+    text (ψ(T) and the narration's T_A) is zeros (one T_A position), where
+    `drop_action` is True the action embeddings and both box maps are
+    (`null_conditions`, the same at inference). With `guide` (guidance
+    scales) the last item is (C, maps, `guidance_sets`) instead of the maps."""
     cfg = s1.cfg
     b = len(W)
     f_prev = np.where(second, W[:, 2], W[:, 1])
@@ -83,8 +95,50 @@ def conditions(s1: StageOne, s2: StageTwo, sp: Split, W: np.ndarray, second: np.
             t_a[r, : lens[r]] = h[r, s0: s0 + lens[r]]  # narration positions, then the <ACT>
         psi = s2.text(text_ids(tok, [sp.episodes[e]["instruction"] for e in W[:, 0]], clip_cfg))
     vis = torch.where(vm[:, :, None, None], torch.zeros_like(feats), feats)
-    c = s2.cond(vis, psi, t_a, lens, slots)
     maps = s2.box_maps(act(fl), act(fn), b)
     if maps is not None and keep_last is not None:
         maps[:, 0] *= torch.from_numpy(keep_last).float()[:, None, None]
+    inputs = (vis, psi, t_a, lens, slots, maps)
+    if guide is not None:  # C and the maps, then each guided condition's nulled pair
+        return inputs_to_c(s2, inputs), fl, fn, guidance_sets(s2, inputs, guide)
+    c, maps = inputs_to_c(s2, inputs, drop_text, drop_action)
     return c, fl, fn, maps
+
+
+def inputs_to_c(s2: StageTwo, inputs, drop_text=None, drop_action=None):
+    """(C, box maps) from the conditioner's inputs, rows nulled as `null_conditions` says."""
+    vis, psi, t_a, lens, slots, maps = inputs
+    psi, t_a, lens, slots, maps = null_conditions(psi, t_a, lens, slots, maps, drop_text, drop_action)
+    return s2.cond(vis, psi, t_a, lens, slots), maps
+
+
+def guidance_sets(s2: StageTwo, inputs, scales: dict) -> list:
+    """`StageTwo.sample`'s `guide`: (scale, C, maps) with the text or the
+    action nulled, for each of `scales` ({"action": s, "text": s}) not 1."""
+    b = inputs[0].shape[0]
+    every = np.ones(b, dtype=bool)
+    out = []
+    for name in ("action", "text"):
+        sc = scales.get(name, 1.0)
+        if sc != 1.0:
+            c, m = inputs_to_c(s2, inputs, **({"drop_action": every} if name == "action" else {"drop_text": every}))
+            out.append((sc, c, m))
+    return out
+
+
+def null_conditions(psi, t_a, lens, slots, maps, drop_text=None, drop_action=None):
+    """The conditioner's inputs with the rows of `drop_text` / `drop_action`
+    ((b,) bool, or None: none) nulled: the text's ψ(T) and T_A zeros (T_A one
+    position long), the action's embeddings and box maps zeros.
+    Mirror: `egopm::model::stage2::Null`."""
+    if drop_text is not None and drop_text.any():
+        d = torch.from_numpy(drop_text)
+        psi = torch.where(d[:, None], torch.zeros_like(psi), psi)
+        t_a = torch.where(d[:, None, None], torch.zeros_like(t_a), t_a)
+        lens = torch.where(d, torch.ones_like(lens), lens)
+    if drop_action is not None and drop_action.any():
+        d = torch.from_numpy(drop_action)
+        slots = torch.where(d[:, None, None], torch.zeros_like(slots), slots)
+        if maps is not None:
+            maps = torch.where(d[:, None, None, None], torch.zeros_like(maps), maps)
+    return psi, t_a, lens, slots, maps

@@ -46,7 +46,7 @@ from train.model.clip import ClipConfig
 from train.model.stage1 import StageOne, StageOneConfig
 from train.model.stage1.data import Split
 from train.model.stage2 import ConditionConfig, StageTwo, StageTwoConfig
-from train.model.stage2.data import conditions, keep_last_maps, latents
+from train.model.stage2.data import conditions, drop_rows, keep_last_maps, latents
 from train.model.stage2.unet import UnetConfig
 from train.model.stage2.vae import Vae, VaeConfig
 from train.model.tokenizer import load as load_tokenizer
@@ -62,6 +62,7 @@ RUN_PRESETS = {
 }
 
 
+
 def init_from(s2: StageTwo, run_dir: Path) -> str:
     """Loads a Stage II checkpoint's weights into s2, except the (frozen) VAE,
     which stays the one given; a conv_in with fewer input channels fills
@@ -69,6 +70,10 @@ def init_from(s2: StageTwo, run_dir: Path) -> str:
     st = torch.load(run_dir / "checkpoint.pt", weights_only=False)
     own = s2.state_dict()
     src = {k: v for k, v in st["model"].items() if not k.startswith("vae.")}
+    fresh = [k for k in ("unet.conv_in.weight", "unet.conv_in.bias", "unet.conv_out.weight", "unet.conv_out.bias")
+             if k in src and src[k].shape != own[k].shape and s2.unet.cfg.latent_channels != _latents_of(src)]
+    for k in fresh:  # another latent space (a new VAE's channels): the UNet's ends start afresh
+        del src[k]
     w = src.get("unet.conv_in.weight")
     if w is not None and w.shape != own["unet.conv_in.weight"].shape:
         new = torch.zeros_like(own["unet.conv_in.weight"])
@@ -76,11 +81,16 @@ def init_from(s2: StageTwo, run_dir: Path) -> str:
             raise SystemExit(f"{run_dir}: its UNet's conv_in {tuple(w.shape)} does not fit {tuple(new.shape)}")
         new[:, : w.shape[1]] = w
         src["unet.conv_in.weight"] = new
-    missing = [k for k in own if not k.startswith("vae.") and k not in src]
+    missing = [k for k in own if not k.startswith("vae.") and k not in src and k not in fresh]
     if missing:
         raise SystemExit(f"{run_dir}: its checkpoint lacks {missing[:5]}…; --init needs the same UNet and conditioner")
     s2.load_state_dict({**own, **src})
-    return f"{run_dir} @ step {st['step']}"
+    return f"{run_dir} @ step {st['step']}" + (f" (the UNet's conv_in and conv_out new: {_latents_of(st['model'])} "
+                                              f"latent channels there)" if fresh else "")
+
+
+def _latents_of(state: dict) -> int:
+    return state["unet.conv_out.weight"].shape[0]
 
 
 def main(argv=None) -> int:
@@ -93,8 +103,17 @@ def main(argv=None) -> int:
     p.add_argument("--train-split", default="train")
     add_run_args(p, ckpt_every=200)
     p.add_argument("--lr", type=float, default=5e-4)
-    p.add_argument("--prediction", default="epsilon", choices=["epsilon", "v", "sample"],
-                   help="what the UNet predicts (with --regression: x0, always)")
+    p.add_argument("--prediction", default="epsilon", choices=["epsilon", "v", "sample", "flow"],
+                   help="what the UNet predicts (with --regression: x0, always; flow: rectified flow's velocity)")
+    p.add_argument("--shift", type=float, default=1.0, help="flow: the sampling schedule's time shift")
+    p.add_argument("--steps-default", type=int, default=None,
+                   help="the denoising steps written into the file (default 8; 1 with --regression)")
+    p.add_argument("--drop-text", type=float, default=0.0,
+                   help="share of samples whose text condition is dropped (classifier-free guidance; 0.1 is usual)")
+    p.add_argument("--drop-action", type=float, default=0.0,
+                   help="share of samples whose action condition (embeddings, box maps) is dropped")
+    p.add_argument("--guidance-action", type=float, default=1.0, help="the action's guidance scale written into the file")
+    p.add_argument("--guidance-text", type=float, default=1.0, help="the text's guidance scale written into the file")
     p.add_argument("--ablate", choices=["cca", "action"], default=None,
                    help="a Table 5 ablation: the CCAs without the block mask, or no action condition (train/model/stage2/fusion.py)")
     p.add_argument("--regression", action="store_true",
@@ -133,7 +152,9 @@ def main(argv=None) -> int:
         cond=ConditionConfig(vision_width=clip_cfg.vision_width, text_width=clip_cfg.embed_dim,
                              stage1_width=s1.cfg.width, width=unet.cond_width, heads=unet.heads,
                              causal=a.ablate != "cca", action=a.ablate != "action").to_dict(),
-        scheduler=asdict(SchedulerConfig(prediction=prediction)), **({"steps": 1} if a.regression else {}))
+        scheduler=asdict(SchedulerConfig(prediction=prediction, shift=a.shift)),
+        **({"steps": 1} if a.regression else {"steps": a.steps_default} if a.steps_default else {}),
+        guidance_action=a.guidance_action, guidance_text=a.guidance_text)
     torch.manual_seed(a.seed)
     s2 = StageTwo(cfg)
     s2.text.load_state_dict({k[len("text."):]: v for k, v in clip_t.items() if k.startswith("text.")})
@@ -146,6 +167,9 @@ def main(argv=None) -> int:
                 "vae": vae_sha}
     if unet.box_maps:
         run_args["drop_last_map"] = a.drop_last_map
+    for k in ("drop_text", "drop_action"):
+        if getattr(a, k):
+            run_args[k] = getattr(a, k)
     if a.init is not None:
         run_args["init"] = init_from(s2, a.init)
     trainable = [x for x in s2.parameters() if x.requires_grad]
@@ -160,9 +184,10 @@ def main(argv=None) -> int:
         keep = keep_last_maps(s2, rng, bsz, a.drop_last_map)
         noise = torch.randn(bsz, *z_all.shape[1:])
         t = (torch.full((bsz,), s2.scheduler.set_timesteps(1)[0]) if a.regression
-             else torch.from_numpy(rng.integers(0, T, bsz)))
-        W, second, keep, noise, t = (ddp.shard(x) for x in (W, second, keep, noise, t))
-        c, fl, fn, maps = conditions(s1, s2, sp, W, second, tok, clip_cfg, keep)
+             else s2.scheduler.draw_times(rng, bsz))
+        d_text, d_act = drop_rows(rng, bsz, a.drop_text), drop_rows(rng, bsz, a.drop_action)
+        W, second, keep, noise, t, d_text, d_act = (ddp.shard(x) for x in (W, second, keep, noise, t, d_text, d_act))
+        c, fl, fn, maps = conditions(s1, s2, sp, W, second, tok, clip_cfg, keep, d_text, d_act)
         z_last, z0 = z_all[fl].float(), z_all[fn].float()
         if a.regression:  # the 1-step schedule's timestep, from z_n noised as at inference
             loss = F.l1_loss(s2.unet(s2.scheduler.add_noise(z_last, noise, t), t, c, z_last, maps), z0)

@@ -2,12 +2,14 @@
 Prediction": the LDM runs in the latent space of a VAE). The PyTorch mirror
 of `crate/src/model/stage2/vae.rs`; the module tree is the weight names.
 
-64x64 RGB in [0, 1] -> 16x16 x `latent_channels` latents (two stride-2
-convolutions) and back (two nearest-neighbour upsamplings; or, with
-`dec_channels[2] = 0`, one, then the last convolution draws 2x2 pixels per
-half-resolution cell: 12 channels rearranged to 3 at full resolution, a
-pixel shuffle, so no convolution runs at full resolution, the student's
-decoder). Residual blocks
+S x S RGB in [0, 1] -> S/2^L x S/2^L x `latent_channels` latents, L the
+number of stride-2 convolutions (`enc_channels` lists L + 1 widths, full
+resolution first: three widths for 64x64 -> 16x16, four for 128x128 ->
+16x16), and back through L nearest-neighbour upsamplings (`dec_channels`,
+L + 1 widths from the latent resolution up; with a last width of 0, L - 1
+upsamplings, then the last convolution draws 2x2 pixels per half-resolution
+cell: 12 channels rearranged to 3 at full resolution, a pixel shuffle, so
+no convolution runs at full resolution). Residual blocks
 are conv-SiLU-conv with no normalization (as TAESD, so the decoder is cheap
 enough to decode a preview at every denoising step). The encoder outputs a
 mean and a log-variance (a KL-regularized VAE); latents are multiplied by
@@ -56,21 +58,28 @@ class VaeConfig(JsonConfig):
         return json.dumps(d, sort_keys=True)
 
     def validate(self) -> "VaeConfig":
-        if len(self.enc_channels) != 3 or len(self.dec_channels) != 3:
-            raise ValueError("enc_channels and dec_channels need three widths (full, 1/2 and 1/4 resolution)")
-        if min(self.enc_channels) < 1 or min(self.dec_channels[:2]) < 1 or self.dec_channels[2] < 0:
-            raise ValueError("channel widths must be positive (dec_channels[2] = 0: no full-resolution stage)")
-        if self.image_size % 4:
-            raise ValueError(f"image_size {self.image_size} is not a multiple of 4")
+        n = len(self.enc_channels)
+        if n < 3 or n > 5 or len(self.dec_channels) != n:
+            raise ValueError("enc_channels and dec_channels need the same number of widths, 3 to 5 (one per "
+                             "resolution: 2 to 4 downsamplings)")
+        if min(self.enc_channels) < 1 or min(self.dec_channels[:-1]) < 1 or self.dec_channels[-1] < 0:
+            raise ValueError("channel widths must be positive (a last decoder width of 0: no full-resolution stage)")
+        if self.image_size % (1 << self.levels):
+            raise ValueError(f"image_size {self.image_size} is not a multiple of {1 << self.levels}")
         if not self.scaling_factor > 0:
             raise ValueError("scaling_factor must be positive")
-        if self.composite and self.dec_channels[2] != 0:
-            raise ValueError("composite needs the pixel-shuffle decoder (dec_channels[2] = 0)")
+        if self.composite and self.dec_channels[-1] != 0:
+            raise ValueError("composite needs the pixel-shuffle decoder (a last decoder width of 0)")
         return self
 
     @property
+    def levels(self) -> int:
+        """The number of 2x downsamplings between the frame and its latents."""
+        return len(self.enc_channels) - 1
+
+    @property
     def latent_size(self) -> int:
-        return self.image_size // 4
+        return self.image_size >> self.levels
 
 
 def conv(cin: int, cout: int, stride: int = 1) -> nn.Conv2d:
@@ -92,20 +101,20 @@ class ResBlock(nn.Module):
 class Encoder(nn.Module):
     def __init__(self, cfg: VaeConfig):
         super().__init__()
-        c0, c1, c2 = cfg.enc_channels
-        self.conv_in = conv(3, c0)
-        self.block0 = ResBlock(c0)
-        self.down1 = conv(c0, c1, 2)
-        self.block1 = ResBlock(c1)
-        self.down2 = conv(c1, c2, 2)
-        self.block2 = ResBlock(c2)
-        self.conv_out = conv(c2, 2 * cfg.latent_channels)
+        c = cfg.enc_channels
+        self.levels = cfg.levels
+        self.conv_in = conv(3, c[0])
+        self.block0 = ResBlock(c[0])
+        for i in range(1, len(c)):  # down1, block1, down2, block2, ...
+            setattr(self, f"down{i}", conv(c[i - 1], c[i], 2))
+            setattr(self, f"block{i}", ResBlock(c[i]))
+        self.conv_out = conv(c[-1], 2 * cfg.latent_channels)
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(b, 3, S, S) in [0, 1] -> mean, logvar (b, C, S/4, S/4)."""
+        """(b, 3, S, S) in [0, 1] -> mean, logvar (b, C, S/2^L, S/2^L)."""
         h = self.block0(self.conv_in(x * 2.0 - 1.0))
-        h = self.block1(self.down1(F.silu(h)))
-        h = self.block2(self.down2(F.silu(h)))
+        for i in range(1, self.levels + 1):
+            h = getattr(self, f"block{i}")(getattr(self, f"down{i}")(F.silu(h)))
         mean, logvar = self.conv_out(F.silu(h)).chunk(2, 1)
         return mean, logvar.clamp(-30.0, 20.0)
 
@@ -113,41 +122,42 @@ class Encoder(nn.Module):
 class Decoder(nn.Module):
     def __init__(self, cfg: VaeConfig):
         super().__init__()
-        c0, c1, c2 = cfg.dec_channels
+        c = cfg.dec_channels
         # a composite decoder reads [z, z - z_last]
-        self.conv_in = conv(cfg.latent_channels * (2 if cfg.composite else 1), c0)
-        self.block0 = ResBlock(c0)
-        self.up1 = conv(c0, c1)
-        self.block1 = ResBlock(c1)
-        self.shuffle = c2 == 0
+        self.conv_in = conv(cfg.latent_channels * (2 if cfg.composite else 1), c[0])
+        self.block0 = ResBlock(c[0])
+        self.shuffle = c[-1] == 0
+        self.ups = cfg.levels - 1 if self.shuffle else cfg.levels  # upsampled stages: up1, block1, ...
+        for i in range(1, self.ups + 1):
+            setattr(self, f"up{i}", conv(c[i - 1], c[i]))
+            setattr(self, f"block{i}", ResBlock(c[i]))
         self.composite = cfg.composite
+        top = c[self.ups]
         if self.composite:  # 12 colours + 4 mask logits, pixel-shuffled
-            self.conv_out = conv(c1, 16)
+            self.conv_out = conv(top, 16)
             self.mask = conv(6, 1)
         elif self.shuffle:
-            self.conv_out = conv(c1, 12)
+            self.conv_out = conv(top, 12)
         else:
-            self.up2 = conv(c1, c2)
-            self.block2 = ResBlock(c2)
-            self.conv_out = conv(c2, 3)
+            self.conv_out = conv(top, 3)
 
     def draw(self, z: torch.Tensor, dz: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """(b, C, S/4, S/4) unscaled latents -> the frame (b, 3, S, S) in [0, 1]
+        """(b, C, S/2^L, S/2^L) unscaled latents -> the frame (b, 3, S, S) in [0, 1]
         and, for a composite decoder, its mask logits (b, 1, S, S); `dz` the
         latents' change since the last frame (a composite decoder's input;
         None: zero)."""
         if self.composite:
             z = torch.cat([z, torch.zeros_like(z) if dz is None else dz], 1)
         h = self.block0(self.conv_in(z))
-        h = self.block1(self.up1(F.interpolate(F.silu(h), scale_factor=2.0, mode="nearest")))
+        for i in range(1, self.ups + 1):
+            up = F.interpolate(F.silu(h), scale_factor=2.0, mode="nearest")
+            h = getattr(self, f"block{i}")(getattr(self, f"up{i}")(up))
         if self.composite:
             o = F.pixel_shuffle(self.conv_out(F.silu(h)), 2)
             return (o[:, :3].clamp(-1.0, 1.0) + 1.0) * 0.5, o[:, 3:]
+        y = self.conv_out(F.silu(h))
         if self.shuffle:
-            y = F.pixel_shuffle(self.conv_out(F.silu(h)), 2)
-        else:
-            h = self.block2(self.up2(F.interpolate(F.silu(h), scale_factor=2.0, mode="nearest")))
-            y = self.conv_out(F.silu(h))
+            y = F.pixel_shuffle(y, 2)
         return (y.clamp(-1.0, 1.0) + 1.0) * 0.5, None
 
     def lay_over(self, y: torch.Tensor, logit: torch.Tensor, last: torch.Tensor) -> torch.Tensor:
@@ -157,7 +167,7 @@ class Decoder(nn.Module):
 
     def forward(self, z: torch.Tensor, last: torch.Tensor | None = None,
                 z_last: torch.Tensor | None = None) -> torch.Tensor:
-        """(b, C, S/4, S/4) -> (b, 3, S, S) in [0, 1]; a composite decoder lays
+        """(b, C, S/2^L, S/2^L) -> (b, 3, S, S) in [0, 1]; a composite decoder lays
         it over `last` (b, 3, S, S) in [0, 1], the frame whose (unscaled)
         latents are `z_last`, when given."""
         if self.composite and last is not None and z_last is not None:

@@ -24,6 +24,15 @@ $EGOPM_CACHE/runs/vae-<config>). At the end the latent scaling factor
 (1 / std of the latent means on train frames) is written into the config,
 and reconstruction PSNR/SSIM on the --eval-split frames are printed and
 saved as eval.json.
+
+`--config hd` is the 128x128 autoencoder (8x downsampling: 16x16 x 8
+latents, so the UNet costs what it costs at 64x64 with 4x). Being fully
+convolutional, it trains on `--crop` x `--crop` crops of the frames (on the
+latent grid), which costs what a 64x64 frame costs; it is evaluated on
+whole frames. `--data` may name several datasets (the two domains): each
+batch draws from them equally, every dataset's frames capped at
+`--max-frames` (spread over its episodes) so they fit in memory, and the
+evaluation reports each beside their mean.
 """
 
 from __future__ import annotations
@@ -48,6 +57,10 @@ RUN_PRESETS = {
     # name: (config, steps, batch)
     "base": (VaeConfig(), 6000, 32),
     "smoke": (VaeConfig(enc_channels=[8, 12, 12], dec_channels=[12, 8, 8]), 30, 8),
+    "hd": (VaeConfig(image_size=128, latent_channels=8, enc_channels=[16, 32, 64, 64],
+                     dec_channels=[64, 64, 32, 0]), 3000, 32),
+    "hd-smoke": (VaeConfig(image_size=128, latent_channels=8, enc_channels=[4, 8, 8, 8],
+                           dec_channels=[8, 8, 4, 0]), 30, 8),
 }
 
 
@@ -132,8 +145,26 @@ class Adversary:
             tmp.replace(self.side)
 
 
-def load_frames(ds: Dataset, split: str, size: int) -> np.ndarray:
-    return np.concatenate([ds.load_shard(i)[f"rgb_{size}"] for i in ds.shards(split)])
+def load_frames(ds: Dataset, split: str, size: int, limit: int | None = None) -> np.ndarray:
+    """Every frame of a split at `size` (with `limit`: at most that many,
+    every k-th frame of each shard, k the same for all)."""
+    shards = ds.shards(split)
+    k = 1
+    if limit:
+        total = sum(ds.manifest["shards"][i]["frames"] for i in shards)
+        k = max(1, -(-total // limit))
+    return np.concatenate([ds.load_shard(i)[f"rgb_{size}"][::k] for i in shards])
+
+
+def crops(frames: np.ndarray, idx: np.ndarray, size: int | None, grid: int, rng: np.random.Generator) -> torch.Tensor:
+    """Frames `idx` as images, each cut to a random size x size crop whose
+    corner lies on the latent grid (None: whole frames)."""
+    x = images(frames, idx)
+    if size is None or size >= x.shape[-1]:
+        return x
+    cells = (x.shape[-1] - size) // grid + 1
+    oy, ox = rng.integers(0, cells, (2, len(idx))) * grid
+    return torch.stack([x[r, :, y:y + size, c:c + size] for r, (y, c) in enumerate(zip(oy, ox))])
 
 
 def images(frames: np.ndarray, idx) -> torch.Tensor:
@@ -164,7 +195,10 @@ def evaluate(model: Vae, frames: np.ndarray, limit: int | None = None) -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="base", choices=sorted(RUN_PRESETS))
-    p.add_argument("--data", type=Path, default=None)
+    p.add_argument("--data", type=Path, nargs="+", default=None,
+                   help="the dataset, or several (the domains): batches draw from each equally")
+    p.add_argument("--max-frames", type=int, default=None, help="at most this many train frames of each dataset")
+    p.add_argument("--crop", type=int, default=None, help="train on crops of this edge (module doc)")
     p.add_argument("--train-split", default="train")
     p.add_argument("--eval-split", default="test")
     add_run_args(p, ckpt_every=200)
@@ -181,17 +215,24 @@ def main(argv=None) -> int:
     ddp.init()
     cfg, steps, bsz = RUN_PRESETS[a.config]
     steps, bsz = a.steps or steps, a.batch or bsz
-    data = a.data or default_data()
+    data = a.data or [default_data()]
     out = a.out or cache_dir() / "runs" / f"vae-{a.config}"
     export = a.export or (ROOT / "assets/vae.safetensors" if a.config == "base" else out / "vae.safetensors")
-    ds = Dataset(data)
-    train = load_frames(ds, a.train_split, cfg.image_size)
-    test = load_frames(ds, a.eval_split, cfg.image_size)
-    log(f"data {data}: {len(train)} {a.train_split} frames, {len(test)} {a.eval_split} frames")
+    if a.crop is not None and (a.crop % (1 << cfg.levels) or not 0 < a.crop <= cfg.image_size):
+        raise SystemExit(f"--crop {a.crop} must be a multiple of {1 << cfg.levels} up to {cfg.image_size}")
+    domains = []  # (name, train frames, eval frames)
+    for d in data:
+        ds = Dataset(d)
+        name = ds.manifest.get("domain", d.name)
+        domains.append((name, load_frames(ds, a.train_split, cfg.image_size, a.max_frames),
+                        load_frames(ds, a.eval_split, cfg.image_size)))
+        log(f"data {d} ({name}): {len(domains[-1][1])} {a.train_split} frames, {len(domains[-1][2])} "
+            f"{a.eval_split} frames")
     torch.manual_seed(a.seed)
     model = Vae(cfg)
-    run_args = {"steps": steps, "batch": bsz, "lr": a.lr, "kl": a.kl, "seed": a.seed, "data": str(data)}
-    for k in ("grad", "adv", "decoder_only"):
+    run_args = {"steps": steps, "batch": bsz, "lr": a.lr, "kl": a.kl, "seed": a.seed,
+                "data": str(data[0]) if len(data) == 1 else [str(d) for d in data]}
+    for k in ("grad", "adv", "decoder_only", "max_frames", "crop"):
         if getattr(a, k):
             run_args[k] = getattr(a, k)
     if a.init is not None:
@@ -216,7 +257,10 @@ def main(argv=None) -> int:
         f"{' (decoder only)' if a.decoder_only else ''}, {steps} steps of {bsz}")
     ema = None
     while not run.done:  # the global batch drawn, this rank's rows kept
-        x = images(train, ddp.shard(rng.integers(0, len(train), bsz)))
+        which = rng.integers(0, len(domains), bsz)  # the batch's domains, then a frame of each
+        idx = [rng.integers(0, len(domains[k][1])) for k in which]
+        x = ddp.shard(torch.cat([crops(domains[k][1], np.array([i]), a.crop, 1 << cfg.levels, rng)
+                                 for k, i in zip(which, idx)]))
         mean, logvar = model.encoder(x)
         z = mean + ddp.shard(ddp.randn_like(mean, bsz)) * (0.5 * logvar).exp()
         y = model.decoder(z)
@@ -246,16 +290,22 @@ def main(argv=None) -> int:
         return 0
     model.eval()
     with torch.no_grad():  # unit-variance latents for diffusion
-        idx = np.random.default_rng(0).integers(0, len(train), min(2048, len(train)))
-        zs = torch.cat([model.encoder(images(train, idx[s:s + 256]))[0] for s in range(0, len(idx), 256)])
-    cfg = VaeConfig.from_dict({**json.loads(cfg.to_json()), "scaling_factor": float(1.0 / zs.std())})
+        zs = []
+        for _, train, _ in domains:
+            idx = np.random.default_rng(0).integers(0, len(train), min(2048 // len(domains), len(train)))
+            zs += [model.encoder(images(train, idx[s:s + 128]))[0] for s in range(0, len(idx), 128)]
+    cfg = VaeConfig.from_dict({**json.loads(cfg.to_json()), "scaling_factor": float(1.0 / torch.cat(zs).std())})
     model.cfg = cfg
     save_weights(export, model, "vae", cfg.to_json())
-    res = evaluate(model, test)
+    per = {name: evaluate(model, test) for name, _, test in domains}
+    res = {"frames": sum(r["frames"] for r in per.values()),
+           **{k: float(np.mean([r[k] for r in per.values()])) for k in ("psnr", "ssim")},
+           **({"domains": per} if len(per) > 1 else {})}
     res["scaling_factor"], res["split"] = cfg.scaling_factor, a.eval_split
     (out / "eval.json").write_text(json.dumps(res, indent=1) + "\n")
     log(f"exported {export}; {a.eval_split} reconstruction over {res['frames']} frames: PSNR {res['psnr']:.2f} dB, "
-        f"SSIM {res['ssim']:.4f}; scaling factor {cfg.scaling_factor:.4f}")
+        f"SSIM {res['ssim']:.4f}; scaling factor {cfg.scaling_factor:.4f}"
+        + "".join(f"; {n} {r['psnr']:.2f} dB" for n, r in res.get("domains", {}).items()))
     return 0
 
 

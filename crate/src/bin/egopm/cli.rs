@@ -307,6 +307,13 @@ enum EvalCommand {
         /// Skip the metrics (sheets and steering only).
         #[arg(long)]
         no_metrics: bool,
+        /// Seeds each model draws every window with: 2 or more add the seed
+        /// spread and best-of/mean-of over the changed region.
+        #[arg(long, default_value_t = 4)]
+        seeds: usize,
+        /// Classifier-free guidance scales "ACTION,TEXT" (default: each file's).
+        #[arg(long)]
+        guidance: Option<String>,
         #[command(flatten)]
         window: WindowArgs,
     },
@@ -610,7 +617,8 @@ fn run(cli: Cli) -> Result<()> {
             print!("{ev}");
             Ok(())
         }
-        Command::Eval(EvalCommand::Stage2 { data, split, stage1, weights, clip, tokenizer, max_windows, sheet, sheet_windows, steer_windows, steer_sheet, strength, no_metrics, window }) => {
+        Command::Eval(EvalCommand::Stage2 { data, split, stage1, weights, clip, tokenizer, max_windows, sheet, sheet_windows, steer_windows, steer_sheet, strength, no_metrics, seeds, guidance, window }) => {
+            let guidance = guidance.as_deref().map(parse_guidance).transpose()?;
             let ds = Dataset::open(&data.data)?;
             check_splits(&ds, std::slice::from_ref(&split))?;
             let tok = egopm::model::tokenizer::TextTokenizer::from_file(&tokenizer)?;
@@ -633,6 +641,9 @@ fn run(cli: Cli) -> Result<()> {
                         return Err(Error::Invalid(format!("--strength {x}: give a fraction in (0, 1]")));
                     }
                     s2.cfg.strength = x;
+                }
+                if let Some([a, t]) = guidance {
+                    (s2.cfg.guidance_action, s2.cfg.guidance_text) = (a, t);
                 }
                 let steps = steps.unwrap_or(s2.cfg.steps);
                 let name = name.unwrap_or_else(|| file.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default());
@@ -661,7 +672,7 @@ fn run(cli: Cli) -> Result<()> {
             }
             let n = ds.manifest.shards_of(&split).count();
             let pb = bar(n, "evaluating");
-            let ev = egopm::eval::stage2_eval(&s1, &rows, &clip_m, &tok, &ds, &split, window.spec(), max_windows, |d, _| pb.set_position(d as u64))?;
+            let ev = egopm::eval::stage2_eval(&s1, &rows, &clip_m, &tok, &ds, &split, window.spec(), max_windows, seeds, |d, _| pb.set_position(d as u64))?;
             pb.finish_and_clear();
             println!("Stage II on the {} split of {} (t=2 from t=0,1; t=3 from t=1 and the drawn t=2; steps = the schedule's, strength as configured)", split, data.data.display());
             print!("{ev}");
@@ -759,5 +770,15 @@ pub fn main() -> ExitCode {
             eprintln!("error: {e}");
             ExitCode::FAILURE
         }
+    }
+}
+
+/// "ACTION,TEXT" guidance scales, each in [0, 20].
+fn parse_guidance(s: &str) -> Result<[f64; 2]> {
+    let bad = || Error::Invalid(format!("--guidance {s:?}: give two scales \"ACTION,TEXT\" between 0 and 20, e.g. 2,1"));
+    let v: Vec<f64> = s.split(',').map(|x| x.trim().parse::<f64>().map_err(|_| bad())).collect::<Result<_>>()?;
+    match v[..] {
+        [a, t] if [a, t].iter().all(|x| x.is_finite() && (0.0..=20.0).contains(x)) => Ok([a, t]),
+        _ => Err(bad()),
     }
 }

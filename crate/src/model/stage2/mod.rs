@@ -32,6 +32,36 @@ pub struct StageTwoConfig {
     pub steps: usize,
     /// Image-to-image strength: the fraction of the schedule run from the noised z_n.
     pub strength: f64,
+    /// Classifier-free guidance scale of the action condition (1: none).
+    #[serde(default = "one")]
+    pub guidance_action: f64,
+    /// Classifier-free guidance scale of the text condition (1: none).
+    #[serde(default = "one")]
+    pub guidance_text: f64,
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+/// Which conditions are replaced by their null (classifier-free
+/// guidance): the text (ψ(T) and the narration's T_A zeros, T_A one position
+/// long) or the action (the action embeddings and both box maps zeros), as
+/// `train/model/stage2/data.py`'s `null_conditions` drops them in training.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Null {
+    pub text: bool,
+    pub action: bool,
+}
+
+/// C and the box maps of one condition set: the full one, or a null one
+/// with its guidance scale.
+#[derive(Debug, Clone)]
+pub struct Conditions {
+    pub cond: Tensor,
+    pub maps: Option<Tensor>,
+    /// (scale, C, maps) of each guided condition with that condition nulled.
+    pub guide: Vec<(f64, Tensor, Option<Tensor>)>,
 }
 
 /// ψ, the conditioner, the VAE and the UNet.
@@ -88,22 +118,48 @@ impl StageTwo {
     /// from the two input states' Φ_V features (a `[MASK]` frame as `zeros`),
     /// ψ(T) `psi`, the narration's hidden states and the action embeddings of
     /// t = 0..2 (Stage I's `<ACT>` slots); and the UNet's box maps of the last
-    /// and the predicted action.
+    /// and the predicted action; with `null`, those conditions nulled.
     #[allow(clippy::too_many_arguments)]
     pub fn conditions(&self, s1: &StageOne, feats: &[Option<Tensor>; 2], zeros: &Tensor, psi: &Tensor,
-                      acts: &[Option<[f32; ACTION_DIM]>; 2], out: &StepOutput) -> Result<(Tensor, Option<Tensor>)> {
+                      acts: &[Option<[f32; ACTION_DIM]>; 2], out: &StepOutput, null: Null) -> Result<(Tensor, Option<Tensor>)> {
         let mut slots = Vec::new();
         for a in acts {
             slots.push(s1.slot_embedding(a.as_ref())?);
         }
         slots.push(s1.slot_embedding(Some(&out.action))?);
+        let mut slots = Tensor::stack(&slots, 0)?;
         let width = s1.cfg.width;
-        let mut ta: Vec<f32> = out.text_embedding.iter().flatten().copied().collect();
-        ta.extend(&out.action_embedding);
-        let ta = Tensor::from_vec(ta, (out.text_embedding.len() + 1, width), &Device::Cpu)?;
+        let (psi, ta) = if null.text {
+            (psi.zeros_like()?, Tensor::zeros((1, width), candle_core::DType::F32, &Device::Cpu)?)
+        } else {
+            let mut ta: Vec<f32> = out.text_embedding.iter().flatten().copied().collect();
+            ta.extend(&out.action_embedding);
+            (psi.clone(), Tensor::from_vec(ta, (out.text_embedding.len() + 1, width), &Device::Cpu)?)
+        };
         let vis = Tensor::stack(&[feats[0].clone().unwrap_or(zeros.clone()), feats[1].clone().unwrap_or(zeros.clone())], 0)?;
-        let cond = self.cond.forward(&vis, psi, &ta, &Tensor::stack(&slots, 0)?)?;
-        let maps = self.box_maps(acts[1].as_ref().map(|a| a.as_slice()), &out.action)?;
+        let mut maps = self.box_maps(acts[1].as_ref().map(|a| a.as_slice()), &out.action)?;
+        if null.action {
+            slots = slots.zeros_like()?;
+            maps = maps.map(|m| m.zeros_like()).transpose()?;
+        }
+        let cond = self.cond.forward(&vis, &psi, &ta, &slots)?;
         Ok((cond, maps))
+    }
+
+    /// [`StageTwo::conditions`] with, for each condition whose guidance
+    /// scale (the file's, or `scales` = (action, text)) is not 1, the set
+    /// with it nulled.
+    #[allow(clippy::too_many_arguments)]
+    pub fn guided_conditions(&self, s1: &StageOne, feats: &[Option<Tensor>; 2], zeros: &Tensor, psi: &Tensor,
+                             acts: &[Option<[f32; ACTION_DIM]>; 2], out: &StepOutput, scales: [f64; 2]) -> Result<Conditions> {
+        let (cond, maps) = self.conditions(s1, feats, zeros, psi, acts, out, Null::default())?;
+        let mut guide = Vec::new();
+        for (scale, null) in [(scales[0], Null { action: true, text: false }), (scales[1], Null { text: true, action: false })] {
+            if scale != 1.0 {
+                let (c, m) = self.conditions(s1, feats, zeros, psi, acts, out, null)?;
+                guide.push((scale, c, m));
+            }
+        }
+        Ok(Conditions { cond, maps, guide })
     }
 }

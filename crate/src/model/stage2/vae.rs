@@ -1,8 +1,10 @@
 //! Stage II's autoencoder (encoder E, decoder D). Mirror: `train/model/stage2/vae.py`.
 //!
-//! 64x64 RGB in [0, 1] -> 16x16 x `latent_channels` latents through two
-//! stride-2 convolutions, and back through two nearest-neighbour
-//! upsamplings (with `dec_channels[2] = 0`, one, and the last convolution
+//! S x S RGB in [0, 1] -> S/2^L x S/2^L x `latent_channels` latents through L
+//! stride-2 convolutions (`enc_channels` lists L + 1 widths, full resolution
+//! first: three for 64x64 -> 16x16, four for 128x128 -> 16x16), and back
+//! through L nearest-neighbour upsamplings (`dec_channels`, from the latent
+//! resolution up; with a last width of 0, L - 1, and the last convolution
 //! draws each half-resolution cell's 2x2 pixels: a pixel shuffle, no
 //! convolution at full resolution; the student's decoder); residual blocks
 //! are conv-SiLU-conv without normalization (as
@@ -33,8 +35,8 @@ use crate::model::layers::{Conv3, Fuse, Vars, SILU};
 pub struct VaeConfig {
     pub image_size: usize,
     pub latent_channels: usize,
-    /// Widths at full, 1/2 and 1/4 resolution (the decoder's listed from
-    /// 1/4 up; its full-resolution width 0: a pixel-shuffle output).
+    /// Widths at each resolution, full first (the decoder's listed from the
+    /// latents up; its full-resolution width 0: a pixel-shuffle output).
     pub enc_channels: Vec<usize>,
     pub dec_channels: Vec<usize>,
     /// Latents are multiplied by this before diffusion.
@@ -48,30 +50,39 @@ pub struct VaeConfig {
 impl VaeConfig {
     pub fn validate(&self) -> EgoResult<()> {
         let bad = |m: String| Err(Error::Invalid(format!("vae config: {m}")));
-        if self.enc_channels.len() != 3 || self.dec_channels.len() != 3 {
-            return bad("enc_channels and dec_channels need three widths".into());
+        let n = self.enc_channels.len();
+        if !(3..=5).contains(&n) || self.dec_channels.len() != n {
+            return bad(format!(
+                "enc_channels and dec_channels need the same number of widths, 3 to 5 (here {n} and {})",
+                self.dec_channels.len()
+            ));
         }
-        let all = self.enc_channels.iter().chain(&self.dec_channels[..2]).chain([&self.latent_channels, &self.image_size]);
-        if self.dec_channels[2] > 4096 {
-            return bad("sizes must be in 1..=4096 (dec_channels[2] may be 0)".into());
+        let all = self.enc_channels.iter().chain(&self.dec_channels[..n - 1]).chain([&self.latent_channels, &self.image_size]);
+        if self.dec_channels[n - 1] > 4096 {
+            return bad("sizes must be in 1..=4096 (the last decoder width may be 0)".into());
         }
         if all.clone().any(|&c| c == 0 || c > 4096) {
             return bad("sizes must be in 1..=4096".into());
         }
-        if self.image_size % 4 != 0 {
-            return bad(format!("image_size {} is not a multiple of 4", self.image_size));
+        if self.image_size % (1 << self.levels()) != 0 {
+            return bad(format!("image_size {} is not a multiple of {}", self.image_size, 1 << self.levels()));
         }
         if !(self.scaling_factor > 0.0 && self.scaling_factor.is_finite()) {
             return bad("scaling_factor must be positive".into());
         }
-        if self.composite && self.dec_channels[2] != 0 {
-            return bad("composite needs the pixel-shuffle decoder (dec_channels[2] = 0)".into());
+        if self.composite && self.dec_channels[n - 1] != 0 {
+            return bad("composite needs the pixel-shuffle decoder (a last decoder width of 0)".into());
         }
         Ok(())
     }
 
+    /// The number of 2x downsamplings between the frame and its latents.
+    pub fn levels(&self) -> usize {
+        self.enc_channels.len().saturating_sub(1)
+    }
+
     pub fn latent_size(&self) -> usize {
-        self.image_size / 4
+        self.image_size >> self.levels()
     }
 }
 
@@ -104,10 +115,8 @@ impl Module for ResBlock {
 pub struct Encoder {
     conv_in: Conv3,
     block0: ResBlock,
-    down1: Conv3,
-    block1: ResBlock,
-    down2: Conv3,
-    block2: ResBlock,
+    /// (down_i, block_i) for i = 1..=L.
+    downs: Vec<(Conv3, ResBlock)>,
     conv_out: Conv3,
 }
 
@@ -117,20 +126,20 @@ impl Encoder {
         Ok(Encoder {
             conv_in: conv(3, c[0], 1, &vb.pp("conv_in"))?,
             block0: ResBlock::new(c[0], &vb.pp("block0"))?,
-            down1: conv(c[0], c[1], 2, &vb.pp("down1"))?,
-            block1: ResBlock::new(c[1], &vb.pp("block1"))?,
-            down2: conv(c[1], c[2], 2, &vb.pp("down2"))?,
-            block2: ResBlock::new(c[2], &vb.pp("block2"))?,
-            conv_out: conv(c[2], 2 * cfg.latent_channels, 1, &vb.pp("conv_out"))?,
+            downs: (1..c.len())
+                .map(|i| Ok((conv(c[i - 1], c[i], 2, &vb.pp(format!("down{i}")))?, ResBlock::new(c[i], &vb.pp(format!("block{i}")))?)))
+                .collect::<Result<_>>()?,
+            conv_out: conv(c[c.len() - 1], 2 * cfg.latent_channels, 1, &vb.pp("conv_out"))?,
         })
     }
 
     /// # Shapes
-    /// (b, 3, S, S) in [0, 1] -> (mean, logvar), each (b, C, S/4, S/4).
+    /// (b, 3, S, S) in [0, 1] -> (mean, logvar), each (b, C, S/2^L, S/2^L).
     pub fn forward(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
-        let h = self.block0.forward(&self.conv_in.forward(&x.affine(2.0, -1.0)?)?)?;
-        let h = self.block1.forward(&self.down1.forward_fused(&h, false, SILU)?)?;
-        let h = self.block2.forward(&self.down2.forward_fused(&h, false, SILU)?)?;
+        let mut h = self.block0.forward(&self.conv_in.forward(&x.affine(2.0, -1.0)?)?)?;
+        for (down, block) in &self.downs {
+            h = block.forward(&down.forward_fused(&h, false, SILU)?)?;
+        }
         let out = self.conv_out.forward_fused(&h, false, SILU)?;
         let c = out.dim(1)? / 2;
         Ok((out.narrow(1, 0, c)?, out.narrow(1, c, c)?.clamp(-30.0, 20.0)?))
@@ -142,10 +151,11 @@ impl Encoder {
 pub struct Decoder {
     conv_in: Conv3,
     block0: ResBlock,
-    up1: Conv3,
-    block1: ResBlock,
-    /// The full-resolution stage (up2, block2), absent for a pixel-shuffle output.
-    full: Option<(Conv3, ResBlock)>,
+    /// (up_i, block_i), each after a 2x upsampling: L of them, or L - 1 for
+    /// a pixel-shuffle output (no full-resolution stage).
+    ups: Vec<(Conv3, ResBlock)>,
+    /// The last convolution's output is pixel-shuffled.
+    shuffle: bool,
     conv_out: Conv3,
     /// The composite's mask convolution (6 -> 1), for a composite decoder.
     mask: Option<Conv3>,
@@ -154,25 +164,24 @@ pub struct Decoder {
 impl Decoder {
     pub fn new(cfg: &VaeConfig, vb: &Vars) -> Result<Self> {
         let c = &cfg.dec_channels;
-        let full = if c[2] == 0 {
-            None
-        } else {
-            Some((conv(c[1], c[2], 1, &vb.pp("up2"))?, ResBlock::new(c[2], &vb.pp("block2"))?))
-        };
-        let (c_last, out) = match (c[2], cfg.composite) {
-            (0, true) => (c[1], 16), // 12 colours and 4 mask logits, pixel-shuffled
-            (0, false) => (c[1], 12),
-            _ => (c[2], 3),
+        let shuffle = c[c.len() - 1] == 0;
+        let n_ups = if shuffle { c.len() - 2 } else { c.len() - 1 };
+        let ups = (1..=n_ups)
+            .map(|i| Ok((conv(c[i - 1], c[i], 1, &vb.pp(format!("up{i}")))?, ResBlock::new(c[i], &vb.pp(format!("block{i}")))?)))
+            .collect::<Result<_>>()?;
+        let out = match (shuffle, cfg.composite) {
+            (true, true) => 16, // 12 colours and 4 mask logits, pixel-shuffled
+            (true, false) => 12,
+            _ => 3,
         };
         let mask = cfg.composite.then(|| conv(6, 1, 1, &vb.pp("mask"))).transpose()?;
         Ok(Decoder {
             // a composite decoder reads [z, z - z_last]
             conv_in: conv(cfg.latent_channels * if cfg.composite { 2 } else { 1 }, c[0], 1, &vb.pp("conv_in"))?,
             block0: ResBlock::new(c[0], &vb.pp("block0"))?,
-            up1: conv(c[0], c[1], 1, &vb.pp("up1"))?,
-            block1: ResBlock::new(c[1], &vb.pp("block1"))?,
-            full,
-            conv_out: conv(c_last, out, 1, &vb.pp("conv_out"))?,
+            ups,
+            shuffle,
+            conv_out: conv(c[n_ups], out, 1, &vb.pp("conv_out"))?,
             mask,
         })
     }
@@ -182,7 +191,7 @@ impl Decoder {
     /// input; `None`: zero).
     ///
     /// # Shapes
-    /// (b, C, S/4, S/4) -> (b, 3, S, S), (b, 1, S, S).
+    /// (b, C, S/2^L, S/2^L) -> (b, 3, S, S), (b, 1, S, S).
     pub fn draw(&self, z: &Tensor, dz: Option<&Tensor>) -> Result<(Tensor, Option<Tensor>)> {
         let input = match (&self.mask, dz) {
             (Some(_), Some(dz)) => Tensor::cat(&[z, dz], 1)?,
@@ -190,14 +199,12 @@ impl Decoder {
             (None, _) => z.clone(),
         };
         // SiLU, then each upsampling fused into the next convolution's input packing
-        let h = self.block0.forward(&self.conv_in.forward(&input)?)?;
-        let h = self.block1.forward(&self.up1.forward_fused(&h, true, SILU)?)?;
-        let y = match &self.full {
-            Some((up2, block2)) => {
-                self.conv_out.forward_fused(&block2.forward(&up2.forward_fused(&h, true, SILU)?)?, false, SILU)?
-            }
-            None => candle_nn::ops::pixel_shuffle(&self.conv_out.forward_fused(&h, false, SILU)?, 2)?,
-        };
+        let mut h = self.block0.forward(&self.conv_in.forward(&input)?)?;
+        for (up, block) in &self.ups {
+            h = block.forward(&up.forward_fused(&h, true, SILU)?)?;
+        }
+        let y = self.conv_out.forward_fused(&h, false, SILU)?;
+        let y = if self.shuffle { candle_nn::ops::pixel_shuffle(&y, 2)? } else { y };
         let unit = |y: &Tensor| (y.clamp(-1.0, 1.0)? + 1.0)? * 0.5;
         match &self.mask {
             Some(_) => Ok((unit(&y.narrow(1, 0, 3)?)?, Some(y.narrow(1, 3, 1)?))),
@@ -206,7 +213,7 @@ impl Decoder {
     }
 
     /// # Shapes
-    /// (b, C, S/4, S/4) -> (b, 3, S, S) in [0, 1]; with `last` (the frame
+    /// (b, C, S/2^L, S/2^L) -> (b, 3, S, S) in [0, 1]; with `last` (the frame
     /// before, (b, 3, S, S), and its unscaled latents) composited over it
     /// when the decoder composites.
     pub fn forward_over(&self, z: &Tensor, last: Option<(&Tensor, &Tensor)>) -> Result<Tensor> {
@@ -226,7 +233,7 @@ impl Decoder {
     }
 
     /// # Shapes
-    /// (b, C, S/4, S/4) -> (b, 3, S, S) in [0, 1].
+    /// (b, C, S/2^L, S/2^L) -> (b, 3, S, S) in [0, 1].
     pub fn forward(&self, z: &Tensor) -> Result<Tensor> {
         self.forward_over(z, None)
     }
@@ -266,7 +273,7 @@ impl Vae {
 
     /// Images from scaled latents, composited by a composite decoder over
     /// `last`: the frame before ((b, 3, S, S) in [0, 1]) and its scaled
-    /// latents (b, C, S/4, S/4); other decoders ignore it.
+    /// latents (b, C, S/2^L, S/2^L); other decoders ignore it.
     pub fn decode_over(&self, z: &Tensor, last: Option<(&Tensor, &Tensor)>) -> EgoResult<Tensor> {
         let sf = self.cfg.scaling_factor;
         let Some((image, z_last)) = last else {
