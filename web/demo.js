@@ -102,6 +102,7 @@ function setBusy(/** @type {boolean} */ busy) {
   $('run').disabled = busy;
   $('cancel').disabled = !busy;
   $('again').disabled = busy || !frames[0];
+  $('futures').disabled = busy || !frames[0];
 }
 
 async function run() {
@@ -128,6 +129,21 @@ $('cancel').addEventListener('click', () => model.cancel());
 $('again').addEventListener('click', () => {
   $('seed').value = String((Number($('seed').value) >>> 0) + 1);
   run();
+});
+// k = 4 futures of the same input (seeds from the seed box on), side by side with their spread
+$('futures').addEventListener('click', async () => {
+  say('');
+  if (!frames[0] || !frames[1]) return say('choose two frames first');
+  const nb = boxes.map((b) => b.length);
+  model.setAttribute('seed', String(Number($('seed').value) >>> 0));
+  setBusy(true);
+  try {
+    await model.futures(4, { frames: [frames[0], frames[1]], prompt: $('prompt').value, boxes: nb[0] ? boxes : null });
+  } catch (err) {
+    say(/** @type {any} */ (err).kind === 'cancelled' ? 'cancelled' : /** @type {any} */ (err).message);
+  } finally {
+    setBusy(false);
+  }
 });
 
 // the gallery of committed test-split examples

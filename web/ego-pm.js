@@ -6,9 +6,11 @@
 // next to this script), steps, seed, controls (show file pickers, prompt,
 // Run / Cancel / Try again), renderer (webgpu, webgl2 or 2d; default: the
 // first of them that starts, see web/viewer.js). Methods: predict({frames, prompt, boxes?}),
-// cancel(). Events (CustomEvent, detail = the worker's message, see
-// web/protocol.js): progress, load, action, step, prediction, error,
-// cancelled. The model runs in a Web Worker (web/worker.js).
+// cancel(), tryAgain() (the next seed), futures(k = 4) (k samples of the last
+// input side by side with their per-pixel spread). Events (CustomEvent,
+// detail = the worker's message, see web/protocol.js): progress, load,
+// action, step, prediction, error, cancelled; and futures ({seeds, frames,
+// spread, size}). The model runs in a Web Worker (web/worker.js).
 import { MAX_PIXELS } from './protocol.js';
 import { Viewer } from './viewer.js';
 
@@ -67,6 +69,7 @@ const TEMPLATE = `
   <p class="narration" part="narration"></p>
   <p class="timings" part="timings"></p>
   <p class="message" role="alert" part="message"></p>
+  <div class="futures" part="futures" hidden></div>
   <form class="controls" part="controls" hidden>
     <label>previous frame <input type="file" name="prev" accept="image/*"></label>
     <label>last frame <input type="file" name="last" accept="image/*"></label>
@@ -75,6 +78,7 @@ const TEMPLATE = `
       <button type="submit" name="run">Run</button>
       <button type="button" name="cancel" disabled>Cancel</button>
       <button type="button" name="again" disabled title="new seed, same input">Try again</button>
+      <button type="button" name="futures" disabled title="4 seeds side by side, and where they differ">Futures</button>
     </div>
   </form>
 </div>`;
@@ -91,6 +95,7 @@ export class EgoPm extends HTMLElement {
     this.ui = {
       status: q('.status'), bar: /** @type {HTMLProgressElement} */ (q('.bar')), narration: q('.narration'),
       timings: q('.timings'), message: q('.message'), form: /** @type {HTMLFormElement} */ (q('.controls')),
+      futures: q('.futures'),
     };
     this.viewer = new Viewer(q('.viewer'), () => this.getAttribute('renderer'));
     /** @type {Worker | null} */
@@ -107,6 +112,7 @@ export class EgoPm extends HTMLElement {
     this.onSubmit = (/** @type {Event} */ e) => { e.preventDefault(); this.runFromControls(); };
     this.onCancel = () => this.cancel();
     this.onAgain = () => this.tryAgain();
+    this.onFutures = () => { this.futures().catch(() => {}); };
   }
 
   get modelUrl() {
@@ -132,6 +138,7 @@ export class EgoPm extends HTMLElement {
     f.addEventListener('submit', this.onSubmit);
     f.elements.namedItem('cancel')?.addEventListener('click', this.onCancel);
     f.elements.namedItem('again')?.addEventListener('click', this.onAgain);
+    f.elements.namedItem('futures')?.addEventListener('click', this.onFutures);
     this.startWorker();
   }
 
@@ -140,6 +147,7 @@ export class EgoPm extends HTMLElement {
     f.removeEventListener('submit', this.onSubmit);
     f.elements.namedItem('cancel')?.removeEventListener('click', this.onCancel);
     f.elements.namedItem('again')?.removeEventListener('click', this.onAgain);
+    f.elements.namedItem('futures')?.removeEventListener('click', this.onFutures);
     this.worker?.terminate();
     this.worker = null;
     if (this.running) this.running.reject(new EgoPmError('cancelled', 'the widget was removed from the page'));
@@ -251,6 +259,7 @@ export class EgoPm extends HTMLElement {
     /** @type {HTMLButtonElement} */ (el.namedItem('run')).disabled = busy;
     /** @type {HTMLButtonElement} */ (el.namedItem('cancel')).disabled = !busy;
     /** @type {HTMLButtonElement} */ (el.namedItem('again')).disabled = busy || !this.lastRequest;
+    /** @type {HTMLButtonElement} */ (el.namedItem('futures')).disabled = busy || !this.lastRequest || !this.loaded?.stage2;
   }
 
   /**
@@ -315,6 +324,57 @@ export class EgoPm extends HTMLElement {
     this.predict({ ...this.lastRequest, seed: undefined }).catch(() => {});
   }
 
+  /**
+   * Draws `k` futures of the last input (or `input`) with the seeds from
+   * the widget's on, one after the other, and shows their t = 2 frames side
+   * by side with a spread map: per pixel, the RMS deviation of the k frames
+   * from their mean (black: they agree; yellow: ≥ 64 of 255 apart, where
+   * the model is unsure). Resolves with {seeds, frames, spread, size}
+   * (frames: each seed's [t2, t3] RGBA; spread: RGBA) and emits `futures`.
+   * @param {number} [k]
+   * @param {any} [input]
+   */
+  async futures(k = 4, input = undefined) {
+    const base = input ?? this.lastRequest;
+    if (!base) throw new EgoPmError('input', 'predict once first: the futures redraw the last input');
+    if (!Number.isInteger(k) || k < 2 || k > 16) throw new EgoPmError('input', `futures: k must be an integer from 2 to 16, got ${k}`);
+    const seeds = Array.from({ length: k }, (_, i) => (this.seed + i) >>> 0);
+    /** @type {[Uint8Array, Uint8Array][]} */
+    const frames = [];
+    let size = 0;
+    for (const seed of seeds) {
+      const m = await this.predict({ ...base, seed });
+      if (!m.frames) throw new EgoPmError('model', 'this model draws no frames (no Stage II shipped)');
+      frames.push(m.frames);
+      size = m.size;
+    }
+    const spread = spreadMap(frames.map((f) => f[0]), size);
+    this.showFutures(seeds, frames.map((f) => f[0]), spread, size);
+    const detail = { seeds, frames, spread, size };
+    this.emit('futures', detail);
+    return detail;
+  }
+
+  /** @param {number[]} seeds @param {Uint8Array[]} t2 @param {Uint8Array} spread @param {number} size */
+  showFutures(seeds, t2, spread, size) {
+    const box = this.ui.futures;
+    box.replaceChildren();
+    /** @param {Uint8Array} rgba @param {string} label */
+    const panel = (rgba, label) => {
+      const fig = document.createElement('figure');
+      const c = document.createElement('canvas');
+      c.width = size; c.height = size;
+      /** @type {CanvasRenderingContext2D} */ (c.getContext('2d')).putImageData(new ImageData(new Uint8ClampedArray(rgba), size, size), 0, 0);
+      const cap = document.createElement('figcaption');
+      cap.textContent = label;
+      fig.append(c, cap);
+      box.append(fig);
+    };
+    t2.forEach((f, i) => panel(f, `t=2, seed ${seeds[i]}`));
+    panel(spread, 'spread (where they differ)');
+    box.hidden = false;
+  }
+
   runFromControls() {
     const el = this.ui.form.elements;
     const file = (/** @type {string} */ n) => /** @type {HTMLInputElement} */ (el.namedItem(n)).files?.[0];
@@ -327,6 +387,32 @@ export class EgoPm extends HTMLElement {
     }
     this.predict({ frames: [prev, last], prompt }).catch(() => {});
   }
+}
+
+/**
+ * Per-pixel spread of k RGBA frames: the RMS over channels and frames of
+ * each frame's deviation from their mean, drawn black (0) through red to
+ * yellow (≥ 64 of 255), opaque.
+ * @param {Uint8Array[]} frames @param {number} size @returns {Uint8Array}
+ */
+export function spreadMap(frames, size) {
+  const n = size * size, k = frames.length;
+  const out = new Uint8Array(4 * n);
+  for (let p = 0; p < n; p++) {
+    let se = 0;
+    for (let c = 0; c < 3; c++) {
+      let mean = 0;
+      for (const f of frames) mean += f[4 * p + c];
+      mean /= k;
+      for (const f of frames) se += (f[4 * p + c] - mean) ** 2;
+    }
+    const v = Math.min(1, Math.sqrt(se / (3 * k)) / 64);
+    out[4 * p] = Math.round(255 * Math.min(1, 2 * v));
+    out[4 * p + 1] = Math.round(255 * Math.max(0, 2 * v - 1));
+    out[4 * p + 2] = 0;
+    out[4 * p + 3] = 255;
+  }
+  return out;
 }
 
 /** @param {import('./protocol.js').Timings} t */

@@ -20,6 +20,7 @@
  * @property {[Box[], Box[]] | null} [boxes]     the two frames' hand boxes, normalized xyxy, up to two each
  * @property {number | null} [steps]             denoising steps (the model's default when absent)
  * @property {number | null} [seed]              starting noise (u32)
+ * @property {[number, number] | null} [guidance] classifier-free guidance scales [action, text] (the model's own when absent)
  *
  * @typedef {object} CancelRequest
  * @property {'cancel'} type

@@ -86,6 +86,7 @@ pub fn run<C: Fn() -> f64 + Copy>(clock: C, stage1: &[u8], tokenizer: &[u8], sta
             boxes: Some(example.boxes.clone()),
             steps,
             seed: Some(5),
+            guidance: None,
         };
         let mut out = s.handle(req);
         out.extend(s.run_to_end());

@@ -40,6 +40,7 @@ fn push_request(id: u32, steps: Option<usize>) -> Request {
         boxes: Some([vec![[0.4989, 0.4456, 0.5957, 0.5816]], vec![[0.5151, 0.457, 0.6116, 0.5885]]]),
         steps,
         seed: Some(5),
+        guidance: None,
     }
 }
 
@@ -125,7 +126,7 @@ fn cancel_stops_between_steps_and_busy_is_refused() {
 fn bad_input_is_an_input_error_and_the_session_keeps_working() {
     let mut s = tiny_session();
     let with = |frames: [FrameInput; 2], prompt: &str, boxes: Option<[Vec<[f32; 4]>; 2]>| Request::Predict {
-        id: 3, frames, prompt: prompt.into(), boxes, steps: Some(2), seed: None,
+        id: 3, frames, prompt: prompt.into(), boxes, steps: Some(2), seed: None, guidance: None,
     };
     let text = FrameInput::Encoded { name: "notes.txt".into(), bytes: b"hello, not an image".to_vec().into() };
     let (k, m) = error_of(&s.handle(with([text, encoded("push-t1.png")], "push", None)));

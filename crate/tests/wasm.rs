@@ -37,6 +37,7 @@ fn request(id: u32) -> Request {
         boxes: Some([vec![[0.4989, 0.4456, 0.5957, 0.5816]], vec![[0.5151, 0.457, 0.6116, 0.5885]]]),
         steps: None,
         seed: Some(5),
+        guidance: None,
     }
 }
 

@@ -140,6 +140,16 @@ class Scheduler:
         t = int(t)
         return self.abar(t) if t >= 0 else torch.tensor(1.0)
 
+    def coefficients(self, t, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(α, σ) of x_t = α x0 + σ ε at t (one time, or a (b,) tensor; -1:
+        clean, (1, 0)), shaped to broadcast over x: (sqrt(ᾱ), sqrt(1 − ᾱ)),
+        or (1 − σ, σ) for flow."""
+        if self.flow:
+            s = self.sigma(t, x)
+            return 1 - s, s
+        a = self.abar_at(t, x)
+        return a.sqrt(), (1 - a).sqrt()
+
     def pred_x0(self, out: torch.Tensor, t, x_t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(x0, ε) implied by the network output at t (one timestep, or one per
         row of the batch as a (b,) tensor)."""

@@ -1,4 +1,4 @@
-"""The student's Stage II. From an ε teacher, step distillation: a warm
+"""The student's Stage II. From an ε (or a flow) teacher, step distillation: a warm
 start (`--to 0`) trains the small UNet and conditioner to output the
 teacher's ε at every timestep, on the student Stage I's conditions (the
 teacher sees its own); alone it samples badly (docs/ARCHITECTURE.md: errors in ε
@@ -7,7 +7,10 @@ from the teacher's own sampling: its DDIM trajectories over its steps from
 z_n noised as at inference (`teacher_trajectories`, cached), and for each
 student step t_i -> t_{i+1} of the N-step grid the x̃ of progressive
 distillation (Salimans & Ho 2022: the x0 whose one DDIM step lands where
-the teacher's steps land), loss on x0 weighted by max(SNR, 1). From an x0
+the teacher's steps land; for flow, one Euler step), loss on x0 weighted by
+max(SNR, 1). The trajectories are sampled with the teacher's guidance
+scales, so the student learns the guided path in one pass a step (the
+guidance distilled into it). From an x0
 teacher the student is one step (`distill_x0`): the teacher's x0 and the
 frame itself, L1 to both; `--pixel W --pixel-decoder F` adds its x0
 decoded by a frozen decoder against the true frame.
@@ -61,15 +64,17 @@ def add_args(p) -> None:
 
 
 def distillation_target(sched, z_t: torch.Tensor, t: torch.Tensor, z_next: torch.Tensor, t_next: torch.Tensor):
-    """x̃ (Salimans & Ho, Algorithm 2): the x0 whose one DDIM step from
-    (z_t, t) lands on z_next at t_next (-1: clean, where x̃ = z_next)."""
-    a_t, a_n = sched.abar_at(t, z_t), sched.abar_at(t_next, z_t)
-    r = ((1 - a_n) / (1 - a_t)).sqrt()
-    return (z_next - r * z_t) / (a_n.sqrt() - r * a_t.sqrt())
+    """x̃ (Salimans & Ho, Algorithm 2): the x0 whose one DDIM step (flow: one
+    Euler step) from (z_t, t) lands on z_next at t_next (-1: clean, where x̃
+    = z_next). With x_t = α x0 + σ ε: x̃ = (z_next − r z_t) / (α_n − r α_t),
+    r = σ_n / σ_t."""
+    (a_t, s_t), (a_n, s_n) = sched.coefficients(t, z_t), sched.coefficients(t_next, z_t)
+    r = s_n / s_t
+    return (z_next - r * z_t) / (a_n - r * a_t)
 
 
-def grid(sched, n: int) -> list[int]:
-    """The trailing DDIM grid of n steps, then -1 (clean)."""
+def grid(sched, n: int) -> list:
+    """The sampling grid of n steps (trailing DDIM, or flow's σ·T), then -1 (clean)."""
     return sched.set_timesteps(n) + [-1]
 
 
@@ -107,11 +112,12 @@ def teacher_trajectories(a, ds: Dataset, t1: StageOne, t2: StageTwo, sp: Split, 
             widx = sp.sample(rng, b)
             second = rng.random(b) < 0.5
             keep = keep_last_maps(t2, rng, b, a.drop_last_map)
-            c, fl, _, maps = conditions(t1, t2, sp, sp.windows[widx], second, tok, clip_cfg, keep)
+            (c, maps), fl, _, guide = conditions(t1, t2, sp, sp.windows[widx], second, tok, clip_cfg, keep,
+                                                 guide=t2.cfg.guidance)
             z_last = z_all[fl].float()
             noise = torch.randn(z_last.shape, generator=g)
             zs = [sched.add_noise(z_last, noise, t0.expand(b))]
-            t2.sample(z_last, c, noise, steps, 1.0, lambda i, t, x0, x: zs.append(x), maps)
+            t2.sample(z_last, c, noise, steps, 1.0, lambda i, t, x0, x: zs.append(x), maps, guide)
             for k, v in [("widx", torch.from_numpy(widx)), ("second", torch.from_numpy(second)), ("maps", maps),
                          ("z", torch.stack(zs, 1))]:
                 out[k].append(v)
@@ -227,14 +233,13 @@ def run(a) -> int:
     log(f"student stage2 ({what}): {sum(x.numel() for x in trainable) / 1e6:.2f}M trainable "
         f"(UNet {sum(x.numel() for x in model.unet.parameters()) / 1e6:.2f}M, teacher's "
         f"{sum(x.numel() for x in t2.unet.parameters()) / 1e6:.2f}M), {a.steps} steps of {a.batch}")
-    T = sched.cfg.train_timesteps
     if n:
         coarse, stride = grid(sched, n), teacher_steps // n
     while not run.done:  # every random number of the global batch drawn, this rank's rows kept
         b = a.batch
         if not n:
             c_s, c_t, fl, fn, maps, maps_t = paired_conditions(a, s1, model, t1, t2, sp, tok, clip_cfg, rng, b)
-            t = ddp.shard(torch.from_numpy(rng.integers(0, T, b)))
+            t = ddp.shard(sched.draw_times(rng, b))
             z_last, z0 = z_all[fl].float(), z_all[fn].float()
             z_t = sched.add_noise(z0, ddp.shard(torch.randn(b, *z0.shape[1:])), t)
             with torch.no_grad():
@@ -252,8 +257,8 @@ def run(a) -> int:
             z_t = traj["z"][r, torch.from_numpy(i * stride)]
             z_next = traj["z"][r, torch.from_numpy((i + 1) * stride)]
             x_tilde = distillation_target(sched, z_t, t, z_next, t_next)
-            a_t = sched.abar_at(t, z_t)
-            w = (a_t / (1 - a_t)).clamp(min=1.0)  # truncated SNR
+            al, si = sched.coefficients(t, z_t)
+            w = (al ** 2 / si ** 2).clamp(min=1.0)  # truncated SNR
             x0, _ = sched.pred_x0(model.unet(z_t, t, c_s, z_last, maps), t, z_t)
             loss = (w * (x0 - x_tilde) ** 2).mean()
         run.train_step(loss, ckpt_every=a.ckpt_every)

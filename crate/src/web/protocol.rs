@@ -22,7 +22,8 @@ pub enum Request {
     Load { manifest: String },
     /// Predict t = 2 and t = 3. `boxes`: the two input frames' hand boxes,
     /// normalized xyxy, up to two per frame; `steps`: denoising steps (the
-    /// model's default if absent); `seed`: the starting noise.
+    /// model's default if absent); `seed`: the starting noise; `guidance`:
+    /// the guidance scales.
     Predict {
         id: u32,
         frames: [FrameInput; 2],
@@ -33,6 +34,9 @@ pub enum Request {
         steps: Option<usize>,
         #[serde(default)]
         seed: Option<u32>,
+        /// Classifier-free guidance scales [action, text] (the model's own if absent).
+        #[serde(default)]
+        guidance: Option<[f64; 2]>,
     },
     /// Stop the prediction `id` between two steps.
     Cancel { id: u32 },

@@ -119,7 +119,7 @@ impl<C: Fn() -> f64> Session<C> {
                 }
                 _ => vec![],
             },
-            Request::Predict { id, frames, prompt, boxes, steps, seed } => {
+            Request::Predict { id, frames, prompt, boxes, steps, seed, guidance } => {
                 if let Some(a) = &self.active {
                     return vec![error(Some(id), ErrorKind::Busy, format!("prediction {} is still running; cancel it or wait for it", a.id))];
                 }
@@ -128,7 +128,7 @@ impl<C: Fn() -> f64> Session<C> {
                 };
                 let seed = seed.unwrap_or(0);
                 let start = (self.clock)();
-                match self.start(m, id, &frames, &prompt, boxes, steps, seed, start) {
+                match self.start(m, id, &frames, &prompt, boxes, (steps, guidance), seed, start) {
                     Ok((None, r)) => vec![r],
                     Ok((Some(a), r)) => {
                         self.active = Some(a);
@@ -142,7 +142,7 @@ impl<C: Fn() -> f64> Session<C> {
 
     #[allow(clippy::too_many_arguments)]
     fn start(&self, m: &Models, id: u32, inputs: &[FrameInput; 2], prompt: &str, boxes: Option<[Vec<[f32; 4]>; 2]>,
-             steps: Option<usize>, seed: u32, start: f64) -> Result<(Option<Active>, Response)> {
+             (steps, guidance): (Option<usize>, Option<[f64; 2]>), seed: u32, start: f64) -> Result<(Option<Active>, Response)> {
         let size = m.resolution();
         if prompt.trim().is_empty() {
             return Err(Error::Invalid("the prompt is empty; say what the hand should do".into()));
@@ -164,7 +164,7 @@ impl<C: Fn() -> f64> Session<C> {
             return Err(Error::Invalid(format!("steps must be between 1 and 1000, got {n}")));
         }
         let mut req = crate::pipeline::Request::new([&fr[0].rgb, &fr[1].rgb], boxes, prompt, seed as u64);
-        req.steps = steps;
+        (req.steps, req.guidance) = (steps, guidance);
         let mut run = p.start(&req)?;
         timings.input += run.times().input;
         if p.stage2.is_none() {

@@ -67,7 +67,10 @@ def init_from(s2: StageTwo, run_dir: Path) -> str:
     """Loads a Stage II checkpoint's weights into s2, except the (frozen) VAE,
     which stays the one given; a conv_in with fewer input channels fills
     the first ones and leaves the new ones at zero. -> what was loaded."""
-    st = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    if run_dir.suffix == ".safetensors":  # a Stage II weight file (a shipped teacher)
+        st = {"model": load_weights(run_dir, "stage2")[0], "step": "its end"}
+    else:
+        st = torch.load(run_dir / "checkpoint.pt", weights_only=False)
     own = s2.state_dict()
     src = {k: v for k, v in st["model"].items() if not k.startswith("vae.")}
     fresh = [k for k in ("unet.conv_in.weight", "unet.conv_in.bias", "unet.conv_out.weight", "unet.conv_out.bias")
@@ -119,8 +122,9 @@ def main(argv=None) -> int:
     p.add_argument("--regression", action="store_true",
                    help="the one-step regression baseline (module doc): x0 at t = T - 1 with L1, exported with 1 step")
     p.add_argument("--init", type=Path, default=None,
-                   help="a Stage II run directory to start from (its checkpoint's weights; a new VAE and new input "
-                        "channels allowed: those start from the --vae file and from zero)")
+                   help="a Stage II run directory (its checkpoint's weights) or weight file to start from (a new VAE "
+                        "and new input channels allowed: those start from the --vae file and from zero; a VAE of "
+                        "other latent channels: the UNet's conv_in and conv_out start afresh)")
     p.add_argument("--drop-last-map", type=float, default=0.2,
                    help="share of samples whose last-frame box map is blanked (box-map UNets)")
     p.add_argument("--eval-split", default=None, help="evaluate the exported model on this split (train.eval.stage2)")

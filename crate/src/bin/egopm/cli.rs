@@ -228,6 +228,10 @@ struct PredictArgs {
     /// Denoising steps (default: the Stage II model's own).
     #[arg(long)]
     steps: Option<usize>,
+    /// Classifier-free guidance scales "ACTION,TEXT" (default: the Stage II
+    /// model's own; 1 leaves that condition unguided, more follows it harder).
+    #[arg(long)]
+    guidance: Option<String>,
     /// Tokenizer.
     #[arg(long, default_value = "assets/tokenizer.json")]
     tokenizer: PathBuf,
@@ -471,6 +475,7 @@ fn predict(a: PredictArgs) -> Result<()> {
         return Err(Error::Invalid(format!("--frames takes exactly two images (PREV LAST), got {}", a.frames.len())));
     }
     let boxes = a.boxes.as_deref().map(parse_boxes).transpose()?;
+    let guidance = a.guidance.as_deref().map(parse_guidance).transpose()?;
     let tok = egopm::model::tokenizer::TextTokenizer::from_file(&a.tokenizer)?;
     let model = StageOne::from_bytes(&read(&a.weights)?, &a.weights.display().to_string())?;
     if !(a.temperature >= 0.0 && a.temperature.is_finite()) {
@@ -505,7 +510,7 @@ fn predict(a: PredictArgs) -> Result<()> {
         std::fs::create_dir_all(&dir).map_err(|e| Error::Io { path: dir.clone(), source: e })?;
     }
     let mut req = egopm::pipeline::Request::new([&frames[0].rgb, &frames[1].rgb], boxes.clone(), &a.prompt, a.seed);
-    (req.steps, req.sampling) = (a.steps, sampling);
+    (req.steps, req.sampling, req.guidance) = (a.steps, sampling, guidance);
     let mut run = pipeline.start(&req)?;
     while let Some(ev) = pipeline.next(&mut run)? {
         if let egopm::pipeline::Event::Step { frame, index, preview: Some(p), .. } = ev {
@@ -564,6 +569,7 @@ fn predict(a: PredictArgs) -> Result<()> {
         "weights": a.weights.display().to_string(),
         "stage2": stage2.as_ref().map(|p| p.display().to_string()),
         "steps": steps_run,
+        "guidance": pipeline.stage2.as_ref().map(|s2| guidance.unwrap_or([s2.cfg.guidance_action, s2.cfg.guidance_text])),
         // the per-stage split of the browser's `prediction` message (decoding = every step's preview and the frames)
         "timings_ms": serde_json::json!({"load": load_ms, "input": times.input, "stage1": times.stage1,
             "denoise": times.denoise, "decode": times.decode, "stages": stage1_ms, "total": t_all.elapsed().as_secs_f64() * 1e3}),
