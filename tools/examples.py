@@ -21,7 +21,7 @@ from PIL import Image
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from train.data import Dataset, shard_episodes, windows_of  # noqa: E402
+from train.data import Dataset, windows_of  # noqa: E402
 
 
 def main() -> int:
@@ -31,7 +31,7 @@ def main() -> int:
     rows = []
     for i in ds.shards("test"):
         t = ds.load_shard(i)
-        eps = shard_episodes(ds.shard_path(i))
+        eps = ds.episodes(i)
         ws = [w for w in windows_of(eps, i, ds.frame_skip) if w.episode == 0 and w.frames[0] is not None]
         c = lambda f: (t["boxes"][f, 0, :2] + t["boxes"][f, 0, 2:]) / 2
         w = max(ws, key=lambda w: float(np.abs(c(w.frames[3]) - c(w.frames[1])).sum()))

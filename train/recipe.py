@@ -403,14 +403,14 @@ def tokenizer_check(path: Path, cfg: Config) -> dict:
     """The tokenizer on the val split's texts: every instruction and
     narration encodes and decodes back, its length, and whether it is the
     shipped tokenizer byte for byte."""
-    from train.data import Dataset, shard_episodes
+    from train.data import Dataset
     from train.model.tokenizer import decode_text, encode_text, load
 
     tok = load(path)
     ds = Dataset(cfg.data)
     texts = set()
     for i in ds.shards(cfg.val):
-        for ep in shard_episodes(ds.shard_path(i)):
+        for ep in ds.episodes(i):
             texts.add(ep["instruction"])
             texts.update(ep["narrations"])
     lens = [len(encode_text(tok, t)) for t in texts]

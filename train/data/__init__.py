@@ -70,7 +70,14 @@ def windows_of(episodes: list[dict], shard: int, frame_skip: int, stride_steps: 
 
 
 class Dataset:
-    """A dataset directory: the manifest, with shards loaded on demand."""
+    """A dataset directory: the manifest, with shards loaded on demand.
+
+    A joint dataset (`python -m train.data.joint`: both domains, one model)
+    is a directory whose manifest names its parts (`"parts": [paths]`,
+    relative to it); it reads as the union of theirs: every part's shards
+    (each marked with its part's `domain`), its tasks named `domain/task`
+    (the domains share task names: pick-place, push, drawer-open…), and
+    `episodes(i)` answers with those names."""
 
     def __init__(self, root: Path):
         self.root = Path(root)
@@ -78,7 +85,23 @@ class Dataset:
         if self.manifest.get("format_version") != FORMAT_VERSION:
             raise ValueError(f"{self.root / 'manifest.json'}: format version "
                              f"{self.manifest.get('format_version')}, this code reads {FORMAT_VERSION}")
+        self.parts = [Dataset(self.root / p) for p in self.manifest.get("parts", [])]
+        if self.parts:
+            self.manifest = joint_manifest(self.manifest, self.parts, self.root)
         self.frame_skip = self.manifest["episode"]["frame_skip"]
+        # shard -> the task-name prefix of its part's domain (joint datasets)
+        self._prefix = [s.get("domain", "") + "/" if self.parts else "" for s in self.manifest["shards"]]
+
+    def episodes(self, i: int) -> list[dict]:
+        """Shard i's episode metadata, task names as this dataset's manifest names them."""
+        eps = shard_episodes(self.shard_path(i))
+        if self._prefix[i]:
+            eps = [{**e, "task": self._prefix[i] + e["task"]} for e in eps]
+        return eps
+
+    def domain_of(self, i: int) -> str:
+        """The domain of shard i's episodes."""
+        return self.manifest["shards"][i].get("domain", self.manifest.get("domain", ""))
 
     def shards(self, split: str | None = None) -> list[int]:
         return [i for i, s in enumerate(self.manifest["shards"]) if split is None or s["split"] == split]
@@ -92,5 +115,32 @@ class Dataset:
     def windows(self, split: str | None = None, stride_steps: int = 8, mask: str = "when_missing") -> list[Window]:
         out = []
         for i in self.shards(split):
-            out += windows_of(shard_episodes(self.shard_path(i)), i, self.frame_skip, stride_steps, mask)
+            out += windows_of(self.episodes(i), i, self.frame_skip, stride_steps, mask)
         return out
+
+
+def joint_manifest(own: dict, parts: list, root: Path) -> dict:
+    """The union of the parts' manifests (see `Dataset`): shards with paths
+    relative to `root` and their domain, tasks named `domain/task`, counts
+    summed, the generator versions joined."""
+    skips = {p.frame_skip for p in parts}
+    if len(skips) != 1:
+        raise ValueError(f"{root}: the parts store frames every {sorted(skips)} env steps; a joint dataset needs one")
+    domains = [p.manifest.get("domain", p.root.name) for p in parts]
+    if len(set(domains)) != len(domains):
+        raise ValueError(f"{root}: two parts of the same domain {domains}")
+    m = {k: v for k, v in parts[0].manifest.items() if k not in ("shards", "tasks", "counts", "splits")}
+    m.update(own)
+    m.update(domain="joint", domains=domains, generator_version="+".join(p.manifest["generator_version"] for p in parts),
+             resolutions=sorted(set.intersection(*(set(p.manifest["resolutions"]) for p in parts))))
+    m["tasks"] = [{**t, "name": f"{d}/{t['name']}", "domain": d} for p, d in zip(parts, domains) for t in p.manifest["tasks"]]
+    m["shards"], m["counts"] = [], {}
+    for p, d in zip(parts, domains):
+        rel = os.path.relpath(p.root, root)
+        for sh in p.manifest["shards"]:
+            m["shards"].append({**sh, "file": os.path.join(rel, sh["file"]), "domain": d})
+        for split, c in p.manifest["counts"].items():
+            acc = m["counts"].setdefault(split, {"episodes": 0, "frames": 0})
+            acc["episodes"] += c["episodes"]
+            acc["frames"] += c["frames"]
+    return m

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from train import ROOT, cache_dir, ddp
-from train.data import Dataset, default_data, shard_episodes
+from train.data import Dataset, default_data
 from train.io.weights import save_weights
 from train.model.clip import PRESETS, Clip, ClipConfig, text_ids
 from train.model.tokenizer import load as load_tokenizer
@@ -41,7 +41,7 @@ class Frames:
         for i in ds.shards(split):
             t = ds.load_shard(i)
             frames.append(t["rgb_64"])
-            for ep in shard_episodes(ds.shard_path(i)):
+            for ep in ds.episodes(i):
                 k = task_names.index(ep["task"])
                 tasks += [k] * ep["n_frames"]
                 narrs += ep["narrations"]

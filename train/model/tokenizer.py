@@ -118,7 +118,9 @@ def main(argv=None) -> int:
     p.add_argument("--fixtures", type=Path, default=ROOT / "crate/tests/fixtures/tokenizer_cases.json")
     p.add_argument("--vocab-size", type=int, default=VOCAB_SIZE)
     a = p.parse_args(argv)
-    sentences = corpus(json.loads(a.manifest.read_text()))
+    from train.data import Dataset
+
+    sentences = corpus(Dataset(a.manifest.parent).manifest)  # a joint dataset's: every part's tasks
     tok = train_tokenizer(sentences, a.vocab_size)
     a.out.parent.mkdir(parents=True, exist_ok=True)
     tok.save(str(a.out), pretty=True)

@@ -42,3 +42,59 @@ def test_bad_stride_and_mask_are_refused():
         ds.windows(None, 6)
     with pytest.raises(ValueError, match="mask"):
         ds.windows(None, 8, "sometimes")
+
+
+def other_domain(tmp_path, name="other"):
+    """assets/episodes again under another domain name (its shards linked, not copied)."""
+    part = tmp_path / name
+    (part / "test").mkdir(parents=True)
+    m = json.loads((SUBSET / "manifest.json").read_text())
+    m["domain"] = name
+    (part / "manifest.json").write_text(json.dumps(m))
+    for sh in m["shards"]:
+        (part / sh["file"]).symlink_to(SUBSET / sh["file"])
+    return part
+
+
+def test_a_joint_dataset_reads_as_its_parts_with_domain_named_tasks(tmp_path):
+    from train.data.joint import write
+
+    ds = write(tmp_path / "joint", [SUBSET, other_domain(tmp_path)])
+    one = D.Dataset(SUBSET)
+    m = ds.manifest
+    assert m["domains"] == ["metaworld", "other"] and len(m["tasks"]) == 2 * len(one.manifest["tasks"])
+    assert m["tasks"][0]["name"] == "metaworld/" + one.manifest["tasks"][0]["name"]
+    assert m["counts"]["test"]["frames"] == 2 * one.manifest["counts"]["test"]["frames"]
+    n = len(one.shards("test"))
+    assert ds.domain_of(0) == "metaworld" and ds.domain_of(n) == "other"
+    assert ds.episodes(n)[0]["task"] == "other/" + one.episodes(0)[0]["task"]
+    assert (ds.load_shard(n)["boxes"] == one.load_shard(0)["boxes"]).all()
+    assert len(ds.windows("test")) == 2 * len(one.windows("test"))
+    # two parts of one domain are refused
+    with pytest.raises(ValueError, match="same domain"):
+        write(tmp_path / "bad", [SUBSET, SUBSET])
+
+
+def test_the_split_of_a_joint_dataset_balances_its_domains(tmp_path):
+    import numpy as np
+
+    from train.data.joint import write
+    from train.model.stage1 import StageOneConfig
+    from train.model.stage1.data import Split
+    from train.model.clip import PRESETS as CLIPS, VisionEncoder
+    from train.model.tokenizer import load
+
+    # a domain with one task only: domain balance gives it half the draws (task balance would give 1/11)
+    part = other_domain(tmp_path)
+    m = json.loads((part / "manifest.json").read_text())
+    keep = [sh for sh in m["shards"] if sh["task"] == m["tasks"][0]["name"]]
+    m["shards"], m["counts"] = keep, {"test": {"episodes": sum(s["episodes"] for s in keep),
+                                              "frames": sum(s["frames"] for s in keep)}}
+    (part / "manifest.json").write_text(json.dumps(m))
+    ds = write(tmp_path / "joint", [SUBSET, part])
+    cfg = StageOneConfig(clip=CLIPS["tiny"])
+    sp = Split(ds, "test", VisionEncoder(CLIPS["tiny"]).eval(), cfg, load(None), "x", log=lambda s: None)
+    assert sp.domains == ["metaworld", "other"]
+    w = sp.sample(np.random.default_rng(0), 4000)
+    other = np.array([sp.task_names[sp.episodes[sp.windows[i][0]]["task"]].startswith("other/") for i in w])
+    assert 0.45 < other.mean() < 0.55

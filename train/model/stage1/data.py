@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from train import cache_dir, write_atomically
-from train.data import Dataset, shard_episodes, windows_of
+from train.data import Dataset, windows_of
 from train.io.weights import load_weights
 from train.model.clip import ClipConfig, VisionEncoder
 from train.model.stage1 import N_BOXES, StageOneConfig, pool_tokens
@@ -50,7 +50,7 @@ class Split:
         shards = ds.shards(split)
         for n_done, i in enumerate(shards):
             t = ds.load_shard(i)
-            eps = shard_episodes(ds.shard_path(i))
+            eps = ds.episodes(i)
             boxes.append(t["boxes"])
             count.append(t["box_count"])
             ee.append(t["ee_xyz"])
@@ -96,8 +96,19 @@ class Split:
         self.windows = np.array(self.windows, dtype=np.int64)
         wt = np.array([self.episodes[w[0]]["task"] for w in self.windows])
         self.windows_by_task = [np.nonzero(wt == k)[0] for k in range(len(self.task_names))]
+        # a joint dataset's domains (the tasks' "domain"), each with its tasks that have windows
+        dom = [t.get("domain", "") for t in ds.manifest["tasks"]]
+        self.domains = sorted(set(dom))
+        self.tasks_by_domain = [[k for k, d in enumerate(dom) if d == x and len(self.windows_by_task[k])]
+                                for x in self.domains]
 
     def sample(self, rng: np.random.Generator, n: int) -> np.ndarray:
-        """n window indices, tasks balanced (each task equally likely)."""
-        tasks = rng.integers(0, len(self.task_names), n)
+        """n window indices, tasks balanced (each task equally likely); over
+        several domains, domains balanced first (each equally likely), then
+        their tasks."""
+        if len(self.domains) > 1:
+            d = rng.integers(0, len(self.domains), n)
+            tasks = [self.tasks_by_domain[x][rng.integers(len(self.tasks_by_domain[x]))] for x in d]
+        else:
+            tasks = rng.integers(0, len(self.task_names), n)
         return np.array([self.windows_by_task[k][rng.integers(len(self.windows_by_task[k]))] for k in tasks])
