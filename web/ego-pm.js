@@ -107,8 +107,10 @@ export class EgoPm extends HTMLElement {
     this.running = null;
     /** @type {any} */
     this.lastRequest = null;
+    /** @type {string | null} why the model did not load (Run reports it at once; reload() retries) */
+    this.loadError = null;
     /** @type {Promise<void>} */
-    this.ready = new Promise((res) => { this.resolveReady = res; });
+    this.ready = Promise.resolve();
     this.onSubmit = (/** @type {Event} */ e) => { e.preventDefault(); this.runFromControls(); };
     this.onCancel = () => this.cancel();
     this.onAgain = () => this.tryAgain();
@@ -125,7 +127,8 @@ export class EgoPm extends HTMLElement {
   }
 
   get seed() {
-    return Number(this.getAttribute('seed') || 0) >>> 0;
+    const s = this.getAttribute('seed');
+    return s === null || s.trim() === '' ? 0 : Number(s); // not a whole number: predict() says so
   }
 
   set seed(v) {
@@ -157,7 +160,7 @@ export class EgoPm extends HTMLElement {
   /** @param {string} name @param {string | null} old @param {string | null} value */
   attributeChangedCallback(name, old, value) {
     if (name === 'controls') this.ui.form.hidden = value === null;
-    if (name === 'model' && old !== null && old !== value && this.worker) {
+    if (name === 'model' && old !== value && this.worker) {
       this.worker.terminate();
       this.startWorker();
     }
@@ -165,7 +168,10 @@ export class EgoPm extends HTMLElement {
 
   startWorker() {
     this.loaded = null;
-    this.ready = new Promise((res) => { this.resolveReady = res; });
+    this.loadError = null;
+    this.workerDead = false;
+    this.ready = new Promise((res, rej) => { this.resolveReady = res; this.rejectReady = rej; });
+    this.ready.catch(() => {}); // a failed load is reported by the load error itself
     this.setStatus('downloading the model…');
     const url = new URL('worker.js', HERE);
     // a worker must come from the page's origin: from another one (with CORS), start it from a blob that imports it
@@ -173,7 +179,13 @@ export class EgoPm extends HTMLElement {
       ? new Worker(url, { type: 'module' })
       : new Worker(URL.createObjectURL(new Blob([`import ${JSON.stringify(url.href)};`], { type: 'text/javascript' })), { type: 'module' });
     w.onmessage = (e) => this.onMessage(e.data);
-    w.onerror = (e) => this.onMessage({ type: 'error', id: null, kind: 'load', message: `the model worker failed to start: ${e.message || 'see the console'}` });
+    w.onerror = (e) => {
+      // the worker died (failed to start, out of memory, a wasm trap): report it; the next Run starts a fresh one
+      const started = !!this.loaded;
+      this.workerDead = true;
+      this.onMessage({ type: 'error', id: this.running?.id ?? null, kind: started ? 'model' : 'load',
+                       message: `the model worker ${started ? 'stopped' : 'failed to start'}: ${e.message || 'see the console'}` });
+    };
     w.postMessage({ type: 'load', manifest: this.modelUrl });
     this.worker = w;
   }
@@ -207,7 +219,7 @@ export class EgoPm extends HTMLElement {
       case 'load':
         this.loaded = m;
         this.viewer.setResolution(m.resolution, !!m.stage2);
-        this.setStatus(m.stage2 ? `model ready (${m.default_steps} denoising steps)` : 'model ready (boxes and narration; no frame model shipped)');
+        this.setStatus(m.stage2 ? `model ready (${m.default_steps} denoising step${m.default_steps === 1 ? '' : 's'} a frame)` : 'model ready (boxes and narration; no frame model shipped)');
         this.resolveReady?.();
         break;
       case 'action':
@@ -225,7 +237,12 @@ export class EgoPm extends HTMLElement {
         break;
       case 'error':
         this.showError(m.kind, m.message);
-        if (m.kind === 'load') this.setStatus('the model did not load');
+        this.ui.bar.value = 0;
+        if (m.kind === 'load') {
+          this.loadError = m.message;
+          this.setStatus(`the model did not load: ${m.message}`);
+          this.rejectReady?.(new EgoPmError('load', m.message));
+        } else if (run) this.setStatus(`stopped: ${m.kind} error`);
         break;
       case 'cancelled':
         this.setStatus('cancelled');
@@ -239,8 +256,9 @@ export class EgoPm extends HTMLElement {
         this.finish(() => run.reject(e));
       }
       else if (m.type === 'cancelled') this.finish(() => run.reject(new EgoPmError('cancelled', 'cancelled')));
-    } else if (run && m.type === 'error' && m.kind === 'load') {
-      // a prediction waiting for the model that will not come
+    } else if (run && m.type === 'error' && (m.kind === 'load' || m.id === null || m.id === undefined)) {
+      // a prediction waiting for a model that will not come, or a message the worker could not read (no id):
+      // the oldest pending run is the one it answers
       const e = Object.assign(new EgoPmError(m.kind, m.message), { reported: true });
       this.finish(() => run.reject(e));
     }
@@ -270,6 +288,9 @@ export class EgoPm extends HTMLElement {
   async predict(input) {
     try {
       if (this.running) throw new EgoPmError('busy', 'a prediction is running; cancel it or wait for it');
+      if (this.workerDead) this.startWorker();
+      if (this.loadError) throw new EgoPmError('load', `the model did not load: ${this.loadError} (reload() tries again)`);
+      checkOptions(input?.steps ?? this.steps, input?.seed ?? this.seed, input?.boxes, input?.guidance);
       if (!input || !Array.isArray(input.frames) || input.frames.length !== 2 || !input.frames[0] || !input.frames[1]) {
         throw new EgoPmError('input', 'give two frames (the previous and the last)');
       }
@@ -287,7 +308,7 @@ export class EgoPm extends HTMLElement {
         await this.ready;
         const request = {
           type: 'predict', id, frames, prompt: input.prompt, boxes: input.boxes ?? null,
-          steps: input.steps ?? this.steps, seed: (input.seed ?? this.seed) >>> 0,
+          steps: input.steps ?? this.steps, seed: (input.seed ?? this.seed) >>> 0, guidance: input.guidance ?? null,
         };
         this.lastRequest = { ...input };
         this.viewer.start(frames[1], input.boxes ?? null);
@@ -306,6 +327,13 @@ export class EgoPm extends HTMLElement {
       const e = /** @type {EgoPmError} */ (err);
       if (e.kind !== 'cancelled') {
         this.showError(e.kind ?? 'input', e.message);
+        if (e.kind !== 'busy') {
+          // nothing of an earlier prediction stays on screen as if it answered this one
+          this.ui.narration.textContent = '';
+          this.ui.timings.textContent = '';
+          this.ui.bar.value = 0;
+          if (!this.loadError) this.setStatus(`stopped: ${e.kind ?? 'input'} error`);
+        }
         if (!(err && /** @type {any} */ (err).reported)) this.emit('error', { type: 'error', id: null, kind: e.kind ?? 'input', message: e.message });
       }
       throw err;
@@ -317,10 +345,19 @@ export class EgoPm extends HTMLElement {
     if (this.running) this.worker?.postMessage({ type: 'cancel', id: this.running.id });
   }
 
+  /** Starts the model worker afresh and loads the model again (after a failed load). */
+  reload() {
+    this.worker?.terminate();
+    if (this.running) this.running.reject(new EgoPmError('cancelled', 'the model is being reloaded'));
+    this.running = null;
+    this.setBusy(false);
+    this.startWorker();
+  }
+
   /** Runs the last input again with the next seed. */
   tryAgain() {
     if (!this.lastRequest || this.running) return;
-    this.seed = this.seed + 1;
+    this.seed = (Number.isInteger(this.seed) ? this.seed : 0) + 1;
     this.predict({ ...this.lastRequest, seed: undefined }).catch(() => {});
   }
 
@@ -338,7 +375,9 @@ export class EgoPm extends HTMLElement {
     const base = input ?? this.lastRequest;
     if (!base) throw new EgoPmError('input', 'predict once first: the futures redraw the last input');
     if (!Number.isInteger(k) || k < 2 || k > 16) throw new EgoPmError('input', `futures: k must be an integer from 2 to 16, got ${k}`);
-    const seeds = Array.from({ length: k }, (_, i) => (this.seed + i) >>> 0);
+    const s0 = base.seed ?? this.seed;
+    if (!Number.isInteger(s0)) throw new EgoPmError('input', `seed must be a whole number, not ${s0}`);
+    const seeds = Array.from({ length: k }, (_, i) => (s0 + i) >>> 0);
     /** @type {[Uint8Array, Uint8Array][]} */
     const frames = [];
     let size = 0;
@@ -386,6 +425,31 @@ export class EgoPm extends HTMLElement {
       return;
     }
     this.predict({ frames: [prev, last], prompt }).catch(() => {});
+  }
+}
+
+/**
+ * Checks a prediction's options before anything is posted (the worker would
+ * refuse them too, but an error here names the option).
+ * @param {any} steps @param {any} seed @param {any} boxes @param {any} guidance
+ */
+function checkOptions(steps, seed, boxes, guidance) {
+  const show = (/** @type {any} */ v) => (typeof v === 'number' ? String(v) : JSON.stringify(v));
+  if (steps !== null && steps !== undefined && !(Number.isInteger(steps) && steps >= 1 && steps <= 1000)) {
+    throw new EgoPmError('input', `steps must be a whole number from 1 to 1000, not ${show(steps)}`);
+  }
+  if (!(Number.isInteger(seed) && seed >= 0 && seed <= 0xffffffff)) {
+    throw new EgoPmError('input', `seed must be a whole number from 0 to 4294967295, not ${show(seed)}`);
+  }
+  if (boxes !== null && boxes !== undefined) {
+    const box = (/** @type {any} */ b) => Array.isArray(b) && b.length === 4 && b.every((v) => typeof v === 'number' && v >= 0 && v <= 1);
+    if (!Array.isArray(boxes) || boxes.length !== 2 || !boxes.every((f) => Array.isArray(f) && f.length <= 2 && f.every(box))) {
+      throw new EgoPmError('input', 'boxes: give two frames\' boxes, [[x0, y0, x1, y1], …] each (up to two, normalized to [0, 1]), or none');
+    }
+  }
+  if (guidance !== null && guidance !== undefined &&
+      !(Array.isArray(guidance) && guidance.length === 2 && guidance.every((g) => typeof g === 'number' && g >= 0 && g <= 20))) {
+    throw new EgoPmError('input', 'guidance: give [action, text] scales between 0 and 20');
   }
 }
 

@@ -165,7 +165,7 @@ export class Viewer {
   prediction(m) {
     this.update((s) => {
       m.states.forEach((st, i) => s.set_predicted(i, st.boxes));
-      (m.frames ?? []).forEach((f, i) => s.set_frame(i, m.size, f, `t=${i + 2} (${m.steps} steps)`));
+      (m.frames ?? []).forEach((f, i) => s.set_frame(i, m.size, f, `t=${i + 2} (${m.steps} step${m.steps === 1 ? '' : 's'})`));
     });
   }
 

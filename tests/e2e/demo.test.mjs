@@ -24,8 +24,13 @@ before(async () => {
   const m = embed.match(/<pre id="snippet">([\s\S]*?)<\/pre>/);
   assert.ok(m, 'web/embed.html has a <pre id="snippet">');
   const snippet = m[1].replaceAll('&lt;', '<').replaceAll('&gt;', '>').replaceAll('&quot;', '"').replaceAll('&amp;', '&');
+  // a manifest whose Stage I checksum does not match its file (the failed-load case)
+  const manifest = JSON.parse(await fs.readFile(path.join(ROOT, 'assets/model.json'), 'utf8'));
+  for (const f of Object.values(manifest.files)) f.path = `/assets/${f.path}`;
+  manifest.files.stage1.sha256 = '0'.repeat(64);
   server = await serve(ROOT, {
     '/__host.html': `<!doctype html><html><body><h1>another project's page</h1>\n${snippet.replaceAll('https://YOUR-HOST/egopm', '')}\n</body></html>`,
+    '/__bad/model.json': JSON.stringify(manifest),
   });
   await fs.mkdir(ART, { recursive: true });
   browser = await chromium.launch({
@@ -256,5 +261,63 @@ test('embed snippet from web/embed.html works in another page; the weights come 
   }));
   assert.equal(requests.filter((u) => u.endsWith('stage1.safetensors')).length, before, 'weights fetched again');
   assert.deepEqual(requests.filter((u) => !u.startsWith(server.origin + '/') && !u.startsWith('blob:')), []);
+  await ctx.close();
+});
+
+test('the widget never gets stuck: bad options refused by name, unreadable messages settled, a failed load reported at once', async () => {
+  const { ctx, page, errors } = await open('/__host.html');
+  const outcome = await page.evaluate(async () => {
+    const m = /** @type {any} */ (document.querySelector('ego-pm'));
+    const blob = (f) => fetch(`/assets/examples/${f}`).then((r) => r.blob());
+    const frames = await Promise.all([blob('reach-t0.png'), blob('reach-t1.png')]);
+    const input = { frames, prompt: 'reach for the goal position' };
+    const settle = (p) => Promise.race([p.then(() => 'resolved', (e) => `${e.kind}: ${e.message}`),
+      new Promise((r) => setTimeout(() => r('hung'), 20000))]);
+    const out = {};
+    // 1. options the worker would refuse are refused before posting, each by name
+    for (const [name, v] of [['-1', -1], ['2.5', 2.5], ['NaN', NaN]]) out[`steps ${name}`] = await settle(m.predict({ ...input, steps: v }));
+    out['three boxes'] = await settle(m.predict({ ...input, boxes: [[[0, 0, 0.1, 0.1]], [[0, 0, 0.1, 0.1]], []] }));
+    for (const v of ['abc', '1.5']) {
+      m.setAttribute('steps', v);
+      out[`steps="${v}"`] = await settle(m.predict(input));
+    }
+    m.removeAttribute('steps');
+    out.status = m.ui.status.textContent;
+    // 2. a message the worker cannot read settles the run it was for: with its id, and without one
+    const post = m.worker.postMessage.bind(m.worker);
+    m.worker.postMessage = (msg, t) => post({ ...msg, steps: 'abc' }, t);
+    out['unreadable, with id'] = await settle(m.predict(input));
+    m.worker.postMessage = (msg, t) => { const { id, ...rest } = msg; post({ ...rest, steps: 'abc' }, t); };
+    out['unreadable, no id'] = await settle(m.predict(input));
+    m.worker.postMessage = post;
+    out.after = await settle(m.predict(input));
+    // 3. a model that does not load: Run says so at once and keeps saying it; another model loads
+    const failed = new Promise((r) => m.addEventListener('error', (e) => r(e.detail.kind), { once: true }));
+    m.setAttribute('model', '/__bad/model.json');
+    out['load error'] = await failed;
+    out['run after a failed load'] = await settle(m.predict(input));
+    out['message after'] = m.ui.message.textContent;
+    out['status after'] = m.ui.status.textContent;
+    const loaded = new Promise((r) => m.addEventListener('load', () => r('loaded'), { once: true }));
+    m.setAttribute('model', '/assets/model.json');
+    out.reloaded = await loaded;
+    out['run after reload'] = await settle(m.predict(input));
+    return out;
+  });
+  for (const k of ['steps -1', 'steps 2.5', 'steps NaN', 'steps="abc"', 'steps="1.5"']) {
+    assert.match(outcome[k], /^input: steps must be a whole number/, `${k}: ${outcome[k]}`);
+  }
+  assert.match(outcome['three boxes'], /^input: boxes/);
+  assert.match(outcome.status, /stopped: input error/, 'the status does not stay "predicting…"');
+  assert.match(outcome['unreadable, with id'], /^protocol: /);
+  assert.match(outcome['unreadable, no id'], /^protocol: /);
+  assert.equal(outcome.after, 'resolved', 'a normal prediction after the unreadable ones');
+  assert.equal(outcome['load error'], 'load');
+  assert.match(outcome['run after a failed load'], /^load: the model did not load: .*SHA-256/);
+  assert.match(outcome['message after'], /did not load/, 'the load error stays on screen');
+  assert.match(outcome['status after'], /did not load/);
+  assert.equal(outcome.reloaded, 'loaded');
+  assert.equal(outcome['run after reload'], 'resolved');
+  assert.deepEqual(errors.filter((e) => !/Failed to load resource/.test(e)), []);
   await ctx.close();
 });

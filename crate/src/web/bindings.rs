@@ -38,9 +38,15 @@ impl Session {
 
     /// Handles a `predict` or `cancel` message -> the responses.
     pub fn handle(&mut self, message: JsValue) -> Result<js_sys::Array, JsError> {
+        // a message that does not parse is still answered with whatever id it carries, so its caller settles
+        let id = js_sys::Reflect::get(&message, &JsValue::from_str("id"))
+            .ok()
+            .and_then(|v| v.as_f64())
+            .filter(|v| v.fract() == 0.0 && (0.0..=u32::MAX as f64).contains(v))
+            .map(|v| v as u32);
         let r = match serde_wasm_bindgen::from_value::<Request>(message) {
             Ok(req) => self.inner.handle(req),
-            Err(e) => vec![Response::Error { id: None, kind: ErrorKind::Protocol, message: format!("not a message of the egopm protocol: {e}") }],
+            Err(e) => vec![Response::Error { id, kind: ErrorKind::Protocol, message: format!("not a message of the egopm protocol: {e}") }],
         };
         to_js(r)
     }
