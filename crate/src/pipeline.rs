@@ -63,7 +63,7 @@ pub struct Request<'a> {
     pub steps: Option<usize>,
     /// The starting noise's seed (and Stage I's, where it samples).
     pub seed: u64,
-    /// How Stage I chooses narration tokens; a temperature needs Stage I alone.
+    /// How Stage I chooses narration tokens (Stage II draws from the narration chosen).
     pub sampling: Sampling,
     /// Decode every step's predicted clean frame ([`Event::Step`]'s preview).
     pub previews: bool,
@@ -128,9 +128,6 @@ impl Pipeline {
         let actions = req.boxes.clone().map(|[a, b]| [Action { boxes: a, robot_state: None }, Action { boxes: b, robot_state: None }]);
         let stage2 = match &self.stage2 {
             Some(s2) => {
-                if req.sampling != Sampling::Greedy {
-                    return Err(Error::Invalid("a narration temperature applies to Stage I alone; with Stage II the narration is greedy".into()));
-                }
                 let steps = req.steps.unwrap_or(s2.cfg.steps);
                 if !(1..=1000).contains(&steps) {
                     return Err(Error::Invalid(format!("steps must be between 1 and 1000, got {steps}")));

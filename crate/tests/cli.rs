@@ -212,6 +212,30 @@ fn predict_bad_input_fails_with_a_clear_message() {
     std::fs::write(&corrupt, &bytes[..bytes.len() / 2]).unwrap();
     let o = run(&corrupt, &good);
     assert!(!o.status.success() && text(&o).contains("corrupt"), "{}", text(&o));
+    // a file that never ends is refused after a bounded read, not read into memory
+    let o = run(Path::new("/dev/zero"), &good);
+    assert!(!o.status.success() && text(&o).contains("more than 256 MB"), "{}", text(&o));
+    // temperatures outside [0, 10] (NaN, infinity, negative) are refused by name
+    for t in ["NaN", "inf", "-1", "11"] {
+        let o = predict(&[&format!("--temperature={t}")], dir.path());
+        assert!(!o.status.success() && text(&o).contains("--temperature must be a number from 0"), "{t}: {}", text(&o));
+    }
+    // another aspect ratio is stretched, and the note says so
+    let wide = dir.path().join("wide.png");
+    image::RgbImage::from_pixel(720, 477, image::Rgb([90, 90, 90])).save(&wide).unwrap();
+    let o = run_with(&wide, &wide, "open the drawer");
+    assert!(o.status.success() && text(&o).contains("aspect ratio (1.51) is not kept"), "{}", text(&o));
+}
+
+#[test]
+fn predict_samples_the_narration_with_a_temperature_and_still_draws_the_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    let s2 = root().join("crate/tests/fixtures/stage2_tiny.safetensors");
+    let o = predict(&["--stage2", s2.to_str().unwrap(), "--steps", "2", "--temperature", "0.8", "--seed", "4"], dir.path());
+    assert!(o.status.success(), "{}", text(&o));
+    let j: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.path().join("prediction.json")).unwrap()).unwrap();
+    assert_eq!(j["temperature"].as_f64(), Some(0.8f32 as f64));
+    assert!(dir.path().join("t2.png").exists() && dir.path().join("t3.png").exists(), "Stage II was dropped");
 }
 
 #[test]
@@ -258,6 +282,10 @@ fn eval_stage2_writes_table_sheet_and_steering() {
     let t = text(&o);
     assert!(o.status.success(), "{t}");
     assert!(t.contains("copy last frame") && t.contains("tiny (2 steps)") && t.contains("3 windows"), "{t}");
+    // the generative figures: the changed region, four seeds' spread, best-of and mean-of, the forming curve
+    assert!(t.contains("changed region") && t.contains("4 seed(s)") && t.contains("seed spread") && t.contains("forming curve"), "{t}");
+    let row = t.lines().filter(|l| l.starts_with("tiny (2 steps)")).nth(1).unwrap_or_else(|| panic!("no generative row:\n{t}"));
+    assert_eq!(row.split_whitespace().count(), 3 + 5 + 2, "{row}"); // name (3 words), 5 figures, 2 forming steps
     assert!(t.contains("commanded dx,dy") && t.contains("0.10,0.00"), "{t}");
     assert!(image::open(&sheet).unwrap().width() > 6 * 192);
     assert!(image::open(&steer).unwrap().height() > 192);

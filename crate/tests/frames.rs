@@ -20,11 +20,22 @@ fn frames_of_any_size_and_colour_become_rgb_squares() {
     let f = decode_frame(&png(&gray), "g.png", 64).unwrap();
     assert_eq!(&f.rgb[..3], &[77, 77, 77]);
     assert!(f.notes.iter().any(|n| n.contains("grayscale")) && f.notes.iter().any(|n| n.contains("resized from 30x50")));
-    // alpha is composited on black
-    let rgba = image::DynamicImage::ImageRgba8(image::RgbaImage::from_pixel(64, 64, image::Rgba([200, 100, 50, 0])));
-    let f = decode_frame(&png(&rgba), "t.png", 64).unwrap();
-    assert_eq!(&f.rgb[..3], &[0, 0, 0]);
-    assert!(f.notes.iter().any(|n| n.contains("alpha")));
+    // translucent pixels are composited on black, and the note says so; a frame with nothing visible is refused
+    let mut half = image::RgbaImage::from_pixel(64, 64, image::Rgba([200, 100, 50, 0]));
+    half.put_pixel(5, 0, image::Rgba([200, 100, 50, 255]));
+    let f = decode_frame(&png(&image::DynamicImage::ImageRgba8(half)), "t.png", 64).unwrap();
+    assert_eq!((&f.rgb[..3], &f.rgb[15..18]), (&[0u8, 0, 0][..], &[200u8, 100, 50][..]));
+    assert!(f.notes.iter().any(|n| n.contains("composited on black")), "{:?}", f.notes);
+    let clear = image::DynamicImage::ImageRgba8(image::RgbaImage::from_pixel(64, 64, image::Rgba([200, 100, 50, 0])));
+    let e = decode_frame(&png(&clear), "clear.png", 64).unwrap_err().to_string();
+    assert!(e.contains("clear.png") && e.contains("fully transparent"), "{e}");
+    // an opaque RGBA image needs no note
+    let opaque = image::DynamicImage::ImageRgba8(image::RgbaImage::from_pixel(64, 64, image::Rgba([1, 2, 3, 255])));
+    assert!(decode_frame(&png(&opaque), "o.png", 64).unwrap().notes.is_empty());
+    // another aspect ratio is stretched, and the note says so
+    let wide = image::DynamicImage::ImageRgb8(image::RgbImage::from_pixel(720, 477, image::Rgb([9, 9, 9])));
+    let f = decode_frame(&png(&wide), "w.png", 64).unwrap();
+    assert!(f.notes.iter().any(|n| n.contains("720x477") && n.contains("aspect ratio (1.51)")), "{:?}", f.notes);
     let [_, b] = decode_pair((&png(&rgb), "a"), (&png(&gray), "g"), 64).unwrap();
     assert!(b.notes.iter().any(|n| n.contains("differ in size")), "{:?}", b.notes);
 }
@@ -51,6 +62,14 @@ fn not_images_and_corrupt_images_are_clear_errors() {
     let good = png(&image::DynamicImage::ImageRgb8(image::RgbImage::from_pixel(64, 64, image::Rgb([1, 2, 3]))));
     let e = decode_frame(&good[..good.len() - 20], "cut.png", 64).unwrap_err().to_string();
     assert!(e.contains("cut.png") && e.contains("corrupt"), "{e}");
+    // a cut-off JPEG is refused too (its decoder would paint the missing rows grey)
+    let mut jpg = std::io::Cursor::new(Vec::new());
+    let noisy = image::RgbImage::from_fn(64, 64, |x, y| image::Rgb([(x * 4) as u8, (y * 4) as u8, ((x + y) * 2) as u8]));
+    image::DynamicImage::ImageRgb8(noisy).write_to(&mut jpg, image::ImageFormat::Jpeg).unwrap();
+    let jpg = jpg.into_inner();
+    assert!(decode_frame(&jpg, "whole.jpg", 64).is_ok());
+    let e = decode_frame(&jpg[..jpg.len() - 200], "cut.jpg", 64).unwrap_err().to_string();
+    assert!(e.contains("cut.jpg") && e.contains("truncated"), "{e}");
 }
 
 fn crc32(data: &[u8]) -> u32 {

@@ -24,9 +24,10 @@ pub struct Frame {
 }
 
 /// Decodes an image file's bytes to a `size` x `size` RGB frame: grayscale
-/// is expanded to RGB, alpha is dropped (composited on black), and the
+/// is expanded to RGB, translucent pixels are composited on black, and the
 /// image is resized to the square with a triangle (bilinear) filter,
-/// ignoring its aspect ratio (frames of other aspect ratios are stretched).
+/// ignoring its aspect ratio (frames of other aspect ratios are stretched);
+/// each of those is noted. A truncated file is refused.
 pub fn decode_frame(bytes: &[u8], name: &str, size: u32) -> Result<Frame> {
     if bytes.is_empty() {
         return Err(Error::Invalid(format!("{name}: the file is empty")));
@@ -50,26 +51,51 @@ pub fn decode_frame(bytes: &[u8], name: &str, size: u32) -> Result<Frame> {
     if w == 0 || h == 0 {
         return Err(Error::Invalid(format!("{name}: the image has no pixels")));
     }
+    if reader_format(bytes) == Some(image::ImageFormat::Jpeg) && !jpeg_complete(bytes) {
+        // the JPEG decoder paints a cut-off file's missing rows grey without an error
+        return Err(Error::Invalid(format!("{name}: the JPEG is truncated (it has no end-of-image marker); the file is incomplete")));
+    }
     let img = ImageReader::new(Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| Error::Invalid(format!("{name}: cannot read: {e}")))?
         .decode()
         .map_err(|e| Error::Invalid(format!("{name}: corrupt or unsupported image ({e})")))?;
-    Ok(from_image(img, size))
+    from_image(img, size).map_err(|e| match e {
+        Error::Invalid(m) => Error::Invalid(format!("{name}: {m}")),
+        e => e,
+    })
 }
 
-/// A decoded image to a model frame (see [`decode_frame`]).
-pub fn from_image(img: DynamicImage, size: u32) -> Frame {
+fn reader_format(bytes: &[u8]) -> Option<image::ImageFormat> {
+    image::guess_format(bytes).ok()
+}
+
+/// A JPEG ends with its end-of-image marker (FF D9), perhaps followed by padding zeros.
+fn jpeg_complete(bytes: &[u8]) -> bool {
+    let end = bytes.iter().rposition(|&b| b != 0).map_or(0, |i| i + 1);
+    end >= 2 && bytes[end - 2..end] == [0xFF, 0xD9]
+}
+
+/// A decoded image to a model frame (see [`decode_frame`]); an image with
+/// no visible pixel (fully transparent) is refused.
+pub fn from_image(img: DynamicImage, size: u32) -> Result<Frame> {
     let mut notes = Vec::new();
     let (w, h) = (img.width(), img.height());
     let color = img.color();
     if !color.has_color() {
         notes.push("grayscale converted to RGB".to_string());
     }
-    if color.has_alpha() {
-        notes.push("alpha channel dropped".to_string());
+    let translucent = color.has_alpha() && img.to_rgba8().pixels().any(|p| p[3] < 255);
+    if translucent {
+        if img.to_rgba8().pixels().all(|p| p[3] == 0) {
+            return Err(Error::Invalid("the image is fully transparent: there is nothing to see".into()));
+        }
+        notes.push("transparent pixels composited on black".to_string());
     }
-    let rgb = if color.has_alpha() {
+    if w != h {
+        notes.push(format!("stretched to a square: the {w}x{h} frame's aspect ratio ({:.2}) is not kept", w as f64 / h as f64));
+    }
+    let rgb = if translucent {
         // composite on black, so transparent pixels do not keep hidden colours
         let rgba = img.to_rgba8();
         let mut out = image::RgbImage::new(w, h);
@@ -87,7 +113,7 @@ pub fn from_image(img: DynamicImage, size: u32) -> Frame {
     } else {
         rgb
     };
-    Frame { rgb: rgb.into_raw(), size, original: (w, h), notes }
+    Ok(Frame { rgb: rgb.into_raw(), size, original: (w, h), notes })
 }
 
 /// A frame from raw RGBA pixels (a canvas's `ImageData`): the same checks
@@ -118,7 +144,10 @@ pub fn from_rgba(data: Vec<u8>, width: u32, height: u32, name: &str, size: u32) 
     } else {
         DynamicImage::ImageRgba8(rgba)
     };
-    Ok(from_image(img, size))
+    from_image(img, size).map_err(|e| match e {
+        Error::Invalid(m) => Error::Invalid(format!("{name}: {m}")),
+        e => e,
+    })
 }
 
 /// Adds a note to the second frame when the two frames' sizes differ.

@@ -94,7 +94,7 @@ impl TextTokenizer {
     #[cfg(not(target_arch = "wasm32"))]
     pub fn from_file(path: impl AsRef<std::path::Path>) -> Result<Self> {
         let path = path.as_ref();
-        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        let bytes = crate::io::read_capped(path, crate::io::MAX_SMALL_BYTES, "tokenizer")?;
         Self::from_bytes(&bytes).map_err(|e| match e {
             Error::Format { msg, .. } => Error::format(path.display().to_string(), msg),
             e => e,

@@ -431,10 +431,15 @@ fn check_splits(ds: &Dataset, splits: &[String]) -> Result<()> {
     Ok(())
 }
 
+/// A weight (or other model) file, refused past `egopm::io::MAX_WEIGHT_BYTES`.
 fn read(path: &std::path::Path) -> Result<Vec<u8>> {
-    std::fs::read(path).map_err(|e| match e.kind() {
-        std::io::ErrorKind::NotFound => Error::Invalid(format!("{}: no such file", path.display())),
-        _ => Error::Io { path: path.into(), source: e },
+    read_at_most(path, egopm::io::MAX_WEIGHT_BYTES, "weight")
+}
+
+fn read_at_most(path: &std::path::Path, limit: u64, what: &str) -> Result<Vec<u8>> {
+    egopm::io::read_capped(path, limit, what).map_err(|e| match e {
+        Error::Missing { .. } => Error::Invalid(format!("{}: no such file", path.display())),
+        e => e,
     })
 }
 
@@ -478,8 +483,8 @@ fn predict(a: PredictArgs) -> Result<()> {
     let guidance = a.guidance.as_deref().map(parse_guidance).transpose()?;
     let tok = egopm::model::tokenizer::TextTokenizer::from_file(&a.tokenizer)?;
     let model = StageOne::from_bytes(&read(&a.weights)?, &a.weights.display().to_string())?;
-    if !(a.temperature >= 0.0 && a.temperature.is_finite()) {
-        return Err(Error::Invalid(format!("--temperature must be a finite number >= 0, not {}", a.temperature)));
+    if !(a.temperature >= 0.0 && a.temperature <= 10.0) {
+        return Err(Error::Invalid(format!("--temperature must be a number from 0 (greedy) to 10, not {}", a.temperature)));
     }
     let sampling = if a.temperature > 0.0 {
         Sampling::Seeded { seed: a.seed, temperature: a.temperature }
@@ -489,13 +494,13 @@ fn predict(a: PredictArgs) -> Result<()> {
     let stage2: Option<PathBuf> = match a.stage2.as_deref() {
         Some("none") => None,
         Some(p) => Some(PathBuf::from(p)),
-        None => Some(PathBuf::from(SHIPPED_STAGE2)).filter(|p| p.exists() && sampling == Sampling::Greedy),
+        None => Some(PathBuf::from(SHIPPED_STAGE2)).filter(|p| p.exists()),
     };
     let s2 = stage2.as_ref().map(|p| egopm::model::stage2::StageTwo::from_bytes(&read(p)?, &p.display().to_string())).transpose()?;
     let pipeline = egopm::pipeline::Pipeline::new(model, tok, s2)?;
     let load_ms = t_all.elapsed().as_secs_f64() * 1e3;
     let size = pipeline.resolution();
-    let bytes: Vec<Vec<u8>> = a.frames.iter().map(|p| read(p)).collect::<Result<_>>()?;
+    let bytes: Vec<Vec<u8>> = a.frames.iter().map(|p| read_at_most(p, egopm::io::MAX_FRAME_BYTES, "image")).collect::<Result<_>>()?;
     let names: Vec<String> = a.frames.iter().map(|p| p.display().to_string()).collect();
     let frames = egopm::io::frames::decode_pair((&bytes[0], &names[0]), (&bytes[1], &names[1]), size)?;
     for (f, n) in frames.iter().zip(&names) {
