@@ -68,11 +68,28 @@ export class Viewer {
     /** @type {Backend[]} */
     const order = renderer === 'webgpu' || renderer === 'webgl2' || renderer === '2d'
       ? [renderer] : ['webgpu', 'webgl2'];
+    await this.startRenderer(order);
+    return /** @type {Backend} */ (this.backend);
+  }
+
+  /**
+   * Starts the first renderer of `order` that works on a fresh canvas (else
+   * the 2D canvas), then runs the calls that waited and draws.
+   * @param {Backend[]} order
+   */
+  async startRenderer(order) {
     for (const b of order) {
       if (b === '2d') break;
       try {
         this.gpu = await GpuViewer.create(this.canvas, b);
         this.backend = b;
+        if (b === 'webgl2') {
+          const c = this.canvas;
+          c.addEventListener('webglcontextlost', (e) => {
+            e.preventDefault();
+            if (this.canvas === c) this.fallback('webgl2: the context was lost');
+          }, { once: true });
+        }
         break;
       } catch (e) {
         this.failures.push(`${b}: ${/** @type {Error} */ (e).message ?? e}`);
@@ -84,7 +101,28 @@ export class Viewer {
     this.canvas.dataset.renderer = /** @type {string} */ (this.backend);
     for (const f of this.pending.splice(0)) f();
     this.draw();
-    return /** @type {Backend} */ (this.backend);
+    // a WebGPU device is lost asynchronously and silently: look now and then (a draw looks too)
+    this.watchdog ??= setInterval(() => { if (this.gpu?.lost()) this.draw(); }, 500);
+  }
+
+  /**
+   * The renderer in use died (a lost WebGPU device, a lost WebGL context, a
+   * failed draw): record why, rebuild the scene from the log and go on with
+   * the next renderer (WebGPU -> WebGL2 -> 2D) on a fresh canvas.
+   * @param {string} why
+   */
+  async fallback(why) {
+    if (!this.backend || this.backend === '2d') return;
+    this.failures.push(why);
+    const from = this.backend;
+    try { this.gpu?.free(); } catch { /* already unusable */ }
+    this.gpu = null;
+    this.backend = null; // calls wait in `pending` until the next renderer is up
+    this.scene = new ViewerScene(this.size, this.hasFrames);
+    for (const f of this.log) f(this.scene);
+    this.newCanvas();
+    this.fit();
+    await this.startRenderer(from === 'webgpu' ? ['webgl2'] : []);
   }
 
   use2d() {
@@ -186,16 +224,18 @@ export class Viewer {
     if (!this.scene || !this.backend) return;
     this.fit();
     if (this.gpu) {
+      const lost = this.gpu.lost();
+      if (lost) {
+        this.fallback(`${this.backend}: the device was lost (${lost})`);
+        return;
+      }
       try {
         this.gpu.render(this.scene);
         return;
       } catch (e) {
-        this.failures.push(`${this.backend} while drawing: ${/** @type {Error} */ (e).message ?? e}`);
-        // a renderer that failed mid-call may leave the scene object unusable: rebuild it from the log
-        this.gpu = null;
-        this.scene = new ViewerScene(this.size, this.hasFrames);
-        for (const f of this.log) f(this.scene);
-        this.use2d();
+        // a renderer that failed mid-call may leave the scene object unusable: `fallback` rebuilds it from the log
+        this.fallback(`${this.backend} while drawing: ${/** @type {Error} */ (e).message ?? e}`);
+        return;
       }
     }
     const { width, height, data } = this.pixels();

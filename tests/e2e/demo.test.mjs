@@ -45,12 +45,13 @@ after(async () => {
   await server?.close();
 });
 
-/** A page that records every request and page error. */
-async function open(url) {
+/** A page that records every request and page error; `init` runs in it before its scripts. */
+async function open(url, init = undefined) {
   const ctx = await browser.newContext({ viewport: { width: 1000, height: 1100 } });
   const requests = [];
   const errors = [];
   ctx.on('request', (r) => requests.push(r.url()));
+  if (init) await ctx.addInitScript(init);
   const page = await ctx.newPage();
   page.on('pageerror', (e) => errors.push(String(e)));
   page.on('console', (m) => m.type() === 'error' && errors.push(m.text()));
@@ -169,6 +170,19 @@ test('the viewer draws the same pixels with WebGPU, WebGL2 and a 2D canvas (the 
       return [await v.ready, v.failures];
     });
     assert.equal(backend, renderer, `the ${renderer} renderer did not start: ${failures.join('; ')}`);
+    const now = await page.evaluate(() => {
+      const v = /** @type {any} */ (document.querySelector('ego-pm')).viewer;
+      return { backend: v.backend, failures: [...v.failures] };
+    });
+    if (renderer === 'webgpu' && now.backend !== 'webgpu') {
+      // this headless Chromium loses its WebGPU device at once ("Device was destroyed.", with no destroy() call):
+      // the viewer must say so and draw with the next renderer, not stay "drawn with webgpu" over a blank canvas
+      assert.ok(now.failures.some((f) => /webgpu.*lost/.test(f)), JSON.stringify(now));
+      assert.match(await page.locator('ego-pm .timings').textContent(), new RegExp(`drawn with ${now.backend}`));
+      console.log(`# viewer webgpu: the device was lost in this browser (${now.failures.join('; ')}); drew with ${now.backend}`);
+      await ctx.close();
+      continue;
+    }
     assert.match(await page.locator('ego-pm .timings').textContent(), new RegExp(`drawn with ${renderer}`));
     if (renderer === 'webgpu') {
       // A WebGPU canvas reads back empty in this headless Chromium (screenshots and drawImage, even after a raw-JS
@@ -319,5 +333,51 @@ test('the widget never gets stuck: bad options refused by name, unreadable messa
   assert.equal(outcome.reloaded, 'loaded');
   assert.equal(outcome['run after reload'], 'resolved');
   assert.deepEqual(errors.filter((e) => !/Failed to load resource/.test(e)), []);
+  await ctx.close();
+});
+
+test('renderer faults: a WebGPU device lost right after configure and a lost WebGL2 context fall back with the same scene', async () => {
+  // every WebGPU device is destroyed as soon as its canvas is configured
+  const { ctx, page } = await open('/__host.html', () => {
+    if (typeof GPUCanvasContext === 'undefined') return;
+    const configure = GPUCanvasContext.prototype.configure;
+    GPUCanvasContext.prototype.configure = function (cfg) {
+      configure.call(this, cfg);
+      cfg.device.destroy();
+    };
+  });
+  const r = await page.evaluate(async () => {
+    const m = /** @type {any} */ (document.querySelector('ego-pm'));
+    const blob = (f) => fetch(`/assets/examples/${f}`).then((x) => x.blob());
+    const frames = await Promise.all([blob('reach-t0.png'), blob('reach-t1.png')]);
+    const p = await m.predict({ frames, prompt: 'reach for the goal position' });
+    const until = Date.now() + 10000; // the loss is reported asynchronously
+    while (m.viewer.backend === 'webgpu' && Date.now() < until) await new Promise((res) => setTimeout(res, 100));
+    await m.viewer.ready;
+    const out = { hadGpu: 'gpu' in navigator, backend: m.viewer.backend, failures: [...m.viewer.failures], states: p.states.length };
+    // then the WebGL2 context is lost: on to the 2D canvas, the scene kept
+    if (m.viewer.backend === 'webgl2') {
+      const before = m.viewer.pixels();
+      m.viewer.canvas.getContext('webgl2').getExtension('WEBGL_lose_context').loseContext();
+      const until2 = Date.now() + 10000;
+      while (m.viewer.backend !== '2d' && Date.now() < until2) await new Promise((res) => setTimeout(res, 100));
+      const g = m.viewer.canvas.getContext('2d');
+      const shown = g.getImageData(0, 0, m.viewer.canvas.width, m.viewer.canvas.height).data;
+      out.after = { backend: m.viewer.backend, failures: [...m.viewer.failures],
+                    same: shown.length === before.data.length && shown.every((v, i) => v === before.data[i]) };
+    }
+    return out;
+  });
+  assert.equal(r.states, 2);
+  if (r.hadGpu) {
+    assert.notEqual(r.backend, 'webgpu', `still "drawn with webgpu" after the device was lost: ${JSON.stringify(r)}`);
+    assert.ok(r.failures.some((f) => /webgpu.*lost/.test(f)), JSON.stringify(r.failures));
+  }
+  if (r.after) {
+    assert.equal(r.after.backend, '2d', JSON.stringify(r.after));
+    assert.ok(r.after.failures.some((f) => /webgl2.*lost/.test(f)), JSON.stringify(r.after.failures));
+    assert.ok(r.after.same, 'the 2D canvas shows the scene the lost renderer showed');
+  }
+  await page.screenshot({ path: path.join(ART, 'renderer-fallback.png'), fullPage: true });
   await ctx.close();
 });

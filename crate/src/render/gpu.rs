@@ -373,6 +373,8 @@ pub struct SurfaceViewer {
     renderer: Renderer,
     config: wgpu::SurfaceConfiguration,
     backend: &'static str,
+    /// Set by the device's lost callback: why the device was lost.
+    lost: std::sync::Arc<std::sync::Mutex<Option<String>>>,
 }
 
 #[cfg(target_arch = "wasm32")]
@@ -427,12 +429,24 @@ impl SurfaceViewer {
             view_formats: vec![],
             color_space: Default::default(),
         };
+        let lost: std::sync::Arc<std::sync::Mutex<Option<String>>> = Default::default();
+        let slot = lost.clone();
+        device.set_device_lost_callback(move |reason, msg| {
+            if let Ok(mut s) = slot.lock() {
+                *s = Some(format!("{reason:?}: {msg}"));
+            }
+        });
         surface.configure(&device, &config);
-        Ok(Self { _instance: instance, surface, renderer: Renderer::new(device, queue, format), config, backend: name })
+        Ok(Self { _instance: instance, surface, renderer: Renderer::new(device, queue, format), config, backend: name, lost })
     }
 
     pub fn backend(&self) -> &'static str {
         self.backend
+    }
+
+    /// Why the device was lost, once it was (a lost WebGPU device draws nothing and says nothing).
+    pub fn lost(&self) -> Option<String> {
+        self.lost.lock().ok().and_then(|s| s.clone())
     }
 
     /// Draws `scene` with this canvas's device into an offscreen RGBA8
@@ -464,6 +478,9 @@ impl SurfaceViewer {
 
     /// Draws `scene`; the canvas must already be the scene's size.
     pub fn render(&mut self, scene: &Scene) -> Result<()> {
+        if let Some(why) = self.lost() {
+            return Err(Error::Invalid(format!("the {} device was lost ({why})", self.backend)));
+        }
         if (self.config.width, self.config.height) != (scene.width, scene.height) {
             self.config.width = scene.width;
             self.config.height = scene.height;

@@ -114,6 +114,11 @@ impl GpuViewer {
         self.inner.backend().to_string()
     }
 
+    /// Why the device was lost, or undefined while it is not.
+    pub fn lost(&self) -> Option<String> {
+        self.inner.lost()
+    }
+
     /// The scene drawn by this renderer's device into an offscreen texture
     /// and read back: width × height RGBA (for tests: a WebGPU canvas
     /// cannot be read back in headless Chromium).
