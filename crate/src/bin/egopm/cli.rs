@@ -552,7 +552,10 @@ fn predict(a: PredictArgs) -> Result<()> {
     )?
     .scene()?;
     let rgba = match a.render.as_str() {
-        "gpu" => egopm::render::gpu::render_offscreen(&picture)?.0,
+        "gpu" => {
+            runtime_dir();
+            egopm::render::gpu::render_offscreen(&picture)?.0
+        }
         _ => picture.rasterize(),
     };
     let rgb: Vec<u8> = rgba.chunks_exact(4).flat_map(|p| [p[0], p[1], p[2]]).collect();
@@ -791,5 +794,25 @@ fn parse_guidance(s: &str) -> Result<[f64; 2]> {
     match v[..] {
         [a, t] if [a, t].iter().all(|x| x.is_finite() && (0.0..=20.0).contains(x)) => Ok([a, t]),
         _ => Err(bad()),
+    }
+}
+
+/// Gives the GPU loaders (Vulkan, EGL) the runtime directory they look for:
+/// without one they print "XDG_RUNTIME_DIR is invalid or not set" on every
+/// start although the offscreen drawing needs none. A private directory in
+/// the temporary one, made only when the variable names no directory.
+fn runtime_dir() {
+    let ok = std::env::var_os("XDG_RUNTIME_DIR").map(std::path::PathBuf::from).is_some_and(|p| p.is_dir());
+    if ok {
+        return;
+    }
+    let dir = std::env::temp_dir().join(format!("egopm-runtime-{}", std::env::var("USER").unwrap_or_default()));
+    if std::fs::create_dir_all(&dir).is_ok() {
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            let _ = std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o700));
+        }
+        std::env::set_var("XDG_RUNTIME_DIR", &dir);
     }
 }
