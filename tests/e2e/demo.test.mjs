@@ -381,3 +381,47 @@ test('renderer faults: a WebGPU device lost right after configure and a lost Web
   await page.screenshot({ path: path.join(ART, 'renderer-fallback.png'), fullPage: true });
   await ctx.close();
 });
+
+test('the demo and the embed work under a strict Content-Security-Policy (no eval, no inline script, only this origin)', async () => {
+  const csp = "default-src 'self'; script-src 'self' 'wasm-unsafe-eval'; worker-src 'self'; connect-src 'self'; img-src 'self' blob: data:";
+  const strict = await serve(ROOT, {}, { 'content-security-policy': csp });
+  try {
+    for (const url of ['/index.html', '/web/embed.html']) {
+      const ctx = await browser.newContext({ viewport: { width: 1000, height: 1100 } });
+      await ctx.addInitScript(() => {
+        window.__violations = [];
+        document.addEventListener('securitypolicyviolation', (e) => window.__violations.push(`${e.violatedDirective}: ${e.blockedURI}`));
+      });
+      const page = await ctx.newPage();
+      const errors = [];
+      page.on('pageerror', (e) => errors.push(String(e)));
+      await page.goto(strict.origin + url);
+      const r = await page.evaluate(async () => {
+        const m = /** @type {any} */ (document.querySelector('ego-pm'));
+        await new Promise((res, rej) => {
+          if (m.loaded) return res(undefined);
+          m.addEventListener('load', res, { once: true });
+          m.addEventListener('error', (e) => rej(new Error(e.detail.message)), { once: true });
+        });
+        const blob = (f) => fetch(`/assets/examples/${f}`).then((x) => x.blob());
+        const frames = await Promise.all([blob('push-t0.png'), blob('push-t1.png')]);
+        const p = await m.predict({ frames, prompt: 'push the puck to the goal' });
+        const violations = [...window.__violations];
+        // the policy is in force: an inline script is blocked (and reported)
+        const s = document.createElement('script');
+        s.textContent = 'window.__inline = true';
+        document.body.append(s);
+        await new Promise((res) => setTimeout(res, 200));
+        return { states: p.states.length, frames: !!p.frames, violations, enforced: !window.__inline && window.__violations.length > 0 };
+      });
+      assert.ok(r.enforced, `${url}: the policy was not in force`);
+      assert.equal(r.states, 2, url);
+      assert.ok(r.frames, `${url}: no frames drawn`);
+      assert.deepEqual(r.violations, [], `${url}: the policy blocked something`);
+      assert.deepEqual(errors, [], url);
+      await ctx.close();
+    }
+  } finally {
+    await strict.close();
+  }
+});

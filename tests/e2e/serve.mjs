@@ -13,11 +13,13 @@ const TYPES = {
 /**
  * @param {string} root
  * @param {Record<string, string>} [extra] path -> HTML served at it
+ * @param {Record<string, string>} [headers] sent with every response (a Content-Security-Policy)
  * @returns {Promise<{origin: string, close: () => Promise<void>}>}
  */
-export async function serve(root, extra = {}) {
+export async function serve(root, extra = {}, headers = {}) {
   const server = http.createServer(async (req, res) => {
     const url = new URL(req.url ?? '/', 'http://x');
+    for (const [k, v] of Object.entries(headers)) res.setHeader(k, v);
     if (extra[url.pathname] !== undefined) {
       res.writeHead(200, { 'content-type': 'text/html; charset=utf-8' });
       return res.end(extra[url.pathname]);
