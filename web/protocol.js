@@ -90,6 +90,7 @@
  * @property {boolean} prompt_truncated
  * @property {string[]} notes                      what was changed in the input (resizes, ...)
  * @property {Timings} timings_ms
+ * @property {number | null} memory_bytes         the wasm module's linear memory after the prediction
  *
  * @typedef {object} ErrorResponse
  * @property {'error'} type

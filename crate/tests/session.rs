@@ -267,7 +267,7 @@ fn rust_messages() -> BTreeMap<String, BTreeSet<String>> {
         ("response", serde_json::to_value(Response::Load { stage1: info.clone(), stage2: None, resolution: 64, default_steps: 1, ms: 0.0 }).unwrap()),
         ("response", serde_json::to_value(Response::Action { id: 1, frame: 0, boxes: vec![], narration: String::new(), ms: 0.0 }).unwrap()),
         ("response", serde_json::to_value(Response::Step { id: 1, frame: 0, index: 0, total: 1, timestep: 1.0, ms: 0.0, size: 1, rgba: vec![].into() }).unwrap()),
-        ("response", serde_json::to_value(Response::Prediction { id: 1, states: vec![state.clone()], frames: None, size: 64, steps: None, seed: 0, prompt_truncated: false, notes: vec![], timings_ms: Timings::default() }).unwrap()),
+        ("response", serde_json::to_value(Response::Prediction { id: 1, states: vec![state.clone()], frames: None, size: 64, steps: None, seed: 0, prompt_truncated: false, notes: vec![], timings_ms: Timings::default(), memory_bytes: None }).unwrap()),
         ("response", serde_json::to_value(Response::Error { id: None, kind: ErrorKind::Input, message: String::new() }).unwrap()),
         ("response", serde_json::to_value(Response::Cancelled { id: 1 }).unwrap()),
     ];

@@ -425,3 +425,90 @@ test('the demo and the embed work under a strict Content-Security-Policy (no eva
     await strict.close();
   }
 });
+
+/** Resident memory (kB) of this browser's renderer processes (the page and its worker live there). */
+async function rendererRss() {
+  const root = browser.process?.()?.pid;
+  let total = 0;
+  for (const pid of await fs.readdir('/proc').catch(() => [])) {
+    if (!/^\d+$/.test(pid)) continue;
+    const cmd = await fs.readFile(`/proc/${pid}/cmdline`, 'utf8').catch(() => '');
+    if (!cmd.includes('--type=renderer')) continue;
+    if (root) {
+      const st = await fs.readFile(`/proc/${pid}/status`, 'utf8').catch(() => '');
+      let ppid = Number(/PPid:\s+(\d+)/.exec(st)?.[1]);
+      let ours = false;
+      for (let k = 0; k < 5 && ppid > 1; k++) {
+        if (ppid === root) { ours = true; break; }
+        const up = await fs.readFile(`/proc/${ppid}/status`, 'utf8').catch(() => '');
+        ppid = Number(/PPid:\s+(\d+)/.exec(up)?.[1]);
+      }
+      if (!ours) continue;
+    }
+    const st = await fs.readFile(`/proc/${pid}/status`, 'utf8').catch(() => '');
+    total += Number(/VmRSS:\s+(\d+)/.exec(st)?.[1] ?? 0);
+  }
+  return total;
+}
+
+test('soak: 200 predictions keep the JS heap, the wasm memory and the renderer flat; a storm of clicks and bad calls leaves it working', async () => {
+  const { ctx, page, errors } = await open('/__host.html');
+  const cdp = await ctx.newCDPSession(page);
+  await page.evaluate(async () => {
+    const m = /** @type {any} */ (document.querySelector('ego-pm'));
+    const blob = (f) => fetch(`/assets/examples/${f}`).then((x) => x.blob());
+    window.__input = { frames: await Promise.all([blob('push-t0.png'), blob('push-t1.png')]), prompt: 'push the puck to the goal' };
+    window.__m = m;
+  });
+  const marks = [1, 50, 100, 200];
+  const rows = [];
+  let done = 0;
+  for (const k of marks) {
+    const wasm = await page.evaluate(async (n) => {
+      let last = null;
+      for (let i = 0; i < n; i++) last = await window.__m.predict({ ...window.__input, seed: i });
+      return last.memory_bytes;
+    }, k - done);
+    done = k;
+    await cdp.send('HeapProfiler.collectGarbage');
+    const heap = (await cdp.send('Runtime.getHeapUsage')).usedSize;
+    rows.push({ predictions: k, jsHeapMB: heap / 1e6, wasmMB: wasm / 1e6, rendererMB: (await rendererRss()) / 1e3 });
+  }
+  console.log(`# soak ${JSON.stringify(rows)}`);
+  const flat = (key, tol) => {
+    const v = rows.slice(1).map((r) => r[key]); // from the 50th on (the first prediction allocates what the rest reuse)
+    assert.ok(Math.max(...v) <= Math.min(...v) * (1 + tol), `${key} grew: ${JSON.stringify(rows)}`);
+  };
+  flat('jsHeapMB', 0.10);
+  flat('wasmMB', 0.10);
+  flat('rendererMB', 0.10);
+  assert.ok(rows[0].wasmMB > 0, 'the prediction reports the wasm memory');
+  // the storm: Run / Cancel / Try again / Futures clicks and malformed calls, interleaved, without waiting
+  const storm = await page.evaluate(async () => {
+    const m = window.__m;
+    const calls = [];
+    const rnd = (() => { let x = 7; return () => (x = (x * 1103515245 + 12345) % 2147483648) / 2147483648; })();
+    const bad = [{ steps: -3 }, { seed: 'x' }, { boxes: [[]] }, { prompt: '' }, { frames: [] }, { guidance: [99, 1] }, null];
+    for (let i = 0; i < 60; i++) {
+      const r = rnd();
+      if (r < 0.3) calls.push(m.predict(window.__input).then(() => 'ok', (e) => e.kind));
+      else if (r < 0.45) m.cancel();
+      else if (r < 0.6) m.tryAgain();
+      else if (r < 0.7) calls.push(m.futures(2).then(() => 'ok', (e) => e.kind));
+      else calls.push(m.predict(bad[i % bad.length] === null ? null : { ...window.__input, ...bad[i % bad.length] }).then(() => 'ok', (e) => e.kind));
+      if (rnd() < 0.3) await new Promise((res) => setTimeout(res, 5));
+    }
+    const outcomes = await Promise.race([Promise.all(calls), new Promise((res) => setTimeout(() => res('hung'), 60000))]);
+    // whatever the storm left running settles; then a normal prediction works
+    const until = Date.now() + 30000;
+    while (m.running && Date.now() < until) await new Promise((res) => setTimeout(res, 50));
+    const after = await m.predict(window.__input).then((p) => p.states.length, (e) => `${e.kind}: ${e.message}`);
+    return { outcomes, after };
+  });
+  assert.notEqual(storm.outcomes, 'hung', 'a call of the storm never settled');
+  const kinds = new Set(storm.outcomes);
+  assert.ok([...kinds].every((k) => ['ok', 'busy', 'input', 'cancelled'].includes(k)), JSON.stringify([...kinds]));
+  assert.equal(storm.after, 2, `a prediction after the storm: ${storm.after}`);
+  assert.deepEqual(errors.filter((e) => !/Failed to load resource/.test(e)), []);
+  await ctx.close();
+});

@@ -66,7 +66,8 @@ pub enum Response {
     /// predicted clean frame decoded (`size` x `size` RGBA).
     Step { id: u32, frame: usize, index: usize, total: usize, timestep: f64, ms: f64, size: u32, rgba: ByteBuf },
     /// The whole prediction: Stage I's states, Stage II's frames (RGBA; absent
-    /// without a Stage II model), what was changed in the input, and timings.
+    /// without a Stage II model), what was changed in the input, timings and
+    /// the module's memory.
     Prediction {
         id: u32,
         states: Vec<StatePrediction>,
@@ -77,6 +78,9 @@ pub enum Response {
         prompt_truncated: bool,
         notes: Vec<String>,
         timings_ms: Timings,
+        /// The WebAssembly module's linear memory after the prediction, in
+        /// bytes (absent natively): what a long session's memory use is checked by.
+        memory_bytes: Option<u64>,
     },
     Error { id: Option<u32>, kind: ErrorKind, message: String },
     Cancelled { id: u32 },

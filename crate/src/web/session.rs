@@ -183,6 +183,7 @@ impl<C: Fn() -> f64> Session<C> {
                 prompt_truncated: fp.prediction.prompt_truncated,
                 notes,
                 timings_ms: timings,
+                memory_bytes: memory_bytes(),
             };
             return Ok((None, r));
         }
@@ -242,6 +243,7 @@ impl<C: Fn() -> f64> Session<C> {
                             prompt_truncated: fp.prediction.prompt_truncated,
                             notes,
                             timings_ms: timings,
+                            memory_bytes: memory_bytes(),
                         }]
                     }
                     Err(e) => vec![error(Some(id), ErrorKind::Model, e)],
@@ -274,4 +276,16 @@ pub fn manifest(files: &[(&str, &str, &[u8])]) -> serde_json::Value {
         );
     }
     serde_json::json!({"format": "egopm-model", "version": 1, "files": m})
+}
+
+/// The module's linear memory in bytes (wasm; `None` natively).
+fn memory_bytes() -> Option<u64> {
+    #[cfg(target_arch = "wasm32")]
+    {
+        Some(core::arch::wasm32::memory_size(0) as u64 * 65536)
+    }
+    #[cfg(not(target_arch = "wasm32"))]
+    {
+        None
+    }
 }
