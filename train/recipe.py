@@ -76,6 +76,7 @@ class Config:
     smoke: bool
     val_windows: int  # windows of the val split a Stage II evaluation draws
     steps: dict = field(default_factory=dict)  # a stage's steps where the smoke run shortens them
+    ego: Path | None = None  # the ego-hand dataset beside `data` (the 128x128 autoencoder trains on both domains)
 
 
 def steps(cfg: Config, n: int) -> int:
@@ -161,6 +162,20 @@ def plan(cfg: Config, R: Path) -> list[Stage]:
     add("teacher", "the shipped Stage II teacher: the x0 teacher with VAE run 4's decoder (assets/stage2.safetensors)",
         ["train.distill", "assemble", "--out", f("stage2-x0", ""), "--decoder", vae["vae-gan2"], "--export", teacher],
         [teacher], trainer=False, val=stage2_val(stage1, teacher))
+    # the generative Stage II (issue 21): the 128x128 autoencoder on both domains, the rectified-flow teacher
+    hd = f("vae-hd", "vae.safetensors")
+    parts = [str(cfg.data), *([str(cfg.ego)] if cfg.ego else [])]
+    add("vae-hd", "the 128x128 autoencoder (8x down: 16x16x8 latents) on both domains, trained on 64x64 crops",
+        ["train.model.stage2.vae_train", "--config", "hd-smoke" if cfg.smoke else "hd", "--data", *parts,
+         *([] if cfg.smoke else ["--max-frames", "30000", "--crop", "64"]), "--grad", "1.0", "--lr", "1e-3",
+         "--batch", b(24), "--steps", s(2000), *split, *ev, "--out", f("vae-hd", ""), "--export", hd], [hd],
+        steps=2000, minutes=None, val=("file", f("vae-hd", "eval.json")))
+    flow = f("teacher-flow", "stage2.safetensors")
+    add("teacher-flow", "the generative Stage II teacher: rectified flow on the 128x128 latents, classifier-free "
+        "guidance (text and action dropped 10% each), from the x0 teacher's conditioner and UNet",
+        [*s2, *maps, "--vae", hd, "--prediction", "flow", "--drop-text", "0.1", "--drop-action", "0.1",
+         "--init", teacher, "--lr", "3e-4", "--steps", s(3000), "--batch", b(32), "--out", f("teacher-flow", ""),
+         "--export", flow], [flow], steps=3000, val=("file", f("teacher-flow", "eval.json")))
     d = ["--stage1", stage1, *D, *split, *tok]
     add("student-stage1", "Stage I student: 2 of the 4 layers (what the small UNet is distilled with)",
         ["train.distill", "stage1", *d, "--steps", s(3000), "--batch", b(24), "--out", f("student-stage1", "")],
@@ -253,7 +268,9 @@ def config(name: str, data: Path | None) -> Config:
     if name == "smoke":
         return Config("smoke", data or ROOT / "assets/episodes", "test", "test", "test", True, 4,
                       {"all": 2, "batch": 4})
-    return Config("full", data or default_data(), "train", "val", "test", False, 256)
+    ego = os.environ.get("EGOPM_EGOHAND")  # docs/DATA.md: bash scripts/generate-egohand.sh
+    ego = Path(ego) if ego else Path.home() / ".cache/egopm/data-egohand"
+    return Config("full", data or default_data(), "train", "val", "test", False, 256, ego=ego)
 
 
 class Recipe:

@@ -30,7 +30,7 @@ pub const GN_EPS: f64 = 1e-5;
 #[derive(Clone)]
 pub struct Vars {
     vb: VarBuilder<'static>,
-    q8: Arc<HashMap<String, Vec<u8>>>,
+    q8: Arc<HashMap<String, Arc<Vec<u8>>>>,
 }
 
 impl From<VarBuilder<'static>> for Vars {
@@ -42,7 +42,7 @@ impl From<VarBuilder<'static>> for Vars {
 impl Vars {
     /// `q8`: tensor name -> its Q8_0 blocks.
     pub fn new(vb: VarBuilder<'static>, q8: HashMap<String, Vec<u8>>) -> Self {
-        Vars { vb, q8: Arc::new(q8) }
+        Vars { vb, q8: Arc::new(q8.into_iter().map(|(k, v)| (k, Arc::new(v))).collect()) }
     }
 
     /// The weights under `name` (`{prefix}.{name}`).
@@ -60,11 +60,13 @@ impl Vars {
         self.vb.clone()
     }
 
-    /// The Q8_0 blocks of tensor `name` under this prefix, where the file stores it so.
-    pub fn q8_blocks(&self, name: &str) -> Option<&[u8]> {
+    /// The Q8_0 blocks of tensor `name` under this prefix, where the file
+    /// stores it so (shared, not copied: a layer that keeps them holds the
+    /// file's one copy).
+    pub fn q8_blocks(&self, name: &str) -> Option<Arc<Vec<u8>>> {
         let prefix = self.vb.prefix();
         let full = if prefix.is_empty() { name.to_string() } else { format!("{prefix}.{name}") };
-        self.q8.get(&full).map(|v| v.as_slice())
+        self.q8.get(&full).cloned()
     }
 }
 
@@ -94,6 +96,11 @@ pub struct Dense {
 impl Dense {
     /// `weight` (d_out, d_in), `bias` (d_out); `q8_blocks`: W's Q8_0 blocks.
     pub fn new(weight: &Tensor, bias: Option<&Tensor>, q8_blocks: Option<&[u8]>) -> Result<Self> {
+        Dense::shared(weight, bias, q8_blocks.map(|q| Arc::new(q.to_vec())))
+    }
+
+    /// [`Dense::new`] with the blocks shared (a weight file's, through [`Vars::q8_blocks`]).
+    pub fn shared(weight: &Tensor, bias: Option<&Tensor>, q8_blocks: Option<Arc<Vec<u8>>>) -> Result<Self> {
         let (d_out, d_in) = weight.dims2()?;
         let w = f32s(weight)?;
         let b = bias.map(f32s).transpose()?;
@@ -103,14 +110,14 @@ impl Dense {
         Ok(Dense {
             w: Packed::new(d_in, d_out, |kk, j| w[j * d_in + kk]),
             b,
-            blocks: q8_blocks.filter(|_| QPanels::supported()).map(|q| Arc::new(q.to_vec())),
+            blocks: q8_blocks.filter(|_| QPanels::supported()),
             q: Arc::default(),
         })
     }
 
     /// `weight` and `bias` under `vb`.
     pub fn load(d_in: usize, d_out: usize, vb: &Vars) -> Result<Self> {
-        Dense::new(&vb.get((d_out, d_in), "weight")?, Some(&vb.get(d_out, "bias")?), vb.q8_blocks("weight"))
+        Dense::shared(&vb.get((d_out, d_in), "weight")?, Some(&vb.get(d_out, "bias")?), vb.q8_blocks("weight"))
     }
 
     /// The int8 panels (`None`: W is not stored as Q8_0 in whole rows of

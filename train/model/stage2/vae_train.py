@@ -59,7 +59,8 @@ RUN_PRESETS = {
     "smoke": (VaeConfig(enc_channels=[8, 12, 12], dec_channels=[12, 8, 8]), 30, 8),
     "hd": (VaeConfig(image_size=128, latent_channels=8, enc_channels=[16, 32, 64, 64],
                      dec_channels=[64, 64, 32, 0]), 3000, 32),
-    "hd-smoke": (VaeConfig(image_size=128, latent_channels=8, enc_channels=[4, 8, 8, 8],
+    # the hd autoencoder's shape (three downsamplings, 8 latent channels) at 64x64, for the committed subset
+    "hd-smoke": (VaeConfig(image_size=64, latent_channels=8, enc_channels=[4, 8, 8, 8],
                            dec_channels=[8, 8, 4, 0]), 30, 8),
 }
 

@@ -31,7 +31,7 @@ impl TokenDecoder {
             candle_core::bail!("the blocks do not have the LM head's width {width}");
         }
         let head = vb.pp("lm_head");
-        let lm_head = Dense::new(&head.get((vocab, width), "weight")?, None, head.q8_blocks("weight"))?;
+        let lm_head = Dense::shared(&head.get((vocab, width), "weight")?, None, head.q8_blocks("weight"))?;
         Ok(TokenDecoder { blocks, ln_final: Norm::load(width, &vb.pp("ln_final"))?, lm_head, width })
     }
 
