@@ -1,12 +1,13 @@
 """A distilled Stage II with the distilled decoder in place of the
 teacher's (the encoder, and so the latent space, is the same).
 
-    python -m train.distill assemble --out RUN [--to N] [--decoder F] [--export F]
+    python -m train.distill assemble --out RUN [--to N] [--decoder F] [--guidance A,T] [--export F]
 
 RUN's `stage2.safetensors` with the VAE file --decoder (default: the
 decoder part's run) into --export (default RUN/student-stage2.safetensors);
 --to N with --out sets its default steps (an x0 teacher's UNet runs as a
-1-step student unchanged).
+1-step student unchanged); --guidance writes the classifier-free guidance
+scales (action, text) chosen on the val split as the file's defaults.
 """
 
 from __future__ import annotations
@@ -27,13 +28,22 @@ def add_args(p) -> None:
     p.add_argument("--unet", default="teacher", choices=["small", "teacher"], help="without --out: which student's run")
     p.add_argument("--decoder", type=Path, default=None, help="the distilled VAE (default: the decoder part's run)")
     p.add_argument("--export", type=Path, default=None)
+    p.add_argument("--guidance", default=None, help="ACTION,TEXT: the guidance scales written as the file's defaults")
 
 
 def run(a) -> int:
     d = a.out or runs_dir(stage2_run(a.to, a.unet), False)
     decoder = a.decoder or runs_dir("decoder", False) / "vae.safetensors"
+    guidance = None
+    if a.guidance is not None:
+        try:
+            guidance = [float(x) for x in a.guidance.split(",")]
+        except ValueError:
+            guidance = []
+        if len(guidance) != 2 or not all(0 <= g <= 20 for g in guidance):
+            raise SystemExit(f"--guidance {a.guidance!r}: give ACTION,TEXT scales between 0 and 20")
     return assemble(d / "stage2.safetensors", decoder, a.export or d / "student-stage2.safetensors",
-                    a.to if a.out and a.to else None)
+                    a.to if a.out and a.to else None, guidance)
 
 
 def same_weights(a: torch.Tensor, b: torch.Tensor) -> bool:
@@ -46,7 +56,7 @@ def same_weights(a: torch.Tensor, b: torch.Tensor) -> bool:
 
 
 
-def assemble(stage2: Path, decoder: Path, export: Path, steps: int | None = None) -> int:
+def assemble(stage2: Path, decoder: Path, export: Path, steps: int | None = None, guidance=None) -> int:
     """A distilled Stage II with the distilled decoder in place of the
     teacher's (the encoder, and so the latent space, is the same); `steps`
     sets its default step count (an x0 teacher's UNet runs as a 1-step
@@ -54,6 +64,8 @@ def assemble(stage2: Path, decoder: Path, export: Path, steps: int | None = None
     t2, cfg = load_weights(stage2, "stage2")
     if steps:
         cfg = {**cfg, "steps": steps}
+    if guidance:
+        cfg = {**cfg, "guidance_action": guidance[0], "guidance_text": guidance[1]}
     v, vcfg = load_weights(decoder, "vae")
     enc = {k: x for k, x in v.items() if k.startswith("encoder.")}
     if any(not same_weights(x, t2[f"vae.{k}"]) for k, x in enc.items()) or len(enc) != sum(

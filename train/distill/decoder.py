@@ -40,7 +40,8 @@ DECODER = [64, 32, 0]  # 0: no full-resolution stage, a pixel-shuffle output (tr
 
 def add_args(p) -> None:
     add_common_args(p)
-    p.add_argument("--dec-channels", type=int, nargs=3, default=DECODER)
+    p.add_argument("--dec-channels", type=int, nargs="+", default=DECODER,
+                   help="the decoder's widths from the latents up, one per resolution as the teacher's VAE has them")
     p.add_argument("--predicted", type=float, default=0.0,
                    help="the share of each batch that is the (x0) teacher's predicted frames, against the true next "
                         "frame (instead of perturbed latents; --trajectories windows)")
