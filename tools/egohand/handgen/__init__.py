@@ -8,8 +8,14 @@ the right wrist position and grasp state, the phase and a narration, and
 writes the same safetensors shards and manifest as tools/metaworld.
 """
 
-#: Version of the on-disk format (manifest and shards): the same as tools/metaworld's.
-FORMAT_VERSION = 1
+import sys
+from pathlib import Path
+
+# the generators' shared code (tools/episodes: the shard format, the command-line driver)
+if str(Path(__file__).resolve().parents[2]) not in sys.path:
+    sys.path.append(str(Path(__file__).resolve().parents[2]))
+
+from episodes.shards import FORMAT_VERSION  # noqa: E402  (the same as tools/metaworld's)
 
 #: Version of this generator. Episodes with the same seed and the same
 #: generator version are byte-identical.

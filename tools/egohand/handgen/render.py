@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+from episodes.shards import downsample  # noqa: F401  (the 64x64 frames: 2x2 means of the 128x128 render)
 
 CAMERA = "head"
 RENDER_SIZE = 128  # rendered resolution; the 64x64 frames are its 2x2 means
@@ -39,13 +40,6 @@ def configure_model(model: mujoco.MjModel) -> None:
     model.vis.quality.offsamples = OFFSAMPLES
     model.vis.quality.shadowsize = SHADOW_SIZE
     model.site_rgba[:, 3] = 0.0
-
-
-def downsample(img128: np.ndarray) -> np.ndarray:
-    """(128, 128, 3) uint8 -> (64, 64, 3) uint8 by 2x2 means, rounded half up."""
-    h, w, c = img128.shape
-    s = img128.astype(np.uint16).reshape(h // 2, 2, w // 2, 2, c).sum(axis=(1, 3))
-    return ((s + 2) // 4).astype(np.uint8)
 
 
 _CORNERS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)

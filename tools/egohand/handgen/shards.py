@@ -26,93 +26,18 @@ the seed was used).
 
 from __future__ import annotations
 
-import json
-import os
-import struct
-from pathlib import Path
+from episodes.shards import RESOLUTIONS, episode_id, episode_meta, frame_starts, read_header, write_atomic  # noqa: F401
+from episodes.shards import shard_bytes as _shard_bytes
 
-import numpy as np
-from safetensors.numpy import save
-
-from . import FORMAT_VERSION, GENERATOR_VERSION
+from . import GENERATOR_VERSION
 from .episode import MAX_BOXES, Episode
 
 DOMAIN = "ego-hand"
-RESOLUTIONS = (64, 128)
-
-
-def episode_id(split: str, task: str, seed: int) -> str:
-    return f"{split}/{task}/{seed}"
 
 
 def shard_bytes(split: str, task: str, episodes: list[Episode], resolutions=RESOLUTIONS) -> bytes:
     """Serialize episodes (all of `task`) into one shard's bytes."""
-    if not episodes:
-        raise ValueError("a shard needs at least one episode")
-    metas, start = [], 0
-    for ep in episodes:
-        if ep.task != task:
-            raise ValueError(f"episode of {ep.task!r} in a {task!r} shard")
-        metas.append(
-            {
-                "id": episode_id(split, task, ep.seed),
-                "domain": DOMAIN,
-                "task": task,
-                "seed": ep.seed,
-                "instruction_index": ep.instruction_index,
-                "instruction": ep.instruction,
-                "success": ep.success,
-                "first_success_step": ep.first_success_step,
-                "env_steps": ep.env_steps,
-                "frame_start": start,
-                "n_frames": ep.n_frames,
-                "narrations": ep.narrations,
-                "hands": list(ep.hands),
-                "words": ep.words,
-                "attempt": ep.attempt,
-            }
-        )
-        start += ep.n_frames
-
-    def cat(name: str) -> np.ndarray:
-        return np.ascontiguousarray(np.concatenate([getattr(e, name) for e in episodes]))
-
-    tensors = {
-        "boxes": cat("boxes"),
-        "box_count": cat("box_count"),
-        "ee_xyz": cat("ee_xyz"),
-        "gripper": cat("gripper"),
-        "action": cat("action"),
-        "phase": cat("phase"),
-        "env_step": cat("env_step"),
-    }
-    for r in resolutions:
-        tensors[f"rgb_{r}"] = cat(f"rgb_{r}")
-    assert tensors["boxes"].shape[1:] == (MAX_BOXES, 4)
-    meta = {
-        "format_version": FORMAT_VERSION,
-        "generator_version": GENERATOR_VERSION,
-        "split": split,
-        "task": task,
-        "episodes": metas,
-    }
-    return save(tensors, metadata={"egopm": json.dumps(meta, separators=(",", ":"))})
-
-
-def write_atomic(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-
-
-def read_header(path: Path) -> tuple[dict, dict]:
-    """(tensor table, egopm metadata) from a shard's header, without reading tensors."""
-    with open(path, "rb") as f:
-        raw = f.read(8)
-        if len(raw) != 8:
-            raise ValueError(f"{path}: too short for a safetensors header")
-        (n,) = struct.unpack("<Q", raw)
-        header = json.loads(f.read(n))
-    meta = json.loads(header.pop("__metadata__")["egopm"])
-    return header, meta
+    metas = [{**episode_meta(split, task, DOMAIN, ep, ep.instruction, start),
+              "hands": list(ep.hands), "words": ep.words, "attempt": ep.attempt}
+             for ep, start in zip(episodes, frame_starts(episodes))]
+    return _shard_bytes(split, task, episodes, metas, GENERATOR_VERSION, MAX_BOXES, resolutions)

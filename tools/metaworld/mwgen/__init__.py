@@ -6,9 +6,14 @@ action, the expert's phase and a narration, and writes safetensors shards plus
 a JSON manifest that the Rust `egopm::data` module reads.
 """
 
-#: Version of the on-disk format (manifest and shards). The Rust loader refuses
-#: any other value. Bump it whenever a tensor, a key or a meaning changes.
-FORMAT_VERSION = 1
+import sys
+from pathlib import Path
+
+# the generators' shared code (tools/episodes: the shard format, the command-line driver)
+if str(Path(__file__).resolve().parents[2]) not in sys.path:
+    sys.path.append(str(Path(__file__).resolve().parents[2]))
+
+from episodes.shards import FORMAT_VERSION  # noqa: E402  (the Rust loader refuses any other)
 
 #: Version of this generator. Episodes with the same seed and the same
 #: generator version are byte-identical.

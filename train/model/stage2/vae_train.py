@@ -25,7 +25,7 @@ $EGOPM_CACHE/runs/vae-<config>). At the end the latent scaling factor
 and reconstruction PSNR/SSIM on the --eval-split frames are printed and
 saved as eval.json.
 
-`--config hd` is the 128x128 autoencoder (8x downsampling: 16x16 x 8
+`--config hd` is the 128x128 autoencoder (8x downsampling: 16x16 x 16
 latents, so the UNet costs what it costs at 64x64 with 4x). Being fully
 convolutional, it trains on `--crop` x `--crop` crops of the frames (on the
 latent grid), which costs what a 64x64 frame costs; it is evaluated on
@@ -57,7 +57,8 @@ RUN_PRESETS = {
     # name: (config, steps, batch)
     "base": (VaeConfig(), 6000, 32),
     "smoke": (VaeConfig(enc_channels=[8, 12, 12], dec_channels=[12, 8, 8]), 30, 8),
-    "hd": (VaeConfig(image_size=128, latent_channels=8, enc_channels=[16, 32, 64, 64],
+    # 16 latent channels: with 8 (a 24x compression) the val reconstruction stopped at 25.8 dB after 2,000 steps
+    "hd": (VaeConfig(image_size=128, latent_channels=16, enc_channels=[16, 32, 64, 64],
                      dec_channels=[64, 64, 32, 0]), 3000, 32),
     # the hd autoencoder's shape (three downsamplings, 8 latent channels) at 64x64, for the committed subset
     "hd-smoke": (VaeConfig(image_size=64, latent_channels=8, enc_channels=[4, 8, 8, 8],
