@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import os
 import struct
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -102,3 +103,27 @@ def downsample(img128: np.ndarray) -> np.ndarray:
     h, w, c = img128.shape
     s = img128.astype(np.uint16).reshape(h // 2, 2, w // 2, 2, c).sum(axis=(1, 3))
     return ((s + 2) // 4).astype(np.uint8)
+
+
+RENDER_SIZE = 128  # rendered resolution; the 64x64 frames are its 2x2 means
+SHADOW_SIZE = 1024
+OFFSAMPLES = 0  # no multisample anti-aliasing (several times faster)
+
+
+def render_settings(camera: str, rotate_180: bool, **extra) -> dict:
+    """The render settings a manifest records (every generator renders so)."""
+    return {"camera": camera, "rotate_180": rotate_180, "render_size": RENDER_SIZE,
+            "downsample": "2x2 mean of the 128x128 render, rounded half up", "offsamples": OFFSAMPLES,
+            "shadowsize": SHADOW_SIZE, "shadows": True, "sites_hidden": True, **extra}
+
+
+@dataclass
+class EpisodeConfig:
+    """How an episode is run and what of it is stored."""
+
+    #: A frame is stored every `frame_skip` environment steps (step 0 included).
+    frame_skip: int = 4
+    #: Stored frames kept after the first successful step.
+    post_success_frames: int = 3
+    #: Environment steps before an unsuccessful episode is cut.
+    max_env_steps: int = 500

@@ -19,6 +19,7 @@ import zlib
 from dataclasses import dataclass
 
 import numpy as np
+from episodes.shards import EpisodeConfig  # noqa: F401  (how an episode is run and stored)
 
 from .hand import pose_vector
 from .motion import PlanError
@@ -35,15 +36,6 @@ ACTION_SCALE = 0.01  # m per environment step for an action of 1 (as Meta-World'
 
 class EpisodeError(RuntimeError):
     pass
-
-
-@dataclass
-class EpisodeConfig:
-    """How an episode is run and what of it is stored."""
-
-    frame_skip: int = 4
-    post_success_frames: int = 3
-    max_env_steps: int = 500
 
 
 @dataclass

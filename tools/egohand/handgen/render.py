@@ -12,28 +12,18 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
-from episodes.shards import downsample  # noqa: F401  (the 64x64 frames: 2x2 means of the 128x128 render)
+from episodes.shards import OFFSAMPLES, RENDER_SIZE, SHADOW_SIZE, downsample  # noqa: F401  (downsample: the 64x64 frames)
+from episodes.shards import render_settings as shared_render_settings
 
 CAMERA = "head"
-RENDER_SIZE = 128  # rendered resolution; the 64x64 frames are its 2x2 means
 SMALL_SIZE = 64
-SHADOW_SIZE = 1024
-OFFSAMPLES = 0  # no multisample anti-aliasing
 
 
 def render_settings() -> dict:
     """The settings recorded in the manifest."""
-    return {
-        "camera": CAMERA,
-        "rotate_180": False,
-        "render_size": RENDER_SIZE,
-        "downsample": "2x2 mean of the 128x128 render, rounded half up",
-        "offsamples": OFFSAMPLES,
-        "shadowsize": SHADOW_SIZE,
-        "shadows": True,
-        "sites_hidden": True,
-        "head_motion": "per-episode head pose; slow pan, tilt, bob and sway; gaze follows the hand's goal",
-    }
+    return shared_render_settings(
+        CAMERA, rotate_180=False,
+        head_motion="per-episode head pose; slow pan, tilt, bob and sway; gaze follows the hand's goal")
 
 
 def configure_model(model: mujoco.MjModel) -> None:

@@ -9,22 +9,12 @@ import mujoco
 import numpy as np
 from metaworld.policies import ENV_POLICY_MAP
 
+from episodes.shards import EpisodeConfig  # noqa: F401  (how an episode is run and stored)
+
 from .render import Camera, FrameRenderer, downsample, gripper_box, gripper_geoms
 from .tasks import PHASE_INDEX, PHASES, TaskSpec
 
 MAX_BOXES = 2  # room for two hands (the egocentric domain); robot frames use one
-
-
-@dataclass
-class EpisodeConfig:
-    """How an episode is run and what of it is stored."""
-
-    #: A frame is stored every `frame_skip` environment steps (step 0 included).
-    frame_skip: int = 4
-    #: Stored frames kept after the first successful step.
-    post_success_frames: int = 3
-    #: Environment steps before an unsuccessful episode is cut (Meta-World's 500).
-    max_env_steps: int = 500
 
 
 @dataclass
