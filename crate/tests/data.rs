@@ -370,3 +370,31 @@ fn windows_match_the_python_mirror() {
         assert_eq!(ours, theirs, "{key}");
     }
 }
+
+/// The committed ego-hand subset (`assets/episodes-egohand`, one test episode
+/// a task written by `tools/egohand/generate.py`): the same format, read by
+/// the same code, with its domain, its head camera and the drawer-place
+/// task's two hands (its episodes' extra keys, `hands`, `words`, `attempt`,
+/// are the generator's: the Rust reader ignores them).
+#[test]
+fn the_ego_hand_subset_reads_as_the_same_format() {
+    let ds = Dataset::open(Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/episodes-egohand")).unwrap();
+    let m = &ds.manifest;
+    assert_eq!((m.domain.as_str(), m.render.camera.as_str(), m.tasks.len()), ("ego-hand", "head", 8));
+    let mut two_hands = 0;
+    for i in 0..m.shards.len() {
+        let s = ds.load_shard(i).unwrap();
+        for ep in &s.episodes {
+            assert_eq!(ep.domain, "ego-hand");
+            for f in ep.frame_start..ep.frame_start + ep.n_frames {
+                let boxes = s.frame_boxes(f);
+                assert!(!boxes.is_empty() && boxes.iter().all(|b| b[0] < b[2] && b[1] < b[3]), "{boxes:?}");
+                two_hands += (boxes.len() == 2) as usize;
+            }
+        }
+    }
+    assert!(two_hands > 0, "the two-handed task shows both hands");
+    let spec = WindowSpec::default();
+    let n: usize = (0..m.shards.len()).map(|i| spec.windows_of(&ds.load_shard(i).unwrap().episodes, i, m.episode.frame_skip).unwrap().len()).sum();
+    assert_eq!(n, 254, "egopm data stats counts 254 windows");
+}

@@ -69,15 +69,25 @@ def test_resume_and_refusal(generated):
 
 
 def test_bytes_repeat_in_another_process(generated, tmp_path):
-    """The same seeds in another process give the same bytes (and the committed subset's, if there)."""
+    """The same seeds in another process give the same bytes."""
     out, _ = generated
     other = tmp_path / "again"
     r = run("--out", str(other), *ARGS[:-2], "--workers", "1")
     assert r.returncode == 0, r.stderr
     for name in ("reach-touch-000.safetensors", "push-000.safetensors"):
         assert (out / "test" / name).read_bytes() == (other / "test" / name).read_bytes(), name
-        if (SUBSET / "test" / name).exists():
-            assert (out / "test" / name).read_bytes() == (SUBSET / "test" / name).read_bytes(), name
+
+
+def test_the_committed_subset_is_regenerated_byte_for_byte(tmp_path):
+    """assets/episodes-egohand (one test episode a task, 64x64: the tests' and the gallery's) comes from
+    `bash scripts/generate-egohand.sh --out assets/episodes-egohand --splits test --test 1 --resolutions 64
+    --episodes-per-shard 1`; two of its tasks, regenerated, give its bytes."""
+    out = tmp_path / "subset"
+    r = run("--out", str(out), "--splits", "test", "--test", "1", "--resolutions", "64", "--episodes-per-shard", "1",
+            "--tasks", "reach-touch,drawer-close", "--workers", "1")
+    assert r.returncode == 0, r.stderr
+    for name in ("reach-touch-000.safetensors", "drawer-close-000.safetensors"):
+        assert (out / "test" / name).read_bytes() == (SUBSET / "test" / name).read_bytes(), name
 
 
 def test_bad_arguments_are_refused():
