@@ -724,7 +724,8 @@ pub fn steering(
     let windows = full_windows(ds, split, spec, n)?;
     let mut sums = vec![([0f64; 2], 0usize); shifts.len()];
     let (mut loc_err, mut used) = (0.0, 0usize);
-    let (factor, ps) = (4u32, size as u32 * 4);
+    let factor = (256 / size as u32).max(1);
+    let ps = size as u32 * factor;
     let cols = 1 + shifts.len() as u32;
     let rows = sheet_rows.min(windows.len()) as u32;
     let mut sheet = image::RgbImage::from_pixel(cols * (ps + 4), rows * (ps + 4) + 14, crate::render::draw::BLACK);
@@ -808,7 +809,8 @@ pub fn stage2_sheet(
     use crate::model::stage1::first_box;
     let size = s2.cfg.vae.image_size;
     let windows = full_windows(ds, split, spec, n)?;
-    let (factor, ps) = (3u32, size as u32 * 3);
+    let factor = (192 / size as u32).max(1); // panels of about 192 px, whatever the frame size
+    let ps = size as u32 * factor;
     let heads = ["t=0", "t=1", "true t=2", "true t=3", "drawn t=2", "drawn t=3"];
     let mut sheet = image::RgbImage::from_pixel(6 * (ps + 4) + 170, windows.len() as u32 * (ps + 4) + 14, BLACK);
     for (k, h) in heads.iter().enumerate() {
