@@ -8,11 +8,11 @@ from train.diffusion.scheduler import Scheduler, SchedulerConfig
 
 def test_fixture_is_current(tmp_path):
     parity.scheduler_fixture(tmp_path)
-    ours = load_file(str(tmp_path / "scheduler_io.safetensors"))
-    shipped = load_file(str(parity.FIXTURES / "scheduler_io.safetensors"))
-    assert ours.keys() == shipped.keys()
-    for k in ours:
-        assert torch.allclose(ours[k], shipped[k], atol=1e-5), f"{k}: rerun python -m train.parity"
+    for f in ["scheduler_io.safetensors", "scheduler_flow_io.safetensors"]:
+        ours, shipped = load_file(str(tmp_path / f)), load_file(str(parity.FIXTURES / f))
+        assert ours.keys() == shipped.keys()
+        for k in ours:
+            assert torch.allclose(ours[k], shipped[k], atol=1e-5), f"{f} {k}: rerun python -m train.parity"
 
 
 @pytest.mark.parametrize("pred", ["epsilon", "v"])

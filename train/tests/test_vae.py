@@ -8,7 +8,8 @@ from train.model.stage2.vae import Vae, VaeConfig
 def test_fixture_is_current(tmp_path):
     parity.vae_fixture(tmp_path)
     for f in ["vae_tiny_io.safetensors", "vae_tiny.safetensors", "vae_tiny_shuffle.safetensors",
-              "vae_tiny_shuffle_io.safetensors", "vae_tiny_composite.safetensors", "vae_tiny_composite_io.safetensors"]:
+              "vae_tiny_shuffle_io.safetensors", "vae_tiny_composite.safetensors", "vae_tiny_composite_io.safetensors",
+              "vae_tiny_deep.safetensors", "vae_tiny_deep_io.safetensors"]:
         ours, shipped = load_file(str(tmp_path / f)), load_file(str(parity.FIXTURES / f))
         assert ours.keys() == shipped.keys() and all(torch.allclose(ours[k], shipped[k], atol=1e-5) for k in ours), \
             f"{f}: rerun python -m train.parity"

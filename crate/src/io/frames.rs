@@ -51,7 +51,7 @@ pub fn decode_frame(bytes: &[u8], name: &str, size: u32) -> Result<Frame> {
     if w == 0 || h == 0 {
         return Err(Error::Invalid(format!("{name}: the image has no pixels")));
     }
-    if reader_format(bytes) == Some(image::ImageFormat::Jpeg) && !jpeg_complete(bytes) {
+    if image::guess_format(bytes).ok() == Some(image::ImageFormat::Jpeg) && !jpeg_complete(bytes) {
         // the JPEG decoder paints a cut-off file's missing rows grey without an error
         return Err(Error::Invalid(format!("{name}: the JPEG is truncated (it has no end-of-image marker); the file is incomplete")));
     }
@@ -64,10 +64,6 @@ pub fn decode_frame(bytes: &[u8], name: &str, size: u32) -> Result<Frame> {
         Error::Invalid(m) => Error::Invalid(format!("{name}: {m}")),
         e => e,
     })
-}
-
-fn reader_format(bytes: &[u8]) -> Option<image::ImageFormat> {
-    image::guess_format(bytes).ok()
 }
 
 /// A JPEG ends with its end-of-image marker (FF D9), perhaps followed by padding zeros.
@@ -85,9 +81,11 @@ pub fn from_image(img: DynamicImage, size: u32) -> Result<Frame> {
     if !color.has_color() {
         notes.push("grayscale converted to RGB".to_string());
     }
-    let translucent = color.has_alpha() && img.to_rgba8().pixels().any(|p| p[3] < 255);
+    // the RGBA pixels once, where there is an alpha channel (checked, then composited)
+    let rgba = color.has_alpha().then(|| img.to_rgba8());
+    let translucent = rgba.as_ref().is_some_and(|r| r.pixels().any(|p| p[3] < 255));
     if translucent {
-        if img.to_rgba8().pixels().all(|p| p[3] == 0) {
+        if rgba.as_ref().is_some_and(|r| r.pixels().all(|p| p[3] == 0)) {
             return Err(Error::Invalid("the image is fully transparent: there is nothing to see".into()));
         }
         notes.push("transparent pixels composited on black".to_string());
@@ -95,9 +93,8 @@ pub fn from_image(img: DynamicImage, size: u32) -> Result<Frame> {
     if w != h {
         notes.push(format!("stretched to a square: the {w}x{h} frame's aspect ratio ({:.2}) is not kept", w as f64 / h as f64));
     }
-    let rgb = if translucent {
+    let rgb = if let (true, Some(rgba)) = (translucent, &rgba) {
         // composite on black, so transparent pixels do not keep hidden colours
-        let rgba = img.to_rgba8();
         let mut out = image::RgbImage::new(w, h);
         for (p, q) in rgba.pixels().zip(out.pixels_mut()) {
             let a = p[3] as u32;

@@ -62,7 +62,6 @@ RUN_PRESETS = {
 }
 
 
-
 def init_from(s2: StageTwo, run_dir: Path) -> str:
     """Loads a Stage II checkpoint's weights into s2, except the (frozen) VAE,
     which stays the one given; a conv_in with fewer input channels fills
@@ -181,7 +180,6 @@ def main(argv=None) -> int:
                           run_args=run_args, columns=["step", "loss", "lr"], betas=(0.9, 0.999), warmup=steps // 50,
                           log=log)
     log(f"stage2-{a.config}: {sum(x.numel() for x in trainable) / 1e6:.2f}M trainable parameters, {steps} steps of {bsz}")
-    T = s2.scheduler.cfg.train_timesteps
     while not run.done:  # every random number of the global batch drawn, this rank's rows kept
         W = sp.windows[sp.sample(rng, bsz)]
         second = rng.random(bsz) < 0.5

@@ -147,8 +147,7 @@ impl StageTwo {
     }
 
     /// [`StageTwo::conditions`] with, for each condition whose guidance
-    /// scale (the file's, or `scales` = (action, text)) is not 1, the set
-    /// with it nulled.
+    /// scale in `scales` = (action, text) is not 1, the set with it nulled.
     #[allow(clippy::too_many_arguments)]
     pub fn guided_conditions(&self, s1: &StageOne, feats: &[Option<Tensor>; 2], zeros: &Tensor, psi: &Tensor,
                              acts: &[Option<[f32; ACTION_DIM]>; 2], out: &StepOutput, scales: [f64; 2]) -> Result<Conditions> {
