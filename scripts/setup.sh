@@ -48,7 +48,8 @@ fi
 # One Python venv for tools/metaworld, tools/egohand and train/, updated only when their
 # requirements change.
 VENV=$EGOPM_CACHE/venv
-REQS=("$ROOT/tools/metaworld/requirements.txt" "$ROOT/tools/egohand/requirements.txt" "$ROOT/train/requirements.txt")
+REQS=("$ROOT/tools/metaworld/requirements.txt" "$ROOT/tools/egohand/requirements.txt" "$ROOT/train/requirements.txt"
+      "$ROOT/crate/python/requirements.txt")
 want=$(cat "${REQS[@]}" | sha256sum | cut -d' ' -f1)
 if [ ! -x "$VENV/bin/python" ] || [ "$(cat "$VENV/.requirements.sha256" 2>/dev/null)" != "$want" ]; then
   say "setting up the Python venv in $VENV (${REQS[*]#$ROOT/})"
@@ -57,6 +58,19 @@ if [ ! -x "$VENV/bin/python" ] || [ "$(cat "$VENV/.requirements.sha256" 2>/dev/n
   echo "$want" > "$VENV/.requirements.sha256"
 fi
 export EGOPM_PY=$VENV/bin/python
+
+# The Python bindings (`import egopm`, crate/python): the release CLI beside
+# them (their tests compare the two) and the wheel, built with maturin and
+# installed into the venv. Exports EGOPM_BIN.
+build_python() {
+  say "building the egopm CLI and the Python wheel (crate/python, maturin) into $EGOPM_CACHE/wheels"
+  (cd "$ROOT" && cargo build --release --locked --bin egopm)
+  export EGOPM_BIN=$CARGO_TARGET_DIR/release/egopm
+  rm -rf "$EGOPM_CACHE/wheels"
+  (cd "$ROOT" && "$VENV/bin/maturin" build --quiet --release --locked -m crate/python/Cargo.toml \
+     --compatibility linux -o "$EGOPM_CACHE/wheels")
+  "$VENV/bin/pip" install -q --disable-pip-version-check --force-reinstall --no-deps "$EGOPM_CACHE"/wheels/egopm-*.whl
+}
 
 # The browser side, on demand: `setup_web` for building the wasm package
 # (wasm-pack and the wasm-bindgen CLI of the version Cargo.lock pins; both

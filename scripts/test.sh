@@ -3,8 +3,10 @@
 # CLI, the worker session, and every model module against its PyTorch
 # mirror's fixtures), the wasm build and its tests in headless Chromium, the
 # end-to-end browser tests of the demo page and the embed snippet, the
-# training-side Python (train/: modules, fixtures current, smoke trainings)
-# and the data tools (tools/metaworld, tools/egohand).
+# training-side Python (train/: modules, fixtures current, smoke trainings),
+# the Python bindings against the CLI (crate/python), the data tools
+# (tools/metaworld, tools/egohand) and the closed-loop harness's smoke
+# (tools/closedloop).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 . scripts/setup.sh
@@ -24,9 +26,16 @@ echo "screenshots: ${EGOPM_ARTIFACTS:-$ROOT/out/e2e}"
 echo "== pytest train (the PyTorch mirrors, fixtures, smoke trainings)"
 "$EGOPM_PY" -m pytest -q -p no:cacheprovider train/tests
 
+echo "== the Python bindings: build the wheel, pytest crate/python/tests (the same numbers as egopm predict)"
+build_python
+"$EGOPM_PY" -m pytest -q -p no:cacheprovider crate/python/tests
+
 echo "== pytest tools/metaworld (projection vs segmentation, determinism, generator)"
 export LP_NUM_THREADS=1
 "$EGOPM_PY" -m pytest -q -p no:cacheprovider tools/metaworld/tests
 
 echo "== pytest tools/egohand (hand boxes vs segmentation, task success, determinism, the shard format)"
 EGOHAND_TEST_WORKERS=1 "$EGOPM_PY" -m pytest -q -p no:cacheprovider tools/egohand/tests
+
+echo "== pytest tools/closedloop (the controller, the loop against the dataset, a two-episode smoke)"
+"$EGOPM_PY" -m pytest -q -p no:cacheprovider tools/closedloop/tests

@@ -58,6 +58,14 @@ pub struct Request<'a> {
     pub frames: [&'a [u8]; 2],
     /// Their hand boxes (normalized xyxy, up to two a frame), or none.
     pub boxes: Option<[Vec<BBox>; 2]>,
+    /// Their robot states (end-effector xyz, gripper opening), or none.
+    pub robot_states: Option<[[f32; 4]; 2]>,
+    /// The first input state is the paper's `[MASK]` state (an episode's
+    /// first frame has no history): its frame, boxes and state are not read.
+    pub first_masked: bool,
+    /// Draw the next frames with Stage II (where the model has it); `false`:
+    /// Stage I alone (boxes, robot state, narration), as a controller needs.
+    pub draw: bool,
     pub prompt: &'a str,
     /// Denoising steps (default: the Stage II file's).
     pub steps: Option<usize>,
@@ -72,9 +80,22 @@ pub struct Request<'a> {
 }
 
 impl<'a> Request<'a> {
-    /// Greedy narration, the file's steps and guidance, previews on.
+    /// Greedy narration, the file's steps and guidance, previews on, no
+    /// robot state, frames drawn where the model has Stage II.
     pub fn new(frames: [&'a [u8]; 2], boxes: Option<[Vec<BBox>; 2]>, prompt: &'a str, seed: u64) -> Self {
-        Request { frames, boxes, prompt, steps: None, seed, sampling: Sampling::Greedy, previews: true, guidance: None }
+        Request {
+            frames,
+            boxes,
+            robot_states: None,
+            first_masked: false,
+            draw: true,
+            prompt,
+            steps: None,
+            seed,
+            sampling: Sampling::Greedy,
+            previews: true,
+            guidance: None,
+        }
     }
 }
 
@@ -113,6 +134,14 @@ impl Pipeline {
         Pipeline::new(s1, tok, s2)
     }
 
+    /// From a model manifest (`assets/model.json`), every file checked
+    /// against it.
+    #[cfg(not(target_arch = "wasm32"))]
+    pub fn from_manifest(path: &std::path::Path) -> Result<Self> {
+        let f = crate::io::manifest::read(path)?;
+        Pipeline::from_bytes(&f.stage1, &f.tokenizer, f.stage2.as_deref())
+    }
+
     /// The frame edge the input frames are given at and the frames are
     /// drawn at (Stage II's; Stage I alone: its own).
     pub fn resolution(&self) -> u32 {
@@ -125,8 +154,15 @@ impl Pipeline {
         let (s1, tok) = (&self.stage1, &self.tokenizer);
         let enc = tok.encode_prompt(req.prompt, s1.cfg.max_prompt_tokens)?;
         let images = frames_to_tensor(&req.frames, self.resolution() as usize)?;
-        let actions = req.boxes.clone().map(|[a, b]| [Action { boxes: a, robot_state: None }, Action { boxes: b, robot_state: None }]);
-        let stage2 = match &self.stage2 {
+        let actions = match (&req.boxes, &req.robot_states) {
+            (None, None) => None,
+            (boxes, states) => {
+                let [b0, b1] = boxes.clone().unwrap_or_default();
+                let state = |k: usize| states.map(|s| s[k]);
+                Some([Action { boxes: b0, robot_state: state(0) }, Action { boxes: b1, robot_state: state(1) }])
+            }
+        };
+        let stage2 = match self.stage2.as_ref().filter(|_| req.draw) {
             Some(s2) => {
                 let steps = req.steps.unwrap_or(s2.cfg.steps);
                 if !(1..=1000).contains(&steps) {
@@ -148,7 +184,7 @@ impl Pipeline {
             }
             None => None,
         };
-        let spec = RunSpec { frames: Frames::Images(images), actions, first_masked: false, prompt_ids: enc.ids, stage2,
+        let spec = RunSpec { frames: Frames::Images(images), actions, first_masked: req.first_masked, prompt_ids: enc.ids, stage2,
                              sampling: req.sampling };
         let mut run = Run::new(s1, self.stage2.as_ref(), spec)?;
         run.prompt_truncated = enc.truncated;
@@ -359,7 +395,7 @@ impl Run {
                 ([(!first_masked).then(|| f.get(0)).transpose()?, Some(f.get(1)?)], Some(drawing))
             }
             (Frames::Images(images), None, None) => {
-                let f = s1.features(&images)?;
+                let f = s1.features(&at_size(&images, c.clip.image_size)?)?;
                 ([(!first_masked).then(|| f.get(0)).transpose()?, Some(f.get(1)?)], None)
             }
             (Frames::Features([f0, f1]), None, None) => ([f0.filter(|_| !first_masked), f1], None),

@@ -116,8 +116,18 @@ pub fn from_image(img: DynamicImage, size: u32) -> Result<Frame> {
 /// A frame from raw RGBA pixels (a canvas's `ImageData`): the same checks
 /// and conversion as [`decode_frame`]; fully opaque pixels are taken as RGB.
 pub fn from_rgba(data: Vec<u8>, width: u32, height: u32, name: &str, size: u32) -> Result<Frame> {
+    from_pixels(data, width, height, 4, name, size)
+}
+
+/// A frame from raw interleaved pixels, `channels` 3 (RGB) or 4 (RGBA; fully
+/// opaque pixels are taken as RGB), rows top first: the same checks and
+/// conversion as [`decode_frame`].
+pub fn from_pixels(data: Vec<u8>, width: u32, height: u32, channels: u32, name: &str, size: u32) -> Result<Frame> {
     if width == 0 || height == 0 {
         return Err(Error::Invalid(format!("{name}: the image has no pixels")));
+    }
+    if !(channels == 3 || channels == 4) {
+        return Err(Error::Invalid(format!("{name}: {channels} channels; give RGB (3) or RGBA (4) pixels")));
     }
     if width as u64 * height as u64 > MAX_PIXELS {
         return Err(Error::Invalid(format!(
@@ -126,21 +136,21 @@ pub fn from_rgba(data: Vec<u8>, width: u32, height: u32, name: &str, size: u32) 
             MAX_PIXELS / 1_000_000
         )));
     }
-    if data.len() as u64 != width as u64 * height as u64 * 4 {
+    let want = width as u64 * height as u64 * channels as u64;
+    if data.len() as u64 != want {
         return Err(Error::Invalid(format!(
-            "{name}: {} bytes of pixels for a {width}x{height} RGBA image (expected {})",
-            data.len(),
-            width as u64 * height as u64 * 4
+            "{name}: {} bytes of pixels for a {width}x{height} image of {channels} channels (expected {want})",
+            data.len()
         )));
     }
-    let opaque = data.chunks_exact(4).all(|p| p[3] == 255);
-    let rgba = image::RgbaImage::from_raw(width, height, data)
-        .ok_or_else(|| Error::Invalid(format!("{name}: the pixel buffer does not fit {width}x{height}")))?;
-    let img = if opaque {
-        DynamicImage::ImageRgb8(DynamicImage::ImageRgba8(rgba).to_rgb8())
+    let img = if channels == 3 {
+        image::RgbImage::from_raw(width, height, data).map(DynamicImage::ImageRgb8)
+    } else if data.chunks_exact(4).all(|p| p[3] == 255) {
+        image::RgbaImage::from_raw(width, height, data).map(|r| DynamicImage::ImageRgb8(DynamicImage::ImageRgba8(r).to_rgb8()))
     } else {
-        DynamicImage::ImageRgba8(rgba)
-    };
+        image::RgbaImage::from_raw(width, height, data).map(DynamicImage::ImageRgba8)
+    }
+    .ok_or_else(|| Error::Invalid(format!("{name}: the pixel buffer does not fit {width}x{height}")))?;
     from_image(img, size).map_err(|e| match e {
         Error::Invalid(m) => Error::Invalid(format!("{name}: {m}")),
         e => e,

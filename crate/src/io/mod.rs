@@ -1,10 +1,18 @@
 //! Reading what a user hands over: weight files ([`weights`], with their
 //! quantized tensors), the safetensors container ([`safetensors`]) and
-//! frames in image formats ([`frames`]).
+//! frames in image formats ([`frames`]), the model manifest ([`manifest`]).
 
 pub mod frames;
+pub mod manifest;
 pub mod safetensors;
 pub mod weights;
+
+/// Hex SHA-256 of bytes (what the model manifest lists for each file, and
+/// the weight files' headers hold).
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::{Digest, Sha256};
+    Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
+}
 
 /// At most this many bytes of an image file (a 20-megapixel PNG is far below).
 pub const MAX_FRAME_BYTES: u64 = 256 << 20;

@@ -19,7 +19,7 @@ use candle_core::quantized::{ggml_file::qtensor_from_ggml, GgmlDType, QTensor};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use safetensors::SafeTensors;
-use sha2::{Digest, Sha256};
+use super::sha256_hex;
 
 use crate::error::{Error, Result};
 use crate::io::safetensors::header_len;
@@ -113,7 +113,7 @@ impl<'a> WeightFile<'a> {
         };
         let want = get("sha256")?;
         let n = header_len(bytes, name)?;
-        let got = hex(&Sha256::digest(&bytes[8 + n..]));
+        let got = sha256_hex(&bytes[8 + n..]);
         if got != want {
             return Err(Error::format(name, format!("checksum mismatch: tensor data hashes to {got}, the header says {want}; the file is corrupt or was edited")));
         }
@@ -130,7 +130,7 @@ impl<'a> WeightFile<'a> {
     /// Refuses a tokenizer other than the one the header names (if it names one).
     pub fn check_tokenizer(&self, tokenizer: &[u8], name: &str) -> Result<()> {
         match &self.tokenizer_sha256 {
-            Some(want) if *want != hex(&Sha256::digest(tokenizer)) => Err(Error::format(
+            Some(want) if *want != sha256_hex(tokenizer) => Err(Error::format(
                 name,
                 format!("these weights go with the tokenizer whose SHA-256 is {want}, not the one given; use the tokenizer.json shipped with them"),
             )),
@@ -240,7 +240,7 @@ fn serialize_checked(tensors: &[(String, Tensor)], mut meta: HashMap<String, Str
     };
     let draft = ser(&meta)?;
     let n = header_len(&draft, name)?;
-    meta.insert("sha256".into(), hex(&Sha256::digest(&draft[8 + n..])));
+    meta.insert("sha256".into(), sha256_hex(&draft[8 + n..]));
     let data = ser(&meta)?;
     debug_assert_eq!(header_len(&data, name)?, n);
     Ok(data)
@@ -281,7 +281,7 @@ pub fn quantize(bytes: &[u8], name: &str, quant: Quant, tokenizer: Option<&[u8]>
         ("quantized".into(), quantized),
     ]);
     if let Some(t) = tokenizer {
-        meta.insert("tokenizer_sha256".into(), hex(&Sha256::digest(t)));
+        meta.insert("tokenizer_sha256".into(), sha256_hex(t));
     }
     Ok((serialize_checked(&out, meta, name)?, entries.len()))
 }
@@ -309,6 +309,3 @@ pub fn dequantize_file(bytes: &[u8], name: &str) -> Result<(Vec<u8>, usize)> {
     Ok((serialize_checked(&tensors, meta, name)?, wf.quantized.len()))
 }
 
-fn hex(b: &[u8]) -> String {
-    b.iter().map(|x| format!("{x:02x}")).collect()
-}

@@ -3,17 +3,12 @@
 //! worker can post every step and take a `cancel` between any two. Plain
 //! Rust: the native tests drive it exactly as the worker does.
 
-use sha2::{Digest, Sha256};
-
 use super::protocol::{ErrorKind, FrameInput, ModelInfo, ProgressPhase, Request, Response, Timings};
 use crate::error::{Error, Result};
 use crate::io::frames::{self, Frame};
 use crate::pipeline::{Event, Pipeline, Run};
 
-/// Hex SHA-256 of bytes (what the model manifest lists for each file).
-pub fn sha256_hex(bytes: &[u8]) -> String {
-    Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect()
-}
+pub use crate::io::sha256_hex;
 
 /// The loaded model and the sizes and hashes of its files.
 pub struct Models {
@@ -262,20 +257,6 @@ impl<C: Fn() -> f64> Session<C> {
         }
         out
     }
-}
-
-/// The model manifest the worker reads (`assets/model.json`): for each file
-/// (`stage1`, `tokenizer`, optionally `stage2`), its path relative to the
-/// manifest, its size and its SHA-256. `egopm manifest` writes it.
-pub fn manifest(files: &[(&str, &str, &[u8])]) -> serde_json::Value {
-    let mut m = serde_json::Map::new();
-    for (name, path, bytes) in files {
-        m.insert(
-            name.to_string(),
-            serde_json::json!({"path": path, "bytes": bytes.len(), "sha256": sha256_hex(bytes)}),
-        );
-    }
-    serde_json::json!({"format": "egopm-model", "version": 1, "files": m})
 }
 
 /// The module's linear memory in bytes (wasm; `None` natively).

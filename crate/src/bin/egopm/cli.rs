@@ -183,7 +183,7 @@ fn write_manifest(a: ManifestArgs) -> Result<()> {
         files.push((*name, rel, read(p)?));
     }
     let refs: Vec<(&str, &str, &[u8])> = files.iter().map(|(n, r, b)| (*n, r.as_str(), b.as_slice())).collect();
-    let json = egopm::web::session::manifest(&refs);
+    let json = egopm::io::manifest::manifest(&refs);
     let text = serde_json::to_string_pretty(&json).map_err(|e| Error::Invalid(e.to_string()))? + "\n";
     std::fs::write(&a.out, text).map_err(|e| Error::Io { path: a.out.clone(), source: e })?;
     println!("wrote {} ({} files)", a.out.display(), files.len());
@@ -209,6 +209,10 @@ struct PredictArgs {
     /// no action history.
     #[arg(long)]
     boxes: Option<String>,
+    /// The two frames' robot states, end-effector x,y,z and gripper opening:
+    /// "x,y,z,g;x,y,z,g" (robot data). Omitted: none.
+    #[arg(long)]
+    robot_state: Option<String>,
     /// Seed for sampling (and, with Stage II, the noise).
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -481,6 +485,7 @@ fn predict(a: PredictArgs) -> Result<()> {
     }
     let boxes = a.boxes.as_deref().map(parse_boxes).transpose()?;
     let guidance = a.guidance.as_deref().map(parse_guidance).transpose()?;
+    let robot_states = a.robot_state.as_deref().map(parse_robot_states).transpose()?;
     let tok = egopm::model::tokenizer::TextTokenizer::from_file(&a.tokenizer)?;
     let model = StageOne::from_bytes(&read(&a.weights)?, &a.weights.display().to_string())?;
     if !(a.temperature >= 0.0 && a.temperature <= 10.0) {
@@ -515,7 +520,7 @@ fn predict(a: PredictArgs) -> Result<()> {
         std::fs::create_dir_all(&dir).map_err(|e| Error::Io { path: dir.clone(), source: e })?;
     }
     let mut req = egopm::pipeline::Request::new([&frames[0].rgb, &frames[1].rgb], boxes.clone(), &a.prompt, a.seed);
-    (req.steps, req.sampling, req.guidance) = (a.steps, sampling, guidance);
+    (req.steps, req.sampling, req.guidance, req.robot_states) = (a.steps, sampling, guidance, robot_states);
     let mut run = pipeline.start(&req)?;
     while let Some(ev) = pipeline.next(&mut run)? {
         if let egopm::pipeline::Event::Step { frame, index, preview: Some(p), .. } = ev {
@@ -572,6 +577,7 @@ fn predict(a: PredictArgs) -> Result<()> {
         "prompt": a.prompt,
         "prompt_truncated": pred.prompt_truncated,
         "input_boxes": boxes,
+        "input_robot_state": robot_states,
         "robot_state": pred.states.iter().map(|s| s.robot_state).collect::<Vec<_>>(),
         "resolution": size,
         "weights": a.weights.display().to_string(),
@@ -788,6 +794,20 @@ pub fn main() -> ExitCode {
 }
 
 /// "ACTION,TEXT" guidance scales, each in [0, 20].
+/// Parses `--robot-state`: two groups of four numbers separated by `;`.
+fn parse_robot_states(s: &str) -> Result<[[f32; 4]; 2]> {
+    let bad = || Error::Invalid(format!("--robot-state {s:?}: give the two frames' states \"x,y,z,gripper;x,y,z,gripper\""));
+    let groups: Vec<[f32; 4]> = s
+        .split(';')
+        .map(|g| {
+            let v: Vec<f32> = g.split(',').map(|x| x.trim().parse::<f32>().map_err(|_| bad())).collect::<Result<_>>()?;
+            let v: [f32; 4] = v.try_into().map_err(|_| bad())?;
+            if v.iter().all(|x| x.is_finite()) { Ok(v) } else { Err(bad()) }
+        })
+        .collect::<Result<_>>()?;
+    groups.try_into().map_err(|_| bad())
+}
+
 fn parse_guidance(s: &str) -> Result<[f64; 2]> {
     let bad = || Error::Invalid(format!("--guidance {s:?}: give two scales \"ACTION,TEXT\" between 0 and 20, e.g. 2,1"));
     let v: Vec<f64> = s.split(',').map(|x| x.trim().parse::<f64>().map_err(|_| bad())).collect::<Result<_>>()?;

@@ -1,0 +1,83 @@
+//! The model manifest (`assets/model.json`): for each file of one model
+//! (`stage1`, `tokenizer`, optionally `stage2`), its path relative to the
+//! manifest, its size and its SHA-256. `egopm manifest` writes it; the
+//! page's worker and the Python bindings read it.
+
+use serde::Deserialize;
+use std::collections::BTreeMap;
+
+use super::sha256_hex;
+use crate::error::{Error, Result};
+
+/// The manifest of `files`: (name, path relative to the manifest, bytes).
+pub fn manifest(files: &[(&str, &str, &[u8])]) -> serde_json::Value {
+    let mut m = serde_json::Map::new();
+    for (name, path, bytes) in files {
+        m.insert(
+            name.to_string(),
+            serde_json::json!({"path": path, "bytes": bytes.len(), "sha256": sha256_hex(bytes)}),
+        );
+    }
+    serde_json::json!({"format": "egopm-model", "version": 1, "files": m})
+}
+
+#[derive(Deserialize)]
+struct Entry {
+    path: String,
+    bytes: u64,
+    sha256: String,
+}
+
+#[derive(Deserialize)]
+struct Manifest {
+    format: String,
+    version: u32,
+    files: BTreeMap<String, Entry>,
+}
+
+/// A model's files, read and checked against their manifest.
+#[derive(Debug, Clone)]
+pub struct ModelFiles {
+    pub stage1: Vec<u8>,
+    pub tokenizer: Vec<u8>,
+    pub stage2: Option<Vec<u8>>,
+}
+
+/// Reads a manifest and the files it names (relative to it), each checked
+/// for its size and SHA-256.
+#[cfg(not(target_arch = "wasm32"))]
+pub fn read(path: &std::path::Path) -> Result<ModelFiles> {
+    let text = super::read_capped(path, super::MAX_SMALL_BYTES, "manifest")?;
+    let m: Manifest = serde_json::from_slice(&text)
+        .map_err(|e| Error::Invalid(format!("{}: not a model manifest ({e})", path.display())))?;
+    if m.format != "egopm-model" || m.version != 1 {
+        return Err(Error::Invalid(format!(
+            "{}: format {:?} version {}; this build reads \"egopm-model\" version 1",
+            path.display(),
+            m.format,
+            m.version
+        )));
+    }
+    let dir = path.parent().unwrap_or(std::path::Path::new("."));
+    let file = |name: &str| -> Result<Option<Vec<u8>>> {
+        let Some(e) = m.files.get(name) else { return Ok(None) };
+        let p = dir.join(&e.path);
+        let bytes = super::read_capped(&p, super::MAX_WEIGHT_BYTES, name)?;
+        if bytes.len() as u64 != e.bytes || sha256_hex(&bytes) != e.sha256 {
+            return Err(Error::Invalid(format!(
+                "{}: {} bytes with SHA-256 {}, but {} lists {} bytes with SHA-256 {} (a file changed since the manifest was written: run `egopm manifest`)",
+                p.display(),
+                bytes.len(),
+                sha256_hex(&bytes),
+                path.display(),
+                e.bytes,
+                e.sha256
+            )));
+        }
+        Ok(Some(bytes))
+    };
+    let need = |name: &str| -> Result<Vec<u8>> {
+        file(name)?.ok_or_else(|| Error::Invalid(format!("{}: no {name:?} file listed", path.display())))
+    };
+    Ok(ModelFiles { stage1: need("stage1")?, tokenizer: need("tokenizer")?, stage2: file("stage2")? })
+}

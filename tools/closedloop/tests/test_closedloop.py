@@ -1,0 +1,75 @@
+"""The closed-loop harness: the controller, the episode's agreement with the
+dataset, and a two-episode smoke of the whole command (CI)."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import tools.closedloop  # noqa: F401  (mwgen on the path)
+from mwgen.episode import TaskRunner
+from mwgen.render import downsample
+from mwgen.tasks import TASK_BY_NAME
+from safetensors.numpy import load_file
+
+from tools.closedloop import __main__ as cli
+from tools.closedloop.control import Gains
+from tools.closedloop.episode import observe, run
+from tools.closedloop.policies import ConstantVelocity
+
+ROOT = Path(__file__).resolve().parents[3]
+
+
+def test_controller_is_proportional_and_clipped():
+    g = Gains(kp=10.0, grip_close=0.85)
+    tcp = np.array([0.0, 0.6, 0.2])
+    a = g.action(np.array([0.01, 0.6, 0.15, 1.0]), tcp)
+    np.testing.assert_allclose(a, [0.1, 0.0, -0.5, -1.0], atol=1e-6)
+    a = g.action(np.array([1.0, -1.0, 0.2, 0.5]), tcp)
+    np.testing.assert_allclose(a, [1.0, -1.0, 0.0, 1.0], atol=1e-6)  # clipped as the expert's; closing
+
+
+def test_the_loop_sees_what_the_dataset_stored():
+    """The first state of a closed-loop episode is the dataset's first frame of
+    the same seed (assets/episodes: test seeds 200000, 200001), box and state."""
+    sh = load_file(ROOT / "assets/episodes/test/drawer-open-000.safetensors")
+    runner = TaskRunner(TASK_BY_NAME["drawer-open"])
+    try:
+        obs = runner.reset(200000)
+        s = observe(runner, obs, 0)
+        assert np.array_equal(downsample(s.rgb128), sh["rgb_64"][0])
+        np.testing.assert_allclose(s.box, sh["boxes"][0, 0], atol=1e-6)
+        np.testing.assert_allclose(s.ee, sh["ee_xyz"][0], atol=1e-6)
+        assert abs(s.grip - sh["gripper"][0]) < 1e-6
+    finally:
+        runner.close()
+
+
+def test_expert_succeeds_and_constant_velocity_stays():
+    runner = TaskRunner(TASK_BY_NAME["reach"])
+    try:
+        expert = run(runner, 100000, None, Gains())
+        assert expert["success"] and expert["predictions"] == 0
+        still = run(runner, 100000, ConstantVelocity(), Gains())
+        assert not still["success"] and still["steps"] == 500  # from rest it never moves
+    finally:
+        runner.close()
+
+
+def test_two_episode_smoke(tmp_path):
+    """The command end to end: the shipped student on two val episodes, the
+    table, the strips, and a rerun that resumes instead of running again."""
+    args = ["--policy", "student", "--split", "val", "--episodes", "1", "--tasks", "reach,drawer-open",
+            "--workers", "1", "--strips", "--out", str(tmp_path)]
+    assert cli.main(args) == 0
+    rows = [json.loads(x) for x in (tmp_path / "student-state-val.jsonl").read_text().splitlines()]
+    assert sorted(r["task"] for r in rows) == ["drawer-open", "reach"]
+    for r in rows:
+        assert r["predictions"] == (r["steps"] + 7) // 8  # one prediction a state
+        assert r["prompt"] == TASK_BY_NAME[r["task"]].instructions[r["seed"] % len(TASK_BY_NAME[r["task"]].instructions)]
+    md = (tmp_path / "student-state-val.md").read_text()
+    assert "| reach | 1 |" in md and "**all**" in md
+    assert (tmp_path / "student-state-val.png").stat().st_size > 10_000
+    assert cli.main(args) == 0  # resumed: nothing run twice
+    assert len((tmp_path / "student-state-val.jsonl").read_text().splitlines()) == 2
