@@ -42,15 +42,19 @@ fn frames_of_any_size_and_colour_become_rgb_squares() {
 
 #[test]
 fn huge_images_are_refused_before_decoding() {
-    // a PNG header claiming 5000x5000 with no pixel data: refused from the header alone
-    let mut bytes = png(&image::DynamicImage::ImageRgb8(image::RgbImage::new(1, 1)));
-    bytes[16..20].copy_from_slice(&5000u32.to_be_bytes());
-    bytes[20..24].copy_from_slice(&5000u32.to_be_bytes());
-    // fix the IHDR CRC so the header reads as valid
-    let crc = crc32(&bytes[12..29]);
-    bytes[29..33].copy_from_slice(&crc.to_be_bytes());
-    let e = decode_frame(&bytes, "huge.png", 64).unwrap_err().to_string();
-    assert!(e.contains("25.0 megapixels") && e.contains(&(MAX_PIXELS / 1_000_000).to_string()), "{e}");
+    // PNG headers claiming 5000x5000 and 30000x30000 (900 megapixels, past the
+    // decoder's own allocation limit) with no pixel data: refused from the
+    // header alone, named by their megapixels
+    for (side, mp) in [(5000u32, "25.0"), (30000, "900.0")] {
+        let mut bytes = png(&image::DynamicImage::ImageRgb8(image::RgbImage::new(1, 1)));
+        bytes[16..20].copy_from_slice(&side.to_be_bytes());
+        bytes[20..24].copy_from_slice(&side.to_be_bytes());
+        // fix the IHDR CRC so the header reads as valid
+        let crc = crc32(&bytes[12..29]);
+        bytes[29..33].copy_from_slice(&crc.to_be_bytes());
+        let e = decode_frame(&bytes, "huge.png", 64).unwrap_err().to_string();
+        assert!(e.contains(&format!("{mp} megapixels")) && e.contains(&(MAX_PIXELS / 1_000_000).to_string()), "{e}");
+    }
 }
 
 #[test]

@@ -241,6 +241,22 @@ fn model_manifest_lists_the_shipped_files() {
     let bytes: Vec<Vec<u8>> = files.iter().map(|(_, p)| read(&format!("assets/{p}"))).collect();
     let refs: Vec<(&str, &str, &[u8])> = files.iter().zip(&bytes).map(|((n, p), b)| (*n, p.as_str(), b.as_slice())).collect();
     assert_eq!(m, manifest(&refs), "assets/model.json is stale: run `egopm manifest`");
+    // the reader (Python bindings, `Pipeline::from_manifest`) gives those bytes, and refuses a changed file
+    let f = egopm::io::manifest::read(&root().join("assets/model.json")).unwrap();
+    assert_eq!((&f.stage1, &f.tokenizer), (&bytes[0], &bytes[1]));
+    assert_eq!(f.stage2.as_ref(), bytes.get(2));
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join("model.json"), serde_json::to_vec(&m).unwrap()).unwrap();
+    std::fs::create_dir(dir.path().join("student")).unwrap();
+    for ((_, p), b) in files.iter().zip(&bytes) {
+        let mut b = b.clone();
+        if p.ends_with("stage1.safetensors") {
+            *b.last_mut().unwrap() ^= 1;
+        }
+        std::fs::write(dir.path().join(p), b).unwrap();
+    }
+    let e = egopm::io::manifest::read(&dir.path().join("model.json")).unwrap_err().to_string();
+    assert!(e.contains("SHA-256") && e.contains("egopm manifest"), "{e}");
 }
 
 #[test]

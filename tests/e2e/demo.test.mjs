@@ -116,8 +116,10 @@ test('demo page: upload two frames, prompt, Run: boxes, narration, every step; b
   await page.screenshot({ path: path.join(ART, 'demo.png'), fullPage: true });
   console.log(`# demo prediction: ${JSON.stringify(r.states.map((s) => s.narration))}; timings ${JSON.stringify(r.timings)}`);
 
-  // bad input: a text file, a header over 20 megapixels, an empty prompt; the page keeps working
-  for (const [file, want] of [['not-an-image.png', /not an image/], ['huge-header.png', /megapixels are refused/]]) {
+  // bad input: a text file, headers over 20 megapixels (25 and 900: the message the CLI gives, not the
+  // decoder's allocation limit), an empty prompt; the page keeps working
+  for (const [file, want] of [['not-an-image.png', /not an image/], ['huge-header.png', /megapixels are refused/],
+    ['huge-900mp.png', /30000x30000 is 900\.0 megapixels; images over 20 megapixels are refused/]]) {
     await page.setInputFiles('#file0', path.join(ROOT, 'tests/fixtures', file));
     const err = nextError(page);
     await page.click('#run');
@@ -275,6 +277,47 @@ test('embed snippet from web/embed.html works in another page; the weights come 
   }));
   assert.equal(requests.filter((u) => u.endsWith('stage1.safetensors')).length, before, 'weights fetched again');
   assert.deepEqual(requests.filter((u) => !u.startsWith(server.origin + '/') && !u.startsWith('blob:')), []);
+  await ctx.close();
+});
+
+test('first load fetches each file once; a reload transfers no wasm or model bytes (HTTP revalidation, Cache API)', async () => {
+  const ctx = await browser.newContext();
+  /** @type {{url: string, status: number, bytes: Promise<number>, round: number}[]} */
+  const log = [];
+  let round = 0;
+  ctx.on('response', (r) => log.push({ url: r.url(), status: r.status(), round,
+    bytes: r.request().sizes().then((s) => s.responseBodySize).catch(() => 0) }));
+  const page = await ctx.newPage();
+  const loaded = () => page.evaluate(() => new Promise((res, rej) => {
+    const m = /** @type {any} */ (document.querySelector('ego-pm'));
+    if (m.loaded) return res(undefined);
+    m.addEventListener('load', res, { once: true });
+    m.addEventListener('error', (e) => rej(new Error(e.detail.message)), { once: true });
+  }));
+  await page.goto(server.origin + '/index.html');
+  await loaded();
+  round = 1;
+  await page.reload();
+  await loaded();
+  await page.waitForLoadState('networkidle');
+  const rows = await Promise.all(log.map(async (r) => ({ ...r, bytes: await r.bytes })));
+  const big = /\.(wasm|safetensors)$|tokenizer\.json$/;
+  const first = rows.filter((r) => r.round === 0);
+  const again = rows.filter((r) => r.round === 1);
+  for (const u of new Set(first.map((r) => r.url))) {
+    assert.equal(first.filter((r) => r.url === u).length, 1, `${u} fetched more than once on the first load`);
+  }
+  const wasm = first.filter((r) => r.url.endsWith('.wasm'));
+  assert.equal(wasm.length, 2, `the viewer's and the worker's modules: ${JSON.stringify(wasm.map((r) => r.url))}`);
+  const sum = (rs) => rs.reduce((s, r) => s + r.bytes, 0);
+  const reloadBig = again.filter((r) => big.test(r.url));
+  assert.deepEqual(reloadBig.filter((r) => r.status === 200 && r.bytes > 0).map((r) => r.url), [],
+    'a reload downloaded wasm or model bytes again');
+  const by = (rs, re) => sum(rs.filter((r) => re.test(r.url)));
+  console.log(`# first load: ${first.length} requests, ${sum(first)} bytes (wasm ${by(first, /\.wasm$/)}, weights ${by(first, /\.safetensors$/)}, ` +
+    `JS ${by(first, /\.js$/)}); reload: ${again.length} requests, ${sum(again)} bytes ` +
+    `(${again.filter((r) => r.status === 304).length} answered 304, weights from the Cache API: ${again.filter((r) => /safetensors/.test(r.url)).length} requests)`);
+  assert.ok(sum(again) < 100_000, `a reload transferred ${sum(again)} bytes`);
   await ctx.close();
 });
 

@@ -1,5 +1,9 @@
 // A static file server for the browser tests: serves the repository root on
 // 127.0.0.1 (a free port), plus optional extra routes. No dependencies.
+// Files go out as a static host sends them: an ETag and `no-cache` (the
+// browser may keep them but asks again each time), answered 304 with no
+// body when the browser's copy is current.
+import crypto from 'node:crypto';
 import http from 'node:http';
 import fs from 'node:fs/promises';
 import path from 'node:path';
@@ -28,7 +32,10 @@ export async function serve(root, extra = {}, headers = {}) {
     if (!file.startsWith(root)) return res.writeHead(403).end();
     try {
       const body = await fs.readFile(file.endsWith(path.sep) ? path.join(file, 'index.html') : file);
-      res.writeHead(200, { 'content-type': TYPES[path.extname(file)] ?? 'application/octet-stream', 'cache-control': 'no-store' });
+      const etag = `"${crypto.createHash('sha1').update(body).digest('hex')}"`;
+      const common = { etag, 'cache-control': 'no-cache' };
+      if (req.headers['if-none-match'] === etag) return res.writeHead(304, common).end();
+      res.writeHead(200, { ...common, 'content-type': TYPES[path.extname(file)] ?? 'application/octet-stream' });
       res.end(body);
     } catch {
       res.writeHead(404).end('not found');

@@ -27,6 +27,7 @@ if str(ROOT) not in sys.path:
 
 import tools.closedloop  # noqa: E402,F401  (puts mwgen and episodes on the path)
 from episodes.driver import SEED_BASE  # noqa: E402
+from tools.closedloop.control import Gains  # noqa: E402
 from tools.closedloop.workers import episode, init  # noqa: E402
 
 POLICIES = ("student", "teacher", "blind", "constant-velocity", "expert")
@@ -60,8 +61,9 @@ def main(argv=None) -> int:
     p.add_argument("--tasks", default=",".join(names))
     p.add_argument("--replan", default="state", choices=("state", "step"),
                    help="predict at every state (every 8 steps; default) or at every environment step")
-    p.add_argument("--kp", type=float, default=10.0, help="the controller's position gain (choose on val)")
-    p.add_argument("--grip-close", type=float, default=0.85, help="close the gripper below this predicted opening")
+    p.add_argument("--kp", type=float, default=Gains.kp, help=f"the controller's position gain (default {Gains.kp:g}, chosen on val)")
+    p.add_argument("--grip-close", type=float, default=Gains.grip_close,
+                   help=f"close the gripper below this predicted opening (default {Gains.grip_close:g}, chosen on val)")
     p.add_argument("--blind", default=None, help="the blind model (default $EGOPM_CACHE/runs/blind-state/blind_state.pt)")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     p.add_argument("--strips", action="store_true", help="also draw a success and a failure per task")
@@ -72,7 +74,7 @@ def main(argv=None) -> int:
     if bad:
         p.error(f"unknown tasks {bad}; MT10 has {names}")
     a.out.mkdir(parents=True, exist_ok=True)
-    tag = f"{a.policy}-{a.replan}-{a.split}" + ("" if a.kp == 10.0 and a.grip_close == 0.85 else f"-kp{a.kp:g}-g{a.grip_close:g}")
+    tag = f"{a.policy}-{a.replan}-{a.split}" + ("" if (a.kp, a.grip_close) == (Gains.kp, Gains.grip_close) else f"-kp{a.kp:g}-g{a.grip_close:g}")
     path = a.out / f"{tag}.jsonl"
     done = {}
     if path.exists():
@@ -80,7 +82,7 @@ def main(argv=None) -> int:
             r = json.loads(line)
             done[(r["task"], r["seed"])] = r
     seeds = [SEED_BASE[a.split] + a.first + k for k in range(a.episodes)]
-    want = [(t, s) for t in tasks for s in seeds]
+    want = [(t, s) for s in seeds for t in tasks]  # seed by seed: a stopped run has covered every task alike
     jobs = [(t, s, a.strips) for t, s in want if (t, s) not in done]
     print(f"{a.policy} ({a.replan} replanning, kp {a.kp:g}): {len(want)} episodes of {a.split}, {len(done)} done before, "
           f"{len(jobs)} to run in {a.workers} processes", flush=True)
@@ -101,7 +103,7 @@ def main(argv=None) -> int:
                 print(f"[{i}/{len(jobs)}] {r['task']} {r['seed']}: {'success' if r['success'] else 'failure'} "
                       f"in {r['steps']} steps ({r['seconds']:.1f} s); elapsed {el:.0f} s, eta {el / i * (len(jobs) - i):.0f} s",
                       flush=True)
-    rows = [done[k] for k in want if k in done]
+    rows = sorted((done[k] for k in want if k in done), key=lambda r: (tasks.index(r["task"]), r["seed"]))
     md = table(rows, tasks)
     print(md)
     (a.out / f"{tag}.md").write_text(f"`python -m tools.closedloop {' '.join(argv if argv is not None else sys.argv[1:])}`\n\n{md}\n")

@@ -7,12 +7,15 @@ and the gripper opening (`obs[3]`: 1 open, about 0.3 closed on nothing)
     a_xyz = clip(KP · (target_xyz − tcp_center), −1, 1)
     a_grip = +1 (close) if target_opening < GRIP_CLOSE else −1 (open)
 
-Meta-World moves the mocap by a_xyz / 100 metres a step, so KP = 10 closes
-a tenth of the gap a step (57% of it over the 8 steps to the next state);
-the experts themselves use proportional gains of 10 to 25 and the same
-clipping. The gains are chosen on val episodes (`python -m tools.closedloop
---split val --kp …`); GRIP_CLOSE sits between the open gripper (1.0) and a
-closing one (below 0.9 one step into a close).
+Meta-World moves the mocap by a_xyz / 100 metres a step, so KP = 25 closes
+a quarter of the gap a step (90% of it over the 8 steps to the next
+state); the experts themselves use proportional gains of 10 to 25 and the
+same clipping. Both gains were chosen on val (the shipped student, 5
+episodes a task, `python -m tools.closedloop --split val --episodes 5 --kp K
+--grip-close G`): KP 5 / 10 / 25 / 50 gave 50 / 60 / 66 / 66% success (the
+smaller of the tied), GRIP_CLOSE 0.7 / 0.85 / 0.95 at KP 25 gave 64 / 66 / 66%
+(the middle one: between the open gripper, 1.0, and one a step into a
+close, below 0.9).
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ import numpy as np
 
 @dataclass(frozen=True)
 class Gains:
-    kp: float = 10.0
+    kp: float = 25.0
     grip_close: float = 0.85
 
     def action(self, target: np.ndarray, tcp: np.ndarray) -> np.ndarray:

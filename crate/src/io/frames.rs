@@ -38,6 +38,10 @@ pub fn decode_frame(bytes: &[u8], name: &str, size: u32) -> Result<Frame> {
     if reader.format().is_none() {
         return Err(Error::Invalid(format!("{name}: not an image this tool reads (PNG or JPEG)")));
     }
+    // the header alone: without limits here, so an oversized image is refused
+    // by its megapixels below rather than by the decoder's allocation limit
+    let mut reader = reader;
+    reader.no_limits();
     let (w, h) = reader
         .into_dimensions()
         .map_err(|e| Error::Invalid(format!("{name}: not a readable image ({e})")))?;

@@ -26,6 +26,7 @@ def test_controller_is_proportional_and_clipped():
     tcp = np.array([0.0, 0.6, 0.2])
     a = g.action(np.array([0.01, 0.6, 0.15, 1.0]), tcp)
     np.testing.assert_allclose(a, [0.1, 0.0, -0.5, -1.0], atol=1e-6)
+    assert Gains().kp == 25.0  # the gain chosen on val
     a = g.action(np.array([1.0, -1.0, 0.2, 0.5]), tcp)
     np.testing.assert_allclose(a, [1.0, -1.0, 0.0, 1.0], atol=1e-6)  # clipped as the expert's; closing
 

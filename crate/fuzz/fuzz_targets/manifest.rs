@@ -1,0 +1,3 @@
+//! See `egopm_fuzz::manifest`.
+#![no_main]
+libfuzzer_sys::fuzz_target!(|data: &[u8]| egopm_fuzz::manifest(data));
