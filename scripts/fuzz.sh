@@ -18,7 +18,11 @@ targets=("$@")
 
 if ! rustup toolchain list | grep -q '^nightly'; then
   say "installing the nightly toolchain (libFuzzer needs -Z sanitizer options)"
-  rustup toolchain install nightly --profile minimal >/dev/null
+  if ! rustup toolchain install nightly --profile minimal >/dev/null; then
+    # the stable replay of the seeds and regressions (crate/tests/fuzz_regressions.rs) still runs in cargo test
+    say "no nightly toolchain could be installed: libFuzzer cannot run here"
+    [ "${EGOPM_FUZZ_OPTIONAL:-0}" = 1 ] && exit 0 || exit 1
+  fi
 fi
 if ! cargo fuzz --version >/dev/null 2>&1; then
   say "installing cargo-fuzz 0.13.2 (~2 min the first time)"

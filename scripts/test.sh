@@ -26,6 +26,9 @@ echo "screenshots: ${EGOPM_ARTIFACTS:-$ROOT/out/e2e}"
 echo "== pytest train (the PyTorch mirrors, fixtures, smoke trainings)"
 "$EGOPM_PY" -m pytest -q -p no:cacheprovider train/tests
 
+echo "== fuzz smoke: each fuzz target 15 s under libFuzzer (bash scripts/fuzz.sh 15; 600 s each is the full run)"
+EGOPM_FUZZ_OPTIONAL=1 bash scripts/fuzz.sh 15
+
 echo "== the Python bindings: build the wheel, pytest crate/python/tests (the same numbers as egopm predict)"
 build_python
 "$EGOPM_PY" -m pytest -q -p no:cacheprovider crate/python/tests

@@ -5,9 +5,10 @@
 // through. Messages: web/protocol.js.
 /// <reference lib="webworker" />
 import init, { Session, sha256Hex } from '../pkg/egopm.js';
+import { cachedFetch } from './cached.js';
 
 const CACHE = 'egopm-models-v1';
-const ready = init();
+const ready = init({ module_or_path: cachedFetch(new URL('../pkg/egopm_bg.wasm', import.meta.url)) });
 /** @type {Session | null} */
 let session = null;
 let pumping = false;

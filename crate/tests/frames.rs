@@ -55,6 +55,24 @@ fn huge_images_are_refused_before_decoding() {
         let e = decode_frame(&bytes, "huge.png", 64).unwrap_err().to_string();
         assert!(e.contains(&format!("{mp} megapixels")) && e.contains(&(MAX_PIXELS / 1_000_000).to_string()), "{e}");
     }
+    // a JPEG whose start-of-frame claims 30000x30000: the same wording
+    let mut jpg = Vec::new();
+    image::DynamicImage::ImageRgb8(image::RgbImage::new(8, 8))
+        .write_to(&mut std::io::Cursor::new(&mut jpg), image::ImageFormat::Jpeg)
+        .unwrap();
+    let sof = jpg.windows(2).position(|w| w == [0xFF, 0xC0]).expect("a baseline JPEG");
+    jpg[sof + 5..sof + 7].copy_from_slice(&30000u16.to_be_bytes());
+    jpg[sof + 7..sof + 9].copy_from_slice(&30000u16.to_be_bytes());
+    let e = decode_frame(&jpg, "huge.jpg", 64).unwrap_err().to_string();
+    assert!(e.contains("30000x30000 is 900.0 megapixels"), "{e}");
+    // and ordinary files keep their sizes
+    let f = decode_frame(&std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/examples/push-t0.png")).unwrap(), "p.png", 64).unwrap();
+    assert_eq!(f.original, (64, 64));
+    let mut small = Vec::new();
+    image::DynamicImage::ImageRgb8(image::RgbImage::new(40, 24))
+        .write_to(&mut std::io::Cursor::new(&mut small), image::ImageFormat::Jpeg)
+        .unwrap();
+    assert_eq!(decode_frame(&small, "s.jpg", 64).unwrap().original, (40, 24));
 }
 
 #[test]

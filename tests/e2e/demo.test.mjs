@@ -280,7 +280,7 @@ test('embed snippet from web/embed.html works in another page; the weights come 
   await ctx.close();
 });
 
-test('first load fetches each file once; a reload transfers no wasm or model bytes (HTTP revalidation, Cache API)', async () => {
+test('first load fetches each wasm and model file once; a reload transfers no wasm or model bytes (HTTP revalidation, Cache API)', async () => {
   const ctx = await browser.newContext();
   /** @type {{url: string, status: number, bytes: Promise<number>, round: number}[]} */
   const log = [];
@@ -304,14 +304,15 @@ test('first load fetches each file once; a reload transfers no wasm or model byt
   const big = /\.(wasm|safetensors)$|tokenizer\.json$/;
   const first = rows.filter((r) => r.round === 0);
   const again = rows.filter((r) => r.round === 1);
-  for (const u of new Set(first.map((r) => r.url))) {
+  // each module and model file once (a small JS module both the page and the worker import is asked for by each)
+  for (const u of new Set(first.filter((r) => big.test(r.url)).map((r) => r.url))) {
     assert.equal(first.filter((r) => r.url === u).length, 1, `${u} fetched more than once on the first load`);
   }
   const wasm = first.filter((r) => r.url.endsWith('.wasm'));
   assert.equal(wasm.length, 2, `the viewer's and the worker's modules: ${JSON.stringify(wasm.map((r) => r.url))}`);
   const sum = (rs) => rs.reduce((s, r) => s + r.bytes, 0);
   const reloadBig = again.filter((r) => big.test(r.url));
-  assert.deepEqual(reloadBig.filter((r) => r.status === 200 && r.bytes > 0).map((r) => r.url), [],
+  assert.deepEqual(reloadBig.filter((r) => r.status === 200 && r.bytes > 0).map((r) => `${r.url} ${r.status} ${r.bytes}`), [],
     'a reload downloaded wasm or model bytes again');
   const by = (rs, re) => sum(rs.filter((r) => re.test(r.url)));
   console.log(`# first load: ${first.length} requests, ${sum(first)} bytes (wasm ${by(first, /\.wasm$/)}, weights ${by(first, /\.safetensors$/)}, ` +

@@ -38,13 +38,13 @@ pub fn decode_frame(bytes: &[u8], name: &str, size: u32) -> Result<Frame> {
     if reader.format().is_none() {
         return Err(Error::Invalid(format!("{name}: not an image this tool reads (PNG or JPEG)")));
     }
-    // the header alone: without limits here, so an oversized image is refused
-    // by its megapixels below rather than by the decoder's allocation limit
-    let mut reader = reader;
-    reader.no_limits();
-    let (w, h) = reader
-        .into_dimensions()
-        .map_err(|e| Error::Invalid(format!("{name}: not a readable image ({e})")))?;
+    // PNG and JPEG sizes from their headers here, so an oversized image is
+    // refused by its megapixels below, on every target, and not by a
+    // decoder's allocation limit (which differs between wasm32 and native)
+    let (w, h) = match header_size(bytes) {
+        Some(wh) => wh,
+        None => reader.into_dimensions().map_err(|e| Error::Invalid(format!("{name}: not a readable image ({e})")))?,
+    };
     if w as u64 * h as u64 > MAX_PIXELS {
         return Err(Error::Invalid(format!(
             "{name}: {w}x{h} is {:.1} megapixels; images over {} megapixels are refused",
@@ -71,6 +71,39 @@ pub fn decode_frame(bytes: &[u8], name: &str, size: u32) -> Result<Frame> {
 }
 
 /// A JPEG ends with its end-of-image marker (FF D9), perhaps followed by padding zeros.
+/// Width and height from a PNG's IHDR or a JPEG's start-of-frame segment;
+/// `None` for other formats or a header this does not find.
+fn header_size(b: &[u8]) -> Option<(u32, u32)> {
+    let be16 = |i: usize| b.get(i..i + 2).map(|x| u16::from_be_bytes([x[0], x[1]]) as u32);
+    let be32 = |i: usize| b.get(i..i + 4).map(|x| u32::from_be_bytes([x[0], x[1], x[2], x[3]]));
+    if b.starts_with(b"\x89PNG\r\n\x1a\n") && b.get(12..16) == Some(&b"IHDR"[..]) {
+        return Some((be32(16)?, be32(20)?));
+    }
+    if b.starts_with(&[0xFF, 0xD8]) {
+        let mut i = 2;
+        while i + 4 <= b.len() {
+            if b[i] != 0xFF {
+                return None;
+            }
+            let m = b[i + 1];
+            if m == 0xFF {
+                i += 1; // fill byte
+                continue;
+            }
+            if matches!(m, 0xD0..=0xD9 | 0x01) {
+                i += 2; // markers without a length
+                continue;
+            }
+            let len = be16(i + 2)? as usize;
+            if matches!(m, 0xC0..=0xCF) && !matches!(m, 0xC4 | 0xC8 | 0xCC) {
+                return Some((be16(i + 7)?, be16(i + 5)?));
+            }
+            i += 2 + len;
+        }
+    }
+    None
+}
+
 fn jpeg_complete(bytes: &[u8]) -> bool {
     let end = bytes.iter().rposition(|&b| b != 0).map_or(0, |i| i + 1);
     end >= 2 && bytes[end - 2..end] == [0xFF, 0xD9]
