@@ -253,136 +253,151 @@ enum EvalCommand {
     /// Stage I on the windows of a split: Hand IoU and GIoU at t=2 and t=3,
     /// narration exact match and token accuracy, against copy-last-box,
     /// constant-velocity extrapolation and the blind box-only model.
-    Stage1 {
-        #[command(flatten)]
-        data: DataArgs,
-        /// Split to evaluate on.
-        #[arg(long, default_value = "test")]
-        split: String,
-        /// Stage I weights (repeatable: one row each; `NAME=FILE` names the row).
-        #[arg(long = "weights", default_values = ["assets/stage1.safetensors"])]
-        weights: Vec<String>,
-        /// The blind baseline's weights (`python -m train.model.stage1.blind`); "none" skips it.
-        #[arg(long, default_value = "assets/blind.safetensors")]
-        blind: String,
-        /// Tokenizer.
-        #[arg(long, default_value = "assets/tokenizer.json")]
-        tokenizer: PathBuf,
-        /// Evaluate a seeded sample of this many windows (default: all).
-        #[arg(long)]
-        max_windows: Option<usize>,
-        #[command(flatten)]
-        window: WindowArgs,
-    },
+    Stage1(EvalStage1Args),
     /// Stage II on the windows of a split: PSNR and SSIM of t=2 and t=3
     /// (whole frame and moving region), sharpness ratio, CLIP score, Fréchet
     /// distance on Φ_V embeddings and Hand IoU, against copy-last-frame.
-    Stage2 {
-        #[command(flatten)]
-        data: DataArgs,
-        #[arg(long, default_value = "test")]
-        split: String,
-        /// Stage I weights (predicts the actions Stage II draws).
-        #[arg(long, default_value = "assets/stage1.safetensors")]
-        stage1: PathBuf,
-        /// Stage II weights (repeatable: one row each; `NAME=FILE[@STEPS]`).
-        #[arg(long = "weights", default_values = ["assets/stage2.safetensors"])]
-        weights: Vec<String>,
-        /// The CLIP scoring the frames (CLIP score, Fréchet embeddings).
-        #[arg(long, default_value = "assets/clip.safetensors")]
-        clip: PathBuf,
-        #[arg(long, default_value = "assets/tokenizer.json")]
-        tokenizer: PathBuf,
-        /// Evaluate a seeded sample of this many windows (default: all).
-        #[arg(long)]
-        max_windows: Option<usize>,
-        /// Also write a contact sheet of this many windows (first model).
-        #[arg(long)]
-        sheet: Option<PathBuf>,
-        #[arg(long, default_value_t = 10)]
-        sheet_windows: usize,
-        /// Also run the steering test on this many windows (first model):
-        /// t = 2's predicted box moved by ±0.1 in x and y.
-        #[arg(long)]
-        steer_windows: Option<usize>,
-        /// The steering test's contact sheet.
-        #[arg(long)]
-        steer_sheet: Option<PathBuf>,
-        /// Image-to-image strength (default: the model's): the fraction of the
-        /// schedule run, starting from the last frame's latent noised to it.
-        #[arg(long)]
-        strength: Option<f64>,
-        /// Skip the metrics (sheets and steering only).
-        #[arg(long)]
-        no_metrics: bool,
-        /// Seeds each model draws every window with: 2 or more add the seed
-        /// spread and best-of/mean-of over the changed region.
-        #[arg(long, default_value_t = 4)]
-        seeds: usize,
-        /// Classifier-free guidance scales "ACTION,TEXT" (default: each file's).
-        #[arg(long)]
-        guidance: Option<String>,
-        #[command(flatten)]
-        window: WindowArgs,
-    },
+    Stage2(EvalStage2Args),
     /// Zero-shot task accuracy of the CLIP (Φ_V, ψ): for each frame, which
     /// task's canonical instruction scores highest.
-    Clip {
-        #[command(flatten)]
-        data: DataArgs,
-        /// Split to evaluate on.
-        #[arg(long, default_value = "test")]
-        split: String,
-        /// CLIP weights (safetensors from `python -m train.model.clip_train`).
-        #[arg(long, default_value = "assets/clip.safetensors")]
-        weights: PathBuf,
-        /// Tokenizer.
-        #[arg(long, default_value = "assets/tokenizer.json")]
-        tokenizer: PathBuf,
-    },
+    Clip(EvalClipArgs),
 }
 
 #[derive(Subcommand)]
 enum DataCommand {
     /// Per-task statistics: episodes, frames, expert success, box size and motion.
-    Stats {
-        #[command(flatten)]
-        data: DataArgs,
-        /// Only these splits (repeatable; default: all).
-        #[arg(long = "split")]
-        splits: Vec<String>,
-        #[command(flatten)]
-        window: WindowArgs,
-    },
+    Stats(DataStatsArgs),
     /// Draw a PNG contact sheet of one episode or of random windows, with
     /// boxes, phase and narration, to check labels by eye.
-    Sheet {
-        #[command(flatten)]
-        data: DataArgs,
-        /// Episode id `split/task/seed` (e.g. test/pick-place/200000).
-        #[arg(long, conflicts_with = "windows")]
-        episode: Option<String>,
-        /// Draw this many random windows instead of an episode.
-        #[arg(long)]
-        windows: Option<usize>,
-        /// Windows from these splits only (repeatable; default: all).
-        #[arg(long = "split")]
-        splits: Vec<String>,
-        /// Windows from this task only.
-        #[arg(long)]
-        task: Option<String>,
-        /// Seed for picking windows.
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Frames per row for an episode sheet.
-        #[arg(long, default_value_t = 6)]
-        cols: u32,
-        #[command(flatten)]
-        window: WindowArgs,
-        /// Output PNG.
-        #[arg(long)]
-        out: PathBuf,
-    },
+    Sheet(DataSheetArgs),
+}
+
+#[derive(Args)]
+struct EvalStage1Args {
+    #[command(flatten)]
+    data: DataArgs,
+    /// Split to evaluate on.
+    #[arg(long, default_value = "test")]
+    split: String,
+    /// Stage I weights (repeatable: one row each; `NAME=FILE` names the row).
+    #[arg(long = "weights", default_values = ["assets/stage1.safetensors"])]
+    weights: Vec<String>,
+    /// The blind baseline's weights (`python -m train.model.stage1.blind`); "none" skips it.
+    #[arg(long, default_value = "assets/blind.safetensors")]
+    blind: String,
+    /// Tokenizer.
+    #[arg(long, default_value = "assets/tokenizer.json")]
+    tokenizer: PathBuf,
+    /// Evaluate a seeded sample of this many windows (default: all).
+    #[arg(long)]
+    max_windows: Option<usize>,
+    #[command(flatten)]
+    window: WindowArgs,
+}
+
+#[derive(Args)]
+struct EvalStage2Args {
+    #[command(flatten)]
+    data: DataArgs,
+    #[arg(long, default_value = "test")]
+    split: String,
+    /// Stage I weights (predicts the actions Stage II draws).
+    #[arg(long, default_value = "assets/stage1.safetensors")]
+    stage1: PathBuf,
+    /// Stage II weights (repeatable: one row each; `NAME=FILE[@STEPS]`).
+    #[arg(long = "weights", default_values = ["assets/stage2.safetensors"])]
+    weights: Vec<String>,
+    /// The CLIP scoring the frames (CLIP score, Fréchet embeddings).
+    #[arg(long, default_value = "assets/clip.safetensors")]
+    clip: PathBuf,
+    #[arg(long, default_value = "assets/tokenizer.json")]
+    tokenizer: PathBuf,
+    /// Evaluate a seeded sample of this many windows (default: all).
+    #[arg(long)]
+    max_windows: Option<usize>,
+    /// Also write a contact sheet of this many windows (first model).
+    #[arg(long)]
+    sheet: Option<PathBuf>,
+    #[arg(long, default_value_t = 10)]
+    sheet_windows: usize,
+    /// Also run the steering test on this many windows (first model):
+    /// t = 2's predicted box moved by ±0.1 in x and y.
+    #[arg(long)]
+    steer_windows: Option<usize>,
+    /// The steering test's contact sheet.
+    #[arg(long)]
+    steer_sheet: Option<PathBuf>,
+    /// Image-to-image strength (default: the model's): the fraction of the
+    /// schedule run, starting from the last frame's latent noised to it.
+    #[arg(long)]
+    strength: Option<f64>,
+    /// Skip the metrics (sheets and steering only).
+    #[arg(long)]
+    no_metrics: bool,
+    /// Seeds each model draws every window with: 2 or more add the seed
+    /// spread and best-of/mean-of over the changed region.
+    #[arg(long, default_value_t = 4)]
+    seeds: usize,
+    /// Classifier-free guidance scales "ACTION,TEXT" (default: each file's).
+    #[arg(long)]
+    guidance: Option<String>,
+    #[command(flatten)]
+    window: WindowArgs,
+}
+
+#[derive(Args)]
+struct EvalClipArgs {
+    #[command(flatten)]
+    data: DataArgs,
+    /// Split to evaluate on.
+    #[arg(long, default_value = "test")]
+    split: String,
+    /// CLIP weights (safetensors from `python -m train.model.clip_train`).
+    #[arg(long, default_value = "assets/clip.safetensors")]
+    weights: PathBuf,
+    /// Tokenizer.
+    #[arg(long, default_value = "assets/tokenizer.json")]
+    tokenizer: PathBuf,
+}
+
+#[derive(Args)]
+struct DataStatsArgs {
+    #[command(flatten)]
+    data: DataArgs,
+    /// Only these splits (repeatable; default: all).
+    #[arg(long = "split")]
+    splits: Vec<String>,
+    #[command(flatten)]
+    window: WindowArgs,
+}
+
+#[derive(Args)]
+struct DataSheetArgs {
+    #[command(flatten)]
+    data: DataArgs,
+    /// Episode id `split/task/seed` (e.g. test/pick-place/200000).
+    #[arg(long, conflicts_with = "windows")]
+    episode: Option<String>,
+    /// Draw this many random windows instead of an episode.
+    #[arg(long)]
+    windows: Option<usize>,
+    /// Windows from these splits only (repeatable; default: all).
+    #[arg(long = "split")]
+    splits: Vec<String>,
+    /// Windows from this task only.
+    #[arg(long)]
+    task: Option<String>,
+    /// Seed for picking windows.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Frames per row for an episode sheet.
+    #[arg(long, default_value_t = 6)]
+    cols: u32,
+    #[command(flatten)]
+    window: WindowArgs,
+    /// Output PNG.
+    #[arg(long)]
+    out: PathBuf,
 }
 
 #[derive(Args)]
@@ -605,182 +620,197 @@ fn run(cli: Cli) -> Result<()> {
         Command::Bench(a) => bench(a),
         Command::Quantize(a) => quantize(a),
         Command::Predict(a) => predict(a),
-        Command::Eval(EvalCommand::Stage1 { data, split, weights, blind, tokenizer, max_windows, window }) => {
-            let ds = Dataset::open(&data.data)?;
-            check_splits(&ds, std::slice::from_ref(&split))?;
-            let tok = egopm::model::tokenizer::TextTokenizer::from_file(&tokenizer)?;
-            let mut models = Vec::new();
-            for w in &weights {
-                let (name, file) = match w.split_once('=') {
-                    Some((n, f)) => (n.to_string(), PathBuf::from(f)),
-                    None => {
-                        let f = PathBuf::from(w);
-                        let stem = f.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| w.clone());
-                        (stem, f)
-                    }
-                };
-                models.push((name, egopm::model::stage1::StageOne::from_bytes(&read(&file)?, &file.display().to_string())?));
+        Command::Eval(EvalCommand::Stage1(a)) => eval_stage1(a),
+        Command::Eval(EvalCommand::Stage2(a)) => eval_stage2(a),
+        Command::Eval(EvalCommand::Clip(a)) => eval_clip(a),
+        Command::Data(DataCommand::Stats(a)) => data_stats(a),
+        Command::Data(DataCommand::Sheet(a)) => data_sheet(a),
+    }
+}
+
+fn eval_stage1(a: EvalStage1Args) -> Result<()> {
+    let EvalStage1Args { data, split, weights, blind, tokenizer, max_windows, window } = a;
+    let ds = Dataset::open(&data.data)?;
+    check_splits(&ds, std::slice::from_ref(&split))?;
+    let tok = egopm::model::tokenizer::TextTokenizer::from_file(&tokenizer)?;
+    let mut models = Vec::new();
+    for w in &weights {
+        let (name, file) = match w.split_once('=') {
+            Some((n, f)) => (n.to_string(), PathBuf::from(f)),
+            None => {
+                let f = PathBuf::from(w);
+                let stem = f.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| w.clone());
+                (stem, f)
             }
-            let blind_model = if blind == "none" {
-                None
-            } else {
-                let p = PathBuf::from(&blind);
-                Some(egopm::model::stage1::blind::Blind::from_bytes(&read(&p)?, &blind)?)
-            };
-            let n = ds.manifest.shards_of(&split).count();
-            let pb = bar(n, "evaluating");
-            let ev = egopm::eval::stage1_eval(&models, blind_model.as_ref(), &tok, &ds, &split, window.spec(), max_windows, |d, _| {
-                pb.set_position(d as u64)
-            })?;
-            pb.finish_and_clear();
-            println!("Stage I on the {} split of {} (first hand box; t=2 from t=0,1; t=3 from t=1 and predicted t=2)", split, data.data.display());
-            print!("{ev}");
-            Ok(())
+        };
+        models.push((name, egopm::model::stage1::StageOne::from_bytes(&read(&file)?, &file.display().to_string())?));
+    }
+    let blind_model = if blind == "none" {
+        None
+    } else {
+        let p = PathBuf::from(&blind);
+        Some(egopm::model::stage1::blind::Blind::from_bytes(&read(&p)?, &blind)?)
+    };
+    let n = ds.manifest.shards_of(&split).count();
+    let pb = bar(n, "evaluating");
+    let ev = egopm::eval::stage1_eval(&models, blind_model.as_ref(), &tok, &ds, &split, window.spec(), max_windows, |d, _| {
+        pb.set_position(d as u64)
+    })?;
+    pb.finish_and_clear();
+    println!("Stage I on the {} split of {} (first hand box; t=2 from t=0,1; t=3 from t=1 and predicted t=2)", split, data.data.display());
+    print!("{ev}");
+    Ok(())
+}
+
+fn eval_stage2(a: EvalStage2Args) -> Result<()> {
+    let EvalStage2Args { data, split, stage1, weights, clip, tokenizer, max_windows, sheet, sheet_windows, steer_windows, steer_sheet, strength, no_metrics, seeds, guidance, window } = a;
+    let guidance = guidance.as_deref().map(parse_guidance).transpose()?;
+    let ds = Dataset::open(&data.data)?;
+    check_splits(&ds, std::slice::from_ref(&split))?;
+    let tok = egopm::model::tokenizer::TextTokenizer::from_file(&tokenizer)?;
+    let s1 = egopm::model::stage1::StageOne::from_bytes(&read(&stage1)?, &stage1.display().to_string())?;
+    s1.check_tokenizer(&tok)?;
+    let clip_m = egopm::model::clip::Clip::from_bytes(&read(&clip)?, &clip.display().to_string())?;
+    let mut models = Vec::new();
+    for w in &weights {
+        let (name, rest) = match w.split_once('=') {
+            Some((n, f)) => (Some(n.to_string()), f.to_string()),
+            None => (None, w.clone()),
+        };
+        let (file, steps) = match rest.rsplit_once('@') {
+            Some((f, k)) => (PathBuf::from(f), Some(k.parse::<usize>().map_err(|_| Error::Invalid(format!("--weights {w}: STEPS after @ must be a number")))?)),
+            None => (PathBuf::from(&rest), None),
+        };
+        let mut s2 = egopm::model::stage2::StageTwo::from_bytes(&read(&file)?, &file.display().to_string())?;
+        if let Some(x) = strength {
+            if !(x > 0.0 && x <= 1.0) {
+                return Err(Error::Invalid(format!("--strength {x}: give a fraction in (0, 1]")));
+            }
+            s2.cfg.strength = x;
         }
-        Command::Eval(EvalCommand::Stage2 { data, split, stage1, weights, clip, tokenizer, max_windows, sheet, sheet_windows, steer_windows, steer_sheet, strength, no_metrics, seeds, guidance, window }) => {
-            let guidance = guidance.as_deref().map(parse_guidance).transpose()?;
-            let ds = Dataset::open(&data.data)?;
-            check_splits(&ds, std::slice::from_ref(&split))?;
-            let tok = egopm::model::tokenizer::TextTokenizer::from_file(&tokenizer)?;
-            let s1 = egopm::model::stage1::StageOne::from_bytes(&read(&stage1)?, &stage1.display().to_string())?;
-            s1.check_tokenizer(&tok)?;
-            let clip_m = egopm::model::clip::Clip::from_bytes(&read(&clip)?, &clip.display().to_string())?;
-            let mut models = Vec::new();
-            for w in &weights {
-                let (name, rest) = match w.split_once('=') {
-                    Some((n, f)) => (Some(n.to_string()), f.to_string()),
-                    None => (None, w.clone()),
-                };
-                let (file, steps) = match rest.rsplit_once('@') {
-                    Some((f, k)) => (PathBuf::from(f), Some(k.parse::<usize>().map_err(|_| Error::Invalid(format!("--weights {w}: STEPS after @ must be a number")))?)),
-                    None => (PathBuf::from(&rest), None),
-                };
-                let mut s2 = egopm::model::stage2::StageTwo::from_bytes(&read(&file)?, &file.display().to_string())?;
-                if let Some(x) = strength {
-                    if !(x > 0.0 && x <= 1.0) {
-                        return Err(Error::Invalid(format!("--strength {x}: give a fraction in (0, 1]")));
-                    }
-                    s2.cfg.strength = x;
-                }
-                if let Some([a, t]) = guidance {
-                    (s2.cfg.guidance_action, s2.cfg.guidance_text) = (a, t);
-                }
-                let steps = steps.unwrap_or(s2.cfg.steps);
-                let name = name.unwrap_or_else(|| file.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default());
-                let k = egopm::pipeline::scheduler_steps(steps, s2.cfg.strength);
-                models.push((name, s2, steps, k));
-            }
-            let rows: Vec<(String, egopm::model::stage2::StageTwo, usize)> = models.into_iter().map(|(n, s, steps, _)| (n, s, steps)).collect();
-            let (_, first, steps0) = rows.first().ok_or_else(|| Error::Invalid("give --weights".into()))?;
-            if let Some(p) = &sheet {
-                let img = egopm::eval::stage2_sheet(&s1, first, *steps0, &tok, &ds, &split, window.spec(), sheet_windows)?;
-                img.save(p)?;
-                println!("wrote {}", p.display());
-            }
-            if let Some(n) = steer_windows {
-                let shifts = [[0.0, 0.0], [0.1, 0.0], [-0.1, 0.0], [0.0, 0.1], [0.0, -0.1]];
-                let st = egopm::eval::steering(&s1, first, *steps0, &tok, &ds, &split, window.spec(), n, &shifts, 6)?;
-                println!("Steering: Stage I's t=2 boxes moved before Stage II draws t=2; the gripper located in the drawn frame by matching its look in t=1");
-                print!("{st}");
-                if let Some(p) = &steer_sheet {
-                    st.sheet.save(p)?;
-                    println!("wrote {}", p.display());
-                }
-            }
-            if no_metrics {
-                return Ok(());
-            }
-            let n = ds.manifest.shards_of(&split).count();
-            let pb = bar(n, "evaluating");
-            let ev = egopm::eval::stage2_eval(&s1, &rows, &clip_m, &tok, &ds, &split, window.spec(), max_windows, seeds, |d, _| pb.set_position(d as u64))?;
-            pb.finish_and_clear();
-            println!("Stage II on the {} split of {} (t=2 from t=0,1; t=3 from t=1 and the drawn t=2; steps = the schedule's, strength as configured)", split, data.data.display());
-            print!("{ev}");
-            Ok(())
+        if let Some([a, t]) = guidance {
+            (s2.cfg.guidance_action, s2.cfg.guidance_text) = (a, t);
         }
-        Command::Eval(EvalCommand::Clip { data, split, weights, tokenizer }) => {
-            let ds = Dataset::open(&data.data)?;
-            check_splits(&ds, std::slice::from_ref(&split))?;
-            let model = egopm::model::clip::Clip::from_bytes(&read(&weights)?, &weights.display().to_string())?;
-            let tok = egopm::model::tokenizer::TextTokenizer::from_file(&tokenizer)?;
-            let n = ds.manifest.shards_of(&split).count();
-            let pb = bar(n, "evaluating");
-            let zs = egopm::eval::clip_zero_shot(&model, &tok, &ds, &split, |d, _| pb.set_position(d as u64))?;
-            pb.finish_and_clear();
-            println!("CLIP zero-shot task accuracy, {} split of {} ({})", split, data.data.display(), weights.display());
-            print!("{zs}");
-            Ok(())
-        }
-        Command::Data(DataCommand::Stats { data, splits, window }) => {
-            let ds = Dataset::open(&data.data)?;
-            check_splits(&ds, &splits)?;
-            let n = ds.manifest.shards.iter().filter(|s| splits.is_empty() || splits.contains(&s.split)).count();
-            let pb = bar(n, "reading shards");
-            let st = stats::dataset_stats(&ds, &splits, window.spec(), |done, _| pb.set_position(done as u64))?;
-            pb.finish_and_clear();
-            println!("dataset: {} ({})", data.data.display(), ds.manifest.generator_version);
-            print!("{st}");
-            Ok(())
-        }
-        Command::Data(DataCommand::Sheet { data, episode, windows, splits, task, seed, cols, window, out }) => {
-            let ds = Dataset::open(&data.data)?;
-            check_splits(&ds, &splits)?;
-            let img = match (episode, windows) {
-                (Some(id), _) => {
-                    let (si, ei) = ds.find_episode(&id)?;
-                    let shard = ds.load_shard(si)?;
-                    sheet::episode_sheet(&ds, &shard, ei, cols)?
-                }
-                (None, Some(n)) => {
-                    if !(1..=MAX_SHEET_WINDOWS).contains(&n) {
-                        return Err(Error::Invalid(format!("--windows must be 1..={MAX_SHEET_WINDOWS}")));
-                    }
-                    let spec = window.spec();
-                    let m = &ds.manifest;
-                    if let Some(t) = &task {
-                        if m.task(t).is_none() {
-                            return Err(Error::Invalid(format!("no task {t:?} in this dataset")));
-                        }
-                    }
-                    let chosen: Vec<usize> = (0..m.shards.len())
-                        .filter(|&i| splits.is_empty() || splits.contains(&m.shards[i].split))
-                        .filter(|&i| task.as_ref().is_none_or(|t| &m.shards[i].task == t))
-                        .collect();
-                    let pb = bar(chosen.len(), "reading headers");
-                    let mut all = Vec::new();
-                    for &i in &chosen {
-                        all.extend(spec.windows_of(&ds.shard_episodes(i)?, i, m.episode.frame_skip)?);
-                        pb.inc(1);
-                    }
-                    pb.finish_and_clear();
-                    if all.is_empty() {
-                        return Err(Error::Invalid("no windows match (episodes too short for this stride?)".into()));
-                    }
-                    let picked = window::sample(&all, n, seed);
-                    let mut need: Vec<usize> = picked.iter().map(|w| w.shard).collect();
-                    need.sort_unstable();
-                    need.dedup();
-                    let pb = bar(need.len(), "reading shards");
-                    let mut shards = Vec::new();
-                    for i in need {
-                        shards.push((i, ds.load_shard(i)?));
-                        pb.inc(1);
-                    }
-                    pb.finish_and_clear();
-                    sheet::window_sheet(&ds, &shards, &picked)?
-                }
-                (None, None) => {
-                    return Err(Error::Invalid("say what to draw: --episode split/task/seed or --windows N".into()))
-                }
-            };
-            if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
-                std::fs::create_dir_all(dir).map_err(|e| Error::Io { path: dir.into(), source: e })?;
-            }
-            img.save(&out)?;
-            println!("wrote {} ({}x{})", out.display(), img.width(), img.height());
-            Ok(())
+        let steps = steps.unwrap_or(s2.cfg.steps);
+        let name = name.unwrap_or_else(|| file.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default());
+        let k = egopm::pipeline::scheduler_steps(steps, s2.cfg.strength);
+        models.push((name, s2, steps, k));
+    }
+    let rows: Vec<(String, egopm::model::stage2::StageTwo, usize)> = models.into_iter().map(|(n, s, steps, _)| (n, s, steps)).collect();
+    let (_, first, steps0) = rows.first().ok_or_else(|| Error::Invalid("give --weights".into()))?;
+    if let Some(p) = &sheet {
+        let img = egopm::eval::stage2_sheet(&s1, first, *steps0, &tok, &ds, &split, window.spec(), sheet_windows)?;
+        img.save(p)?;
+        println!("wrote {}", p.display());
+    }
+    if let Some(n) = steer_windows {
+        let shifts = [[0.0, 0.0], [0.1, 0.0], [-0.1, 0.0], [0.0, 0.1], [0.0, -0.1]];
+        let st = egopm::eval::steering(&s1, first, *steps0, &tok, &ds, &split, window.spec(), n, &shifts, 6)?;
+        println!("Steering: Stage I's t=2 boxes moved before Stage II draws t=2; the gripper located in the drawn frame by matching its look in t=1");
+        print!("{st}");
+        if let Some(p) = &steer_sheet {
+            st.sheet.save(p)?;
+            println!("wrote {}", p.display());
         }
     }
+    if no_metrics {
+        return Ok(());
+    }
+    let n = ds.manifest.shards_of(&split).count();
+    let pb = bar(n, "evaluating");
+    let ev = egopm::eval::stage2_eval(&s1, &rows, &clip_m, &tok, &ds, &split, window.spec(), max_windows, seeds, |d, _| pb.set_position(d as u64))?;
+    pb.finish_and_clear();
+    println!("Stage II on the {} split of {} (t=2 from t=0,1; t=3 from t=1 and the drawn t=2; steps = the schedule's, strength as configured)", split, data.data.display());
+    print!("{ev}");
+    Ok(())
+}
+
+fn eval_clip(a: EvalClipArgs) -> Result<()> {
+    let EvalClipArgs { data, split, weights, tokenizer } = a;
+    let ds = Dataset::open(&data.data)?;
+    check_splits(&ds, std::slice::from_ref(&split))?;
+    let model = egopm::model::clip::Clip::from_bytes(&read(&weights)?, &weights.display().to_string())?;
+    let tok = egopm::model::tokenizer::TextTokenizer::from_file(&tokenizer)?;
+    let n = ds.manifest.shards_of(&split).count();
+    let pb = bar(n, "evaluating");
+    let zs = egopm::eval::clip_zero_shot(&model, &tok, &ds, &split, |d, _| pb.set_position(d as u64))?;
+    pb.finish_and_clear();
+    println!("CLIP zero-shot task accuracy, {} split of {} ({})", split, data.data.display(), weights.display());
+    print!("{zs}");
+    Ok(())
+}
+
+fn data_stats(a: DataStatsArgs) -> Result<()> {
+    let DataStatsArgs { data, splits, window } = a;
+    let ds = Dataset::open(&data.data)?;
+    check_splits(&ds, &splits)?;
+    let n = ds.manifest.shards.iter().filter(|s| splits.is_empty() || splits.contains(&s.split)).count();
+    let pb = bar(n, "reading shards");
+    let st = stats::dataset_stats(&ds, &splits, window.spec(), |done, _| pb.set_position(done as u64))?;
+    pb.finish_and_clear();
+    println!("dataset: {} ({})", data.data.display(), ds.manifest.generator_version);
+    print!("{st}");
+    Ok(())
+}
+
+fn data_sheet(a: DataSheetArgs) -> Result<()> {
+    let DataSheetArgs { data, episode, windows, splits, task, seed, cols, window, out } = a;
+    let ds = Dataset::open(&data.data)?;
+    check_splits(&ds, &splits)?;
+    let img = match (episode, windows) {
+        (Some(id), _) => {
+            let (si, ei) = ds.find_episode(&id)?;
+            let shard = ds.load_shard(si)?;
+            sheet::episode_sheet(&ds, &shard, ei, cols)?
+        }
+        (None, Some(n)) => {
+            if !(1..=MAX_SHEET_WINDOWS).contains(&n) {
+                return Err(Error::Invalid(format!("--windows must be 1..={MAX_SHEET_WINDOWS}")));
+            }
+            let spec = window.spec();
+            let m = &ds.manifest;
+            if let Some(t) = &task {
+                if m.task(t).is_none() {
+                    return Err(Error::Invalid(format!("no task {t:?} in this dataset")));
+                }
+            }
+            let chosen: Vec<usize> = (0..m.shards.len())
+                .filter(|&i| splits.is_empty() || splits.contains(&m.shards[i].split))
+                .filter(|&i| task.as_ref().is_none_or(|t| &m.shards[i].task == t))
+                .collect();
+            let pb = bar(chosen.len(), "reading headers");
+            let mut all = Vec::new();
+            for &i in &chosen {
+                all.extend(spec.windows_of(&ds.shard_episodes(i)?, i, m.episode.frame_skip)?);
+                pb.inc(1);
+            }
+            pb.finish_and_clear();
+            if all.is_empty() {
+                return Err(Error::Invalid("no windows match (episodes too short for this stride?)".into()));
+            }
+            let picked = window::sample(&all, n, seed);
+            let mut need: Vec<usize> = picked.iter().map(|w| w.shard).collect();
+            need.sort_unstable();
+            need.dedup();
+            let pb = bar(need.len(), "reading shards");
+            let mut shards = Vec::new();
+            for i in need {
+                shards.push((i, ds.load_shard(i)?));
+                pb.inc(1);
+            }
+            pb.finish_and_clear();
+            sheet::window_sheet(&ds, &shards, &picked)?
+        }
+        (None, None) => {
+            return Err(Error::Invalid("say what to draw: --episode split/task/seed or --windows N".into()))
+        }
+    };
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|e| Error::Io { path: dir.into(), source: e })?;
+    }
+    img.save(&out)?;
+    println!("wrote {} ({}x{})", out.display(), img.width(), img.height());
+    Ok(())
 }
 
 pub fn main() -> ExitCode {
