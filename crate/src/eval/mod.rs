@@ -1,11 +1,20 @@
 //! Evaluation: the image metrics ([`metrics`]: PSNR, SSIM, sharpness, the
 //! Fréchet distance; on every target, the browser test uses them) and, with
 //! the `native` feature, the evaluations on the dataset's splits that
-//! `egopm eval` runs.
+//! `egopm eval` runs: [`clip`], [`stage1`], [`stage2`], [`steering`] (with
+//! Stage II's contact sheet), over the windows of [`windows`].
 
 pub mod metrics;
 #[cfg(feature = "native")]
-mod splits;
+pub mod clip;
+#[cfg(feature = "native")]
+pub mod stage1;
+#[cfg(feature = "native")]
+pub mod stage2;
+#[cfg(feature = "native")]
+pub mod steering;
+#[cfg(feature = "native")]
+mod windows;
 
 #[cfg(feature = "native")]
-pub use splits::*;
+pub use {clip::*, stage1::*, stage2::*, steering::*};
