@@ -77,7 +77,18 @@ pub struct Request<'a> {
     pub previews: bool,
     /// Classifier-free guidance scales (action, text); default: the Stage II file's.
     pub guidance: Option<[f64; 2]>,
+    /// States to predict: 2 (t = 2 and t = 3, the paper's prediction) up to
+    /// [`MAX_STATES`]; past t = 3 each from the two before it, as Algorithm 1
+    /// draws t = 3 (a rollout: "dream on").
+    pub states: usize,
+    /// Boxes to act with in place of Stage I's, per predicted state (`None`:
+    /// Stage I's own): a counterfactual action, which Stage II draws and the
+    /// next state reads.
+    pub actions: Vec<Option<Vec<BBox>>>,
 }
+
+/// The most states one run predicts (t = 2 … t = 17).
+pub const MAX_STATES: usize = 16;
 
 impl<'a> Request<'a> {
     /// Greedy narration, the file's steps and guidance, previews on, no
@@ -95,6 +106,8 @@ impl<'a> Request<'a> {
             sampling: Sampling::Greedy,
             previews: true,
             guidance: None,
+            states: 2,
+            actions: Vec::new(),
         }
     }
 }
@@ -152,6 +165,15 @@ impl Pipeline {
     /// the frames encoded, the noise drawn from the seed.
     pub fn start(&self, req: &Request) -> Result<Run> {
         let (s1, tok) = (&self.stage1, &self.tokenizer);
+        if !(2..=MAX_STATES).contains(&req.states) {
+            return Err(Error::Invalid(format!("states must be between 2 and {MAX_STATES}, got {}", req.states)));
+        }
+        if req.actions.len() > req.states {
+            return Err(Error::Invalid(format!("{} action overrides for {} predicted states", req.actions.len(), req.states)));
+        }
+        for b in req.actions.iter().flatten() {
+            Action { boxes: b.clone(), robot_state: None }.validate()?;
+        }
         let enc = tok.encode_prompt(req.prompt, s1.cfg.max_prompt_tokens)?;
         let images = frames_to_tensor(&req.frames, self.resolution() as usize)?;
         let actions = match (&req.boxes, &req.robot_states) {
@@ -175,7 +197,8 @@ impl Pipeline {
                 }
                 Some(Denoising {
                     text_ids: text_ids(s2, tok, req.prompt)?,
-                    noise: gaussian_noise(req.seed, (2, s2.cfg.vae.latent_channels, ls, ls))?,
+                    // one draw for every state: t = 2 and t = 3 get the same noise whatever the rollout's length
+                    noise: gaussian_noise(req.seed, (req.states, s2.cfg.vae.latent_channels, ls, ls))?,
                     steps,
                     strength: s2.cfg.strength,
                     previews: req.previews,
@@ -185,8 +208,13 @@ impl Pipeline {
             None => None,
         };
         let spec = RunSpec { frames: Frames::Images(images), actions, first_masked: req.first_masked, prompt_ids: enc.ids, stage2,
-                             sampling: req.sampling };
+                             sampling: req.sampling, states: req.states };
         let mut run = Run::new(s1, self.stage2.as_ref(), spec)?;
+        for (f, b) in req.actions.iter().enumerate() {
+            if let Some(b) = b {
+                run.set_action(f, b.clone());
+            }
+        }
         run.prompt_truncated = enc.truncated;
         Ok(run)
     }
@@ -201,12 +229,15 @@ impl Pipeline {
         let size = self.resolution() as usize;
         let truncated = run.prompt_truncated;
         let r = run.finish()?;
-        let [o1, o2] = r.steps;
-        let states = vec![self.state(o1)?, self.state(o2)?];
-        let frames = r.frames.map(|f| -> Result<[Vec<u8>; 2]> {
-            Ok([tensor_to_rgb(&f.narrow(0, 0, 1)?)?, tensor_to_rgb(&f.narrow(0, 1, 1)?)?])
-        });
-        Ok(FramePrediction { prediction: Prediction { states, prompt_truncated: truncated }, frames: frames.transpose()?, size })
+        let states = r.steps.into_iter().map(|o| self.state(o)).collect::<Result<Vec<_>>>()?;
+        let (mut frames, mut rollout) = (None, Vec::new());
+        if let Some(f) = r.frames {
+            let mut all = (0..f.dim(0)?).map(|k| tensor_to_rgb(&f.narrow(0, k, 1)?)).collect::<Result<Vec<_>>>()?;
+            rollout = all.split_off(2);
+            let [a, b]: [Vec<u8>; 2] = all.try_into().map_err(|_| Error::Invalid("fewer than two frames were drawn".into()))?;
+            frames = Some([a, b]);
+        }
+        Ok(FramePrediction { prediction: Prediction { states, prompt_truncated: truncated }, frames, rollout, size })
     }
 
     /// Stage I's readable prediction of one step.
@@ -264,6 +295,8 @@ pub struct RunSpec {
     /// With Stage II: how its frames are drawn.
     pub stage2: Option<Denoising>,
     pub sampling: Sampling,
+    /// States to predict (2: t = 2 and t = 3).
+    pub states: usize,
 }
 
 /// What one [`Run::next`] did, with the milliseconds it took.
@@ -345,6 +378,9 @@ pub struct Run {
     outs: Vec<StepOutput>,
     drawing: Option<Drawing>,
     steer: Option<[f32; 2]>,
+    /// Boxes acted with in place of Stage I's, per state.
+    overrides: Vec<Option<Vec<BBox>>>,
+    states: usize,
     times: RunTimes,
     prompt_truncated: bool,
 }
@@ -354,7 +390,15 @@ impl Run {
     pub fn new(s1: &StageOne, s2: Option<&StageTwo>, spec: RunSpec) -> Result<Self> {
         let t0 = now_ms();
         let c = &s1.cfg;
-        let RunSpec { frames, actions, first_masked, prompt_ids, stage2, sampling } = spec;
+        let RunSpec { frames, actions, first_masked, prompt_ids, stage2, sampling, states } = spec;
+        if states < 2 {
+            return Err(Error::Invalid(format!("a run predicts at least 2 states, not {states}")));
+        }
+        if let Some(d) = &stage2 {
+            if d.noise.dim(0)? < states {
+                return Err(Error::Invalid(format!("noise for {} frames, {states} states to draw", d.noise.dim(0)?)));
+            }
+        }
         let s2 = match (&stage2, s2) {
             (Some(_), Some(s2)) => Some(s2),
             (Some(_), None) => return Err(Error::Invalid("a run that draws frames needs the Stage II model".into())),
@@ -404,6 +448,7 @@ impl Run {
         };
         let times = RunTimes { input: now_ms() - t0, ..RunTimes::default() };
         Ok(Run { prompt_ids, sampling, feats, acts, digits, frame: 0, phase: Phase::Stage1, outs: Vec::new(), drawing, steer: None,
+                 overrides: Vec::new(), states,
                  times, prompt_truncated: false })
     }
 
@@ -412,6 +457,22 @@ impl Run {
     /// which checks that the drawn gripper follows the action condition.
     pub fn steer(&mut self, shift: [f32; 2]) {
         self.steer = Some(shift);
+    }
+
+    /// Acts with `boxes` (normalized xyxy, up to two) in place of Stage I's
+    /// boxes at predicted state `frame` (0: t = 2): Stage II draws that
+    /// action and the next state reads it. Stage I's narration, hidden
+    /// states and robot state stay its own.
+    pub fn set_action(&mut self, frame: usize, boxes: Vec<BBox>) {
+        if self.overrides.len() <= frame {
+            self.overrides.resize(frame + 1, None);
+        }
+        self.overrides[frame] = Some(boxes);
+    }
+
+    /// States this run predicts.
+    pub fn n_states(&self) -> usize {
+        self.states
     }
 
     /// Denoising steps per frame (0 without Stage II).
@@ -467,6 +528,16 @@ impl Run {
                         }
                     }
                 }
+                if let Some(Some(boxes)) = self.overrides.get(f) {
+                    for b in 0..N_BOXES {
+                        let given = boxes.get(b);
+                        out.action[4 * b..4 * b + 4].copy_from_slice(&given.copied().unwrap_or([0.0; 4]));
+                        out.action[4 * N_BOXES + b] = if given.is_some() { 1.0 } else { 0.0 };
+                    }
+                    if out.digits.is_some() {
+                        out.digits = boxes.first().map(box_digits); // text mode: the next state reads the digits
+                    }
+                }
                 match (&self.drawing, s2) {
                     (Some(d), Some(s2)) => {
                         let c = s2.guided_conditions(s1, &self.feats, &d.zeros, &d.psi, &self.acts, &out, d.spec.guidance)?;
@@ -489,7 +560,7 @@ impl Run {
                         self.acts = [self.acts[1], Some(out.action)];
                         self.digits = [self.digits[1], out.digits];
                         self.frame += 1;
-                        self.phase = if self.frame == 2 { Phase::Done } else { Phase::Stage1 };
+                        self.phase = if self.frame == self.states { Phase::Done } else { Phase::Stage1 };
                     }
                 }
                 self.outs.push(out);
@@ -543,7 +614,7 @@ impl Run {
                 self.times.decode += now_ms() - t1;
                 let out = self.outs.last().ok_or_else(|| Error::Invalid("Stage I has not run".into()))?;
                 let t2 = now_ms();
-                if f + 1 < 2 {
+                if f + 1 < self.states {
                     // Φ_V of the drawn frame is the next Stage I's input; after the last frame there is none
                     let f2 = s1.features_at(&at_size(&frame, s1.cfg.clip.image_size)?, s2.cfg.cond.vision_pool)?.get(0)?;
                     self.feats = [self.feats[1].take(), Some(f2)];
@@ -555,7 +626,7 @@ impl Run {
                 d.last_image = frame.clone();
                 d.frames.push(frame);
                 self.frame += 1;
-                self.phase = if self.frame == 2 { Phase::Done } else { Phase::Stage1 };
+                self.phase = if self.frame == self.states { Phase::Done } else { Phase::Stage1 };
                 Ok(Some(Event::Frame { frame: f, ms: ms() }))
             }
         }
@@ -569,15 +640,14 @@ impl Run {
 
     /// The finished run (an error before both states are predicted).
     pub fn finish(self) -> Result<Rollout> {
-        if self.outs.len() != 2 || !matches!(self.phase, Phase::Done) {
-            return Err(Error::Invalid("the run has not predicted both states".into()));
+        if self.outs.len() != self.states || !matches!(self.phase, Phase::Done) {
+            return Err(Error::Invalid(format!("the run has predicted {} of its {} states", self.outs.len(), self.states)));
         }
         let frames = match self.drawing {
             Some(d) => Some(Tensor::cat(&d.frames, 0)?),
             None => None,
         };
-        let steps: [StepOutput; 2] = self.outs.try_into().map_err(|_| Error::Invalid("two steps expected".into()))?;
-        Ok(Rollout { steps, frames })
+        Ok(Rollout { steps: self.outs, frames })
     }
 }
 
@@ -610,8 +680,9 @@ pub fn scheduler_steps(steps: usize, strength: f64) -> usize {
 
 /// Stage I's outputs for t = 2 and t = 3 and, with Stage II, the frames.
 pub struct Rollout {
-    pub steps: [StepOutput; 2],
-    /// (2, 3, S, S) in [0, 1].
+    /// Stage I's output for each predicted state (t = 2, t = 3, …).
+    pub steps: Vec<StepOutput>,
+    /// (states, 3, S, S) in [0, 1].
     pub frames: Option<Tensor>,
 }
 
@@ -626,6 +697,8 @@ pub struct FramePrediction {
     pub prediction: Prediction,
     /// (S, S, 3) RGB frames for t = 2 and t = 3.
     pub frames: Option<[Vec<u8>; 2]>,
+    /// A rollout's frames past t = 3 (t = 4, …), as `frames`.
+    pub rollout: Vec<Vec<u8>>,
     pub size: usize,
 }
 

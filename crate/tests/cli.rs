@@ -263,6 +263,63 @@ fn predict_with_stage2_writes_frames_and_every_step() {
     assert_eq!(std::fs::read(dir.path().join("t3.png")).unwrap(), std::fs::read(dir2.path().join("t3.png")).unwrap());
 }
 
+#[test]
+fn predict_rolls_out_and_acts_counterfactually() {
+    let s2 = root().join("crate/tests/fixtures/stage2_tiny.safetensors");
+    let run = |extra: &[&str]| {
+        let dir = tempfile::tempdir().unwrap();
+        let mut args = vec!["--stage2", s2.to_str().unwrap(), "--steps", "2", "--seed", "5"];
+        args.extend_from_slice(extra);
+        let o = predict(&args, dir.path());
+        assert!(o.status.success(), "{}", text(&o));
+        let j: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.path().join("prediction.json")).unwrap()).unwrap();
+        (dir, j)
+    };
+    let read = |d: &tempfile::TempDir, f: &str| std::fs::read(d.path().join(f)).unwrap();
+    let (plain, pj) = run(&[]);
+    assert!(!plain.path().join("rollout.gif").exists());
+    // a rollout of 5 states: t=2 … t=6, the first two as the plain prediction's
+    let (roll, rj) = run(&["--rollout", "5"]);
+    assert_eq!(rj["states"], 5);
+    assert_eq!(rj["narration"].as_array().unwrap().len(), 5);
+    assert_eq!(rj["boxes"][0], pj["boxes"][0]);
+    assert_eq!(rj["boxes"][1], pj["boxes"][1]);
+    for t in ["t2.png", "t3.png"] {
+        assert_eq!(read(&roll, t), read(&plain, t), "{t} changed by the rollout");
+    }
+    for t in 4..=6 {
+        assert!(roll.path().join(format!("t{t}.png")).exists(), "t{t}");
+    }
+    let gif = image::codecs::gif::GifDecoder::new(std::io::Cursor::new(read(&roll, "rollout.gif"))).unwrap();
+    use image::AnimationDecoder;
+    assert_eq!(gif.into_frames().count(), 6, "the last input frame and five drawn states");
+    let strip = image::open(roll.path().join("rollout-strip.png")).unwrap();
+    assert_eq!((strip.width(), strip.height()), (6 * 192 + 5 * 4, 192));
+    // a counterfactual action at t=2: acted with, and what follows changes; "-" keeps Stage I's
+    let (same, sj) = run(&["--action-boxes", "-"]);
+    assert_eq!(read(&same, "t3.png"), read(&plain, "t3.png"));
+    assert_eq!(sj["boxes"], pj["boxes"]);
+    let (moved, mj) = run(&["--action-boxes", "0.1,0.1,0.3,0.35"]);
+    let b: Vec<f64> = mj["boxes"][0].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    assert!(b.iter().zip([0.1, 0.1, 0.3, 0.35]).all(|(a, w)| (a - w).abs() < 1e-6), "{b:?}");
+    assert_ne!(mj["boxes"][1], pj["boxes"][1], "t=3 reads the given t=2 action");
+    assert!(read(&moved, "t2.png") != read(&plain, "t2.png") || read(&moved, "t3.png") != read(&plain, "t3.png"));
+    // refused with what to change
+    let dir = tempfile::tempdir().unwrap();
+    for (args, want) in [
+        (vec!["--rollout", "1"], "states must be between 2 and 16"),
+        (vec!["--rollout", "17"], "states must be between 2 and 16"),
+        (vec!["--action-boxes", "0.1,0.1,0.2,0.2;-;0.1,0.1,0.2,0.2"], "3 groups but 2 states"),
+        (vec!["--action-boxes", "0.1,0.1,0.2"], "give 4 per box"),
+        (vec!["--action-boxes", "0.5,0.1,0.2,0.2"], "x0 > x1"),
+    ] {
+        let mut a = vec!["--stage2", s2.to_str().unwrap()];
+        a.extend(args);
+        let o = predict(&a, dir.path());
+        assert!(!o.status.success() && text(&o).contains(want), "{a:?}: {}", text(&o));
+    }
+}
+
 /// `egopm eval stage2` on the committed episodes with the tiny parity
 /// weights: the table (copy-last and the model), the contact sheet and the
 /// steering test run and write what they say.

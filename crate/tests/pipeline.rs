@@ -45,7 +45,7 @@ fn check_against_pytorch(stage2: &str, io: &str) {
     let guidance = [s2.cfg.guidance_action, s2.cfg.guidance_text];
     let stage2 = Denoising { text_ids, noise: io["noise"].clone(), steps, strength, previews: true, guidance };
     let spec = RunSpec { frames: Frames::Images(io["images"].clone()), actions: Some(actions), first_masked: false, prompt_ids: prompt,
-                         stage2: Some(stage2), sampling: egopm::model::stage1::Sampling::Greedy };
+                         stage2: Some(stage2), sampling: egopm::model::stage1::Sampling::Greedy, states: 2 };
     let mut run = Run::new(&s1, Some(&s2), spec).unwrap();
     while let Some(ev) = run.next(&s1, Some(&s2)).unwrap() {
         if let Event::Step { frame, index, preview: Some(p), .. } = ev {

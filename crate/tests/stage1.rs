@@ -156,6 +156,7 @@ fn rollout_matches_pytorch_for_cosmo_and_ablations() {
                     prompt_ids: prompt.clone(),
                     stage2: None,
                     sampling: Sampling::Greedy,
+                    states: 2,
                 };
                 let mut run = egopm::pipeline::Run::new(&m, None, spec).unwrap();
                 run.run_to_end(&m, None).unwrap();

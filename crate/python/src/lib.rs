@@ -158,12 +158,17 @@ impl Model {
     ///   has no history). draw: run Stage II (False: Stage I alone).
     /// steps, guidance (action, text): Stage II's settings (default: the
     ///   file's). temperature: 0 greedy narration, else sampled.
+    /// states: how many states to predict, t = 2 … t = states + 1 (2 to 16;
+    ///   past t = 3 a rollout, each from the two before it).
+    /// action_boxes: per predicted state, boxes to act with in place of
+    ///   Stage I's (a list of [x0, y0, x1, y1]) or None to keep its own.
     ///
-    /// Returns a dict: `states` (two dicts: `box` (4,), `hands` (n, 4),
-    /// `presence` (2,), `robot_state` (4,), `narration`), `boxes` (2, 4),
-    /// `robot_state` (2, 4), `narration` (two strings), `frames`
-    /// (2 x S x S x 3 uint8, or None), `prompt_truncated`, `timings_ms`.
-    #[pyo3(signature = (frames, prompt, boxes=None, robot_state=None, seed=0, *, first_masked=false, draw=true, steps=None, guidance=None, temperature=0.0))]
+    /// Returns a dict: `states` (a dict per predicted state: `box` (4,),
+    /// `hands` (n, 4), `presence` (2,), `robot_state` (4,), `narration`),
+    /// `boxes` (K, 4), `robot_state` (K, 4), `narration` (K strings),
+    /// `frames` (K x S x S x 3 uint8, or None), `prompt_truncated`,
+    /// `timings_ms`; K = `states`.
+    #[pyo3(signature = (frames, prompt, boxes=None, robot_state=None, seed=0, *, first_masked=false, draw=true, steps=None, guidance=None, temperature=0.0, states=2, action_boxes=None))]
     #[allow(clippy::too_many_arguments)]
     fn predict<'py>(
         &self,
@@ -178,6 +183,8 @@ impl Model {
         steps: Option<usize>,
         guidance: Option<[f64; 2]>,
         temperature: f32,
+        states: usize,
+        action_boxes: Option<Vec<Option<Vec<[f32; 4]>>>>,
     ) -> PyResult<Bound<'py, PyDict>> {
         let size = self.pipeline.resolution();
         let frames = frames_arg(frames, size)?;
@@ -192,6 +199,7 @@ impl Model {
                 let mut req = Request::new([&frames[0], &frames[1]], boxes, prompt, seed);
                 (req.robot_states, req.first_masked, req.draw) = (robot_state, first_masked, draw);
                 (req.steps, req.guidance, req.sampling, req.previews) = (steps, guidance, sampling, false);
+                (req.states, req.actions) = (states, action_boxes.unwrap_or_default());
                 let t = std::time::Instant::now();
                 let mut run = pipeline.start(&req)?;
                 while let Some(ev) = pipeline.next(&mut run)? {
@@ -204,18 +212,19 @@ impl Model {
             .map_err(py_err)?;
         let out = PyDict::new(py);
         let states: Vec<Bound<'_, PyDict>> = fp.prediction.states.iter().map(|s| state_dict(py, s)).collect::<PyResult<_>>()?;
+        let k = fp.prediction.states.len();
         let first: Vec<f32> = fp.prediction.states.iter().flat_map(|s| s.boxes[0]).collect();
         let rs: Vec<f32> = fp.prediction.states.iter().flat_map(|s| s.robot_state).collect();
         let shape_err = |e: numpy::ndarray::ShapeError| PyRuntimeError::new_err(e.to_string());
-        out.set_item("boxes", Array2::from_shape_vec((2, 4), first).map_err(shape_err)?.into_pyarray(py))?;
-        out.set_item("robot_state", Array2::from_shape_vec((2, 4), rs).map_err(shape_err)?.into_pyarray(py))?;
+        out.set_item("boxes", Array2::from_shape_vec((k, 4), first).map_err(shape_err)?.into_pyarray(py))?;
+        out.set_item("robot_state", Array2::from_shape_vec((k, 4), rs).map_err(shape_err)?.into_pyarray(py))?;
         out.set_item("narration", fp.prediction.states.iter().map(|s| s.narration.clone()).collect::<Vec<_>>())?;
         out.set_item("states", states)?;
         let frames = match fp.frames {
             Some([a, b]) => {
-                let s = fp.size;
-                let v: Vec<u8> = a.into_iter().chain(b).collect();
-                Some(Array4::from_shape_vec((2, s, s, 3), v).map_err(shape_err)?.into_pyarray(py))
+                let (s, n) = (fp.size, 2 + fp.rollout.len());
+                let v: Vec<u8> = a.into_iter().chain(b).chain(fp.rollout.into_iter().flatten()).collect();
+                Some(Array4::from_shape_vec((n, s, s, 3), v).map_err(shape_err)?.into_pyarray(py))
             }
             None => None,
         };

@@ -90,6 +90,22 @@ def test_inputs_in_other_forms(model):
     assert d["narration"][0] == a["narration"][0] and d["frames"] is None
 
 
+def test_rollout_and_counterfactual_actions_as_the_cli(model, tmp_path):
+    ex = EXAMPLES[3]
+    want = run_cli(ex, tmp_path, "--rollout", "4", "--action-boxes=-;0.2,0.2,0.4,0.45")
+    got = model.predict(frames_of(ex, model.resolution), ex["prompt"], boxes=[[b] for b in ex["boxes"]], states=4,
+                        action_boxes=[None, [[0.2, 0.2, 0.4, 0.45]]])
+    assert got["frames"].shape == (4, model.resolution, model.resolution, 3)
+    np.testing.assert_allclose(got["boxes"], np.array(want["boxes"]), atol=1e-6)
+    np.testing.assert_allclose(got["boxes"][1], [0.2, 0.2, 0.4, 0.45], atol=1e-6)
+    assert got["narration"] == want["narration"]
+    for k in range(4):
+        drawn = np.asarray(Image.open(tmp_path / f"t{k + 2}.png").convert("RGB"))
+        assert np.array_equal(got["frames"][k], drawn), f"t={k + 2} differs from the CLI's frame"
+    with pytest.raises(ValueError, match="states must be between 2 and 16"):
+        model.predict(frames_of(ex, 64), ex["prompt"], states=17)
+
+
 def test_loading_from_bytes_and_files(model):
     m = json.loads((ASSETS / "model.json").read_text())["files"]
     paths = {k: ASSETS / v["path"] for k, v in m.items()}

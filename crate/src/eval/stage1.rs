@@ -222,6 +222,7 @@ pub fn stage1_eval(
                     prompt_ids: prompt,
                     stage2: None,
                     sampling: Sampling::Greedy,
+                    states: 2,
                 };
                 let mut run = crate::pipeline::Run::new(model, None, spec)?;
                 run.run_to_end(model, None)?;

@@ -57,7 +57,7 @@ pub(super) fn window_run(s1: &crate::model::stage1::StageOne, s2: &crate::model:
         guidance: [s2.cfg.guidance_action, s2.cfg.guidance_text],
     };
     let spec = RunSpec { frames: Frames::Images(images), actions: Some(actions), first_masked: prev.is_none(), prompt_ids: prompt,
-                         stage2: Some(stage2), sampling: crate::model::stage1::Sampling::Greedy };
+                         stage2: Some(stage2), sampling: crate::model::stage1::Sampling::Greedy, states: 2 };
     Run::new(s1, Some(s2), spec)
 }
 

@@ -102,6 +102,38 @@ pub fn draw_text(img: &mut RgbImage, x: i64, y: i64, text: &str, scale: u32, c: 
 
 pub use crate::render::scene::wrap;
 
+/// A rollout's frames as pictures: each state's frame scaled `factor` times
+/// with its predicted hand boxes (magenta) and its label (`t=4`, …) in the
+/// corner. `frames[k]` is (size, size, 3) RGB; `boxes[k]` its boxes.
+pub fn rollout_frames(frames: &[&[u8]], boxes: &[Vec<BBox>], labels: &[String], size: u32, factor: u32) -> Result<Vec<RgbImage>> {
+    let mut out = Vec::with_capacity(frames.len());
+    for (k, f) in frames.iter().enumerate() {
+        let mut img = frame_image(f, size, factor)?;
+        for b in boxes.get(k).map(|v| v.as_slice()).unwrap_or(&[]) {
+            draw_box(&mut img, b, 0, 0, size * factor, 1, MAGENTA);
+        }
+        if let Some(l) = labels.get(k) {
+            fill_rect(&mut img, 0, 0, 8 * l.chars().count() as i64 + 4, 11, Rgb([0, 0, 0]));
+            draw_text(&mut img, 2, 2, l, 1, Rgb([255, 255, 255]));
+        }
+        out.push(img);
+    }
+    Ok(out)
+}
+
+/// Pictures side by side, `gap` white pixels apart (all of one height).
+pub fn strip(images: &[RgbImage], gap: u32) -> RgbImage {
+    let h = images.iter().map(|i| i.height()).max().unwrap_or(0);
+    let w = images.iter().map(|i| i.width()).sum::<u32>() + gap * images.len().saturating_sub(1) as u32;
+    let mut out = RgbImage::from_pixel(w.max(1), h.max(1), Rgb([255, 255, 255]));
+    let mut x = 0;
+    for i in images {
+        image::imageops::replace(&mut out, i, x as i64, 0);
+        x += i.width() + gap;
+    }
+    out
+}
+
 /// Encodes an image as PNG bytes.
 pub fn png_bytes(img: &RgbImage) -> Result<Vec<u8>> {
     let mut out = std::io::Cursor::new(Vec::new());

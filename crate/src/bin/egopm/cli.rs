@@ -236,6 +236,19 @@ struct PredictArgs {
     /// model's own; 1 leaves that condition unguided, more follows it harder).
     #[arg(long)]
     guidance: Option<String>,
+    /// Predict K states, t=2 … t=K+1 (2 to 16): past t=3 each from the two
+    /// before it ("dream on"). With K > 2 also writes DIR/rollout.gif (every
+    /// drawn state, animated), DIR/rollout-strip.png and every state in
+    /// prediction.json.
+    #[arg(long, default_value_t = 2, value_name = "K")]
+    rollout: usize,
+    /// Act with these boxes in place of Stage I's, one group per predicted
+    /// state from t=2: "x0,y0,x1,y1;x0,y0,x1,y1" (8 numbers for two hands; an
+    /// empty group or "-" keeps Stage I's; write `--action-boxes=-;…` when
+    /// it starts with "-"). Stage II draws the given action
+    /// and the next state reads it (a counterfactual).
+    #[arg(long)]
+    action_boxes: Option<String>,
     /// Tokenizer.
     #[arg(long, default_value = "assets/tokenizer.json")]
     tokenizer: PathBuf,
@@ -501,6 +514,7 @@ fn predict(a: PredictArgs) -> Result<()> {
     let boxes = a.boxes.as_deref().map(parse_boxes).transpose()?;
     let guidance = a.guidance.as_deref().map(parse_guidance).transpose()?;
     let robot_states = a.robot_state.as_deref().map(parse_robot_states).transpose()?;
+    let overrides = a.action_boxes.as_deref().map(|s| parse_action_boxes(s, a.rollout)).transpose()?.unwrap_or_default();
     let tok = egopm::model::tokenizer::TextTokenizer::from_file(&a.tokenizer)?;
     let model = StageOne::from_bytes(&read(&a.weights)?, &a.weights.display().to_string())?;
     if !(a.temperature >= 0.0 && a.temperature <= 10.0) {
@@ -536,6 +550,7 @@ fn predict(a: PredictArgs) -> Result<()> {
     }
     let mut req = egopm::pipeline::Request::new([&frames[0].rgb, &frames[1].rgb], boxes.clone(), &a.prompt, a.seed);
     (req.steps, req.sampling, req.guidance, req.robot_states) = (a.steps, sampling, guidance, robot_states);
+    (req.states, req.actions) = (a.rollout, overrides);
     let mut run = pipeline.start(&req)?;
     while let Some(ev) = pipeline.next(&mut run)? {
         if let egopm::pipeline::Event::Step { frame, index, preview: Some(p), .. } = ev {
@@ -546,11 +561,13 @@ fn predict(a: PredictArgs) -> Result<()> {
     }
     let (times, steps_run) = (run.times(), pipeline.stage2.as_ref().map(|_| run.steps_per_frame()));
     let fp = pipeline.finish(run)?;
-    if let Some(f) = &fp.frames {
-        for (k, f) in f.iter().enumerate() {
-            let img = image::RgbImage::from_raw(size, size, f.clone()).ok_or_else(|| Error::Invalid("bad frame size".into()))?;
-            img.save(a.out.join(format!("t{}.png", k + 2)))?;
-        }
+    let drawn_all: Vec<&[u8]> = fp.frames.iter().flatten().chain(&fp.rollout).map(|f| f.as_slice()).collect();
+    for (k, f) in drawn_all.iter().enumerate() {
+        let img = image::RgbImage::from_raw(size, size, f.to_vec()).ok_or_else(|| Error::Invalid("bad frame size".into()))?;
+        img.save(a.out.join(format!("t{}.png", k + 2)))?;
+    }
+    if a.rollout > 2 {
+        write_rollout(&a.out, &frames[1].rgb, &drawn_all, &fp.prediction.states, size)?;
     }
     let drawn = fp.frames;
     let pred = fp.prediction;
@@ -562,13 +579,14 @@ fn predict(a: PredictArgs) -> Result<()> {
     let inputs = boxes.clone().unwrap_or_default();
     let predicted: Vec<Vec<[f32; 4]>> = pred.states.iter().map(|s| s.boxes.clone()).collect();
     let narr: Vec<String> = pred.states.iter().map(|s| s.narration.clone()).collect();
+    // the overlay shows t=2 and t=3 (a rollout's later states are in its strip and GIF)
     let picture = egopm::render::draw::overlay(
         &frames[1].rgb,
         drawn.as_ref().map(|d| [d[0].as_slice(), d[1].as_slice()]),
         size,
         &inputs,
-        &predicted,
-        &narr,
+        &predicted[..2],
+        &narr[..2],
     )?
     .scene()?;
     let rgba = match a.render.as_str() {
@@ -594,6 +612,8 @@ fn predict(a: PredictArgs) -> Result<()> {
         "input_boxes": boxes,
         "input_robot_state": robot_states,
         "robot_state": pred.states.iter().map(|s| s.robot_state).collect::<Vec<_>>(),
+        "states": pred.states.len(),
+        "action_boxes": a.action_boxes,
         "resolution": size,
         "weights": a.weights.display().to_string(),
         "stage2": stage2.as_ref().map(|p| p.display().to_string()),
@@ -824,6 +844,66 @@ pub fn main() -> ExitCode {
 }
 
 /// "ACTION,TEXT" guidance scales, each in [0, 20].
+/// Parses `--action-boxes`: one group per predicted state (at most
+/// `states`), each empty, `-`, or 4 or 8 numbers.
+fn parse_action_boxes(s: &str, states: usize) -> Result<Vec<Option<Vec<[f32; 4]>>>> {
+    let groups: Vec<&str> = s.split(';').collect();
+    if groups.len() > states {
+        return Err(Error::Invalid(format!(
+            "--action-boxes has {} groups but {states} states are predicted (t=2 … t={}); give one group per state",
+            groups.len(),
+            states + 1
+        )));
+    }
+    groups
+        .iter()
+        .enumerate()
+        .map(|(k, g)| {
+            let g = g.trim();
+            if g.is_empty() || g == "-" {
+                return Ok(None);
+            }
+            let v: Vec<f32> = g
+                .split(',')
+                .map(|x| x.trim().parse::<f32>())
+                .collect::<std::result::Result<_, _>>()
+                .map_err(|_| Error::Invalid(format!("--action-boxes: {g:?} is not a list of numbers")))?;
+            if v.len() % 4 != 0 || v.len() > 8 {
+                return Err(Error::Invalid(format!("--action-boxes: t={} has {} numbers; give 4 per box (x0,y0,x1,y1), at most 2 boxes", k + 2, v.len())));
+            }
+            let boxes: Vec<[f32; 4]> = v.chunks(4).map(|c| [c[0], c[1], c[2], c[3]]).collect();
+            egopm::model::stage1::Action { boxes: boxes.clone(), robot_state: None }
+                .validate()
+                .map_err(|e| Error::Invalid(format!("--action-boxes: t={}: {e}", k + 2)))?;
+            Ok(Some(boxes))
+        })
+        .collect()
+}
+
+/// A rollout's exports: the last input frame and every drawn state with its
+/// boxes and label, as an animated GIF (half a second a state) and a strip.
+fn write_rollout(out: &std::path::Path, last: &[u8], drawn: &[&[u8]], states: &[egopm::model::stage1::StatePrediction], size: u32) -> Result<()> {
+    use egopm::render::draw;
+    let mut frames: Vec<&[u8]> = vec![last];
+    frames.extend_from_slice(drawn);
+    let mut boxes = vec![Vec::new()];
+    boxes.extend(states.iter().map(|s| s.boxes.clone()));
+    let labels: Vec<String> = (0..frames.len()).map(|k| format!("t={}", k + 1)).collect();
+    let factor = (192 / size).max(1);
+    let pics = draw::rollout_frames(&frames, &boxes, &labels, size, factor)?;
+    draw::strip(&pics, 4).save(out.join("rollout-strip.png"))?;
+    let path = out.join("rollout.gif");
+    let file = std::fs::File::create(&path).map_err(|e| Error::Io { path: path.clone(), source: e })?;
+    let mut enc = image::codecs::gif::GifEncoder::new(std::io::BufWriter::new(file));
+    enc.set_repeat(image::codecs::gif::Repeat::Infinite)?;
+    let delay = image::Delay::from_numer_denom_ms(500, 1);
+    for p in &pics {
+        let rgba = image::DynamicImage::ImageRgb8(p.clone()).to_rgba8();
+        enc.encode_frame(image::Frame::from_parts(rgba, 0, 0, delay))?;
+    }
+    Ok(())
+}
+
 /// Parses `--robot-state`: two groups of four numbers separated by `;`.
 fn parse_robot_states(s: &str) -> Result<[[f32; 4]; 2]> {
     let bad = || Error::Invalid(format!("--robot-state {s:?}: give the two frames' states \"x,y,z,gripper;x,y,z,gripper\""));
