@@ -175,11 +175,8 @@ pub fn stage1_eval(
         }
         for w in &windows {
             let [f0, f1, f2, f3] = w.frames;
+            let Some((b0, b1, b2, b3)) = window_boxes(&shard, w) else { continue };
             let (Some(f1), Some(f2), Some(f3)) = (f1, f2, f3) else { continue };
-            // boxes as stored may overshoot [0, 1] by rounding (the loader allows 1e-4)
-            let first = |f: usize| shard.frame_boxes(f).first().map(|b| b.map(|v| v.clamp(0.0, 1.0)));
-            let (Some(b1), Some(b2), Some(b3)) = (first(f1), first(f2), first(f3)) else { continue };
-            let b0 = f0.and_then(first);
             let ep = &shard.episodes[w.episode];
             let truth = [b2, b3];
             let pt = &mut per_task[task].1;

@@ -188,10 +188,8 @@ pub fn stage2_eval(
                 continue;
             }
             let [f0, f1, f2, f3] = w.frames;
+            let Some((b0, b1, b2, b3)) = window_boxes(&shard, &w) else { continue };
             let (Some(f1), Some(f2), Some(f3)) = (f1, f2, f3) else { continue };
-            let first = |f: usize| shard.frame_boxes(f).first().map(|b| b.map(|v| v.clamp(0.0, 1.0)));
-            let (Some(b1), Some(b2), Some(b3)) = (first(f1), first(f2), first(f3)) else { continue };
-            let b0 = f0.and_then(first);
             let ep = &shard.episodes[w.episode];
             let truth = [shard.frame(size as u32, f2)?, shard.frame(size as u32, f3)?];
             let last = shard.frame(size as u32, f1)?;

@@ -74,3 +74,13 @@ pub(super) fn full_windows(ds: &Dataset, split: &str, spec: crate::data::WindowS
         .collect();
     Ok(all.into_iter().filter(|(_, w)| w.frames.iter().all(|f| f.is_some()) && keep.contains(&(w.shard, w.episode, w.frames[1].unwrap_or(0)))).collect())
 }
+
+/// A window's first hand boxes: t = 0 (`None` where it is `[MASK]`ed or
+/// has no box) and t = 1, 2, 3; `None` when one of those three has none.
+/// Boxes as stored may overshoot [0, 1] by rounding (the loader allows 1e-4):
+/// they are clamped.
+pub(super) fn window_boxes(shard: &crate::data::shard::Shard, w: &crate::data::window::Window) -> Option<(Option<[f32; 4]>, [f32; 4], [f32; 4], [f32; 4])> {
+    let [f0, f1, f2, f3] = w.frames;
+    let first = |f: usize| shard.frame_boxes(f).first().map(|b| b.map(|v| v.clamp(0.0, 1.0)));
+    Some((f0.and_then(first), first(f1?)?, first(f2?)?, first(f3?)?))
+}
