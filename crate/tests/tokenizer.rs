@@ -76,6 +76,10 @@ fn bad_tokenizer_files_are_refused() {
     let swapped = text.replace("\"<ACT>\"", "\"<ACX>\"");
     let err = TextTokenizer::from_bytes(swapped.as_bytes()).unwrap_err().to_string();
     assert!(err.contains("<ACT>") && err.contains("train.model.tokenizer"), "{err}");
+    // a control character inside the decoder's keys (what the fuzzer found): tokenizers panicked on it
+    let broken = text.replace("\"trim_offsets\"", "\"trim\u{15}offsets\"");
+    let err = TextTokenizer::from_bytes(broken.as_bytes()).unwrap_err().to_string();
+    assert!(err.contains("not valid JSON") && err.contains("control character"), "{err}");
     let missing = TextTokenizer::from_file("/nonexistent/tokenizer.json").unwrap_err().to_string();
     assert!(missing.contains("/nonexistent/tokenizer.json"), "{missing}");
 }

@@ -58,6 +58,10 @@ impl TextTokenizer {
     pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
         let text = std::str::from_utf8(bytes)
             .map_err(|_| Error::format("tokenizer.json", "not UTF-8 text; is this a tokenizer.json?"))?;
+        // JSON syntax first: `tokenizers` panics (rather than erring) on a
+        // syntax error inside the file's "decoder" (found by fuzzing)
+        serde_json::from_str::<serde::de::IgnoredAny>(text)
+            .map_err(|e| Error::format("tokenizer.json", format!("not valid JSON ({e}); is this a tokenizer.json?")))?;
         let mut inner: tokenizers::Tokenizer = text
             .parse()
             .map_err(|e| Error::format("tokenizer.json", format!("not a tokenizers JSON file: {e}")))?;
