@@ -80,6 +80,11 @@ fn bad_tokenizer_files_are_refused() {
     let broken = text.replace("\"trim_offsets\"", "\"trim\u{15}offsets\"");
     let err = TextTokenizer::from_bytes(broken.as_bytes()).unwrap_err().to_string();
     assert!(err.contains("not valid JSON") && err.contains("control character"), "{err}");
+    // a BPE merge whose joined token is longer than the whole vocabulary's (the fuzzer's second find)
+    let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    v["model"]["merges"][0] = serde_json::json!(["Ġabove", "Ġslide"]);
+    let err = TextTokenizer::from_bytes(v.to_string().as_bytes()).unwrap_err().to_string();
+    assert!(err.contains("BPE merge 0") && err.contains("longer than any"), "{err}");
     let missing = TextTokenizer::from_file("/nonexistent/tokenizer.json").unwrap_err().to_string();
     assert!(missing.contains("/nonexistent/tokenizer.json"), "{missing}");
 }

@@ -146,8 +146,11 @@ test('demo page: upload two frames, prompt, Run: boxes, narration, every step; b
     m.addEventListener('cancelled', (e) => res(e.detail), { once: true });
     m.addEventListener('prediction', () => rej(new Error('the run was not cancelled')), { once: true });
   }));
-  await page.click('#run');
-  const busy = await page.evaluate(() => /** @type {any} */ (document.querySelector('ego-pm')).predict({ frames: [new Blob(), new Blob()], prompt: 'x' }).then(() => null, (e) => e.kind));
+  // Run, then at once (in the same task, before any step can be cancelled) a second predict: refused as busy
+  const busy = await page.evaluate(() => {
+    /** @type {any} */ (document.querySelector('#run')).click();
+    return /** @type {any} */ (document.querySelector('ego-pm')).predict({ frames: [new Blob(), new Blob()], prompt: 'x' }).then(() => null, (e) => e.kind);
+  });
   assert.equal(busy, 'busy');
   assert.equal((await cancelled).type, 'cancelled');
   done = collect(page);

@@ -53,15 +53,43 @@ impl std::fmt::Debug for TextTokenizer {
     }
 }
 
+/// What `tokenizers` 0.23 panics on rather than refusing (both found by
+/// fuzzing), checked first: a JSON syntax error inside the file's
+/// "decoder", and a BPE merge whose joined token is longer than every
+/// vocabulary entry (it copies the pair into a buffer of that length).
+fn check_json(text: &str) -> Result<()> {
+    let v: serde_json::Value = serde_json::from_str(text)
+        .map_err(|e| Error::format("tokenizer.json", format!("not valid JSON ({e}); is this a tokenizer.json?")))?;
+    let model = &v["model"];
+    let (Some(vocab), Some(merges)) = (model["vocab"].as_object(), model["merges"].as_array()) else { return Ok(()) };
+    let prefix = model["continuing_subword_prefix"].as_str().unwrap_or("").len();
+    let longest = vocab.keys().map(|k| k.len()).max().unwrap_or(0);
+    for (i, m) in merges.iter().enumerate() {
+        let pair: Option<(String, String)> = match m {
+            serde_json::Value::String(s) => s.split_once(' ').map(|(a, b)| (a.to_string(), b.to_string())),
+            serde_json::Value::Array(a) if a.len() == 2 => match (a[0].as_str(), a[1].as_str()) {
+                (Some(x), Some(y)) => Some((x.to_string(), y.to_string())),
+                _ => None,
+            },
+            _ => None,
+        };
+        let Some((a, b)) = pair else { continue }; // tokenizers refuses these itself
+        if a.len() + b.len().saturating_sub(prefix) > longest {
+            return Err(Error::format(
+                "tokenizer.json",
+                format!("BPE merge {i} ({a:?} + {b:?}) makes a token longer than any in the vocabulary"),
+            ));
+        }
+    }
+    Ok(())
+}
+
 impl TextTokenizer {
     /// Loads a `tokenizer.json` from its bytes and checks its special tokens.
     pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
         let text = std::str::from_utf8(bytes)
             .map_err(|_| Error::format("tokenizer.json", "not UTF-8 text; is this a tokenizer.json?"))?;
-        // JSON syntax first: `tokenizers` panics (rather than erring) on a
-        // syntax error inside the file's "decoder" (found by fuzzing)
-        serde_json::from_str::<serde::de::IgnoredAny>(text)
-            .map_err(|e| Error::format("tokenizer.json", format!("not valid JSON ({e}); is this a tokenizer.json?")))?;
+        check_json(text)?;
         let mut inner: tokenizers::Tokenizer = text
             .parse()
             .map_err(|e| Error::format("tokenizer.json", format!("not a tokenizers JSON file: {e}")))?;
