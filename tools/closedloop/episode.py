@@ -64,7 +64,7 @@ def run(runner: TaskRunner, seed: int, policy: Policy | None, gains: Gains, repl
         if need or (trace and at_state):
             cur = observe(runner, obs, step)
             history[step] = cur
-            history.pop(step - 2 * STRIDE, None) if replan == "state" else history.pop(step - STRIDE - 1, None)
+            history.pop(step - (2 * STRIDE if replan == "state" else STRIDE + 1), None)  # keep what `prev` needs
             if trace and at_state:
                 tr.steps.append(step)
                 tr.frames.append(cur.rgb128)
