@@ -3,7 +3,7 @@
 # of every parser of untrusted bytes: frames, weights, manifest, tokenizer,
 # protocol (crate/fuzz/fuzz_targets). Each target runs SECONDS (default 600)
 # from the committed seeds (crate/fuzz/seeds/TARGET; the weights target
-# also starts from the tiny model fixtures, f32 and Q8_0) plus what earlier
+# starts from the tiny model fixtures of crate/tests/fixtures, f32 and Q8_0) plus what earlier
 # runs found ($EGOPM_CACHE/fuzz/TARGET). A crash stops with the input in
 # crate/fuzz/artifacts/TARGET/; add it to crate/tests/fuzz_regressions.rs.
 #
@@ -38,14 +38,15 @@ for t in "${targets[@]}"; do
   work=$EGOPM_CACHE/fuzz/$t
   mkdir -p "$work"
   if [ "$t" = weights ] && [ ! -e "$work/.seeded" ]; then
-    cp crate/tests/fixtures/stage1_tiny_cosmo.safetensors crate/tests/fixtures/stage2_tiny_composite.safetensors "$work/"
+    cp crate/tests/fixtures/{stage1_tiny_cosmo,stage2_tiny_composite,blind_tiny}.safetensors "$work/"
     "$egopm" quantize --weights crate/tests/fixtures/stage1_tiny_cosmo.safetensors \
       --out "$work/stage1_tiny_q8.safetensors" >/dev/null
     touch "$work/.seeded"
   fi
   say "fuzzing $t for $secs s"
   log=$work/last-run.log
-  if ! cargo +nightly fuzz run -O --fuzz-dir crate/fuzz "$t" "$work" "crate/fuzz/seeds/$t" -- \
+  seeds=(); [ -d "crate/fuzz/seeds/$t" ] && seeds=("crate/fuzz/seeds/$t")
+  if ! cargo +nightly fuzz run -O --fuzz-dir crate/fuzz "$t" "$work" "${seeds[@]}" -- \
       -max_total_time="$secs" -rss_limit_mb=3072 -timeout=30 -max_len=1048576 -print_final_stats=1 >"$log" 2>&1; then
     tail -40 "$log" >&2
     say "$t: a crash (the input is in crate/fuzz/artifacts/$t/)"; exit 1

@@ -470,11 +470,6 @@ impl Run {
         self.overrides[frame] = Some(boxes);
     }
 
-    /// States this run predicts.
-    pub fn n_states(&self) -> usize {
-        self.states
-    }
-
     /// Denoising steps per frame (0 without Stage II).
     pub fn steps_per_frame(&self) -> usize {
         self.drawing.as_ref().map_or(0, |d| scheduler_steps(d.spec.steps, d.spec.strength))

@@ -1,6 +1,6 @@
 //! The fuzz targets (`crate/fuzz`, run by `bash scripts/fuzz.sh` on the
 //! nightly toolchain) replayed on stable: every committed seed
-//! (`crate/fuzz/seeds/TARGET`) and every input that once crashed a target
+//! (`crate/fuzz/seeds/TARGET`; for weights, the tiny model fixtures) and every input that once crashed a target
 //! (`crate/fuzz/regressions/TARGET`, kept when it was fixed) must pass
 //! through its parser without a panic.
 
@@ -13,8 +13,17 @@ fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
+/// The weights target's seeds are model fixtures the other tests use.
+const WEIGHT_FIXTURES: [&str; 3] = ["stage1_tiny_cosmo", "stage2_tiny_composite", "blind_tiny"];
+
 fn inputs(target: &str) -> Vec<(PathBuf, Vec<u8>)> {
     let mut out = Vec::new();
+    if target == "weights" {
+        for f in WEIGHT_FIXTURES {
+            let p = root().join(format!("crate/tests/fixtures/{f}.safetensors"));
+            out.push((p.clone(), std::fs::read(&p).unwrap()));
+        }
+    }
     for dir in ["seeds", "regressions"] {
         let d = root().join("crate/fuzz").join(dir).join(target);
         let Ok(entries) = std::fs::read_dir(&d) else { continue };

@@ -7,7 +7,7 @@
 //! `ValueError`, a missing or unreadable file `OSError`.
 
 use egopm::model::stage1::{Sampling, StatePrediction};
-use egopm::pipeline::{Event, Pipeline, Request};
+use egopm::pipeline::{Pipeline, Request};
 use egopm::Error;
 use numpy::ndarray::{Array2, Array3, Array4};
 use numpy::{IntoPyArray, PyReadonlyArray3, PyReadonlyArray4, PyUntypedArrayMethods};
@@ -202,9 +202,7 @@ impl Model {
                 (req.states, req.actions) = (states, action_boxes.unwrap_or_default());
                 let t = std::time::Instant::now();
                 let mut run = pipeline.start(&req)?;
-                while let Some(ev) = pipeline.next(&mut run)? {
-                    let _: Event = ev;
-                }
+                run.run_to_end(&pipeline.stage1, pipeline.stage2.as_ref())?;
                 let times = run.times();
                 let fp = pipeline.finish(run)?;
                 Ok((fp, (times, t.elapsed().as_secs_f64() * 1e3)))

@@ -53,24 +53,22 @@ impl std::fmt::Debug for TextTokenizer {
     }
 }
 
-/// What `tokenizers` 0.23 panics on rather than refusing (both found by
-/// fuzzing), checked first: a JSON syntax error inside the file's
-/// "decoder", and a BPE merge whose joined token is longer than every
-/// vocabulary entry (it copies the pair into a buffer of that length).
-fn check_json(text: &str) -> Result<()> {
+/// The file parsed once, with what `tokenizers` 0.23 panics on rather than
+/// refusing (both found by fuzzing) refused first: a JSON syntax error
+/// inside the file's "decoder" (a syntax error anywhere stops here), and a
+/// BPE merge whose joined token is longer than every vocabulary entry (it
+/// copies the pair into a buffer of that length).
+fn checked_json(text: &str) -> Result<serde_json::Value> {
     let v: serde_json::Value = serde_json::from_str(text)
         .map_err(|e| Error::format("tokenizer.json", format!("not valid JSON ({e}); is this a tokenizer.json?")))?;
     let model = &v["model"];
-    let (Some(vocab), Some(merges)) = (model["vocab"].as_object(), model["merges"].as_array()) else { return Ok(()) };
+    let (Some(vocab), Some(merges)) = (model["vocab"].as_object(), model["merges"].as_array()) else { return Ok(v) };
     let prefix = model["continuing_subword_prefix"].as_str().unwrap_or("").len();
     let longest = vocab.keys().map(|k| k.len()).max().unwrap_or(0);
     for (i, m) in merges.iter().enumerate() {
-        let pair: Option<(String, String)> = match m {
-            serde_json::Value::String(s) => s.split_once(' ').map(|(a, b)| (a.to_string(), b.to_string())),
-            serde_json::Value::Array(a) if a.len() == 2 => match (a[0].as_str(), a[1].as_str()) {
-                (Some(x), Some(y)) => Some((x.to_string(), y.to_string())),
-                _ => None,
-            },
+        let pair = match m {
+            serde_json::Value::String(s) => s.split_once(' '),
+            serde_json::Value::Array(p) if p.len() == 2 => p[0].as_str().zip(p[1].as_str()),
             _ => None,
         };
         let Some((a, b)) = pair else { continue }; // tokenizers refuses these itself
@@ -81,7 +79,7 @@ fn check_json(text: &str) -> Result<()> {
             ));
         }
     }
-    Ok(())
+    Ok(v)
 }
 
 impl TextTokenizer {
@@ -89,9 +87,7 @@ impl TextTokenizer {
     pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
         let text = std::str::from_utf8(bytes)
             .map_err(|_| Error::format("tokenizer.json", "not UTF-8 text; is this a tokenizer.json?"))?;
-        check_json(text)?;
-        let mut inner: tokenizers::Tokenizer = text
-            .parse()
+        let mut inner: tokenizers::Tokenizer = serde_json::from_value(checked_json(text)?)
             .map_err(|e| Error::format("tokenizer.json", format!("not a tokenizers JSON file: {e}")))?;
         inner.set_encode_special_tokens(true);
         let id = |i: usize| -> Result<u32> {
