@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Sets up, builds the wasm packages (pkg/ for the worker, pkg-viewer/ for the viewer) and serves the demo page on
+# Sets up, builds the wasm packages (pkg/ and pkg-relaxed/ for the worker, pkg-viewer/ for the viewer) and serves the demo page on
 # 127.0.0.1 with a plain static server (no backend): open the URL it prints.
 #   bash scripts/serve.sh [PORT]      (default 8000)
 set -euo pipefail

@@ -8,7 +8,13 @@ import init, { Session, sha256Hex } from '../pkg/egopm.js';
 import { cachedFetch } from './cached.js';
 
 const CACHE = 'egopm-models-v1';
-const ready = init({ module_or_path: cachedFetch(new URL('../pkg/egopm_bg.wasm', import.meta.url)) });
+// The model's module in two builds of the same code (one JS glue): pkg-relaxed/ uses relaxed-simd's fused
+// multiply-add, pkg/ plain simd128 for browsers without it. The probe is a module of one
+// i8x16.relaxed_swizzle, which validates only where relaxed-simd is there.
+const RELAXED = WebAssembly.validate(new Uint8Array([0, 97, 115, 109, 1, 0, 0, 0, 1, 5, 1, 96, 0, 1, 123, 3, 2, 1, 0, 10,
+  15, 1, 13, 0, 65, 1, 253, 15, 65, 2, 253, 15, 253, 128, 2, 11]));
+const WASM = RELAXED ? '../pkg-relaxed/egopm_bg.wasm' : '../pkg/egopm_bg.wasm';
+const ready = init({ module_or_path: cachedFetch(new URL(WASM, import.meta.url)) });
 /** @type {Session | null} */
 let session = null;
 let pumping = false;

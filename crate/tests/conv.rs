@@ -1,7 +1,8 @@
-//! The 3x3 convolution (`egopm::model::layers::Conv3`: one packed matmul
-//! over the im2col matrix) against candle's convolution on the same
-//! weights: batches, odd and one-pixel sizes, stride 2, the fused
-//! upsampling, SiLU, extra bias and residual.
+//! The 3x3 convolution (`egopm::model::layers::Conv3`: register tiles read
+//! straight from a padded copy of the input) against candle's convolution
+//! on the same weights: batches, odd and one-pixel sizes, every width of a
+//! tile's last block, stride 2, the fused upsampling, SiLU, extra bias and
+//! residual.
 
 mod common;
 
@@ -25,7 +26,8 @@ fn conv(cin: usize, cout: usize, stride: usize, seed: u64) -> (Conv3, VarBuilder
 #[test]
 fn fast_path_matches_candles_convolution() {
     for (n, cin, cout, h, w) in [(1, 4, 8, 16, 16), (2, 10, 64, 16, 16), (1, 32, 12, 32, 32), (3, 3, 5, 7, 5), (1, 2, 3, 1, 1),
-                                 (1, 6, 4, 1, 9), (2, 8, 8, 9, 1)] {
+                                 (1, 6, 4, 1, 9), (2, 8, 8, 9, 1), (1, 8, 5, 7, 9), (2, 12, 7, 5, 6), (1, 9, 13, 4, 4),
+                                 (1, 48, 48, 8, 8), (1, 16, 1, 11, 4)] {
         let (c, vb) = conv(cin, cout, 1, (n * 1000 + cin * 10 + h) as u64);
         let x = Tensor::randn(0f32, 1f32, (n, cin, h, w), &Device::Cpu).unwrap();
         let (fast, reference) = (c.forward(&x).unwrap(), common::reference::conv3(&vb, cin, cout, 1, &x));
@@ -37,7 +39,7 @@ fn fast_path_matches_candles_convolution() {
 
 #[test]
 fn the_fused_upsampling_matches_upsampling_first() {
-    for (n, cin, cout, h, w) in [(1, 4, 8, 8, 8), (2, 6, 5, 3, 7), (1, 3, 2, 1, 1)] {
+    for (n, cin, cout, h, w) in [(1, 4, 8, 8, 8), (2, 6, 5, 3, 7), (1, 3, 2, 1, 1), (1, 8, 6, 3, 5), (2, 32, 16, 16, 16)] {
         let (c, vb) = conv(cin, cout, 1, (cin * 7 + h) as u64);
         let x = Tensor::randn(0f32, 1f32, (n, cin, h, w), &Device::Cpu).unwrap();
         let fused = c.forward_fused(&x, true, Fuse::default()).unwrap();
@@ -62,7 +64,8 @@ fn stride_two_matches_candles_convolution() {
 
 #[test]
 fn the_fused_silu_bias_and_residual_match_candles_ops() {
-    for (stride, up, (n, cin, cout, h, w)) in [(1, false, (2, 6, 8, 9, 7)), (1, true, (1, 4, 5, 4, 3)), (2, false, (2, 5, 3, 8, 5))] {
+    for (stride, up, (n, cin, cout, h, w)) in [(1, false, (2, 6, 8, 9, 7)), (1, true, (1, 4, 5, 4, 3)), (2, false, (2, 5, 3, 8, 5)),
+                                               (1, false, (2, 9, 7, 7, 5)), (1, true, (1, 10, 3, 3, 4))] {
         let (c, vb) = conv(cin, cout, stride, (cin * 31 + h) as u64);
         let x = Tensor::randn(0f32, 1f32, (n, cin, h, w), &Device::Cpu).unwrap();
         let extra = Tensor::randn(0f32, 1f32, (n, cout), &Device::Cpu).unwrap();

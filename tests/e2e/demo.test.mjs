@@ -313,6 +313,8 @@ test('first load fetches each wasm and model file once; a reload transfers no wa
   }
   const wasm = first.filter((r) => r.url.endsWith('.wasm'));
   assert.equal(wasm.length, 2, `the viewer's and the worker's modules: ${JSON.stringify(wasm.map((r) => r.url))}`);
+  // Chromium has relaxed-simd: the worker's probe picks the build with fused multiply-add
+  assert.ok(wasm.some((r) => r.url.endsWith('/pkg-relaxed/egopm_bg.wasm')), `the relaxed-simd build: ${JSON.stringify(wasm.map((r) => r.url))}`);
   const sum = (rs) => rs.reduce((s, r) => s + r.bytes, 0);
   const reloadBig = again.filter((r) => big.test(r.url));
   assert.deepEqual(reloadBig.filter((r) => r.status === 200 && r.bytes > 0).map((r) => `${r.url} ${r.status} ${r.bytes}`), [],

@@ -1,7 +1,8 @@
 //! The packed, register-tiled matrix product every layer runs on: B packed
 //! once as panels of [`NR`] columns, tiles of rows by two AVX registers
-//! (AVX2 and FMA picked at run time natively; plain loops elsewhere, which
-//! the compiler vectorizes for wasm's `simd128`).
+//! (AVX2 and FMA picked at run time natively; in wasm `simd128` tiles, with
+//! relaxed-simd's fused multiply-add in a build that enables it; plain loops
+//! elsewhere).
 
 /// Columns of a packed panel (two AVX registers).
 pub const NR: usize = 16;
@@ -73,6 +74,13 @@ pub fn gemm(a: &[f32], lda: usize, m: usize, b: &Packed, bias: Option<&[f32]>, c
         unsafe { gemm_avx2(a, lda, m, b, bias, c, ldc, add) };
         return;
     }
+    #[cfg(target_arch = "wasm32")]
+    {
+        // SAFETY: the bounds are checked above and in the tiles; simd128 is a compile-time feature of this build.
+        unsafe { wasm::gemm(a, lda, m, b, bias, c, ldc, add) };
+        return;
+    }
+    #[allow(unreachable_code)]
     gemm_plain(a, lda, m, b, bias, c, ldc, add)
 }
 
@@ -198,6 +206,73 @@ unsafe fn gemm_avx2(a: &[f32], lda: usize, m: usize, b: &Packed, bias: Option<&[
             3 => store(&tile_avx2::<3, 2>(a, lda, panel, k), 3, i, c0, nc, bias, c, ldc, add),
             4 => store(&tile_avx2::<4, 1>(a, lda, panel, k), 4, i, c0, nc, bias, c, ldc, add),
             _ => store(&tile_avx2::<5, 1>(a, lda, panel, k), 5, i, c0, nc, bias, c, ldc, add),
+        }
+    }
+}
+
+/// The wasm tiles: three rows by 16 columns (12 accumulators of the 16
+/// registers V8 has on x86-64), with relaxed-simd's fused multiply-add in a
+/// build that enables it.
+#[cfg(target_arch = "wasm32")]
+mod wasm {
+    use super::{store, Packed, NR};
+    use core::arch::wasm32::*;
+
+    #[inline(always)]
+    fn madd(a: v128, b: v128, c: v128) -> v128 {
+        #[cfg(target_feature = "relaxed-simd")]
+        {
+            f32x4_relaxed_madd(a, b, c)
+        }
+        #[cfg(not(target_feature = "relaxed-simd"))]
+        {
+            f32x4_add(f32x4_mul(a, b), c)
+        }
+    }
+
+    #[inline(always)]
+    unsafe fn tile<const M: usize>(a: &[f32], lda: usize, panel: &[f32], k: usize) -> [[f32; NR]; M] {
+        assert!(a.len() >= (M - 1) * lda + k && panel.len() >= k * NR);
+        let (ap, bp) = (a.as_ptr(), panel.as_ptr());
+        let mut c = [[f32x4_splat(0.0); 4]; M];
+        for kk in 0..k {
+            // SAFETY: kk < k, r < M: in bounds by the assert.
+            let b = bp.add(kk * NR);
+            let v = [v128_load(b as *const v128), v128_load(b.add(4) as *const v128), v128_load(b.add(8) as *const v128),
+                     v128_load(b.add(12) as *const v128)];
+            for r in 0..M {
+                let av = v128_load32_splat(ap.add(r * lda + kk) as *const u32);
+                for q in 0..4 {
+                    c[r][q] = madd(av, v[q], c[r][q]);
+                }
+            }
+        }
+        let mut t = [[0f32; NR]; M];
+        for r in 0..M {
+            for q in 0..4 {
+                v128_store(t[r].as_mut_ptr().add(4 * q) as *mut v128, c[r][q]);
+            }
+        }
+        t
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    pub(super) unsafe fn gemm(a: &[f32], lda: usize, m: usize, b: &Packed, bias: Option<&[f32]>, c: &mut [f32], ldc: usize,
+                              add: bool) {
+        let k = b.k;
+        for pi in 0..b.n.div_ceil(NR) {
+            let panel = &b.p[pi * k * NR..][..k * NR];
+            let (c0, nc) = (pi * NR, NR.min(b.n - pi * NR));
+            let mut i = 0;
+            while i + 3 <= m {
+                store(&tile::<3>(&a[i * lda..], lda, panel, k), 3, i, c0, nc, bias, c, ldc, add);
+                i += 3;
+            }
+            match m - i {
+                2 => store(&tile::<2>(&a[i * lda..], lda, panel, k), 2, i, c0, nc, bias, c, ldc, add),
+                1 => store(&tile::<1>(&a[i * lda..], lda, panel, k), 1, i, c0, nc, bias, c, ldc, add),
+                _ => {}
+            }
         }
     }
 }

@@ -27,6 +27,12 @@ fn exp_approx(x: f32) -> f32 {
     e * f32::from_bits(t.to_bits().wrapping_sub(ROUND.to_bits() - 127) << 23)
 }
 
+/// 1 / (1 + e^-x), on [`exp_approx`] (so a loop of it vectorizes).
+#[inline(always)]
+pub fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + exp_approx(-x))
+}
+
 #[inline(always)]
 fn silu_with(v: &mut [f32]) {
     for x in v.iter_mut() {

@@ -18,8 +18,9 @@ pub mod gemm;
 pub mod math;
 pub mod norm;
 pub mod q8;
+pub mod tail;
 
-pub use conv::{conv1, conv3, Conv3In, ConvScratch, Sample};
+pub use conv::{conv1, conv3, Conv3In, ConvWeights, Sample};
 pub use gemm::{gemm, Packed};
 pub use math::silu;
 pub use norm::{group_norm, layer_norm};

@@ -17,7 +17,7 @@ use candle_nn::VarBuilder;
 
 use crate::kernels::attention::{attend, attend_cached, Rows};
 use crate::kernels::q8::{self, QPanels};
-use crate::kernels::{conv1, conv3, gemm, group_norm, layer_norm, silu, Conv3In, ConvScratch, Packed, Sample};
+use crate::kernels::{conv1, conv3, gemm, group_norm, layer_norm, silu, Conv3In, ConvWeights, Packed, Sample};
 
 /// LayerNorm epsilon on both sides.
 pub const LN_EPS: f64 = 1e-5;
@@ -78,6 +78,20 @@ pub fn vars(bytes: &[u8]) -> Result<Vars> {
 
 fn f32s(t: &Tensor) -> Result<Vec<f32>> {
     t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()
+}
+
+/// `f` on a tensor's values in row-major order: borrowed where the tensor
+/// is a contiguous f32 one on the CPU (a layer's input, always), else copied.
+pub(crate) fn with_f32s<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> R) -> Result<R> {
+    {
+        let (storage, layout) = t.storage_and_layout();
+        if let (candle_core::Storage::Cpu(candle_core::CpuStorage::F32(v)), Some((a, b))) =
+            (&*storage, layout.contiguous_offsets())
+        {
+            return Ok(f(&v[a..b]));
+        }
+    }
+    Ok(f(&f32s(t)?))
 }
 
 /// `y = x Wᵀ + b`: W (d_out, d_in) packed for [`gemm`]; where the file
@@ -427,14 +441,12 @@ pub struct Fuse<'a> {
 pub const SILU: Fuse<'static> = Fuse { silu: true, extra_bias: None, residual: None };
 
 /// A 3x3 convolution with padding 1 (`weight` (cout, cin, 3, 3), `bias`),
-/// stride 1 or 2, the UNet's and the VAE's: [`conv3`], the weights (cout,
-/// cin·9) times the input packed in im2col order, with the SiLU before it,
-/// a 2x nearest upsampling, an extra bias and a residual fused where asked.
+/// stride 1 or 2, the UNet's and the VAE's: [`conv3`], computed directly
+/// from a padded copy of the input, with the SiLU before it, a 2x nearest
+/// upsampling, an extra bias and a residual fused where asked.
 #[derive(Debug, Clone)]
 pub struct Conv3 {
-    weight: Arc<Vec<f32>>,
-    bias: Arc<Vec<f32>>,
-    cin: usize,
+    w: Arc<ConvWeights>,
     stride: usize,
 }
 
@@ -445,12 +457,17 @@ impl Conv3 {
         }
         let weight = f32s(&vb.get((cout, cin, 3, 3), "weight")?)?;
         let bias = f32s(&vb.get(cout, "bias")?)?;
-        Ok(Conv3 { weight: Arc::new(weight), bias: Arc::new(bias), cin, stride })
+        Ok(Conv3 { w: Arc::new(ConvWeights::new(&weight, &bias, cin, 9)), stride })
     }
 
     /// (n, cin, h, w) -> (n, cout, h', w') (half the size for stride 2).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         self.forward_fused(x, false, Fuse::default())
+    }
+
+    /// The packed weights, for a kernel that runs this convolution inside a fused pass.
+    pub(crate) fn weights(&self) -> &ConvWeights {
+        &self.w
     }
 
     /// `conv(up?(silu?(x))) + extra_bias + residual` in one pass over the
@@ -464,11 +481,11 @@ impl Conv3 {
             (false, _) => Sample::Down,
             (true, _) => candle_core::bail!("a stride-2 convolution cannot upsample its input"),
         };
-        if cin != self.cin || h == 0 || wd == 0 {
-            candle_core::bail!("a convolution of {} input channels given {:?}", self.cin, x.dims());
+        if cin != self.w.cin() || h == 0 || wd == 0 {
+            candle_core::bail!("a convolution of {} input channels given {:?}", self.w.cin(), x.dims());
         }
         let (oh, ow) = sample.out_size(h, wd);
-        let cout = self.bias.len();
+        let cout = self.w.cout();
         if f.extra_bias.is_some_and(|e| e.dims() != [n, cout]) {
             candle_core::bail!("an extra bias of {:?} for {n} images of {cout} channels", f.extra_bias.map(|e| e.dims()));
         }
@@ -478,52 +495,51 @@ impl Conv3 {
             Some(r) => candle_core::bail!("a residual of {:?} for an output of {:?}", r.dims(), [n, cout, oh, ow]),
             None => vec![0f32; n * cout * oh * ow],
         };
-        let xv = f32s(x)?;
-        let mut s = ConvScratch::default();
-        for (i, (img, o)) in xv.chunks_exact(cin * h * wd).zip(out.chunks_exact_mut(cout * oh * ow)).enumerate() {
-            let c = Conv3In {
-                x: img,
-                cin,
-                h,
-                w: wd,
-                sample,
-                silu: f.silu,
-                extra_bias: extra.as_ref().map(|e| &e[i * cout..][..cout]),
-                add: f.residual.is_some(),
-            };
-            conv3(c, &self.weight, &self.bias, o, &mut s);
-        }
+        with_f32s(x, |xv| {
+            for (i, (img, o)) in xv.chunks_exact(cin * h * wd).zip(out.chunks_exact_mut(cout * oh * ow)).enumerate() {
+                let c = Conv3In {
+                    x: img,
+                    cin,
+                    h,
+                    w: wd,
+                    sample,
+                    silu: f.silu,
+                    extra_bias: extra.as_ref().map(|e| &e[i * cout..][..cout]),
+                    add: f.residual.is_some(),
+                };
+                conv3(c, &self.w, o);
+            }
+        })?;
         Tensor::from_vec(out, (n, cout, oh, ow), x.device())
     }
 }
 
 /// A 1x1 convolution (`weight` (cout, cin, 1, 1), `bias`; a residual
-/// block's skip when the width changes) as one product ([`conv1`]).
+/// block's skip when the width changes) on the same tiles ([`conv1`]).
 #[derive(Debug, Clone)]
 pub struct Conv1 {
-    weight: Vec<f32>,
-    bias: Vec<f32>,
-    cin: usize,
+    w: ConvWeights,
 }
 
 impl Conv1 {
     pub fn new(cin: usize, cout: usize, vb: &Vars) -> Result<Self> {
-        Ok(Conv1 { weight: f32s(&vb.get((cout, cin, 1, 1), "weight")?)?, bias: f32s(&vb.get(cout, "bias")?)?, cin })
+        let (weight, bias) = (f32s(&vb.get((cout, cin, 1, 1), "weight")?)?, f32s(&vb.get(cout, "bias")?)?);
+        Ok(Conv1 { w: ConvWeights::new(&weight, &bias, cin, 1) })
     }
 
     /// (b, cin, h, w) -> (b, cout, h, w).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (b, cin, h, w) = x.dims4()?;
-        if cin != self.cin {
-            candle_core::bail!("a 1x1 convolution of {} input channels given {:?}", self.cin, x.dims());
+        if cin != self.w.cin() {
+            candle_core::bail!("a 1x1 convolution of {} input channels given {:?}", self.w.cin(), x.dims());
         }
-        let cout = self.bias.len();
-        let xv = f32s(x)?;
+        let cout = self.w.cout();
         let mut out = vec![0f32; b * cout * h * w];
-        let mut packed = Packed::default();
-        for (xi, oi) in xv.chunks_exact(cin * h * w).zip(out.chunks_exact_mut(cout * h * w)) {
-            conv1(xi, cin, h * w, &self.weight, &self.bias, oi, false, &mut packed);
-        }
+        with_f32s(x, |xv| {
+            for (xi, oi) in xv.chunks_exact(cin * h * w).zip(out.chunks_exact_mut(cout * h * w)) {
+                conv1(xi, h * w, &self.w, oi, false);
+            }
+        })?;
         Tensor::from_vec(out, (b, cout, h, w), x.device())
     }
 }

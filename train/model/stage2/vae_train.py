@@ -60,6 +60,10 @@ RUN_PRESETS = {
     # 16 latent channels: with 8 (a 24x compression) the val reconstruction stopped at 25.8 dB after 2,000 steps
     "hd": (VaeConfig(image_size=128, latent_channels=16, enc_channels=[16, 32, 64, 64],
                      dec_channels=[64, 64, 32, 0]), 3000, 32),
+    # hd with twice the width at the latent resolution (1.17M parameters; a step costs 1.25x hd's): hd's
+    # reconstructions are smeared at 26.5 dB (docs/RESULTS.md), the teacher's decoder can afford more
+    "hd-wide": (VaeConfig(image_size=128, latent_channels=16, enc_channels=[16, 32, 64, 128],
+                          dec_channels=[128, 96, 32, 0]), 9000, 24),
     # the hd autoencoder's shape (three downsamplings, 8 latent channels) at 64x64, for the committed subset
     "hd-smoke": (VaeConfig(image_size=64, latent_channels=8, enc_channels=[4, 8, 8, 8],
                            dec_channels=[8, 8, 4, 0]), 30, 8),

@@ -16,6 +16,13 @@ pub struct TokenCache {
     kv: Vec<(Vec<f32>, Vec<f32>)>,
 }
 
+impl TokenCache {
+    /// A cache from each block's keys and values (positions × width, position-major).
+    pub fn from_kv(kv: Vec<(Vec<f32>, Vec<f32>)>) -> Self {
+        TokenCache { kv }
+    }
+}
+
 /// The blocks, the final LayerNorm (`ln_final`) and the LM head (`lm_head`, no bias).
 #[derive(Debug, Clone)]
 pub struct TokenDecoder {

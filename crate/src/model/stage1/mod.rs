@@ -675,6 +675,11 @@ impl StageOne {
         Ok((cache, pos, h))
     }
 
+    /// The narration's token decoder (the blocks against a key/value cache, the LM head).
+    pub fn token_decoder(&self) -> &TokenDecoder {
+        &self.decoder
+    }
+
     /// Feeds one token at position `pos` after the cached ones -> hidden (width).
     fn feed(&self, id: u32, pos: usize, cache: &mut TokenCache) -> Result<Vec<f32>> {
         let w = self.cfg.width;

@@ -27,7 +27,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result as EgoResult};
 use crate::io::weights::WeightFile;
-use crate::model::layers::{Conv3, Fuse, Vars, SILU};
+use crate::kernels::tail;
+use crate::model::layers::{with_f32s, Conv3, Fuse, Vars, SILU};
 
 /// The same JSON schema as `train/model/stage2/vae.py`'s `VaeConfig`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -186,50 +187,61 @@ impl Decoder {
         })
     }
 
-    /// The frame in [0, 1] and, for a composite decoder, its mask logits;
-    /// `dz` the latents' change since the last frame (a composite decoder's
+    /// The last convolution's output (b, 16, S/2, S/2) for a composite
+    /// decoder (12 colour and 4 mask-logit channels, to be pixel-shuffled),
+    /// (b, 12, S/2, S/2) for a pixel-shuffle one, else (b, 3, S, S); `dz`
+    /// the latents' change since the last frame (a composite decoder's
     /// input; `None`: zero).
-    ///
-    /// # Shapes
-    /// (b, C, S/2^L, S/2^L) -> (b, 3, S, S), (b, 1, S, S).
-    pub fn draw(&self, z: &Tensor, dz: Option<&Tensor>) -> Result<(Tensor, Option<Tensor>)> {
+    fn last_conv(&self, z: &Tensor, dz: Option<&Tensor>) -> Result<Tensor> {
         let input = match (&self.mask, dz) {
             (Some(_), Some(dz)) => Tensor::cat(&[z, dz], 1)?,
             (Some(_), None) => Tensor::cat(&[z, &z.zeros_like()?], 1)?,
             (None, _) => z.clone(),
         };
-        // SiLU, then each upsampling fused into the next convolution's input packing
+        // SiLU, then each upsampling fused into the next convolution's input padding
         let mut h = self.block0.forward(&self.conv_in.forward(&input)?)?;
         for (up, block) in &self.ups {
             h = block.forward(&up.forward_fused(&h, true, SILU)?)?;
         }
-        let y = self.conv_out.forward_fused(&h, false, SILU)?;
-        let y = if self.shuffle { candle_nn::ops::pixel_shuffle(&y, 2)? } else { y };
-        let unit = |y: &Tensor| (y.clamp(-1.0, 1.0)? + 1.0)? * 0.5;
-        match &self.mask {
-            Some(_) => Ok((unit(&y.narrow(1, 0, 3)?)?, Some(y.narrow(1, 3, 1)?))),
-            None => Ok((unit(&y)?, None)),
-        }
+        self.conv_out.forward_fused(&h, false, SILU)
     }
 
     /// # Shapes
     /// (b, C, S/2^L, S/2^L) -> (b, 3, S, S) in [0, 1]; with `last` (the frame
     /// before, (b, 3, S, S), and its unscaled latents) composited over it
-    /// when the decoder composites.
+    /// when the decoder composites. The pixel shuffle, the mapping to [0, 1],
+    /// the mask and the blend are one pass ([`crate::kernels::tail`]).
     pub fn forward_over(&self, z: &Tensor, last: Option<(&Tensor, &Tensor)>) -> Result<Tensor> {
         let dz = match last {
             Some((_, z_last)) if self.mask.is_some() => Some((z - z_last)?),
             _ => None,
         };
-        let (y, logit) = self.draw(z, dz.as_ref())?;
-        match (&self.mask, logit, last) {
-            (Some(mask), Some(logit), Some((last, _))) => {
-                let d = (&y - last)?;
-                let m = candle_nn::ops::sigmoid(&(mask.forward(&Tensor::cat(&[&d, &d.abs()?], 1)?)? + logit)?)?;
-                last + (m.broadcast_mul(&d))?
+        let y = self.last_conv(z, dz.as_ref())?;
+        let (b, c, h, w) = y.dims4()?;
+        let r = if self.shuffle { 2 } else { 1 };
+        let (oh, ow) = (r * h, r * w);
+        let mut out = vec![0f32; b * 3 * oh * ow];
+        let frames = out.chunks_exact_mut(3 * oh * ow);
+        match (&self.mask, last) {
+            (Some(mask), Some((last, _))) => {
+                if last.dims() != [b, 3, oh, ow] {
+                    candle_core::bail!("the last frame is {:?}; the decoder draws {:?}", last.dims(), [b, 3, oh, ow]);
+                }
+                with_f32s(&y, |yv| {
+                    with_f32s(last, |lv| {
+                        for ((yi, li), o) in yv.chunks_exact(c * h * w).zip(lv.chunks_exact(3 * oh * ow)).zip(frames) {
+                            tail::lay_over(yi, h, w, li, mask.weights(), o);
+                        }
+                    })
+                })??;
             }
-            _ => Ok(y),
+            _ => with_f32s(&y, |yv| {
+                for (yi, o) in yv.chunks_exact(c * h * w).zip(frames) {
+                    tail::frame(yi, r, h, w, o);
+                }
+            })?,
         }
+        Tensor::from_vec(out, (b, 3, oh, ow), z.device())
     }
 
     /// # Shapes
