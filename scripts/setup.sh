@@ -45,11 +45,11 @@ if ! rustup target list --installed | grep -qx wasm32-unknown-unknown; then
   rustup target add wasm32-unknown-unknown >/dev/null || { say "rustup could not add wasm32-unknown-unknown"; exit 1; }
 fi
 
-# One Python venv for tools/metaworld, tools/egohand and train/, updated only when their
-# requirements change.
+# One Python venv for tools/metaworld, tools/egohand, tools/peers and train/, updated only when
+# their requirements change.
 VENV=$EGOPM_CACHE/venv
 REQS=("$ROOT/tools/metaworld/requirements.txt" "$ROOT/tools/egohand/requirements.txt" "$ROOT/train/requirements.txt"
-      "$ROOT/crate/python/requirements.txt")
+      "$ROOT/crate/python/requirements.txt" "$ROOT/tools/peers/requirements.txt")
 want=$(cat "${REQS[@]}" | sha256sum | cut -d' ' -f1)
 if [ ! -x "$VENV/bin/python" ] || [ "$(cat "$VENV/.requirements.sha256" 2>/dev/null)" != "$want" ]; then
   say "setting up the Python venv in $VENV (${REQS[*]#$ROOT/})"
@@ -104,22 +104,36 @@ setup_web() {
   fi
 }
 
-# Builds the two wasm packages: pkg/ (the worker's: the models and the
-# pipeline, feature `model`) and pkg-viewer/ (the page's viewer alone, no
-# model). Neither has the `native` feature, so neither holds the dataset
+# Builds the wasm packages: pkg/ (the worker's: the models and the
+# pipeline, feature `model`), pkg-relaxed/ (the same with relaxed-simd, which
+# the worker picks where the browser has it) and pkg-viewer/ (the page's
+# viewer alone, no model). None has the `native` feature, so none holds the dataset
 # reader and the evaluations (checked: the dataset's format name must not
 # appear in them).
 build_wasm() {
   setup_web
-  say "building the wasm packages into pkg/ (the worker's) and pkg-viewer/ (the viewer's; release, simd128)"
+  say "building the wasm packages into pkg/ and pkg-relaxed/ (the worker's: simd128, and relaxed-simd) and pkg-viewer/ (the viewer's)"
   (cd "$ROOT" && wasm-pack --quiet build --release --target web --no-pack crate --out-dir ../pkg -- --no-default-features --features model)
   (cd "$ROOT" && wasm-pack --quiet build --release --target web --no-pack crate --out-dir ../pkg-viewer -- --no-default-features)
+  # the model again with relaxed-simd (fused multiply-add; Chromium has it): the page picks it where the browser validates it
+  (cd "$ROOT" && RUSTFLAGS="-C target-feature=+simd128,+relaxed-simd" wasm-pack --quiet build --release --target web \
+     --no-pack crate --out-dir ../pkg-relaxed -- --no-default-features --features model)
   local m
-  for m in pkg/egopm_bg.wasm pkg-viewer/egopm_bg.wasm; do
+  for m in pkg/egopm_bg.wasm pkg-relaxed/egopm_bg.wasm pkg-viewer/egopm_bg.wasm; do
     if grep -q "egopm-episodes" "$ROOT/$m"; then
       say "$m holds the dataset reader: the native feature leaked into the wasm build"; exit 1
     fi
   done
+}
+
+# The peer benchmark's browser half (bench/peers.mjs): onnxruntime-web from npm.
+setup_peers_web() {
+  local lock="$ROOT/bench/peers/package-lock.json" stamp="$ROOT/bench/peers/node_modules/.lock.sha256"
+  if [ ! -d "$ROOT/bench/peers/node_modules" ] || [ "$(cat "$stamp" 2>/dev/null)" != "$(sha256sum "$lock" | cut -d' ' -f1)" ]; then
+    say "installing onnxruntime-web (bench/peers/package-lock.json)"
+    (cd "$ROOT/bench/peers" && npm ci --no-audit --no-fund --loglevel=error >/dev/null)
+    sha256sum "$lock" | cut -d' ' -f1 > "$stamp"
+  fi
 }
 
 setup_browser_tests() {

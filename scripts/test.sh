@@ -5,8 +5,8 @@
 # end-to-end browser tests of the demo page and the embed snippet, the
 # training-side Python (train/: modules, fixtures current, smoke trainings),
 # the Python bindings against the CLI (crate/python), the data tools
-# (tools/metaworld, tools/egohand) and the closed-loop harness's smoke
-# (tools/closedloop).
+# (tools/metaworld, tools/egohand), the closed-loop harness's smoke
+# (tools/closedloop) and the peer benchmark's native half (tools/peers).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 . scripts/setup.sh
@@ -32,6 +32,9 @@ EGOPM_FUZZ_OPTIONAL=1 bash scripts/fuzz.sh 15
 echo "== the Python bindings: build the wheel, pytest crate/python/tests (the same numbers as egopm predict)"
 build_python
 "$EGOPM_PY" -m pytest -q -p no:cacheprovider crate/python/tests
+
+echo "== pytest tools/peers (the peer benchmark's export and its native half agree with PyTorch)"
+"$EGOPM_PY" -m pytest -q -p no:cacheprovider tools/peers/tests
 
 echo "== pytest tools/metaworld (projection vs segmentation, determinism, generator)"
 export LP_NUM_THREADS=1

@@ -122,6 +122,109 @@ pub fn run<C: Fn() -> f64 + Copy>(clock: C, stage1: &[u8], tokenizer: &[u8], sta
     })
 }
 
+/// Timings of Stage II's UNet and decoder and of Stage I's narration step
+/// on fixed inputs (the peer benchmark's: `tools/peers/export.py` writes
+/// them with PyTorch's outputs), medians in milliseconds, with egopm's
+/// largest difference from PyTorch.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct ModulesReport {
+    pub runs: usize,
+    pub warmup: usize,
+    /// One UNet pass (one denoising step without guidance).
+    pub unet: f64,
+    /// One decode, laid over the frame before for a composite decoder.
+    pub decoder: f64,
+    /// One token of narration: the blocks against the key/value cache of the
+    /// positions before it, the final LayerNorm and the LM head's logits.
+    pub narration: Option<f64>,
+    pub unet_max_diff: f32,
+    pub decoder_max_diff: f32,
+    pub narration_max_diff: Option<f32>,
+}
+
+/// Times `runs` UNet passes and decodes of a Stage II model, and with a
+/// Stage I model narration steps, on the inputs of `inputs` (a safetensors
+/// file: `unet.z_t`, `unet.t`, `unet.cond`, `unet.z_last`, optional
+/// `unet.maps`, `unet.out`, `decoder.z`, `decoder.last`, `decoder.z_last`,
+/// `decoder.out`, and for Stage I `narration.x` (width), `narration.past_k`
+/// and `narration.past_v` (blocks, positions, width), `narration.out` (the
+/// logits)) after `warmup` untimed ones, interleaved.
+pub fn modules<C: Fn() -> f64>(clock: C, stage2: &[u8], stage1: Option<&[u8]>, inputs: &[u8], warmup: usize, runs: usize)
+                               -> Result<ModulesReport> {
+    use candle_core::{Device, Tensor};
+    if runs == 0 {
+        return Err(Error::Invalid("--runs must be at least 1".into()));
+    }
+    let s2 = crate::model::stage2::StageTwo::from_bytes(stage2, "stage2")?;
+    let t = candle_core::safetensors::load_buffer(inputs, &Device::Cpu)
+        .map_err(|e| Error::Invalid(format!("the module inputs: {e}")))?;
+    let get = |k: &str| t.get(k).ok_or_else(|| Error::Invalid(format!("the module inputs have no {k}")));
+    let (z_t, cond, z_last, maps) = (get("unet.z_t")?, get("unet.cond")?, get("unet.z_last")?, t.get("unet.maps"));
+    let ts: Vec<f32> = get("unet.t")?.flatten_all()?.to_vec1()?;
+    let (z, last, z_prev) = (get("decoder.z")?, get("decoder.last")?, get("decoder.z_last")?);
+    let diff = |a: &Tensor, b: &Tensor| -> Result<f32> {
+        if a.dims() != b.dims() {
+            return Err(Error::Invalid(format!("egopm's output is {:?}, the reference {:?}", a.dims(), b.dims())));
+        }
+        Ok((a - b)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?)
+    };
+    let narr = match stage1 {
+        Some(b) => {
+            let s1 = crate::model::stage1::StageOne::from_bytes(b, "stage1")?;
+            let x: Vec<f32> = get("narration.x")?.flatten_all()?.to_vec1()?;
+            let (pk, pv) = (get("narration.past_k")?.to_vec3::<f32>()?, get("narration.past_v")?.to_vec3::<f32>()?);
+            let kv: Vec<_> = pk.into_iter().zip(pv).map(|(k, v)| (k.concat(), v.concat())).collect();
+            let want: Vec<f32> = get("narration.out")?.flatten_all()?.to_vec1()?;
+            Some((s1, x, crate::model::stage1::decoder::TokenCache::from_kv(kv), want))
+        }
+        None => None,
+    };
+    let (mut unet, mut decoder, mut step) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut du, mut dd, mut dn) = (0f32, 0f32, 0f32);
+    for i in 0..warmup + runs {
+        let t0 = clock();
+        let o = s2.unet.forward(z_t, &ts, cond, Some(z_last), maps)?;
+        let t1 = clock();
+        let y = s2.vae.decode_over(z, Some((last, z_prev)))?;
+        let t2 = clock();
+        if let Some((s1, x, cache, want)) = &narr {
+            // a fresh copy of the cache each time (a step appends to it), outside the timing
+            let mut c = cache.clone();
+            let d = s1.token_decoder();
+            let t3 = clock();
+            let logits = d.logits(&d.feed(x, &mut c)?)?;
+            let t4 = clock();
+            if i >= warmup {
+                step.push(t4 - t3);
+            }
+            if i == 0 {
+                if logits.len() != want.len() {
+                    return Err(Error::Invalid(format!("{} logits, the reference has {}", logits.len(), want.len())));
+                }
+                dn = logits.iter().zip(want).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max);
+            }
+        }
+        if i == 0 {
+            du = diff(&o, get("unet.out")?)?;
+            dd = diff(&y, get("decoder.out")?)?;
+        }
+        if i >= warmup {
+            unet.push(t1 - t0);
+            decoder.push(t2 - t1);
+        }
+    }
+    Ok(ModulesReport {
+        runs,
+        warmup,
+        unet: median(unet),
+        decoder: median(decoder),
+        narration: narr.as_ref().map(|_| median(step.clone())),
+        unet_max_diff: du,
+        decoder_max_diff: dd,
+        narration_max_diff: narr.as_ref().map(|_| dn),
+    })
+}
+
 impl std::fmt::Display for BenchReport {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         writeln!(f, "medians of {} runs after {} warm-up(s), {} denoising steps a frame, ms:", self.runs, self.warmup, self.steps)?;

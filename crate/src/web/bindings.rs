@@ -73,6 +73,16 @@ pub fn sha256_hex(bytes: &[u8]) -> String {
     super::session::sha256_hex(bytes)
 }
 
+/// Times Stage II's UNet and decoder and Stage I's narration step alone on fixed inputs (see
+/// `egopm::bench::modules`; the peer benchmark's bench/peers.mjs) -> the
+/// report as a JSON string.
+#[wasm_bindgen(js_name = benchModules)]
+pub fn bench_modules(stage2: &[u8], stage1: &[u8], inputs: &[u8], warmup: usize, runs: usize) -> Result<String, JsError> {
+    console_error_panic_hook::set_once();
+    let r = crate::bench::modules(now_ms, stage2, Some(stage1), inputs, warmup, runs).map_err(|e| JsError::new(&e.to_string()))?;
+    serde_json::to_string(&r).map_err(|e| JsError::new(&e.to_string()))
+}
+
 /// Times a model on an example (see `egopm::bench`): the files' bytes, the
 /// example's two frames, prompt and boxes (JSON `[[[x0,y0,x1,y1],…],[…]]`)
 /// -> the report as a JSON string. Runs on the calling thread.

@@ -76,6 +76,12 @@ struct BenchArgs {
     /// Print the report as one JSON line.
     #[arg(long)]
     json: bool,
+    /// Time Stage II's UNet and decoder and Stage I's narration step alone
+    /// on the inputs in this file (`python -m tools.peers.export`, the peer
+    /// benchmark's) instead of whole predictions; reports the largest
+    /// difference from PyTorch's outputs.
+    #[arg(long)]
+    modules: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -102,6 +108,23 @@ fn bench(a: BenchArgs) -> Result<()> {
     }
     let start = std::time::Instant::now();
     let clock = move || start.elapsed().as_secs_f64() * 1e3;
+    if let Some(inputs) = &a.modules {
+        let s1 = read(&a.stage1)?;
+        let r = egopm::bench::modules(clock, &read(&a.stage2)?, Some(&s1), &read(inputs)?, a.warmup, a.runs)?;
+        if a.json {
+            let mut v = serde_json::to_value(&r).map_err(|e| Error::Invalid(e.to_string()))?;
+            v["threads"] = candle_core::utils::get_num_threads().into();
+            v["stage1_file"] = a.stage1.display().to_string().into();
+            v["stage2_file"] = a.stage2.display().to_string().into();
+            println!("{v}");
+        } else {
+            println!("medians of {} runs after {} warm-up(s), ms: UNet {:.3}, decoder {:.3}, narration step {:.3} (largest \
+                      difference from the reference outputs: {:.2e}, {:.2e}, {:.2e})", r.runs, r.warmup, r.unet, r.decoder,
+                     r.narration.unwrap_or(f64::NAN), r.unet_max_diff, r.decoder_max_diff,
+                     r.narration_max_diff.unwrap_or(f32::NAN));
+        }
+        return Ok(());
+    }
     let dir = a.examples.as_path();
     let file = dir.join("examples.json");
     let name = file.display().to_string();
