@@ -45,11 +45,11 @@ if ! rustup target list --installed | grep -qx wasm32-unknown-unknown; then
   rustup target add wasm32-unknown-unknown >/dev/null || { say "rustup could not add wasm32-unknown-unknown"; exit 1; }
 fi
 
-# One Python venv for tools/metaworld, tools/egohand, tools/peers and train/, updated only when
+# One Python venv for tools/metaworld, tools/egohand, tools/peers, tools/photos and train/, updated only when
 # their requirements change.
 VENV=$EGOPM_CACHE/venv
 REQS=("$ROOT/tools/metaworld/requirements.txt" "$ROOT/tools/egohand/requirements.txt" "$ROOT/train/requirements.txt"
-      "$ROOT/crate/python/requirements.txt" "$ROOT/tools/peers/requirements.txt")
+      "$ROOT/crate/python/requirements.txt" "$ROOT/tools/peers/requirements.txt" "$ROOT/tools/photos/requirements.txt")
 want=$(cat "${REQS[@]}" | sha256sum | cut -d' ' -f1)
 if [ ! -x "$VENV/bin/python" ] || [ "$(cat "$VENV/.requirements.sha256" 2>/dev/null)" != "$want" ]; then
   say "setting up the Python venv in $VENV (${REQS[*]#$ROOT/})"

@@ -5,12 +5,16 @@
 // Attributes: model (URL of a model manifest; default ../assets/model.json
 // next to this script), steps, seed, controls (show file pickers, prompt,
 // Run / Cancel / Try again), renderer (webgpu, webgl2 or 2d; default: the
-// first of them that starts, see web/viewer.js). Methods: predict({frames, prompt, boxes?}),
+// first of them that starts, see web/viewer.js). Methods: predict({frames, prompt, boxes?, states?, actions?}),
 // cancel(), tryAgain() (the next seed), futures(k = 4) (k samples of the last
-// input side by side with their per-pixel spread). Events (CustomEvent,
+// input side by side with their per-pixel spread), reimagine(actions) (the
+// last prediction drawn again under other boxes; dragging a predicted box in
+// the viewer does this while the pointer moves), reset() (back to the model's
+// own prediction), dream(k = 12) (a rollout of k states in a filmstrip) and
+// exportFiles() (the shown prediction's GIF, PNG strip and JSON). Events (CustomEvent,
 // detail = the worker's message, see web/protocol.js): progress, load,
-// action, step, prediction, error, cancelled; and futures ({seeds, frames,
-// spread, size}). The model runs in a Web Worker (web/worker.js).
+// action, step, prediction, error, cancelled; futures ({seeds, frames,
+// spread, size}); reset. The model runs in a Web Worker (web/worker.js).
 import { MAX_PIXELS } from './protocol.js';
 import { Viewer } from './viewer.js';
 
@@ -69,6 +73,22 @@ const TEMPLATE = `
   <p class="narration" part="narration"></p>
   <p class="timings" part="timings"></p>
   <p class="message" role="alert" part="message"></p>
+  <p class="ood" role="status" part="ood" hidden></p>
+  <div class="edit" part="edit" hidden>
+    <span class="hint">drag a predicted box (yellow t=2, magenta t=3) to re-imagine the frames under that action</span>
+    <button type="button" name="reset" disabled title="back to the model's own prediction">Reset</button>
+    <label>dream on <input type="number" name="states" min="3" max="16" value="12"> states</label>
+    <button type="button" name="dream">Dream on</button>
+    <button type="button" name="gif">GIF</button>
+    <button type="button" name="png">PNG strip</button>
+    <button type="button" name="json">JSON</button>
+  </div>
+  <div class="strip" part="strip" hidden>
+    <div class="player"><canvas class="big"></canvas>
+      <div class="transport"><button type="button" name="play">Play</button>
+        <input type="range" name="scrub" min="0" max="0" value="0" aria-label="state"><span class="at"></span></div></div>
+    <div class="frames"></div>
+  </div>
   <div class="futures" part="futures" hidden></div>
   <form class="controls" part="controls" hidden>
     <label>previous frame <input type="file" name="prev" accept="image/*"></label>
@@ -95,15 +115,36 @@ export class EgoPm extends HTMLElement {
     this.ui = {
       status: q('.status'), bar: /** @type {HTMLProgressElement} */ (q('.bar')), narration: q('.narration'),
       timings: q('.timings'), message: q('.message'), form: /** @type {HTMLFormElement} */ (q('.controls')),
-      futures: q('.futures'),
+      futures: q('.futures'), edit: q('.edit'), strip: q('.strip'), viewer: () => q('.viewer'), ood: q('.ood'),
     };
+    /** @param {string} n */
+    this.editControl = (n) => /** @type {HTMLInputElement} */ (root.querySelector(`.edit [name=${n}]`));
+    /** @param {string} n */
+    this.stripControl = (n) => /** @type {HTMLInputElement} */ (root.querySelector(`.strip [name=${n}]`));
+    /** the model's own prediction (what reset() shows) and the one shown now (its own, or re-imagined) @type {any} */
+    this.base = null;
+    /** @type {any} */
+    this.shown = null;
+    /** boxes acted with in place of the model's, per predicted state @type {(number[][] | null)[]} */
+    this.edits = [];
+    /** @type {{state: number, index: number, x: number, y: number, boxes: number[][]} | null} */
+    this.drag = null;
+    /** the actions waiting to be re-imagined while one runs (a drag coalesces to the latest) @type {any} */
+    this.wantActions = null;
+    this.reimagining = false;
+    this.editGen = 0;
+    /** re-imagined predictions shown (the drag's re-render count) */
+    this.reimagined = 0;
+    /** @type {Map<number, {resolve: (m: any) => void, reject: (e: any) => void}>} */
+    this.exports = new Map();
+    this.strip = { frames: /** @type {HTMLCanvasElement[]} */ ([]), at: 0, timer: /** @type {any} */ (null) };
     this.viewer = new Viewer(q('.viewer'), () => this.getAttribute('renderer'));
     /** @type {Worker | null} */
     this.worker = null;
     /** @type {import('./protocol.js').LoadResponse | null} */
     this.loaded = null;
     this.nextId = 1;
-    /** @type {{id: number, resolve: (p: any) => void, reject: (e: any) => void, request: any} | null} */
+    /** @type {{id: number, resolve: (p: any) => void, reject: (e: any) => void, request: any, kind: string, gen: number} | null} */
     this.running = null;
     /** @type {any} */
     this.lastRequest = null;
@@ -115,6 +156,15 @@ export class EgoPm extends HTMLElement {
     this.onCancel = () => this.cancel();
     this.onAgain = () => this.tryAgain();
     this.onFutures = () => { this.futures().catch(() => {}); };
+    this.onPointer = (/** @type {PointerEvent} */ e) => this.pointer(e);
+    this.onEdit = (/** @type {Event} */ e) => {
+      const n = /** @type {HTMLElement} */ (e.target).getAttribute('name');
+      if (n === 'reset') this.reset();
+      else if (n === 'dream') this.dream(Number(this.editControl('states').value)).catch(() => {});
+      else if (n === 'gif' || n === 'png' || n === 'json') this.download(n).catch(() => {});
+      else if (n === 'play') this.play(!this.strip.timer);
+    };
+    this.onScrub = () => this.showState(Number(this.stripControl('scrub').value));
   }
 
   get modelUrl() {
@@ -142,6 +192,10 @@ export class EgoPm extends HTMLElement {
     f.elements.namedItem('cancel')?.addEventListener('click', this.onCancel);
     f.elements.namedItem('again')?.addEventListener('click', this.onAgain);
     f.elements.namedItem('futures')?.addEventListener('click', this.onFutures);
+    for (const t of ['pointerdown', 'pointermove', 'pointerup', 'pointercancel']) this.ui.viewer().addEventListener(t, this.onPointer);
+    this.ui.edit.addEventListener('click', this.onEdit);
+    this.ui.strip.addEventListener('click', this.onEdit);
+    this.stripControl('scrub').addEventListener('input', this.onScrub);
     this.startWorker();
   }
 
@@ -151,6 +205,13 @@ export class EgoPm extends HTMLElement {
     f.elements.namedItem('cancel')?.removeEventListener('click', this.onCancel);
     f.elements.namedItem('again')?.removeEventListener('click', this.onAgain);
     f.elements.namedItem('futures')?.removeEventListener('click', this.onFutures);
+    for (const t of ['pointerdown', 'pointermove', 'pointerup', 'pointercancel']) this.ui.viewer().removeEventListener(t, this.onPointer);
+    this.ui.edit.removeEventListener('click', this.onEdit);
+    this.ui.strip.removeEventListener('click', this.onEdit);
+    this.stripControl('scrub').removeEventListener('input', this.onScrub);
+    this.play(false);
+    for (const x of this.exports.values()) x.reject(new EgoPmError('cancelled', 'the widget was removed from the page'));
+    this.exports.clear();
     this.worker?.terminate();
     this.worker = null;
     if (this.running) this.running.reject(new EgoPmError('cancelled', 'the widget was removed from the page'));
@@ -209,6 +270,20 @@ export class EgoPm extends HTMLElement {
   /** @param {Response} m */
   onMessage(m) {
     const run = this.running;
+    // a re-imagined prediction made stale by reset() or a new prediction is not shown
+    const hidden = !!run && 'id' in m && m.id === run.id && run.kind === 'reimagine' && run.gen !== this.editGen;
+    if (m.type === 'export' || (m.type === 'error' && m.id != null && this.exports.has(m.id))) {
+      const x = /** @type {any} */ (this.exports.get(/** @type {number} */ (m.id)));
+      this.exports.delete(/** @type {number} */ (m.id));
+      if (m.type === 'export') x.resolve(m);
+      else x.reject(Object.assign(new EgoPmError(m.kind, m.message), { reported: true }));
+      this.emit(m.type, m);
+      return;
+    }
+    if (hidden) {
+      if (m.type === 'prediction' || m.type === 'error' || m.type === 'cancelled') this.finish(() => run.reject(new EgoPmError('cancelled', 'superseded')));
+      return;
+    }
     switch (m.type) {
       case 'progress':
         this.ui.bar.max = Math.max(m.total, 1);
@@ -222,18 +297,31 @@ export class EgoPm extends HTMLElement {
         this.setStatus(m.stage2 ? `model ready (${m.default_steps} denoising step${m.default_steps === 1 ? '' : 's'} a frame)` : 'model ready (boxes and narration; no frame model shipped)');
         this.resolveReady?.();
         break;
+      // the viewer shows t=2 and t=3; a rollout's later states go to its filmstrip when they are all drawn
       case 'action':
-        this.viewer.action(m.frame, m.boxes);
+        if (m.frame < 2) this.viewer.action(m.frame, m.boxes);
         this.ui.narration.textContent = m.narration;
         break;
       case 'step':
-        this.viewer.step(m.frame, m.index, m.total, m.size, m.rgba);
+        if (m.frame < 2) this.viewer.step(m.frame, m.index, m.total, m.size, m.rgba);
         break;
       case 'prediction':
-        this.viewer.prediction(m);
-        this.ui.narration.textContent = m.states.map((s, i) => `t=${i + 2}: ${s.narration}`).join('   ');
+        this.show(m);
         this.ui.timings.textContent = `${timingText(m.timings_ms)} · drawn with ${this.viewer.backend ?? '…'}`;
-        this.setStatus(m.notes.length ? `done (note: ${m.notes.join('; ')})` : 'done');
+        if (run?.kind === 'reimagine' && run.id === m.id) {
+          this.reimagined++;
+          this.setStatus(`re-imagined under the moved box (${m.timings_ms.total.toFixed(0)} ms)`);
+        } else {
+          if (run?.id === m.id) {
+            this.base = m;
+            this.edits = [];
+            this.editGen++;
+          }
+          this.setStatus(m.notes.length ? `done (note: ${m.notes.join('; ')})` : 'done');
+        }
+        this.editControl('reset').disabled = !this.edits.some((e) => e);
+        this.ui.edit.hidden = !m.frames;
+        if (m.states.length > 2 && run?.id === m.id) this.showStrip(m, run.kind === 'reimagine' ? this.strip.at : 0);
         break;
       case 'error':
         this.showError(m.kind, m.message);
@@ -283,7 +371,8 @@ export class EgoPm extends HTMLElement {
   /**
    * Predicts t = 2 and t = 3. Resolves with the `prediction` message; rejects
    * with an EgoPmError (kind input, busy, load, model or cancelled).
-   * @param {{frames: [FrameSource, FrameSource], prompt: string, boxes?: number[][][] | null, steps?: number, seed?: number}} input
+   * @param {{frames: [FrameSource, FrameSource], prompt: string, boxes?: number[][][] | null, steps?: number, seed?: number,
+   *          guidance?: [number, number] | null, states?: number | null, actions?: (number[][] | null)[] | null}} input
    */
   async predict(input) {
     try {
@@ -291,6 +380,7 @@ export class EgoPm extends HTMLElement {
       if (this.workerDead) this.startWorker();
       if (this.loadError) throw new EgoPmError('load', `the model did not load: ${this.loadError} (reload() tries again)`);
       checkOptions(input?.steps ?? this.steps, input?.seed ?? this.seed, input?.boxes, input?.guidance);
+      checkStates(input?.states, input?.actions);
       if (!input || !Array.isArray(input.frames) || input.frames.length !== 2 || !input.frames[0] || !input.frames[1]) {
         throw new EgoPmError('input', 'give two frames (the previous and the last)');
       }
@@ -298,7 +388,7 @@ export class EgoPm extends HTMLElement {
         throw new EgoPmError('input', 'the prompt is empty; say what the hand should do');
       }
       const id = this.nextId++;
-      const p = new Promise((resolve, reject) => { this.running = { id, resolve, reject, request: null }; });
+      const p = new Promise((resolve, reject) => { this.running = { id, resolve, reject, request: null, kind: 'predict', gen: 0 }; });
       this.setBusy(true);
       this.showError('', '');
       try {
@@ -309,7 +399,10 @@ export class EgoPm extends HTMLElement {
         const request = {
           type: 'predict', id, frames, prompt: input.prompt, boxes: input.boxes ?? null,
           steps: input.steps ?? this.steps, seed: (input.seed ?? this.seed) >>> 0, guidance: input.guidance ?? null,
+          states: input.states ?? null, actions: input.actions ?? null,
         };
+        this.play(false);
+        this.ui.strip.hidden = true;
         this.lastRequest = { ...input };
         this.viewer.start(frames[1], input.boxes ?? null);
         this.ui.narration.textContent = '';
@@ -414,6 +507,192 @@ export class EgoPm extends HTMLElement {
     box.hidden = false;
   }
 
+  /** Shows a prediction (the model's own or re-imagined) in the viewer and the narration. @param {any} m */
+  show(m) {
+    this.shown = m;
+    const o = m.ood;
+    this.ui.ood.hidden = !o?.flagged;
+    this.ui.ood.textContent = o?.flagged
+      ? `These frames do not look like the scenes the model was trained on (${o.nearest} is the nearest, and it is far: ` +
+        `${o.score.toFixed(1)} against ${o.threshold.toFixed(1)} at most for its own val frames); the prediction is likely meaningless.`
+      : '';
+    this.viewer.prediction(m);
+    this.ui.narration.textContent = m.states.slice(0, 2).map((/** @type {any} */ s, /** @type {number} */ i) => `t=${i + 2}: ${s.narration}`).join('   ');
+  }
+
+  /**
+   * Draws the last prediction again with `actions` (per predicted state, boxes
+   * [[x0, y0, x1, y1], …] in place of the model's, or null for its own): the
+   * input it encoded is reused, only what depends on the action is computed.
+   * Resolves with the `prediction` message.
+   * @param {(number[][] | null)[]} actions
+   */
+  async reimagine(actions) {
+    if (!this.base) throw new EgoPmError('input', 'predict once first: re-imagining redraws the last prediction');
+    if (this.running) throw new EgoPmError('busy', 'a prediction is running; cancel it or wait for it');
+    checkStates(this.base.states.length, actions);
+    const id = this.nextId++;
+    const gen = this.editGen;
+    const p = new Promise((resolve, reject) => { this.running = { id, resolve, reject, request: null, kind: 'reimagine', gen }; });
+    this.setBusy(true);
+    this.worker?.postMessage({ type: 'reimagine', id, of: this.base.id, actions });
+    return p;
+  }
+
+  /** Re-imagines `this.edits`, coalescing: while one runs, only the latest edit waits. */
+  async queueReimagine() {
+    this.wantActions = this.edits.slice();
+    if (this.reimagining) return;
+    this.reimagining = true;
+    try {
+      while (this.wantActions) {
+        const a = this.wantActions;
+        this.wantActions = null;
+        await this.reimagine(a).catch(() => {});
+      }
+    } finally {
+      this.reimagining = false;
+    }
+  }
+
+  /** Back to the model's own prediction (the frames it drew, exactly); edits are dropped. */
+  reset() {
+    if (!this.base) return;
+    this.edits = [];
+    this.wantActions = null;
+    this.editGen++;
+    if (this.running?.kind === 'reimagine') this.worker?.postMessage({ type: 'cancel', id: this.running.id });
+    this.show(this.base);
+    this.editControl('reset').disabled = true;
+    this.setStatus("the model's own prediction");
+    this.emit('reset', this.base);
+  }
+
+  /** Drags a predicted box: pointer down on it, move, release (the edit stays). @param {PointerEvent} e */
+  pointer(e) {
+    if (e.type === 'pointerdown') {
+      if (!this.base?.frames || (this.running && this.running.kind !== 'reimagine')) return;
+      const p = this.viewer.pick(e.clientX, e.clientY);
+      if (!p || p.state === null || p.state === undefined || p.state >= this.shown.states.length) return;
+      const boxes = (this.edits[p.state] ?? this.shown.states[p.state].boxes).map((/** @type {number[]} */ b) => b.slice());
+      this.drag = { state: p.state, index: p.index, x: e.clientX, y: e.clientY, boxes };
+      /** @type {Element} */ (e.target).setPointerCapture?.(e.pointerId);
+      e.preventDefault();
+      return;
+    }
+    const d = this.drag;
+    if (!d) return;
+    if (e.type === 'pointermove') {
+      const [dx, dy] = this.viewer.delta(e.clientX - d.x, e.clientY - d.y);
+      const b = d.boxes[d.index];
+      // the box keeps its size and stays on the frame
+      const mx = Math.min(Math.max(dx, -b[0]), 1 - b[2]), my = Math.min(Math.max(dy, -b[1]), 1 - b[3]);
+      const moved = d.boxes.map((/** @type {number[]} */ c, /** @type {number} */ k) => (k === d.index ? [c[0] + mx, c[1] + my, c[2] + mx, c[3] + my] : c));
+      while (this.edits.length < d.state) this.edits.push(null);
+      this.edits[d.state] = moved;
+      this.viewer.action(d.state, moved);
+      this.editControl('reset').disabled = false;
+      this.queueReimagine();
+    } else {
+      this.drag = null; // the edit stays; Reset drops it
+    }
+  }
+
+  /**
+   * Dreams on: the last input rolled out `k` states (t = 2 … t = k + 1), each
+   * past t = 3 from the two before it, with the current edits; shown as a
+   * filmstrip with play/pause and a scrubber. Resolves with the prediction.
+   * @param {number} [k]
+   */
+  async dream(k = 12) {
+    if (!this.lastRequest) throw new EgoPmError('input', 'predict once first: dreaming on rolls out the last input');
+    const edits = this.edits.slice(0, k);
+    return this.predict({ ...this.lastRequest, states: k, actions: edits.some((x) => x) ? edits : null });
+  }
+
+  /** The filmstrip of a rollout, showing state `at`. @param {any} m @param {number} [at] */
+  showStrip(m, at = 0) {
+    const size = m.size;
+    const box = /** @type {HTMLElement} */ (this.ui.strip.querySelector('.frames'));
+    box.replaceChildren();
+    this.strip.frames = [];
+    (m.frames ?? []).forEach((/** @type {Uint8Array} */ f, /** @type {number} */ i) => {
+      const fig = document.createElement('figure');
+      const c = stateCanvas(f, size, m.states[i].boxes);
+      c.addEventListener('click', () => { this.play(false); this.showState(i); });
+      const cap = document.createElement('figcaption');
+      cap.textContent = `t=${i + 2}: ${m.states[i].narration}`;
+      fig.append(c, cap);
+      box.append(fig);
+      this.strip.frames.push(c);
+    });
+    const scrub = this.stripControl('scrub');
+    scrub.max = String(Math.max(0, this.strip.frames.length - 1));
+    this.ui.strip.hidden = !this.strip.frames.length;
+    this.showState(at);
+  }
+
+  /** The filmstrip's state `i` in the player. @param {number} i */
+  showState(i) {
+    const fr = this.strip.frames;
+    if (!fr.length) return;
+    this.strip.at = ((i % fr.length) + fr.length) % fr.length;
+    const big = /** @type {HTMLCanvasElement} */ (this.ui.strip.querySelector('.big'));
+    const src = fr[this.strip.at];
+    big.width = src.width; big.height = src.height;
+    /** @type {CanvasRenderingContext2D} */ (big.getContext('2d')).drawImage(src, 0, 0);
+    fr.forEach((c, k) => c.classList.toggle('current', k === this.strip.at));
+    this.stripControl('scrub').value = String(this.strip.at);
+    const at = /** @type {HTMLElement} */ (this.ui.strip.querySelector('.at'));
+    at.textContent = `t=${this.strip.at + 2} of t=2…t=${fr.length + 1}`;
+  }
+
+  /** Plays (true) or pauses (false) the filmstrip, two states a second. @param {boolean} on */
+  play(on) {
+    clearInterval(this.strip.timer);
+    this.strip.timer = on ? setInterval(() => this.showState(this.strip.at + 1), 500) : null;
+    this.stripControl('play').textContent = on ? 'Pause' : 'Play';
+  }
+
+  /**
+   * The shown prediction's files: {gif, png, json} (an animated GIF of t = 1
+   * and every predicted state, the same pictures as a PNG strip, the states
+   * as JSON), the GIF and the strip made by the model's module as
+   * `egopm predict --rollout` makes them.
+   */
+  async exportFiles() {
+    const m = this.shown;
+    if (!m?.frames) throw new EgoPmError('input', 'predict first: there are no drawn frames to export');
+    const id = this.nextId++;
+    const files = await new Promise((resolve, reject) => {
+      this.exports.set(id, { resolve, reject });
+      this.worker?.postMessage({ type: 'export', id, of: m.id });
+    });
+    const req = this.lastRequest ?? {};
+    const json = {
+      hands: m.states.map((/** @type {any} */ s) => s.boxes), narration: m.states.map((/** @type {any} */ s) => s.narration),
+      robot_state: m.states.map((/** @type {any} */ s) => s.robot_state), states: m.states.length, seed: m.seed,
+      prompt: req.prompt ?? null, action_boxes: this.edits.some((x) => x) ? this.edits : null, resolution: m.size, steps: m.steps,
+    };
+    return { gif: files.gif, png: files.strip_png, json: JSON.stringify(json, null, 1) + '\n' };
+  }
+
+  /** Downloads one of the shown prediction's files. @param {'gif' | 'png' | 'json'} kind */
+  async download(kind) {
+    try {
+      const f = await this.exportFiles();
+      const type = { gif: 'image/gif', png: 'image/png', json: 'application/json' }[kind];
+      const a = document.createElement('a');
+      a.href = URL.createObjectURL(new Blob([f[kind]], { type }));
+      a.download = `egopm-rollout.${kind}`;
+      a.click();
+      setTimeout(() => URL.revokeObjectURL(a.href), 10_000);
+    } catch (err) {
+      this.showError(/** @type {any} */ (err).kind ?? 'model', /** @type {Error} */ (err).message);
+      throw err;
+    }
+  }
+
   runFromControls() {
     const el = this.ui.form.elements;
     const file = (/** @type {string} */ n) => /** @type {HTMLInputElement} */ (el.namedItem(n)).files?.[0];
@@ -451,6 +730,39 @@ function checkOptions(steps, seed, boxes, guidance) {
       !(Array.isArray(guidance) && guidance.length === 2 && guidance.every((g) => typeof g === 'number' && g >= 0 && g <= 20))) {
     throw new EgoPmError('input', 'guidance: give [action, text] scales between 0 and 20');
   }
+}
+
+/**
+ * A rollout's states and their action overrides, checked before anything is posted.
+ * @param {any} states @param {any} actions
+ */
+function checkStates(states, actions) {
+  if (states !== null && states !== undefined && !(Number.isInteger(states) && states >= 2 && states <= 16)) {
+    throw new EgoPmError('input', `states must be a whole number from 2 to 16, not ${JSON.stringify(states)}`);
+  }
+  if (actions === null || actions === undefined) return;
+  const box = (/** @type {any} */ b) => Array.isArray(b) && b.length === 4 && b.every((v) => typeof v === 'number' && v >= 0 && v <= 1) &&
+    b[0] < b[2] && b[1] < b[3];
+  if (!Array.isArray(actions) || actions.length > (states ?? 2) ||
+      !actions.every((a) => a === null || (Array.isArray(a) && a.length >= 1 && a.length <= 2 && a.every(box)))) {
+    throw new EgoPmError('input', `actions: give, per predicted state (up to ${states ?? 2}), null or its boxes [[x0, y0, x1, y1], …] (one or two, normalized, x0 < x1, y0 < y1)`);
+  }
+}
+
+/** A state's frame with its predicted boxes (magenta), at twice its size. @param {Uint8Array} rgba @param {number} size @param {number[][]} boxes */
+function stateCanvas(rgba, size, boxes) {
+  const c = document.createElement('canvas');
+  c.width = 2 * size; c.height = 2 * size;
+  const g = /** @type {CanvasRenderingContext2D} */ (c.getContext('2d'));
+  const img = document.createElement('canvas');
+  img.width = size; img.height = size;
+  /** @type {CanvasRenderingContext2D} */ (img.getContext('2d')).putImageData(new ImageData(new Uint8ClampedArray(rgba), size, size), 0, 0);
+  g.imageSmoothingEnabled = false;
+  g.drawImage(img, 0, 0, 2 * size, 2 * size);
+  g.strokeStyle = 'rgb(255, 60, 200)';
+  g.lineWidth = 2;
+  for (const b of boxes) g.strokeRect(b[0] * 2 * size, b[1] * 2 * size, (b[2] - b[0]) * 2 * size, (b[3] - b[1]) * 2 * size);
+  return c;
 }
 
 /**

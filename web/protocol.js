@@ -6,7 +6,7 @@
 
 /**
  * Page -> worker.
- * @typedef {LoadRequest | PredictRequest | CancelRequest} Request
+ * @typedef {LoadRequest | PredictRequest | ReimagineRequest | ExportRequest | CancelRequest} Request
  *
  * @typedef {object} LoadRequest   Fetch, cache, check and load a model manifest's files.
  * @property {'load'} type
@@ -21,6 +21,19 @@
  * @property {number | null} [steps]             denoising steps (the model's default when absent)
  * @property {number | null} [seed]              starting noise (u32)
  * @property {[number, number] | null} [guidance] classifier-free guidance scales [action, text] (the model's own when absent)
+ * @property {number | null} [states]            states to predict, 2 (t = 2, t = 3) to 16: a rollout ("dream on")
+ * @property {(Box[] | null)[] | null} [actions]  boxes to act with in place of Stage I's, per predicted state (null: its own)
+ *
+ * @typedef {object} ReimagineRequest  The last prediction drawn again under other actions; its encoded input reused.
+ * @property {'reimagine'} type
+ * @property {number} id
+ * @property {number} of                          the last prediction's id
+ * @property {(Box[] | null)[]} actions           per predicted state (null: Stage I's own)
+ *
+ * @typedef {object} ExportRequest  The last finished prediction's files (what `egopm predict --rollout` writes).
+ * @property {'export'} type
+ * @property {number} id
+ * @property {number} of
  *
  * @typedef {object} CancelRequest
  * @property {'cancel'} type
@@ -43,7 +56,7 @@
 
 /**
  * Worker -> page.
- * @typedef {ProgressResponse | LoadResponse | ActionResponse | StepResponse | PredictionResponse | ErrorResponse | CancelledResponse} Response
+ * @typedef {ProgressResponse | LoadResponse | ActionResponse | StepResponse | PredictionResponse | ExportResponse | ErrorResponse | CancelledResponse} Response
  *
  * @typedef {object} ProgressResponse  Download bytes (per file) or denoising steps done (both frames).
  * @property {'progress'} type
@@ -82,8 +95,8 @@
  * @typedef {object} PredictionResponse
  * @property {'prediction'} type
  * @property {number} id
- * @property {StatePrediction[]} states          t = 2 and t = 3
- * @property {[Uint8Array, Uint8Array] | null} frames   RGBA frames (null without Stage II)
+ * @property {StatePrediction[]} states          t = 2, t = 3 (and a rollout's later states)
+ * @property {Uint8Array[] | null} frames         RGBA frames, one per state (null without Stage II)
  * @property {number} size
  * @property {number | null} steps
  * @property {number} seed
@@ -91,6 +104,14 @@
  * @property {string[]} notes                      what was changed in the input (resizes, ...)
  * @property {Timings} timings_ms
  * @property {number | null} memory_bytes         the wasm module's linear memory after the prediction
+ * @property {OodCheck | null} ood              how unlike the training domains the input frames look (null: no statistics)
+ *
+ * @typedef {object} ExportResponse  A finished prediction's files.
+ * @property {'export'} type
+ * @property {number} id
+ * @property {number} of
+ * @property {Uint8Array} gif                    every state animated (t = 1, the last input, then each predicted frame)
+ * @property {Uint8Array} strip_png              the same pictures side by side
  *
  * @typedef {object} ErrorResponse
  * @property {'error'} type
@@ -111,6 +132,12 @@
  * @property {number[]} box_presence
  * @property {number[]} robot_state
  * @property {string} narration
+ *
+ * @typedef {object} OodCheck  The out-of-domain check of a prediction's input frames.
+ * @property {number} score        the highest input frame's distance to its nearest training domain (about 1: like it)
+ * @property {number} threshold    chosen on the val split
+ * @property {boolean} flagged     score > threshold: the frames look unlike every training domain
+ * @property {string} nearest      that domain's name
  *
  * @typedef {object} Timings  milliseconds
  * @property {number} input

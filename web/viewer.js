@@ -43,6 +43,7 @@ export class Viewer {
     /** every change since the last reset, to rebuild the scene if a renderer dies mid-call @type {((s: ViewerScene) => void)[]} */
     this.log = [];
     this.generation = 0;
+    this.drawQueued = false;
     /** resolves with the backend in use @type {Promise<Backend>} */
     this.size = 64;
     this.hasFrames = true;
@@ -152,7 +153,7 @@ export class Viewer {
       if (reset) this.log = [];
       this.log.push(f);
       f(/** @type {ViewerScene} */ (this.scene));
-      this.draw();
+      this.drawSoon();
     };
     if (this.backend) run();
     else this.pending.push(run);
@@ -200,12 +201,39 @@ export class Viewer {
     this.update((s) => s.set_frame(frame, size, rgba, `t=${frame + 2}: step ${index + 1} of ${total}`));
   }
 
-  /** @param {import('./protocol.js').PredictionResponse} m */
+  /** t = 2 and t = 3 of a prediction (a rollout's later states are in the widget's filmstrip). @param {import('./protocol.js').PredictionResponse} m */
   prediction(m) {
     this.update((s) => {
-      m.states.forEach((st, i) => s.set_predicted(i, st.boxes));
-      (m.frames ?? []).forEach((f, i) => s.set_frame(i, m.size, f, `t=${i + 2} (${m.steps} step${m.steps === 1 ? '' : 's'})`));
+      m.states.slice(0, 2).forEach((st, i) => s.set_predicted(i, st.boxes));
+      (m.frames ?? []).slice(0, 2).forEach((f, i) => s.set_frame(i, m.size, f, `t=${i + 2} (${m.steps} step${m.steps === 1 ? '' : 's'})`));
     });
+  }
+
+  /** Canvas pixels per CSS pixel (the canvas may be shown scaled). */
+  scale() {
+    const r = this.canvas.getBoundingClientRect();
+    return [this.canvas.width / (r.width || 1), this.canvas.height / (r.height || 1)];
+  }
+
+  /**
+   * What lies under a pointer at (clientX, clientY): {panel, x, y, state,
+   * index} (egopm's scene: the layout is Rust's), or null.
+   * @param {number} clientX @param {number} clientY
+   * @returns {{panel: number, x: number, y: number, state?: number | null, index?: number | null} | null}
+   */
+  pick(clientX, clientY) {
+    if (!this.scene) return null;
+    const r = this.canvas.getBoundingClientRect();
+    const [sx, sy] = this.scale();
+    return this.scene.pick((clientX - r.left) * sx, (clientY - r.top) * sy) ?? null;
+  }
+
+  /** A pointer's movement in CSS pixels as a normalized movement on a frame panel. @param {number} dx @param {number} dy */
+  delta(dx, dy) {
+    if (!this.scene) return [0, 0];
+    const [sx, sy] = this.scale();
+    const side = this.scene.panel();
+    return [dx * sx / side, dy * sy / side];
   }
 
   /** The CPU raster of what is shown (what the 2D canvas draws; the GPU renderers draw the same pixels). */
@@ -219,6 +247,22 @@ export class Viewer {
     if (!this.gpu || !this.scene) return null;
     const s = this.scene;
     return { width: s.width(), height: s.height(), data: await this.gpu.read_back(s) };
+  }
+
+  /**
+   * Draws at the next animation frame, once however many changes came
+   * before it (a drag's pointer moves and the re-imagined frames arrive
+   * faster than a screen shows them); at once where the page has no
+   * animation frames (a hidden page draws when it is shown again).
+   */
+  drawSoon() {
+    if (this.drawQueued) return;
+    if (typeof requestAnimationFrame !== 'function') return this.draw();
+    this.drawQueued = true;
+    requestAnimationFrame(() => {
+      this.drawQueued = false;
+      this.draw();
+    });
   }
 
   draw() {

@@ -24,7 +24,7 @@ function post(msg) {
   /** @type {Transferable[]} */
   const transfer = [];
   if (msg.type === 'step') transfer.push(msg.rgba.buffer);
-  if (msg.type === 'prediction' && msg.frames) transfer.push(msg.frames[0].buffer, msg.frames[1].buffer);
+  if (msg.type === 'prediction' && msg.frames) transfer.push(...msg.frames.map((f) => f.buffer));
   self.postMessage(msg, transfer);
 }
 
@@ -46,13 +46,22 @@ self.onmessage = async (e) => {
   if (session.busy()) pump();
 };
 
+// Yields to the worker's event loop between two units of work, so that a `cancel` gets in: a message to
+// itself through a MessageChannel, which (unlike a chain of setTimeout(0), clamped to 4 ms after five) costs
+// no wait; the page's messages queue beside it and are handled in turn.
+const yielder = new MessageChannel();
+/** @type {(() => void)[]} */
+const yielded = [];
+yielder.port1.onmessage = () => yielded.shift()?.();
+const yieldNow = () => new Promise((r) => { yielded.push(() => r(undefined)); yielder.port2.postMessage(null); });
+
 async function pump() {
   if (pumping || !session) return;
   pumping = true;
   try {
     while (session.busy()) {
       for (const r of session.next()) post(r);
-      await new Promise((r) => setTimeout(r, 0)); // let a `cancel` in
+      await yieldNow(); // let a `cancel` in
     }
   } finally {
     pumping = false;
@@ -92,7 +101,7 @@ async function load(manifestUrl) {
     if (manifest.format !== 'egopm-model' || manifest.version !== 1) {
       throw new Error(`${base}: not an egopm model manifest of version 1`);
     }
-    const names = ['stage1', 'tokenizer', 'stage2'].filter((n) => manifest.files[n]);
+    const names = ['stage1', 'tokenizer', 'stage2', 'ood'].filter((n) => manifest.files[n]);
     if (!names.includes('stage1') || !names.includes('tokenizer')) throw new Error(`${base}: the manifest lists no stage1 or tokenizer`);
     const total = names.reduce((s, n) => s + manifest.files[n].bytes, 0);
     const cache = self.caches ? await self.caches.open(CACHE).catch(() => null) : null;
@@ -126,7 +135,10 @@ async function load(manifestUrl) {
       post({ type: 'progress', phase: 'download', loaded: done, total, file: f.path });
       bytes[name] = b;
     }
-    for (const r of session.load(bytes.stage1, bytes.tokenizer, bytes.stage2)) post(r);
+    const loaded = session.load(bytes.stage1, bytes.tokenizer, bytes.stage2);
+    // the out-of-domain statistics before the `load` answer, so the first prediction is checked
+    const failed = bytes.ood && loaded[0]?.type === 'load' ? session.loadOod(bytes.ood) : [];
+    for (const r of failed.length ? failed : loaded) post(r);
   } catch (err) {
     fail('load', err instanceof Error ? err.message : String(err));
   }

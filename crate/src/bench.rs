@@ -87,6 +87,8 @@ pub fn run<C: Fn() -> f64 + Copy>(clock: C, stage1: &[u8], tokenizer: &[u8], sta
             steps,
             seed: Some(5),
             guidance: None,
+            states: None,
+            actions: None,
         };
         let mut out = s.handle(req);
         out.extend(s.run_to_end());

@@ -23,6 +23,7 @@ use crate::geometry::BBox;
 use crate::model::clip::frames_to_tensor;
 use crate::model::stage1::{box_digits, Action, ActionMode, Prediction, Sampling, StageOne, StateInput, StatePrediction,
                            StepOutput, ACTION_DIM, N_BOXES, TEXT_DIGITS};
+use crate::model::ood::{describe, OodCheck, OodStats};
 use crate::model::stage2::StageTwo;
 use crate::model::tokenizer::TextTokenizer;
 
@@ -49,6 +50,10 @@ pub struct Pipeline {
     pub stage1: StageOne,
     pub tokenizer: TextTokenizer,
     pub stage2: Option<StageTwo>,
+    /// The out-of-domain statistics of Stage I's Φ_V ([`Pipeline::set_ood`]).
+    pub ood: Option<OodStats>,
+    /// SHA-256 of Stage I's file, where the pipeline was made from bytes.
+    stage1_sha256: Option<String>,
 }
 
 /// One prediction to make.
@@ -126,7 +131,7 @@ impl Pipeline {
                 )));
             }
         }
-        Ok(Pipeline { stage1, tokenizer, stage2 })
+        Ok(Pipeline { stage1, tokenizer, stage2, ood: None, stage1_sha256: None })
     }
 
     /// From the files' bytes; weights that name their tokenizer refuse another.
@@ -144,7 +149,33 @@ impl Pipeline {
             }
             None => None,
         };
-        Pipeline::new(s1, tok, s2)
+        let mut p = Pipeline::new(s1, tok, s2)?;
+        p.stage1_sha256 = Some(crate::io::sha256_hex(stage1));
+        Ok(p)
+    }
+
+    /// Checks predictions' input frames against `stats` (made by `egopm ood
+    /// fit` with this Stage I: statistics of another one's features are refused).
+    pub fn set_ood(&mut self, stats: OodStats) -> Result<()> {
+        if let Some(sha) = &self.stage1_sha256 {
+            if *sha != stats.stage1_sha256 {
+                return Err(Error::Invalid(format!(
+                    "the out-of-domain statistics were made with another Stage I (SHA-256 {}…, this one {}…): run `egopm ood fit` again",
+                    &stats.stage1_sha256[..stats.stage1_sha256.len().min(12)], &sha[..12])));
+            }
+        }
+        let dim = 2 * self.stage1.cfg.clip.vision_width;
+        if stats.domains[0].mean.len() != dim {
+            return Err(Error::Invalid(format!("out-of-domain statistics of {} numbers; this Stage I describes a frame with {dim}",
+                                              stats.domains[0].mean.len())));
+        }
+        self.ood = Some(stats);
+        Ok(())
+    }
+
+    /// The out-of-domain check of a run's input frames (`None` without statistics).
+    pub fn check_ood(&self, run: &Run) -> Option<Result<OodCheck>> {
+        self.ood.as_ref().filter(|_| !run.described().is_empty()).map(|s| s.check(run.described()))
     }
 
     /// From a model manifest (`assets/model.json`), every file checked
@@ -152,7 +183,11 @@ impl Pipeline {
     #[cfg(not(target_arch = "wasm32"))]
     pub fn from_manifest(path: &std::path::Path) -> Result<Self> {
         let f = crate::io::manifest::read(path)?;
-        Pipeline::from_bytes(&f.stage1, &f.tokenizer, f.stage2.as_deref())
+        let mut p = Pipeline::from_bytes(&f.stage1, &f.tokenizer, f.stage2.as_deref())?;
+        if let Some(b) = &f.ood {
+            p.set_ood(OodStats::from_bytes(b, "ood")?)?;
+        }
+        Ok(p)
     }
 
     /// The frame edge the input frames are given at and the frames are
@@ -168,12 +203,7 @@ impl Pipeline {
         if !(2..=MAX_STATES).contains(&req.states) {
             return Err(Error::Invalid(format!("states must be between 2 and {MAX_STATES}, got {}", req.states)));
         }
-        if req.actions.len() > req.states {
-            return Err(Error::Invalid(format!("{} action overrides for {} predicted states", req.actions.len(), req.states)));
-        }
-        for b in req.actions.iter().flatten() {
-            Action { boxes: b.clone(), robot_state: None }.validate()?;
-        }
+        check_actions(&req.actions, req.states)?;
         let enc = tok.encode_prompt(req.prompt, s1.cfg.max_prompt_tokens)?;
         let images = frames_to_tensor(&req.frames, self.resolution() as usize)?;
         let actions = match (&req.boxes, &req.robot_states) {
@@ -210,11 +240,7 @@ impl Pipeline {
         let spec = RunSpec { frames: Frames::Images(images), actions, first_masked: req.first_masked, prompt_ids: enc.ids, stage2,
                              sampling: req.sampling, states: req.states };
         let mut run = Run::new(s1, self.stage2.as_ref(), spec)?;
-        for (f, b) in req.actions.iter().enumerate() {
-            if let Some(b) = b {
-                run.set_action(f, b.clone());
-            }
-        }
+        run.overrides = req.actions.clone();
         run.prompt_truncated = enc.truncated;
         Ok(run)
     }
@@ -328,6 +354,7 @@ pub struct RunTimes {
     pub decode: f64,
 }
 
+#[derive(Clone)]
 struct Denoise {
     sched: Scheduler,
     ts: Vec<f64>,
@@ -341,6 +368,7 @@ struct Denoise {
     scales: Vec<f64>,
 }
 
+#[derive(Clone)]
 enum Phase {
     Stage1,
     Denoise(Box<Denoise>),
@@ -349,6 +377,7 @@ enum Phase {
 }
 
 /// Stage II's state between frames.
+#[derive(Clone)]
 struct Drawing {
     spec: Denoising,
     psi: Tensor,
@@ -365,7 +394,11 @@ struct Drawing {
     last_preview: Option<Tensor>,
 }
 
-/// Algorithm 1 as a state machine (see the module docs).
+/// Algorithm 1 as a state machine (see the module docs). A clone shares
+/// its tensors (candle's are reference-counted): a run cloned before its
+/// first Stage I step keeps the encoded input, so another action can be
+/// drawn from it without encoding the frames again ([`Run::with_actions`]).
+#[derive(Clone)]
 pub struct Run {
     prompt_ids: Vec<u32>,
     sampling: Sampling,
@@ -378,11 +411,19 @@ pub struct Run {
     outs: Vec<StepOutput>,
     drawing: Option<Drawing>,
     steer: Option<[f32; 2]>,
-    /// Boxes acted with in place of Stage I's, per state.
+    /// Boxes acted with in place of Stage I's, per state (`None`: Stage I's
+    /// own): Stage II draws that action and the next state reads it; Stage
+    /// I's narration, hidden states and robot state stay its own.
     overrides: Vec<Option<Vec<BBox>>>,
     states: usize,
     times: RunTimes,
     prompt_truncated: bool,
+    /// The input frames' Φ_V descriptions ([`crate::model::ood::describe`]; the `[MASK]` frame's not).
+    described: Vec<Vec<f32>>,
+    /// Stage I's output for t = 2, known already (a run redrawn under
+    /// other actions: t = 2's Stage I reads only the input, which is the same).
+    known_first: Option<StepOutput>,
+    own_first: Option<StepOutput>,
 }
 
 impl Run {
@@ -419,6 +460,7 @@ impl Run {
             Some(a) => [a[0].boxes.first().map(box_digits), a[1].boxes.first().map(box_digits)],
             None => [None, None],
         };
+        let mut described = Vec::new();
         let (feats, drawing) = match (frames, s2, stage2) {
             (Frames::Images(images), Some(s2), Some(spec)) => {
                 if spec.steps == 0 {
@@ -436,20 +478,25 @@ impl Run {
                     last_preview: None,
                     spec,
                 };
+                described = describe(&f)?;
                 ([(!first_masked).then(|| f.get(0)).transpose()?, Some(f.get(1)?)], Some(drawing))
             }
             (Frames::Images(images), None, None) => {
                 let f = s1.features(&at_size(&images, c.clip.image_size)?)?;
+                described = describe(&f)?;
                 ([(!first_masked).then(|| f.get(0)).transpose()?, Some(f.get(1)?)], None)
             }
             (Frames::Features([f0, f1]), None, None) => ([f0.filter(|_| !first_masked), f1], None),
             (Frames::Features(_), _, _) => return Err(Error::Invalid("drawing frames needs the input frames, not their features".into())),
             _ => unreachable!("stage2 and its model are both given or both absent"),
         };
+        if first_masked && described.len() == 2 {
+            described.remove(0);
+        }
         let times = RunTimes { input: now_ms() - t0, ..RunTimes::default() };
         Ok(Run { prompt_ids, sampling, feats, acts, digits, frame: 0, phase: Phase::Stage1, outs: Vec::new(), drawing, steer: None,
                  overrides: Vec::new(), states,
-                 times, prompt_truncated: false })
+                 times, prompt_truncated: false, described, known_first: None, own_first: None })
     }
 
     /// Moves Stage I's predicted boxes of t = 2 by `(dx, dy)` (normalized,
@@ -459,15 +506,35 @@ impl Run {
         self.steer = Some(shift);
     }
 
-    /// Acts with `boxes` (normalized xyxy, up to two) in place of Stage I's
-    /// boxes at predicted state `frame` (0: t = 2): Stage II draws that
-    /// action and the next state reads it. Stage I's narration, hidden
-    /// states and robot state stay its own.
-    pub fn set_action(&mut self, frame: usize, boxes: Vec<BBox>) {
-        if self.overrides.len() <= frame {
-            self.overrides.resize(frame + 1, None);
+    /// The same run acting with `actions` (per predicted state, `None`:
+    /// Stage I's own boxes) in place of this one's: a counterfactual action
+    /// drawn from the input this run encoded (shared, not encoded again). The
+    /// run must not have started (cloned before its first [`Run::next`]).
+    /// `first`: Stage I's own output for t = 2 from a run of the same input
+    /// (before any action of its own was applied), which is then not computed again.
+    pub fn with_actions(&self, actions: &[Option<Vec<BBox>>], first: Option<StepOutput>) -> Result<Run> {
+        if self.frame != 0 || !self.outs.is_empty() || !matches!(self.phase, Phase::Stage1) {
+            return Err(Error::Invalid("a run that has started cannot be given other actions".into()));
         }
-        self.overrides[frame] = Some(boxes);
+        check_actions(actions, self.states)?;
+        Ok(Run { overrides: actions.to_vec(), times: RunTimes::default(), known_first: first, ..self.clone() })
+    }
+
+    /// Stage I's own output for t = 2 as it came out of Stage I (before
+    /// steering or an action override), once the run has made it.
+    pub fn own_first(&self) -> Option<&StepOutput> {
+        self.own_first.as_ref()
+    }
+
+    /// The input frames' Φ_V descriptions, what the out-of-domain check
+    /// reads (empty for a run given features, not frames).
+    pub fn described(&self) -> &[Vec<f32>] {
+        &self.described
+    }
+
+    /// States this run predicts (2: t = 2 and t = 3).
+    pub fn n_states(&self) -> usize {
+        self.states
     }
 
     /// Denoising steps per frame (0 without Stage II).
@@ -515,7 +582,13 @@ impl Run {
                     Sampling::Seeded { seed, temperature } => Sampling::Seeded { seed: seed.wrapping_add(f as u64), temperature },
                     g => g,
                 };
-                let mut out = s1.step(&self.states(s1), &self.prompt_ids, sampling)?;
+                let mut out = match (f, self.known_first.take()) {
+                    (0, Some(o)) => o,
+                    _ => s1.step(&self.states(s1), &self.prompt_ids, sampling)?,
+                };
+                if f == 0 {
+                    self.own_first = Some(out.clone());
+                }
                 if let (0, Some([dx, dy])) = (f, self.steer) {
                     for b in 0..N_BOXES {
                         for (k, d) in [dx, dy, dx, dy].into_iter().enumerate() {
@@ -644,6 +717,17 @@ impl Run {
         };
         Ok(Rollout { steps: self.outs, frames })
     }
+}
+
+/// Action overrides: at most one per predicted state, each a valid set of boxes.
+fn check_actions(actions: &[Option<Vec<BBox>>], states: usize) -> Result<()> {
+    if actions.len() > states {
+        return Err(Error::Invalid(format!("{} action overrides for {} predicted states", actions.len(), states)));
+    }
+    for b in actions.iter().flatten() {
+        Action { boxes: b.clone(), robot_state: None }.validate()?;
+    }
+    Ok(())
 }
 
 /// The Stage II model and the run's drawing state (an error without the model).

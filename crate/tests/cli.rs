@@ -320,6 +320,61 @@ fn predict_rolls_out_and_acts_counterfactually() {
     }
 }
 
+/// `egopm ood fit` and `ood check` with the shipped Stage I on the committed
+/// episodes (their test split standing in for train and val), then
+/// `predict --ood`: the example passes, frames of noise are flagged, in
+/// prediction.json and on stderr; statistics of another Stage I are refused.
+#[test]
+fn ood_fit_check_and_predict_warn_on_frames_unlike_the_training_ones() {
+    let dir = tempfile::tempdir().unwrap();
+    let (s1, tok) = (root().join("assets/student/stage1.safetensors"), root().join("assets/tokenizer.json"));
+    let stats = dir.path().join("ood.json");
+    let (sub, s1s, st) = (subset(), s1.to_str().unwrap().to_string(), stats.to_str().unwrap().to_string());
+    let o = egopm(&["ood", "fit", "--stage1", &s1s, "--data", sub.to_str().unwrap(), "--train-split", "test", "--val-split", "test",
+                    "--every", "3", "--variance", "0.99", "--out", &st]);
+    assert!(o.status.success() && text(&o).contains("threshold"), "{}", text(&o));
+    // a folder of "photos": one of noise
+    let photos = dir.path().join("photos");
+    std::fs::create_dir(&photos).unwrap();
+    let mut seed = 7u64;
+    let noise = image::RgbImage::from_fn(64, 64, |_, _| {
+        let mut px = [0u8; 3];
+        for v in &mut px {
+            seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            *v = (seed >> 56) as u8;
+        }
+        image::Rgb(px)
+    });
+    let noise_png = photos.join("noise.png");
+    noise.save(&noise_png).unwrap();
+    let o = egopm(&["ood", "check", "--stats", &st, "--stage1", &s1s, "--data", sub.to_str().unwrap(), "--split", "test", "--every", "3",
+                    "--photos", photos.to_str().unwrap()]);
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    let photo_line = t.lines().find(|l| l.starts_with("photos")).unwrap_or_default();
+    assert!(photo_line.contains("1 frames") && photo_line.contains("flagged     1 (100.0%)"), "{t}");
+    let ex = root().join("assets/examples");
+    let run = |frames: [&Path; 2], ood: &str| {
+        let out = tempfile::tempdir().unwrap();
+        let o = egopm(&["predict", "--frames", frames[0].to_str().unwrap(), frames[1].to_str().unwrap(), "--prompt", "push the puck to the goal",
+                        "--weights", &s1s, "--tokenizer", tok.to_str().unwrap(), "--stage2", "none", "--ood", ood, "--out", out.path().to_str().unwrap()]);
+        let j: Option<serde_json::Value> = std::fs::read(out.path().join("prediction.json")).ok().map(|b| serde_json::from_slice(&b).unwrap());
+        (o, j)
+    };
+    let (o, j) = run([&ex.join("push-t0.png"), &ex.join("push-t1.png")], &st);
+    assert!(o.status.success() && !text(&o).contains("warning"), "{}", text(&o));
+    assert_eq!(j.unwrap()["ood"]["flagged"], false);
+    let (o, j) = run([&noise_png, &noise_png], &st);
+    assert!(o.status.success() && text(&o).contains("do not look like the scenes the model was trained on"), "{}", text(&o));
+    assert_eq!(j.unwrap()["ood"]["flagged"], true);
+    // the parity fixture's Stage I is another model: its statistics do not fit
+    let tiny = root().join("crate/tests/fixtures/stage1_tiny_cosmo.safetensors");
+    let out = tempfile::tempdir().unwrap();
+    let o = egopm(&["predict", "--frames", noise_png.to_str().unwrap(), noise_png.to_str().unwrap(), "--prompt", "x", "--weights",
+                    tiny.to_str().unwrap(), "--tokenizer", tok.to_str().unwrap(), "--ood", &st, "--out", out.path().to_str().unwrap()]);
+    assert!(!o.status.success() && text(&o).contains("made with another Stage I"), "{}", text(&o));
+}
+
 /// `egopm eval stage2` on the committed episodes with the tiny parity
 /// weights: the table (copy-last and the model), the contact sheet and the
 /// steering test run and write what they say.

@@ -42,6 +42,16 @@ fn push_request(id: u32, steps: Option<usize>) -> Request {
         steps,
         seed: Some(5),
         guidance: None,
+        states: None,
+        actions: None,
+    }
+}
+
+/// The prediction at the end of `out`: (id, states, frames as RGBA).
+fn prediction_of(out: &[Response]) -> (u32, Vec<egopm::model::stage1::StatePrediction>, Vec<Vec<u8>>) {
+    match out.last() {
+        Some(Response::Prediction { id, states, frames: Some(f), .. }) => (*id, states.clone(), f.iter().map(|b| b.to_vec()).collect()),
+        other => panic!("expected a prediction with frames, got {other:?}"),
     }
 }
 
@@ -124,10 +134,85 @@ fn cancel_stops_between_steps_and_busy_is_refused() {
 }
 
 #[test]
+fn reimagine_draws_the_last_prediction_again_under_another_action() {
+    let mut s = tiny_session();
+    s.handle(push_request(1, Some(2)));
+    let (_, states, frames) = prediction_of(&s.run_to_end());
+    // Stage I's own actions again: the same prediction, from the input encoded once
+    s.handle(Request::Reimagine { id: 2, of: 1, actions: vec![] });
+    let out = s.run_to_end();
+    let (id, same_states, same) = prediction_of(&out);
+    assert_eq!((id, &same_states, &same), (2, &states, &frames));
+    let Some(Response::Prediction { timings_ms, .. }) = out.last() else { unreachable!() };
+    assert_eq!(timings_ms.input, 0.0, "the input is not decoded or encoded again");
+    // t = 2's box moved: t = 2 is drawn under it (Stage I's narration of t = 2 stays its own), t = 3 follows from it
+    let b = states[0].boxes[0];
+    let moved = [b[0] + 0.2, b[1], (b[2] + 0.2).min(1.0), b[3]];
+    s.handle(Request::Reimagine { id: 3, of: 1, actions: vec![Some(vec![moved])] });
+    let (_, cf_states, cf) = prediction_of(&s.run_to_end());
+    assert_eq!(cf_states[0].narration, states[0].narration);
+    assert_ne!(cf[0], frames[0], "t = 2 drawn under the moved box");
+    // the same request gives the same frames (the base run is not consumed)
+    s.handle(Request::Reimagine { id: 4, of: 1, actions: vec![Some(vec![moved])] });
+    assert_eq!(prediction_of(&s.run_to_end()).2, cf);
+    // both the model's own prediction and the last re-imagined one export
+    for of in [1, 4] {
+        assert!(matches!(s.handle(Request::Export { id: 20, of }).as_slice(), [Response::Export { .. }]), "export {of}");
+    }
+    assert_eq!(error_of(&s.handle(Request::Export { id: 21, of: 3 })).0, ErrorKind::Input, "an earlier re-imagined one is gone");
+    // the same as predicting with the action given up front
+    let Request::Predict { id: _, frames: f, prompt, boxes, steps, seed, guidance, states: n, .. } = push_request(5, Some(2)) else { unreachable!() };
+    s.handle(Request::Predict { id: 5, frames: f, prompt, boxes, steps, seed, guidance, states: n, actions: Some(vec![Some(vec![moved])]) });
+    assert_eq!(prediction_of(&s.run_to_end()).2, cf);
+    // only the last prediction can be reimagined; bad boxes and too many states are input errors
+    let (kind, msg) = error_of(&s.handle(Request::Reimagine { id: 6, of: 1, actions: vec![] }));
+    assert!(kind == ErrorKind::Input && msg.contains("not the last one (5)"), "{kind:?} {msg}");
+    let (kind, msg) = error_of(&s.handle(Request::Reimagine { id: 7, of: 5, actions: vec![Some(vec![[0.5, 0.5, 0.2, 0.9]])] }));
+    assert_eq!(kind, ErrorKind::Input, "{msg}");
+    let (kind, msg) = error_of(&s.handle(Request::Reimagine { id: 8, of: 5, actions: vec![None, None, None] }));
+    assert!(kind == ErrorKind::Input && msg.contains("3 action overrides for 2 predicted states"), "{msg}");
+    // while one runs, another is busy
+    s.handle(Request::Reimagine { id: 9, of: 5, actions: vec![] });
+    s.next();
+    assert_eq!(error_of(&s.handle(Request::Reimagine { id: 10, of: 5, actions: vec![] })).0, ErrorKind::Busy);
+}
+
+#[test]
+fn a_rollout_answers_a_frame_and_a_state_per_predicted_state() {
+    let mut s = tiny_session();
+    let Request::Predict { id, frames, prompt, boxes, steps, seed, guidance, .. } = push_request(1, Some(1)) else { unreachable!() };
+    let first = s.handle(Request::Predict { id, frames, prompt, boxes, steps, seed, guidance, states: Some(5), actions: None });
+    assert!(matches!(first.as_slice(), [Response::Progress { total: 5, .. }]), "{first:?}");
+    let out = s.run_to_end();
+    let (_, states, frames) = prediction_of(&out);
+    assert_eq!((states.len(), frames.len()), (5, 5));
+    // t = 2 and t = 3 as the two-state prediction draws them (the noise is drawn once for every state)
+    s.handle(push_request(2, Some(1)));
+    let (_, two_states, two) = prediction_of(&s.run_to_end());
+    assert_eq!((&states[..2], &frames[..2]), (&two_states[..], &two[..]));
+    let Request::Predict { id, frames, prompt, boxes, steps, seed, guidance, .. } = push_request(3, Some(1)) else { unreachable!() };
+    let (kind, msg) = error_of(&s.handle(Request::Predict { id, frames, prompt, boxes, steps, seed, guidance, states: Some(17), actions: None }));
+    assert!(kind == ErrorKind::Input && msg.contains("between 2 and 16"), "{msg}");
+    // the last finished prediction's files: a GIF of t = 1 and each state, and the strip
+    match s.handle(Request::Export { id: 4, of: 2 }).as_slice() {
+        [Response::Export { id: 4, of: 2, gif, strip_png }] => {
+            use image::AnimationDecoder;
+            let dec = image::codecs::gif::GifDecoder::new(std::io::Cursor::new(gif.to_vec())).unwrap();
+            assert_eq!(dec.into_frames().count(), 3, "t = 1, t = 2, t = 3");
+            let strip = image::load_from_memory(strip_png).unwrap();
+            assert!(strip.width() > 3 * strip.height(), "{}x{}", strip.width(), strip.height());
+        }
+        other => panic!("{other:?}"),
+    }
+    let (kind, msg) = error_of(&s.handle(Request::Export { id: 5, of: 1 }));
+    assert!(kind == ErrorKind::Input && msg.contains("(2)"), "only the last prediction's: {msg}");
+}
+
+#[test]
 fn bad_input_is_an_input_error_and_the_session_keeps_working() {
     let mut s = tiny_session();
     let with = |frames: [FrameInput; 2], prompt: &str, boxes: Option<[Vec<[f32; 4]>; 2]>| Request::Predict {
-        id: 3, frames, prompt: prompt.into(), boxes, steps: Some(2), seed: None, guidance: None,
+        id: 3, frames, prompt: prompt.into(), boxes, steps: Some(2), seed: None, guidance: None, states: None, actions: None,
     };
     let text = FrameInput::Encoded { name: "notes.txt".into(), bytes: b"hello, not an image".to_vec().into() };
     let (k, m) = error_of(&s.handle(with([text, encoded("push-t1.png")], "push", None)));
@@ -230,6 +315,60 @@ fn native_reference_for_the_browser_test_is_current() {
     assert!(g.iter().zip(&w).all(|(a, b)| (a - b).abs() < 1e-6), "{g:?} vs {w:?}: regenerate with EGOPM_REGEN=1");
 }
 
+/// The native 12-state rollout of the push example (the browser test's
+/// reference for "dream on"): narrations and boxes, and the exported strip
+/// (the same picture `egopm predict --rollout 12` writes as rollout-strip.png).
+#[test]
+fn native_rollout_reference_for_the_browser_test_is_current() {
+    let mut s = Session::new(clock as fn() -> f64);
+    s.load(&read("assets/student/stage1.safetensors"), &read("assets/tokenizer.json"), Some(&read("assets/student/stage2.safetensors")));
+    let Request::Predict { frames, prompt, boxes, steps, seed, guidance, .. } = push_request(1, None) else { unreachable!() };
+    s.handle(Request::Predict { id: 1, frames, prompt, boxes, steps, seed, guidance, states: Some(12), actions: None });
+    let (_, states, _) = prediction_of(&s.run_to_end());
+    let exported = s.handle(Request::Export { id: 2, of: 1 });
+    let [Response::Export { strip_png, gif, .. }] = exported.as_slice() else { panic!("no export: {exported:?}") };
+    let got = serde_json::json!({
+        "narration": states.iter().map(|s| s.narration.clone()).collect::<Vec<_>>(),
+        "boxes": states.iter().map(|s| s.boxes.clone()).collect::<Vec<_>>(),
+        "strip_sha256": egopm::web::session::sha256_hex(strip_png),
+    });
+    let path = root().join("crate/tests/fixtures/web_native_push_rollout.json");
+    if std::env::var_os("EGOPM_REGEN").is_some() {
+        std::fs::write(&path, serde_json::to_string_pretty(&got).unwrap() + "\n").unwrap();
+        std::fs::write(root().join("crate/tests/fixtures/web_native_push_rollout.png"), strip_png).unwrap();
+    }
+    let want: serde_json::Value = serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+    assert_eq!(got["narration"], want["narration"], "regenerate with EGOPM_REGEN=1 cargo test --test session");
+    assert_eq!(got["strip_sha256"], want["strip_sha256"], "regenerate with EGOPM_REGEN=1 cargo test --test session");
+    assert!(!gif.is_empty());
+}
+
+#[test]
+fn the_shipped_out_of_domain_check_passes_the_example_and_flags_noise() {
+    let mut s = Session::new(clock as fn() -> f64);
+    s.load(&read("assets/student/stage1.safetensors"), &read("assets/tokenizer.json"), Some(&read("assets/student/stage2.safetensors")));
+    assert_eq!(s.load_ood(&read("assets/ood.json")), None);
+    s.handle(push_request(1, None));
+    let out = s.run_to_end();
+    let Some(Response::Prediction { ood: Some(o), .. }) = out.last() else { panic!("{:?}", out.last()) };
+    assert!(!o.flagged && o.score < o.threshold, "{o:?}");
+    // frames of noise are unlike any simulated scene
+    let mut seed = 1u64;
+    let noise: Vec<u8> = (0..64 * 64 * 4).map(|_| { seed = seed.wrapping_mul(6364136223846793005).wrapping_add(1); (seed >> 56) as u8 }).collect();
+    let frame = || FrameInput::Rgba { name: "noise".into(), width: 64, height: 64, data: noise.clone().into() };
+    s.handle(Request::Predict { id: 2, frames: [frame(), frame()], prompt: "pick up the cup".into(), boxes: None, steps: None, seed: None,
+                                guidance: None, states: None, actions: None });
+    let out = s.run_to_end();
+    let Some(Response::Prediction { ood: Some(o), .. }) = out.last() else { panic!("{:?}", out.last()) };
+    assert!(o.flagged, "{o:?}");
+    // statistics of another Stage I are a load error; a broken file too
+    let mut tiny = tiny_session();
+    let (kind, msg) = error_of(&[tiny.load_ood(&read("assets/ood.json")).unwrap()]);
+    assert!(kind == ErrorKind::Load && msg.contains("another Stage I"), "{msg}");
+    let (kind, msg) = error_of(&[s.load_ood(b"{\"format\": 1}").unwrap()]);
+    assert!(kind == ErrorKind::Load && msg.contains("not an out-of-domain statistics file"), "{msg}");
+}
+
 #[test]
 fn model_manifest_lists_the_shipped_files() {
     let m: serde_json::Value = serde_json::from_slice(&read("assets/model.json")).unwrap();
@@ -238,6 +377,7 @@ fn model_manifest_lists_the_shipped_files() {
     if root().join("assets/student/stage2.safetensors").exists() {
         files.push(("stage2", "student/stage2.safetensors".into()));
     }
+    files.push(("ood", "ood.json".into()));
     let bytes: Vec<Vec<u8>> = files.iter().map(|(_, p)| read(&format!("assets/{p}"))).collect();
     let refs: Vec<(&str, &str, &[u8])> = files.iter().zip(&bytes).map(|((n, p), b)| (*n, p.as_str(), b.as_slice())).collect();
     assert_eq!(m, manifest(&refs), "assets/model.json is stale: run `egopm manifest`");
@@ -245,6 +385,7 @@ fn model_manifest_lists_the_shipped_files() {
     let f = egopm::io::manifest::read(&root().join("assets/model.json")).unwrap();
     assert_eq!((&f.stage1, &f.tokenizer), (&bytes[0], &bytes[1]));
     assert_eq!(f.stage2.as_ref(), bytes.get(2));
+    assert_eq!(f.ood.as_ref(), bytes.get(3));
     let dir = tempfile::tempdir().unwrap();
     std::fs::write(dir.path().join("model.json"), serde_json::to_vec(&m).unwrap()).unwrap();
     std::fs::create_dir(dir.path().join("student")).unwrap();
@@ -279,12 +420,15 @@ fn rust_messages() -> BTreeMap<String, BTreeSet<String>> {
     let values: Vec<(&str, serde_json::Value)> = vec![
         ("request", serde_json::to_value(Request::Load { manifest: "m".into() }).unwrap()),
         ("request", serde_json::to_value(push_request(1, Some(1))).unwrap()),
+        ("request", serde_json::to_value(Request::Reimagine { id: 2, of: 1, actions: vec![None] }).unwrap()),
+        ("request", serde_json::to_value(Request::Export { id: 3, of: 1 }).unwrap()),
         ("request", serde_json::to_value(Request::Cancel { id: 1 }).unwrap()),
         ("response", serde_json::to_value(Response::Progress { phase: ProgressPhase::Steps, loaded: 0, total: 1, file: None }).unwrap()),
         ("response", serde_json::to_value(Response::Load { stage1: info.clone(), stage2: None, resolution: 64, default_steps: 1, ms: 0.0 }).unwrap()),
         ("response", serde_json::to_value(Response::Action { id: 1, frame: 0, boxes: vec![], narration: String::new(), ms: 0.0 }).unwrap()),
         ("response", serde_json::to_value(Response::Step { id: 1, frame: 0, index: 0, total: 1, timestep: 1.0, ms: 0.0, size: 1, rgba: vec![].into() }).unwrap()),
-        ("response", serde_json::to_value(Response::Prediction { id: 1, states: vec![state.clone()], frames: None, size: 64, steps: None, seed: 0, prompt_truncated: false, notes: vec![], timings_ms: Timings::default(), memory_bytes: None }).unwrap()),
+        ("response", serde_json::to_value(Response::Prediction { id: 1, states: vec![state.clone()], frames: None, size: 64, steps: None, seed: 0, prompt_truncated: false, notes: vec![], timings_ms: Timings::default(), memory_bytes: None, ood: None }).unwrap()),
+        ("response", serde_json::to_value(Response::Export { id: 3, of: 1, gif: vec![].into(), strip_png: vec![].into() }).unwrap()),
         ("response", serde_json::to_value(Response::Error { id: None, kind: ErrorKind::Input, message: String::new() }).unwrap()),
         ("response", serde_json::to_value(Response::Cancelled { id: 1 }).unwrap()),
     ];

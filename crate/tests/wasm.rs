@@ -21,12 +21,18 @@ static STAGE2: &[u8] = include_bytes!("../../assets/student/stage2.safetensors")
 static NATIVE: &str = include_str!("fixtures/web_native_push.json");
 static NATIVE_T2: &[u8] = include_bytes!("fixtures/web_native_push_t2.png");
 static NATIVE_T3: &[u8] = include_bytes!("fixtures/web_native_push_t3.png");
+static NATIVE_ROLLOUT: &str = include_str!("fixtures/web_native_push_rollout.json");
+static NATIVE_ROLLOUT_STRIP: &[u8] = include_bytes!("fixtures/web_native_push_rollout.png");
 
 fn now() -> f64 {
     js_sys::Date::now()
 }
 
 fn request(id: u32) -> Request {
+    request_states(id, None)
+}
+
+fn request_states(id: u32, states: Option<usize>) -> Request {
     Request::Predict {
         id,
         frames: [
@@ -38,6 +44,8 @@ fn request(id: u32) -> Request {
         steps: None,
         seed: Some(5),
         guidance: None,
+        states,
+        actions: None,
     }
 }
 
@@ -75,4 +83,33 @@ fn shipped_model_in_the_browser_matches_native() {
         }
     }
     web_sys::console::log_1(&format!("wasm timings (ms, 3rd run, {steps:?} steps a frame): load {load_ms:.0}, {timings_ms:?}").into());
+}
+
+/// "Dream on" in the browser: a 12-state rollout and its exported strip
+/// against the native ones (`tests/fixtures/web_native_push_rollout.*`,
+/// kept current by `tests/session.rs`): the same narrations, and the strip
+/// (every state's frame with its boxes, what `egopm predict --rollout 12`
+/// writes) exact or at least 35 dB PSNR (twelve states compound the
+/// platforms' rounding).
+#[wasm_bindgen_test]
+fn a_rollout_in_the_browser_matches_native() {
+    let mut s = Session::new(now as fn() -> f64);
+    s.load(STAGE1, TOKENIZER, Some(STAGE2));
+    let mut out = s.handle(request_states(1, Some(12)));
+    out.extend(s.run_to_end());
+    let Some(Response::Prediction { states, .. }) = out.last() else { panic!("{:?}", out.last()) };
+    let want: serde_json::Value = serde_json::from_str(NATIVE_ROLLOUT).unwrap();
+    let narr: Vec<&str> = states.iter().map(|s| s.narration.as_str()).collect();
+    let wn: Vec<&str> = want["narration"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
+    assert_eq!(narr, wn);
+    let exported = s.handle(Request::Export { id: 2, of: 1 });
+    let [Response::Export { strip_png, .. }] = exported.as_slice() else { panic!("no export: {exported:?}") };
+    let got = image::load_from_memory(strip_png).unwrap().to_rgb8();
+    let native = image::load_from_memory(NATIVE_ROLLOUT_STRIP).unwrap().to_rgb8();
+    assert_eq!(got.dimensions(), native.dimensions());
+    let se: f64 = got.as_raw().iter().zip(native.as_raw()).map(|(&a, &b)| (a as f64 - b as f64).powi(2)).sum();
+    let mse = se / got.as_raw().len() as f64;
+    let psnr = if mse == 0.0 { f64::INFINITY } else { 10.0 * (255.0f64 * 255.0 / mse).log10() };
+    web_sys::console::log_1(&format!("12-state rollout strip: {psnr:.1} dB against native").into());
+    assert!(psnr >= 35.0, "{psnr:.1} dB");
 }

@@ -29,6 +29,13 @@ test('bench/wasm.mjs times the shipped student in the browser', async () => {
   assert.ok(r.total > r.per_frame, 'a whole prediction (two frames and the input) takes longer than one frame');
 });
 
+test('bench/wasm.mjs --pkg times each build in turn (simd128, relaxed-simd), each line naming its build', async () => {
+  const { stdout } = await run('--warmup', '0', '--runs', '1', '--steps', '1', '--pkg', 'pkg,pkg-relaxed');
+  const rows = stdout.trim().split('\n').map((l) => JSON.parse(l));
+  assert.deepEqual(rows.map((r) => [r.pkg, r.round]), [['pkg', 0], ['pkg-relaxed', 0]]);
+  await assert.rejects(run('--runs', '1', '--pkg', 'no-such-pkg'), (e) => /no no-such-pkg\/egopm\.js/.test(String(e.stderr)));
+});
+
 test('bench/wasm.mjs refuses an example that does not exist', async () => {
   await assert.rejects(run('--example', 'no-such-example', '--runs', '1'), (e) => {
     assert.match(String(e.stderr), /no example no-such-example/);

@@ -6,6 +6,7 @@
 import { test, before, after } from 'node:test';
 import assert from 'node:assert/strict';
 import fs from 'node:fs/promises';
+import os from 'node:os';
 import path from 'node:path';
 import { fileURLToPath } from 'node:url';
 import { chromium } from 'playwright-core';
@@ -161,6 +162,198 @@ test('demo page: upload two frames, prompt, Run: boxes, narration, every step; b
   assert.deepEqual(outside, [], 'requests outside the page origin');
   assert.ok(requests.some((u) => u.endsWith('/assets/student/stage1.safetensors')), 'the weights came from the page origin');
   assert.deepEqual(errors.filter((e) => !/Failed to load resource/.test(e)), []);
+  await ctx.close();
+});
+
+/**
+ * The gripper's centre in `frame` (size² RGBA), found by matching its look in `ref` (the pixels inside
+ * `box`) within `radius` (normalized) of the box: the position of least squared difference (as
+ * egopm's steering test locates it, crate/src/eval/steering.rs). -> normalized [x, y] of the centre.
+ */
+function locate(frame, ref, box, size, radius) {
+  const [x0, y0] = [Math.floor(box[0] * size), Math.floor(box[1] * size)];
+  const [x1, y1] = [Math.min(size, Math.ceil(box[2] * size)), Math.min(size, Math.ceil(box[3] * size))];
+  const [w, h, r] = [Math.max(1, x1 - x0), Math.max(1, y1 - y0), Math.round(radius * size)];
+  let best = [Infinity, x0, y0];
+  for (let oy = Math.max(0, y0 - r); oy <= Math.min(size - h, y0 + r); oy++) {
+    for (let ox = Math.max(0, x0 - r); ox <= Math.min(size - w, x0 + r); ox++) {
+      let d = 0;
+      for (let y = 0; y < h; y++) {
+        for (let x = 0; x < w; x++) {
+          for (let c = 0; c < 3; c++) {
+            const e = frame[((oy + y) * size + ox + x) * 4 + c] - ref[((y0 + y) * size + x0 + x) * 4 + c];
+            d += e * e;
+          }
+        }
+      }
+      if (d < best[0]) best = [d, ox, oy];
+    }
+  }
+  return [(best[1] + w / 2) / size, (best[2] + h / 2) / size];
+}
+
+test('counterfactual drag: the t=2 box dragged, the frames re-imagined while it moves (rate measured), the drawn gripper follows; Reset restores them exactly', async () => {
+  const { ctx, page, errors } = await open('/index.html');
+  await page.setInputFiles('#file0', path.join(EX, 'push-t0.png'));
+  await page.setInputFiles('#file1', path.join(EX, 'push-t1.png'));
+  await page.fill('#prompt', 'push the puck to the goal');
+  const done = collect(page);
+  await page.click('#run');
+  checkPrediction(await done);
+  // where t=2's box sits on the viewer's t=2 panel, in page coordinates (the layout is the scene's: pick() agrees)
+  const at = await page.evaluate(() => {
+    const m = /** @type {any} */ (document.querySelector('ego-pm'));
+    const c = m.viewer.canvas, r = c.getBoundingClientRect(), side = m.viewer.scene.panel();
+    const b = m.base.states[0].boxes[0];
+    const [sx, sy] = [r.width / c.width, r.height / c.height];
+    const x = r.left + (side + 6 + (b[0] + b[2]) / 2 * side) * sx, y = r.top + (14 + (b[1] + b[3]) / 2 * side) * sy;
+    return { x, y, cssPerUnit: side * sx, pick: m.viewer.pick(x, y), pixels: Array.from(m.viewer.pixels().data) };
+  });
+  assert.equal(at.pick?.panel, 1, JSON.stringify(at.pick));
+  assert.equal(at.pick?.state, 0, JSON.stringify(at.pick));
+  // drag right by 0.15 of the frame: the pointer goes down on the box, then moves every 8 ms for 2 s (as a
+  // 120 Hz pointer does), dispatched in the page so the re-renders, not the test's own round trips, set the pace
+  const DX = 0.15;
+  await page.mouse.move(at.x, at.y);
+  await page.mouse.down();
+  const [t0, t1] = await page.evaluate(({ x, y, dx, unit }) => new Promise((res) => {
+    const m = /** @type {any} */ (document.querySelector('ego-pm'));
+    const c = m.viewer.canvas;
+    const start = [performance.now(), m.reimagined];
+    const worker = [];
+    m.addEventListener('prediction', (e) => worker.push(e.detail.timings_ms));
+    const T = 2000;
+    const tick = setInterval(() => {
+      const f = Math.min(1, (performance.now() - start[0]) / T);
+      c.dispatchEvent(new PointerEvent('pointermove', { clientX: x + dx * unit * f, clientY: y, bubbles: true, composed: true, pointerId: 1 }));
+      if (f >= 1) {
+        clearInterval(tick);
+        // the last position is drawn once the queue drains
+        const wait = () => (m.reimagining || m.running ? setTimeout(wait, 2) : res([start, [performance.now(), m.reimagined, worker]]));
+        wait();
+      }
+    }, 8);
+  }), { x: at.x, y: at.y, dx: DX, unit: at.cssPerUnit });
+  await page.mouse.up();
+  const rate = (t1[1] - t0[1]) / ((t1[0] - t0[0]) / 1000);
+  const med = (v) => [...v].sort((a, b) => a - b)[v.length >> 1];
+  console.log(`# drag: ${t1[1] - t0[1]} re-imagined frames in ${(t1[0] - t0[0]).toFixed(0)} ms: ${rate.toFixed(1)} re-renders a second ` +
+    `(the worker's time a re-imagined prediction, medians: ${['stage1', 'denoise', 'decode', 'total'].map((k) => `${k} ${med(t1[2].map((t) => t[k])).toFixed(1)}`).join(', ')} ms)`);
+  assert.ok(rate >= 15, `re-rendered ${rate.toFixed(1)} times a second while dragging (target 15)`);
+  const r = await page.evaluate(() => {
+    const m = /** @type {any} */ (document.querySelector('ego-pm'));
+    return { base: m.base.states[0].boxes[0], moved: m.shown.states[0].boxes[0], edit: m.edits[0][0], size: m.shown.size,
+             before: Array.from(m.base.frames[0]), after: Array.from(m.shown.frames[0]), id: m.shown.id, baseId: m.base.id };
+  });
+  assert.notEqual(r.id, r.baseId, 'the shown prediction is a re-imagined one');
+  assert.ok(Math.abs(r.moved[0] - r.base[0] - DX) < 0.02 && Math.abs(r.moved[1] - r.base[1]) < 1e-6, `t=2 box ${r.base} -> ${r.moved}`);
+  assert.deepEqual(r.moved, r.edit, 'Stage II drew the dragged box');
+  // the gripper drawn at t=2, located by its look in the model's own t=2 frame
+  const [gx0, gy0] = locate(r.before, r.before, r.base, r.size, 0.3);
+  const [gx, gy] = locate(r.after, r.before, r.base, r.size, 0.3);
+  console.log(`# drag: the drawn gripper moved ${(gx - gx0).toFixed(3)}, ${(gy - gy0).toFixed(3)} for a box moved ${DX}, 0`);
+  assert.ok(gx - gx0 > DX / 3 && Math.abs(gy - gy0) < DX / 2, `the drawn gripper moved ${gx - gx0}, ${gy - gy0}`);
+  await page.screenshot({ path: path.join(ART, 'drag.png'), fullPage: true });
+  // Reset: the model's own prediction, the viewer's pixels exactly as before the drag
+  await page.click('ego-pm button[name=reset]');
+  const back = await page.evaluate(() => {
+    const m = /** @type {any} */ (document.querySelector('ego-pm'));
+    return { same: m.shown === m.base, edits: m.edits.length, pixels: Array.from(m.viewer.pixels().data) };
+  });
+  assert.ok(back.same && back.edits === 0);
+  assert.ok(back.pixels.length === at.pixels.length && back.pixels.every((v, i) => v === at.pixels[i]), 'Reset restores the frames and boxes exactly');
+  assert.deepEqual(errors, []);
+  await ctx.close();
+});
+
+test('dream on: a 12-state rollout plays in a filmstrip; its GIF decodes to 13 frames (t=1 and t=2 … t=13), the strip and JSON export', async () => {
+  const { ctx, page, errors } = await open('/index.html');
+  await page.setInputFiles('#file0', path.join(EX, 'push-t0.png'));
+  await page.setInputFiles('#file1', path.join(EX, 'push-t1.png'));
+  await page.fill('#prompt', 'push the puck to the goal');
+  let done = collect(page);
+  await page.click('#run');
+  checkPrediction(await done);
+  done = collect(page);
+  await page.fill('ego-pm input[name=states]', '12');
+  await page.click('ego-pm button[name=dream]');
+  const r = await done;
+  assert.equal(r.states.length, 12);
+  assert.equal(await page.locator('ego-pm .strip .frames canvas').count(), 12);
+  // play: the player steps through the states
+  await page.click('ego-pm button[name=play]');
+  await page.waitForFunction(() => /** @type {any} */ (document.querySelector('ego-pm')).strip.at >= 2);
+  await page.click('ego-pm button[name=play]');
+  assert.match(await page.locator('ego-pm .strip span.at').textContent(), /of t=2…t=13/);
+  await page.screenshot({ path: path.join(ART, 'filmstrip.png'), fullPage: true });
+  const files = await page.evaluate(async () => {
+    const f = await /** @type {any} */ (document.querySelector('ego-pm')).exportFiles();
+    return { gif: Array.from(f.gif), png: Array.from(f.png.slice(0, 8)), json: JSON.parse(f.json) };
+  });
+  assert.equal(gifFrames(Uint8Array.from(files.gif)), 13, 'the GIF: t=1 and the 12 predicted states');
+  assert.deepEqual(files.png, [137, 80, 78, 71, 13, 10, 26, 10], 'a PNG strip');
+  assert.equal(files.json.states, 12);
+  assert.equal(files.json.narration.length, 12);
+  // the download buttons hand the same files to the browser
+  const [dl] = await Promise.all([page.waitForEvent('download'), page.click('ego-pm button[name=gif]')]);
+  assert.equal(dl.suggestedFilename(), 'egopm-rollout.gif');
+  assert.deepEqual(errors, []);
+  await ctx.close();
+});
+
+/** The number of frames (image descriptors) in a GIF, walking its blocks. @param {Uint8Array} b */
+function gifFrames(b) {
+  assert.equal(String.fromCharCode(...b.slice(0, 6)), 'GIF89a');
+  let p = 13;
+  if (b[10] & 0x80) p += 3 * (1 << ((b[10] & 7) + 1)); // the global colour table
+  const subBlocks = () => { while (b[p] !== 0) p += b[p] + 1; p += 1; };
+  let n = 0;
+  for (;;) {
+    const t = b[p++];
+    if (t === 0x3b) return n; // trailer
+    if (t === 0x21) { p += 1; subBlocks(); continue; } // an extension: its label, then sub-blocks
+    assert.equal(t, 0x2c, `a GIF block at byte ${p - 1}`);
+    const packed = b[p + 8];
+    p += 9;
+    if (packed & 0x80) p += 3 * (1 << ((packed & 7) + 1)); // a local colour table
+    p += 1; // LZW minimum code size
+    subBlocks();
+    n++;
+  }
+}
+
+/** A photograph that scikit-image ships (the venv scripts/setup.sh makes), for the out-of-domain warning. */
+async function photo(name) {
+  const venv = path.join(process.env.EGOPM_CACHE ?? path.join(os.homedir(), '.cache/egopm'), 'venv/lib');
+  for (const py of await fs.readdir(venv)) {
+    const p = path.join(venv, py, 'site-packages/skimage/data', name);
+    if (await fs.stat(p).then(() => true, () => false)) return p;
+  }
+  throw new Error(`no skimage/data/${name} in ${venv}: run scripts/setup.sh (tools/photos/requirements.txt)`);
+}
+
+test('out-of-domain warning: two photographs are flagged beside the prediction; the simulated example is not', async () => {
+  const { ctx, page, errors } = await open('/index.html');
+  const warning = page.locator('ego-pm .ood');
+  await page.setInputFiles('#file0', await photo('coffee.png'));
+  await page.setInputFiles('#file1', await photo('chelsea.png'));
+  await page.fill('#prompt', 'pick up the cup');
+  let done = page.evaluate(() => new Promise((res) => document.querySelector('ego-pm').addEventListener('prediction', (e) => res(e.detail), { once: true })));
+  await page.click('#run');
+  let r = /** @type {any} */ (await done);
+  assert.ok(r.ood?.flagged, JSON.stringify(r.ood));
+  assert.ok(await warning.isVisible());
+  assert.match(await warning.textContent(), /do not look like the scenes the model was trained on.*likely meaningless/);
+  await page.screenshot({ path: path.join(ART, 'ood-warning.png'), fullPage: true });
+  await page.setInputFiles('#file0', path.join(EX, 'push-t0.png'));
+  await page.setInputFiles('#file1', path.join(EX, 'push-t1.png'));
+  await page.fill('#prompt', 'push the puck to the goal');
+  done = page.evaluate(() => new Promise((res) => document.querySelector('ego-pm').addEventListener('prediction', (e) => res(e.detail), { once: true })));
+  await page.click('#run');
+  r = await done;
+  assert.equal(r.ood?.flagged, false, JSON.stringify(r.ood));
+  assert.ok(!(await warning.isVisible()));
+  assert.deepEqual(errors, []);
   await ctx.close();
 });
 
@@ -325,6 +518,65 @@ test('first load fetches each wasm and model file once; a reload transfers no wa
     `(${again.filter((r) => r.status === 304).length} answered 304, weights from the Cache API: ${again.filter((r) => /safetensors/.test(r.url)).length} requests)`);
   assert.ok(sum(again) < 100_000, `a reload transferred ${sum(again)} bytes`);
   await ctx.close();
+});
+
+test('a browser without relaxed SIMD gets the plain simd128 build and the same prediction', async () => {
+  // This Chromium's V8 has relaxed SIMD on whatever its flags say (156: --no-experimental-wasm-relaxed-simd and
+  // --no-wasm-relaxed-simd leave WebAssembly.validate accepting it), so such a browser is emulated: in the worker,
+  // WebAssembly.validate refuses any module with a relaxed-SIMD opcode (0xfd, then 0x100-0x113 as LEB128) and the
+  // relaxed build is unreachable, so a worker that picked it anyway would fail to load.
+  const SHIM = `{ const validate = WebAssembly.validate;
+    WebAssembly.validate = (b) => { const u = new Uint8Array(b.buffer ?? b, b.byteOffset ?? 0, b.byteLength);
+      for (let i = 0; i + 2 < u.length; i++) if (u[i] === 0xfd && u[i + 1] >= 0x80 && u[i + 1] <= 0x93 && u[i + 2] === 0x02) return false;
+      return validate(u); }; }\n`;
+  const plain = {
+    newContext: async () => {
+      const ctx = await browser.newContext();
+      await ctx.route('**/pkg-relaxed/**', (r) => r.fulfill({ status: 404, body: 'no relaxed SIMD here' }));
+      await ctx.route('**/web/worker.js', async (r) => {
+        const res = await r.fetch();
+        await r.fulfill({ response: res, body: SHIM + (await res.text()), headers: { ...res.headers(), 'cache-control': 'no-store' } });
+      });
+      return ctx;
+    },
+  };
+  const run = async (b) => {
+    const ctx = await b.newContext();
+    const wasm = [];
+    ctx.on('request', (r) => r.url().endsWith('.wasm') && wasm.push(new URL(r.url()).pathname));
+    const page = await ctx.newPage();
+    const errors = [];
+    page.on('pageerror', (e) => errors.push(String(e)));
+    await page.goto(server.origin + '/index.html');
+    await page.setInputFiles('#file0', path.join(EX, 'push-t0.png'));
+    await page.setInputFiles('#file1', path.join(EX, 'push-t1.png'));
+    await page.fill('#prompt', 'push the puck to the goal');
+    await page.evaluate(() => new Promise((res, rej) => {
+      const m = /** @type {any} */ (document.querySelector('ego-pm'));
+      if (m.loaded) return res(undefined);
+      m.addEventListener('load', res, { once: true });
+      m.addEventListener('error', (e) => rej(new Error(e.detail.message)), { once: true });
+    }));
+    const done = collect(page);
+    await page.click('#run');
+    const r = await done;
+    await ctx.close();
+    return { r, wasm, errors };
+  };
+  const a = await run(plain);
+  const b = await run(browser);
+  assert.deepEqual(a.errors, []);
+  assert.ok(a.wasm.includes('/pkg/egopm_bg.wasm') && !a.wasm.some((u) => u.includes('pkg-relaxed')),
+    `without relaxed-simd the worker loads pkg/: ${JSON.stringify(a.wasm)}`);
+  assert.ok(b.wasm.includes('/pkg-relaxed/egopm_bg.wasm'), `with it, pkg-relaxed/: ${JSON.stringify(b.wasm)}`);
+  checkPrediction(a.r);
+  // fused and unfused multiply-add round differently: the same narration, boxes within a pixel's width
+  assert.deepEqual(a.r.states.map((s) => s.narration), b.r.states.map((s) => s.narration));
+  for (let i = 0; i < 2; i++) {
+    const d = Math.max(...a.r.states[i].boxes.flat().map((v, k) => Math.abs(v - b.r.states[i].boxes.flat()[k])));
+    assert.ok(d < 1 / 128, `t=${i + 2} boxes differ by ${d}`);
+  }
+  assert.equal(a.r.frames, b.r.frames);
 });
 
 test('the widget never gets stuck: bad options refused by name, unreadable messages settled, a failed load reported at once', async () => {

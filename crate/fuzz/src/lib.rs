@@ -67,7 +67,7 @@ pub fn protocol(data: &[u8], assets: &Path) {
     });
     assert!(s.models().is_some(), "the shipped model did not load from {}", assets.display());
     let id = match &req {
-        Request::Predict { id, .. } | Request::Cancel { id } => Some(*id),
+        Request::Predict { id, .. } | Request::Reimagine { id, .. } | Request::Export { id, .. } | Request::Cancel { id } => Some(*id),
         Request::Load { .. } => None,
     };
     let _ = s.handle(req);

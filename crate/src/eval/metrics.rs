@@ -163,7 +163,7 @@ pub fn sharpness_ratio(pred: &[u8], truth: &[u8], size: usize, mask: Option<&Mas
 
 /// Eigen-decomposition of a symmetric matrix (cyclic Jacobi), row-major n x n:
 /// (eigenvalues, eigenvectors as columns).
-fn sym_eigen(a: &[f64], n: usize) -> (Vec<f64>, Vec<f64>) {
+pub fn sym_eigen(a: &[f64], n: usize) -> (Vec<f64>, Vec<f64>) {
     let mut a = a.to_vec();
     let mut v = vec![0f64; n * n];
     for i in 0..n {
@@ -206,7 +206,8 @@ fn sym_eigen(a: &[f64], n: usize) -> (Vec<f64>, Vec<f64>) {
     ((0..n).map(|i| a[i * n + i]).collect(), v)
 }
 
-fn mean_cov(x: &[Vec<f32>]) -> Result<(Vec<f64>, Vec<f64>)> {
+/// The mean and the (n − 1)-normalized covariance, row-major d x d, of feature vectors of one length.
+pub fn mean_cov(x: &[Vec<f32>]) -> Result<(Vec<f64>, Vec<f64>)> {
     let n = x.len();
     let d = x.first().map_or(0, |r| r.len());
     if n < 2 || d == 0 || x.iter().any(|r| r.len() != d) {

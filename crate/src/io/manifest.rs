@@ -1,5 +1,6 @@
 //! The model manifest (`assets/model.json`): for each file of one model
-//! (`stage1`, `tokenizer`, optionally `stage2`), its path relative to the
+//! (`stage1`, `tokenizer`, optionally `stage2` and `ood`, the out-of-domain
+//! statistics), its path relative to the
 //! manifest, its size and its SHA-256. `egopm manifest` writes it; the
 //! page's worker and the Python bindings read it.
 
@@ -41,6 +42,7 @@ pub struct ModelFiles {
     pub stage1: Vec<u8>,
     pub tokenizer: Vec<u8>,
     pub stage2: Option<Vec<u8>>,
+    pub ood: Option<Vec<u8>>,
 }
 
 /// One listed file: its path relative to the manifest, size and SHA-256.
@@ -111,5 +113,5 @@ pub fn read(path: &std::path::Path) -> Result<ModelFiles> {
     let need = |name: &str| -> Result<Vec<u8>> {
         file(name)?.ok_or_else(|| Error::Invalid(format!("{}: no {name:?} file listed", path.display())))
     };
-    Ok(ModelFiles { stage1: need("stage1")?, tokenizer: need("tokenizer")?, stage2: file("stage2")? })
+    Ok(ModelFiles { stage1: need("stage1")?, tokenizer: need("tokenizer")?, stage2: file("stage2")?, ood: file("ood")? })
 }

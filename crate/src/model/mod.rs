@@ -8,10 +8,12 @@
 //!   `[MASK]` state, the action encoder Φ_A and decoder, token decoding;
 //! - [`stage2`]: Stage II, the condition fusion with block-wise causal
 //!   cross-attention, the latent diffusion UNet and the VAE;
-//! - [`layers`]: the layers they are built of, over [`crate::kernels`].
+//! - [`layers`]: the layers they are built of, over [`crate::kernels`];
+//! - [`ood`]: the out-of-domain check on Φ_V features (no network of its own).
 
 pub mod clip;
 pub mod layers;
+pub mod ood;
 pub mod stage1;
 pub mod stage2;
 pub mod tokenizer;

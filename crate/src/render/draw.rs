@@ -134,6 +134,41 @@ pub fn strip(images: &[RgbImage], gap: u32) -> RgbImage {
     out
 }
 
+/// A rollout's files, the same from the CLI (`--rollout`) and the page's
+/// export: an animated GIF of every state (t = 1, the last input, then each
+/// predicted frame, half a second each, looping) and the same pictures as
+/// one PNG strip. `last` is the last input frame and `drawn[k]` the frame of
+/// `states[k]` (t = k + 2), each (size, size, 3) RGB.
+pub struct RolloutFiles {
+    pub gif: Vec<u8>,
+    pub strip_png: Vec<u8>,
+}
+
+pub fn rollout_files(last: &[u8], drawn: &[&[u8]], states: &[crate::model::stage1::StatePrediction], size: u32) -> Result<RolloutFiles> {
+    if drawn.len() != states.len() {
+        return Err(crate::Error::Invalid(format!("{} frames for {} states", drawn.len(), states.len())));
+    }
+    let mut frames: Vec<&[u8]> = vec![last];
+    frames.extend_from_slice(drawn);
+    let mut boxes = vec![Vec::new()];
+    boxes.extend(states.iter().map(|s| s.boxes.clone()));
+    let labels: Vec<String> = (0..frames.len()).map(|k| format!("t={}", k + 1)).collect();
+    let factor = (192 / size).max(1);
+    let pics = rollout_frames(&frames, &boxes, &labels, size, factor)?;
+    let strip_png = png_bytes(&strip(&pics, 4))?;
+    let mut gif = Vec::new();
+    {
+        let mut enc = image::codecs::gif::GifEncoder::new(&mut gif);
+        enc.set_repeat(image::codecs::gif::Repeat::Infinite)?;
+        let delay = image::Delay::from_numer_denom_ms(500, 1);
+        for p in &pics {
+            let rgba = image::DynamicImage::ImageRgb8(p.clone()).to_rgba8();
+            enc.encode_frame(image::Frame::from_parts(rgba, 0, 0, delay))?;
+        }
+    }
+    Ok(RolloutFiles { gif, strip_png })
+}
+
 /// Encodes an image as PNG bytes.
 pub fn png_bytes(img: &RgbImage) -> Result<Vec<u8>> {
     let mut out = std::io::Cursor::new(Vec::new());

@@ -234,6 +234,19 @@ pub fn wrap(text: &str, width: usize) -> Vec<String> {
     lines
 }
 
+/// A point of the viewer's picture ([`Overlay::pick`]).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Pick {
+    /// 0: the input frame, 1: t = 2, 2: t = 3.
+    pub panel: usize,
+    /// Normalized position on the panel, in [0, 1).
+    pub x: f32,
+    pub y: f32,
+    /// The predicted state (0: t = 2) whose box holds the point, and which of its boxes.
+    pub state: Option<usize>,
+    pub index: Option<usize>,
+}
+
 /// What the viewer shows; [`Overlay::scene`] lays it out.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Overlay {
@@ -299,6 +312,28 @@ impl Overlay {
         let lines = self.lines().len() as u32;
         let text = if lines == 0 { 0 } else { 6 + LINE_HEIGHT * lines };
         (n * s + (n - 1) * GAP, LABEL_ROW + s + text)
+    }
+
+    /// What lies under the picture's pixel `(x, y)` (the inverse of
+    /// [`Overlay::scene`]'s layout): the panel, the normalized position on it
+    /// and the predicted box there, if any — on a predicted frame's panel its
+    /// own state's boxes, on the input panel every state's (t = 2 first).
+    pub fn pick(&self, x: f32, y: f32) -> Option<Pick> {
+        let (s, step) = (self.panel() as f32, (self.panel() + GAP) as f32);
+        let panel = (x / step).floor();
+        let (px, py) = ((x - panel * step) / s, (y - LABEL_ROW as f32) / s);
+        if !(0.0..self.panels() as f32).contains(&panel) || !(0.0..1.0).contains(&px) || !(0.0..1.0).contains(&py) {
+            return None;
+        }
+        let panel = panel as usize;
+        // a box's outline is 2 px wide on either side of its edge: grab it there too
+        let m = 2.0 / s;
+        let inside = |b: &BBox| px >= b[0] - m && px <= b[2] + m && py >= b[1] - m && py <= b[3] + m;
+        let states: Vec<usize> = if panel == 0 { (0..self.predicted.len()).collect() } else { vec![panel - 1] };
+        let hit = states.into_iter().find_map(|st| {
+            self.predicted.get(st)?.iter().position(inside).map(|k| (st, k))
+        });
+        Some(Pick { panel, x: px, y: py, state: hit.map(|h| h.0), index: hit.map(|h| h.1) })
     }
 
     pub fn scene(&self) -> Result<Scene> {
@@ -407,6 +442,31 @@ mod tests {
         // one panel without a frame model; bad sizes refused
         assert_eq!(Overlay::new(64, false).unwrap().dimensions(), (256, LABEL_ROW + 256));
         assert!(Overlay::new(0, true).is_err());
+    }
+
+    #[test]
+    fn pick_inverts_the_layout_and_finds_the_predicted_boxes() {
+        let mut o = Overlay::new(64, true).unwrap();
+        o.predicted = vec![vec![[0.5, 0.5, 0.75, 0.75]], vec![[0.1, 0.1, 0.3, 0.3]]];
+        let top = LABEL_ROW as f32;
+        let on = |panel: u32, x: f32, y: f32| ((panel * (256 + GAP)) as f32 + x * 256.0, top + y * 256.0);
+        // t=2's box on its own panel and on the input panel; t=3's only on the input panel and its own
+        let (x, y) = on(1, 0.6, 0.6);
+        let p = o.pick(x, y).unwrap();
+        assert_eq!((p.panel, p.state, p.index), (1, Some(0), Some(0)));
+        assert!((p.x - 0.6).abs() < 1e-6 && (p.y - 0.6).abs() < 1e-6);
+        let (x, y) = on(0, 0.2, 0.2);
+        assert_eq!(o.pick(x, y).unwrap().state, Some(1));
+        let (x, y) = on(1, 0.2, 0.2);
+        assert_eq!(o.pick(x, y).unwrap().state, None, "t=3's box is not on t=2's panel");
+        let (x, y) = on(2, 0.2, 0.2);
+        assert_eq!(o.pick(x, y).unwrap().state, Some(1));
+        // the outline just outside the box edge counts; the gap between panels and the label row are nothing
+        let (x, y) = on(1, 0.75 + 1.5 / 256.0, 0.6);
+        assert_eq!(o.pick(x, y).unwrap().state, Some(0));
+        assert_eq!(o.pick(256.0 + 2.0, top + 10.0), None);
+        assert_eq!(o.pick(10.0, 5.0), None);
+        assert_eq!(o.pick(3.0 * (256 + GAP) as f32, top + 10.0), None);
     }
 
     #[test]

@@ -36,7 +36,14 @@ impl Session {
         to_js(vec![self.inner.load(stage1, tokenizer, stage2.as_deref())])
     }
 
-    /// Handles a `predict` or `cancel` message -> the responses.
+    /// Adds the model's out-of-domain statistics (the manifest's `ood`
+    /// file) -> no responses, or the `load` error.
+    #[wasm_bindgen(js_name = loadOod)]
+    pub fn load_ood(&mut self, bytes: &[u8]) -> Result<js_sys::Array, JsError> {
+        to_js(self.inner.load_ood(bytes).into_iter().collect())
+    }
+
+    /// Handles a `predict`, `reimagine`, `export` or `cancel` message -> the responses.
     pub fn handle(&mut self, message: JsValue) -> Result<js_sys::Array, JsError> {
         // a message that does not parse is still answered with whatever id it carries, so its caller settles
         let id = js_sys::Reflect::get(&message, &JsValue::from_str("id"))

@@ -10,6 +10,7 @@
 use serde::{Deserialize, Serialize};
 use serde_bytes::ByteBuf;
 
+use crate::model::ood::OodCheck;
 use crate::model::stage1::StatePrediction;
 
 /// Page → worker.
@@ -20,10 +21,10 @@ pub enum Request {
     /// manifest lists, then load them. The worker's fetcher handles this
     /// one; the session gets the bytes through [`crate::web::session::Session::load`].
     Load { manifest: String },
-    /// Predict t = 2 and t = 3. `boxes`: the two input frames' hand boxes,
-    /// normalized xyxy, up to two per frame; `steps`: denoising steps (the
-    /// model's default if absent); `seed`: the starting noise; `guidance`:
-    /// the guidance scales.
+    /// Predict t = 2 and t = 3 (and with `states`, a rollout past them).
+    /// `boxes`: the two input frames' hand boxes, normalized xyxy, up to two
+    /// per frame; `steps`: denoising steps (the model's default if absent);
+    /// `seed`: the starting noise; `guidance`: the guidance scales.
     Predict {
         id: u32,
         frames: [FrameInput; 2],
@@ -37,7 +38,24 @@ pub enum Request {
         /// Classifier-free guidance scales [action, text] (the model's own if absent).
         #[serde(default)]
         guidance: Option<[f64; 2]>,
+        /// States to predict, 2 (t = 2, t = 3) to 16: past t = 3 each from
+        /// the two before it ("dream on"). Default 2.
+        #[serde(default)]
+        states: Option<usize>,
+        /// Boxes to act with in place of Stage I's, per predicted state
+        /// (`null`: Stage I's own).
+        #[serde(default)]
+        actions: Option<Vec<Option<Vec<[f32; 4]>>>>,
     },
+    /// Draw the last prediction (`of`, its id) again under other actions
+    /// (per predicted state, `null`: Stage I's own): the input it encoded is
+    /// reused, only what depends on the action is computed (a counterfactual
+    /// while a box is dragged). Answered like `predict`.
+    Reimagine { id: u32, of: u32, actions: Vec<Option<Vec<[f32; 4]>>> },
+    /// The files of the last finished prediction (`of`, its id): an animated
+    /// GIF of every state and the same pictures as a PNG strip (what
+    /// `egopm predict --rollout` writes). Answered by `export`.
+    Export { id: u32, of: u32 },
     /// Stop the prediction `id` between two steps.
     Cancel { id: u32 },
 }
@@ -65,13 +83,13 @@ pub enum Response {
     /// One denoising step of `frame`: `index` of `total`, its time, and the
     /// predicted clean frame decoded (`size` x `size` RGBA).
     Step { id: u32, frame: usize, index: usize, total: usize, timestep: f64, ms: f64, size: u32, rgba: ByteBuf },
-    /// The whole prediction: Stage I's states, Stage II's frames (RGBA; absent
-    /// without a Stage II model), what was changed in the input, timings and
-    /// the module's memory.
+    /// The whole prediction: Stage I's states, Stage II's frames (RGBA, one
+    /// per state; absent without a Stage II model), what was changed in the
+    /// input, timings and the module's memory.
     Prediction {
         id: u32,
         states: Vec<StatePrediction>,
-        frames: Option<[ByteBuf; 2]>,
+        frames: Option<Vec<ByteBuf>>,
         size: u32,
         steps: Option<usize>,
         seed: u32,
@@ -81,7 +99,13 @@ pub enum Response {
         /// The WebAssembly module's linear memory after the prediction, in
         /// bytes (absent natively): what a long session's memory use is checked by.
         memory_bytes: Option<u64>,
+        /// How unlike the training domains the input frames look (absent
+        /// without the model's out-of-domain statistics); `flagged`: the
+        /// prediction is likely meaningless.
+        ood: Option<OodCheck>,
     },
+    /// A finished prediction's files ([`Request::Export`]).
+    Export { id: u32, of: u32, gif: ByteBuf, strip_png: ByteBuf },
     Error { id: Option<u32>, kind: ErrorKind, message: String },
     Cancelled { id: u32 },
 }

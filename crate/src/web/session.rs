@@ -6,7 +6,9 @@
 use super::protocol::{ErrorKind, FrameInput, ModelInfo, ProgressPhase, Request, Response, Timings};
 use crate::error::{Error, Result};
 use crate::io::frames::{self, Frame};
+use crate::model::stage1::StatePrediction;
 use crate::pipeline::{Event, Pipeline, Run};
+use std::sync::Arc;
 
 pub use crate::io::sha256_hex;
 
@@ -28,9 +30,20 @@ impl Models {
     }
 }
 
+/// A prediction's settings past its input.
+struct Options {
+    steps: Option<usize>,
+    guidance: Option<[f64; 2]>,
+    states: usize,
+    actions: Vec<Option<Vec<[f32; 4]>>>,
+}
+
 struct Active {
     id: u32,
+    reimagined: bool,
     run: Run,
+    ood: Option<crate::model::ood::OodCheck>,
+    input: Arc<Vec<u8>>,
     seed: u32,
     notes: Vec<String>,
     timings: Timings,
@@ -39,11 +52,38 @@ struct Active {
     total_steps: u64,
 }
 
+/// The last prediction's run as it started (its input encoded, no step
+/// taken): what `reimagine` draws again under other actions.
+struct Last {
+    id: u32,
+    base: Run,
+    /// Stage I's own t = 2, once the prediction has made it (Stage I of t = 2
+    /// reads only the input, so a redraw under other actions reuses it).
+    first: Option<crate::model::stage1::StepOutput>,
+    seed: u32,
+    notes: Vec<String>,
+    /// The last input frame, RGB at the model's resolution (a rollout's first picture).
+    input: Arc<Vec<u8>>,
+}
+
+/// A finished prediction's pictures, for `export`: the last prediction's
+/// and the last re-imagined one's.
+struct Finished {
+    id: u32,
+    reimagined: bool,
+    input: Arc<Vec<u8>>,
+    states: Vec<StatePrediction>,
+    frames: Vec<Vec<u8>>,
+    size: u32,
+}
+
 /// The worker's state. `clock` returns milliseconds (`performance.now()`
 /// in the browser, a monotonic clock natively).
 pub struct Session<C: Fn() -> f64> {
     models: Option<Models>,
     active: Option<Active>,
+    last: Option<Last>,
+    finished: Vec<Finished>,
     clock: C,
 }
 
@@ -67,7 +107,7 @@ fn decode_inputs(inputs: &[FrameInput; 2], size: u32) -> Result<[Frame; 2]> {
 
 impl<C: Fn() -> f64> Session<C> {
     pub fn new(clock: C) -> Self {
-        Session { models: None, active: None, clock }
+        Session { models: None, active: None, last: None, finished: Vec::new(), clock }
     }
 
     pub fn models(&self) -> Option<&Models> {
@@ -82,7 +122,8 @@ impl<C: Fn() -> f64> Session<C> {
     /// Loads the models from bytes (a running prediction is cancelled).
     pub fn load(&mut self, stage1: &[u8], tokenizer: &[u8], stage2: Option<&[u8]>) -> Response {
         let t = (self.clock)();
-        self.active = None;
+        (self.active, self.last) = (None, None);
+        self.finished.clear();
         match Models::from_bytes(stage1, tokenizer, stage2) {
             Ok(m) => {
                 let default_steps = m.pipeline.stage2.as_ref().map(|s| s.cfg.steps).unwrap_or(0);
@@ -100,8 +141,19 @@ impl<C: Fn() -> f64> Session<C> {
         }
     }
 
-    /// Handles a `predict` or `cancel` (a `load` names a manifest, which the
-    /// worker's fetcher turns into [`Session::load`]).
+    /// Adds the model's out-of-domain statistics (the manifest's `ood` file):
+    /// every prediction then says how unlike the training domains its input
+    /// frames look. `None` when they load, else the `load` error.
+    pub fn load_ood(&mut self, bytes: &[u8]) -> Option<Response> {
+        let Some(m) = &mut self.models else { return Some(error(None, ErrorKind::NotLoaded, "load the model before its out-of-domain statistics")) };
+        match crate::model::ood::OodStats::from_bytes(bytes, "ood").and_then(|s| m.pipeline.set_ood(s)) {
+            Ok(()) => None,
+            Err(e) => Some(error(None, ErrorKind::Load, e)),
+        }
+    }
+
+    /// Handles a `predict`, `reimagine` or `cancel` (a `load` names a
+    /// manifest, which the worker's fetcher turns into [`Session::load`]).
     pub fn handle(&mut self, req: Request) -> Vec<Response> {
         match req {
             Request::Load { manifest } => {
@@ -114,30 +166,74 @@ impl<C: Fn() -> f64> Session<C> {
                 }
                 _ => vec![],
             },
-            Request::Predict { id, frames, prompt, boxes, steps, seed, guidance } => {
-                if let Some(a) = &self.active {
-                    return vec![error(Some(id), ErrorKind::Busy, format!("prediction {} is still running; cancel it or wait for it", a.id))];
+            Request::Predict { id, frames, prompt, boxes, steps, seed, guidance, states, actions } => {
+                if let Some(r) = self.refuse(id) {
+                    return vec![r];
                 }
-                let Some(m) = &self.models else {
-                    return vec![error(Some(id), ErrorKind::NotLoaded, "the model is not loaded yet")];
-                };
                 let seed = seed.unwrap_or(0);
                 let start = (self.clock)();
-                match self.start(m, id, &frames, &prompt, boxes, (steps, guidance), seed, start) {
-                    Ok((None, r)) => vec![r],
-                    Ok((Some(a), r)) => {
-                        self.active = Some(a);
-                        vec![r]
-                    }
-                    Err(e) => vec![error(Some(id), ErrorKind::Input, e)],
-                }
+                let opts = Options { steps, guidance, states: states.unwrap_or(2), actions: actions.unwrap_or_default() };
+                let begun = self.start(&frames, &prompt, boxes, opts, seed, start).and_then(|(run, input, notes, timings)| {
+                    self.last = Some(Last { id, base: run.clone(), first: None, seed, notes: notes.clone(), input: input.clone() });
+                    self.begin(id, false, run, input, seed, notes, timings, start)
+                });
+                self.settle(id, begun)
             }
+            Request::Reimagine { id, of, actions } => {
+                if let Some(r) = self.refuse(id) {
+                    return vec![r];
+                }
+                let start = (self.clock)();
+                let begun = match &self.last {
+                    Some(l) if l.id == of => l.base.with_actions(&actions, l.first.clone()).and_then(|run| {
+                        self.begin(id, true, run, l.input.clone(), l.seed, l.notes.clone(), Timings::default(), start)
+                    }),
+                    Some(l) => Err(Error::Invalid(format!("prediction {of} is not the last one ({}); predict again or reimagine that one", l.id))),
+                    None => Err(Error::Invalid(format!("no prediction {of} to reimagine: predict first"))),
+                };
+                self.settle(id, begun)
+            }
+            Request::Export { id, of } => match self.finished.iter().find(|f| f.id == of) {
+                Some(f) => {
+                    let drawn: Vec<&[u8]> = f.frames.iter().map(|v| v.as_slice()).collect();
+                    match crate::render::draw::rollout_files(&f.input, &drawn, &f.states, f.size) {
+                        Ok(files) => vec![Response::Export { id, of, gif: files.gif.into(), strip_png: files.strip_png.into() }],
+                        Err(e) => vec![error(Some(id), ErrorKind::Model, e)],
+                    }
+                }
+                None => {
+                    let have: Vec<String> = self.finished.iter().map(|f| f.id.to_string()).collect();
+                    let which = if have.is_empty() { "none".to_string() } else { have.join(", ") };
+                    vec![error(Some(id), ErrorKind::Input,
+                               format!("prediction {of} is neither the last one nor the last re-imagined one with frames ({which}); export one of those"))]
+                }
+            },
         }
     }
 
-    #[allow(clippy::too_many_arguments)]
-    fn start(&self, m: &Models, id: u32, inputs: &[FrameInput; 2], prompt: &str, boxes: Option<[Vec<[f32; 4]>; 2]>,
-             (steps, guidance): (Option<usize>, Option<[f64; 2]>), seed: u32, start: f64) -> Result<(Option<Active>, Response)> {
+    /// The answer to a prediction that cannot start now (one running, or no model).
+    fn refuse(&self, id: u32) -> Option<Response> {
+        if let Some(a) = &self.active {
+            return Some(error(Some(id), ErrorKind::Busy, format!("prediction {} is still running; cancel it or wait for it", a.id)));
+        }
+        self.models.is_none().then(|| error(Some(id), ErrorKind::NotLoaded, "the model is not loaded yet"))
+    }
+
+    fn settle(&mut self, id: u32, begun: Result<(Option<Active>, Response)>) -> Vec<Response> {
+        match begun {
+            Ok((a, r)) => {
+                self.active = a;
+                vec![r]
+            }
+            Err(e) => vec![error(Some(id), ErrorKind::Input, e)],
+        }
+    }
+
+    /// The input decoded and encoded: the run before its first step, the
+    /// notes on the input and the input's time.
+    fn start(&self, inputs: &[FrameInput; 2], prompt: &str, boxes: Option<[Vec<[f32; 4]>; 2]>, opts: Options, seed: u32,
+             start: f64) -> Result<(Run, Arc<Vec<u8>>, Vec<String>, Timings)> {
+        let m = self.models.as_ref().ok_or_else(|| Error::Invalid("the model is not loaded yet".into()))?;
         let size = m.resolution();
         if prompt.trim().is_empty() {
             return Err(Error::Invalid("the prompt is empty; say what the hand should do".into()));
@@ -155,13 +251,26 @@ impl<C: Fn() -> f64> Session<C> {
             .collect();
         let mut timings = Timings { input: (self.clock)() - start, ..Timings::default() };
         let p = &m.pipeline;
-        if let Some(n) = steps.filter(|n| !(1..=1000).contains(n)) {
+        if let Some(n) = opts.steps.filter(|n| !(1..=1000).contains(n)) {
             return Err(Error::Invalid(format!("steps must be between 1 and 1000, got {n}")));
         }
         let mut req = crate::pipeline::Request::new([&fr[0].rgb, &fr[1].rgb], boxes, prompt, seed as u64);
-        (req.steps, req.guidance) = (steps, guidance);
-        let mut run = p.start(&req)?;
+        (req.steps, req.guidance, req.states) = (opts.steps, opts.guidance, opts.states);
+        req.actions = opts.actions;
+        let run = p.start(&req)?;
         timings.input += run.times().input;
+        let [_, last] = fr;
+        Ok((run, Arc::new(last.rgb), notes, timings))
+    }
+
+    /// A run that has not started, begun: with Stage II the first progress
+    /// and the active prediction; without, the whole prediction at once.
+    #[allow(clippy::too_many_arguments)]
+    fn begin(&self, id: u32, reimagined: bool, mut run: Run, input: Arc<Vec<u8>>, seed: u32, notes: Vec<String>, mut timings: Timings, start: f64)
+             -> Result<(Option<Active>, Response)> {
+        let m = self.models.as_ref().ok_or_else(|| Error::Invalid("the model is not loaded yet".into()))?;
+        let (p, size) = (&m.pipeline, m.resolution());
+        let ood = p.check_ood(&run).transpose()?;
         if p.stage2.is_none() {
             // Stage I alone: both states at once (two units of work, a few milliseconds)
             run.run_to_end(&p.stage1, None)?;
@@ -179,12 +288,13 @@ impl<C: Fn() -> f64> Session<C> {
                 notes,
                 timings_ms: timings,
                 memory_bytes: memory_bytes(),
+                ood,
             };
             return Ok((None, r));
         }
-        let total_steps = 2 * run.steps_per_frame() as u64;
+        let total_steps = (run.n_states() * run.steps_per_frame()) as u64;
         let r = Response::Progress { phase: ProgressPhase::Steps, loaded: 0, total: total_steps, file: None };
-        Ok((Some(Active { id, run, seed, notes, timings, start, done_steps: 0, total_steps }), r))
+        Ok((Some(Active { id, reimagined, run, ood, input, seed, notes, timings, start, done_steps: 0, total_steps }), r))
     }
 
     /// Advances the running prediction by one unit of work and returns what
@@ -200,6 +310,9 @@ impl<C: Fn() -> f64> Session<C> {
         };
         let out = match ev {
             Some(Event::Action { frame, ms }) => {
+                if let (0, Some(l)) = (frame, self.last.as_mut().filter(|l| l.id == id && l.first.is_none())) {
+                    l.first = a.run.own_first().cloned();
+                }
                 let state = a.run.outputs().get(frame).cloned().ok_or_else(|| Error::Invalid("no Stage I output".into()));
                 match state.and_then(|o| p.state(o)) {
                     Ok(s) => vec![Response::Action { id, frame, boxes: s.boxes, narration: s.narration, ms }],
@@ -220,18 +333,24 @@ impl<C: Fn() -> f64> Session<C> {
             }
             Some(Event::Frame { .. }) => vec![],
             None => {
-                let Active { run, seed, notes, mut timings, start, .. } = a;
+                let Active { run, input, seed, notes, mut timings, start, reimagined, ood, .. } = a;
                 let steps = Some(run.steps_per_frame());
                 let t = run.times();
                 (timings.stage1, timings.denoise, timings.decode) = (t.stage1, t.denoise, t.decode);
                 return match p.finish(run) {
                     Ok(fp) => {
                         timings.total = (self.clock)() - start;
-                        let Some(frames) = fp.frames else { return vec![error(Some(id), ErrorKind::Model, "no frames were drawn")] };
+                        let Some([f2, f3]) = fp.frames else { return vec![error(Some(id), ErrorKind::Model, "no frames were drawn")] };
+                        let frames: Vec<Vec<u8>> = [f2, f3].into_iter().chain(fp.rollout).collect();
+                        let states = fp.prediction.states;
+                        let out = frames.iter().map(|f| rgba(f).into()).collect();
+                        // a prediction replaces both; a re-imagined one the last re-imagined one
+                        self.finished.retain(|f| reimagined && !f.reimagined);
+                        self.finished.push(Finished { id, reimagined, input, states: states.clone(), frames, size: fp.size as u32 });
                         vec![Response::Prediction {
                             id,
-                            states: fp.prediction.states,
-                            frames: Some([rgba(&frames[0]).into(), rgba(&frames[1]).into()]),
+                            states,
+                            frames: Some(out),
                             size: fp.size as u32,
                             steps,
                             seed,
@@ -239,6 +358,7 @@ impl<C: Fn() -> f64> Session<C> {
                             notes,
                             timings_ms: timings,
                             memory_bytes: memory_bytes(),
+                            ood,
                         }]
                     }
                     Err(e) => vec![error(Some(id), ErrorKind::Model, e)],

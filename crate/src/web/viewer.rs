@@ -88,6 +88,13 @@ impl ViewerScene {
         Ok(())
     }
 
+    /// What lies under the picture's pixel (x, y): `{panel, x, y, state,
+    /// index}` (the panel, the normalized position on it, the predicted
+    /// state and box there or null), or null off the panels.
+    pub fn pick(&self, x: f32, y: f32) -> Result<JsValue, JsError> {
+        serde_wasm_bindgen::to_value(&self.inner.pick(x, y)).map_err(|e| JsError::new(&e.to_string()))
+    }
+
     /// The picture on the CPU: width × height RGBA.
     pub fn rasterize(&self) -> Result<Vec<u8>, JsError> {
         Ok(self.inner.scene().map_err(err)?.rasterize())

@@ -45,10 +45,83 @@ enum Command {
     /// at least 1,024 weights as Q8_0, Q4_0 or F16 blocks, dequantized to f32
     /// when loaded.
     Quantize(QuantizeArgs),
+    /// The out-of-domain check: fit each domain's Φ_V statistics on its
+    /// train split and the threshold on val (`fit`), or measure how often it
+    /// flags a split and a folder of photographs (`check`).
+    #[command(subcommand)]
+    Ood(OodCommand),
+}
+
+#[derive(Subcommand)]
+enum OodCommand {
+    /// Per-domain statistics of Stage I's Φ_V descriptions over every
+    /// --every-th train frame (up to --max-frames a domain), the threshold at
+    /// the --quantile of the val frames' scores: writes the statistics file
+    /// (the manifest's `ood`; run `egopm manifest` after).
+    Fit(OodFitArgs),
+    /// The share of a split's frames (and of --photos' images) the check flags.
+    Check(OodCheckArgs),
+}
+
+#[derive(Args)]
+struct OodFitArgs {
+    /// A domain's dataset directory (once per domain).
+    #[arg(long = "data", required = true)]
+    data: Vec<PathBuf>,
+    #[arg(long, default_value = "assets/student/stage1.safetensors")]
+    stage1: PathBuf,
+    #[arg(long, default_value = "train")]
+    train_split: String,
+    #[arg(long, default_value = "val")]
+    val_split: String,
+    /// Every how many frames of a shard to read.
+    #[arg(long, default_value_t = 4)]
+    every: usize,
+    /// At most this many train (and val) frames a domain.
+    #[arg(long, default_value_t = 6000)]
+    max_frames: usize,
+    /// The threshold: this quantile of the val frames' scores (all domains together).
+    #[arg(long, default_value_t = 0.99)]
+    quantile: f64,
+    /// Principal directions a domain's statistics keep: the fewest that explain this fraction of its train frames' variance.
+    #[arg(long, default_value_t = 0.999, conflicts_with = "components")]
+    variance: f64,
+    /// Principal directions a domain's statistics keep, by number (in place of --variance).
+    #[arg(long)]
+    components: Option<usize>,
+    #[arg(long, default_value = "assets/ood.json")]
+    out: PathBuf,
+}
+
+#[derive(Args)]
+struct OodCheckArgs {
+    #[arg(long, default_value = "assets/ood.json")]
+    stats: PathBuf,
+    #[arg(long, default_value = "assets/student/stage1.safetensors")]
+    stage1: PathBuf,
+    /// Datasets whose --split frames to check (once per domain).
+    #[arg(long = "data")]
+    data: Vec<PathBuf>,
+    #[arg(long, default_value = "test")]
+    split: String,
+    #[arg(long, default_value_t = 4)]
+    every: usize,
+    #[arg(long, default_value_t = 6000)]
+    max_frames: usize,
+    /// A folder of images (PNG or JPEG) to check, each decoded as an upload is, at this model resolution.
+    #[arg(long)]
+    photos: Option<PathBuf>,
+    #[arg(long, default_value_t = 64)]
+    resolution: u32,
+    /// Also write every description checked, as JSON ({"what": [[…], …]}), for analysis.
+    #[arg(long)]
+    dump: Option<PathBuf>,
 }
 
 /// The shipped (student) Stage II, which `predict` and `manifest` default to.
 const SHIPPED_STAGE2: &str = "assets/student/stage2.safetensors";
+/// The shipped out-of-domain statistics (of the student's Stage I).
+const DEFAULT_OOD: &str = "assets/ood.json";
 
 #[derive(Args)]
 struct BenchArgs {
@@ -189,6 +262,9 @@ struct ManifestArgs {
     /// Stage II's weights; by default assets/student/stage2.safetensors when it exists.
     #[arg(long)]
     stage2: Option<PathBuf>,
+    /// The out-of-domain statistics; by default assets/ood.json when it exists.
+    #[arg(long)]
+    ood: Option<PathBuf>,
     #[arg(long, default_value = "assets/model.json")]
     out: PathBuf,
 }
@@ -199,6 +275,9 @@ fn write_manifest(a: ManifestArgs) -> Result<()> {
     let mut named = vec![("stage1", a.stage1), ("tokenizer", a.tokenizer)];
     if let Some(p) = stage2 {
         named.push(("stage2", p));
+    }
+    if let Some(p) = a.ood.or_else(|| Some(PathBuf::from(DEFAULT_OOD)).filter(|p| p.exists())) {
+        named.push(("ood", p));
     }
     let mut files = Vec::new();
     for (name, p) in &named {
@@ -220,6 +299,11 @@ fn pathdiff(p: &std::path::Path, dir: &std::path::Path) -> String {
 
 #[derive(Args)]
 struct PredictArgs {
+    /// Out-of-domain statistics (`egopm ood fit`): a warning when the frames
+    /// look unlike every training domain, and "ood" in prediction.json. The
+    /// default is used where it is the Stage I's; `none`: no check.
+    #[arg(long, default_value = DEFAULT_OOD)]
+    ood: String,
     /// The two past frames, oldest first (t=0, t=1).
     #[arg(long, num_args = 2, value_names = ["PREV", "LAST"], required = true)]
     frames: Vec<PathBuf>,
@@ -539,7 +623,8 @@ fn predict(a: PredictArgs) -> Result<()> {
     let robot_states = a.robot_state.as_deref().map(parse_robot_states).transpose()?;
     let overrides = a.action_boxes.as_deref().map(|s| parse_action_boxes(s, a.rollout)).transpose()?.unwrap_or_default();
     let tok = egopm::model::tokenizer::TextTokenizer::from_file(&a.tokenizer)?;
-    let model = StageOne::from_bytes(&read(&a.weights)?, &a.weights.display().to_string())?;
+    let s1_bytes = read(&a.weights)?;
+    let model = StageOne::from_bytes(&s1_bytes, &a.weights.display().to_string())?;
     if !(a.temperature >= 0.0 && a.temperature <= 10.0) {
         return Err(Error::Invalid(format!("--temperature must be a number from 0 (greedy) to 10, not {}", a.temperature)));
     }
@@ -554,7 +639,10 @@ fn predict(a: PredictArgs) -> Result<()> {
         None => Some(PathBuf::from(SHIPPED_STAGE2)).filter(|p| p.exists()),
     };
     let s2 = stage2.as_ref().map(|p| egopm::model::stage2::StageTwo::from_bytes(&read(p)?, &p.display().to_string())).transpose()?;
-    let pipeline = egopm::pipeline::Pipeline::new(model, tok, s2)?;
+    let mut pipeline = egopm::pipeline::Pipeline::new(model, tok, s2)?;
+    if let Some(stats) = ood_stats(&a.ood, &s1_bytes)? {
+        pipeline.set_ood(stats)?;
+    }
     let load_ms = t_all.elapsed().as_secs_f64() * 1e3;
     let size = pipeline.resolution();
     let bytes: Vec<Vec<u8>> = a.frames.iter().map(|p| read_at_most(p, egopm::io::MAX_FRAME_BYTES, "image")).collect::<Result<_>>()?;
@@ -575,6 +663,11 @@ fn predict(a: PredictArgs) -> Result<()> {
     (req.steps, req.sampling, req.guidance, req.robot_states) = (a.steps, sampling, guidance, robot_states);
     (req.states, req.actions) = (a.rollout, overrides);
     let mut run = pipeline.start(&req)?;
+    let ood = pipeline.check_ood(&run).transpose()?;
+    if let Some(o) = ood.as_ref().filter(|o| o.flagged) {
+        eprintln!("warning: these frames do not look like the scenes the model was trained on (score {:.1}, at most {:.1} for {}'s val frames): the prediction is likely meaningless",
+                  o.score, o.threshold, o.nearest);
+    }
     while let Some(ev) = pipeline.next(&mut run)? {
         if let egopm::pipeline::Event::Step { frame, index, preview: Some(p), .. } = ev {
             let rgb = egopm::pipeline::tensor_to_rgb(&p)?;
@@ -637,6 +730,7 @@ fn predict(a: PredictArgs) -> Result<()> {
         "robot_state": pred.states.iter().map(|s| s.robot_state).collect::<Vec<_>>(),
         "states": pred.states.len(),
         "action_boxes": a.action_boxes,
+        "ood": ood,
         "resolution": size,
         "weights": a.weights.display().to_string(),
         "stage2": stage2.as_ref().map(|p| p.display().to_string()),
@@ -660,6 +754,8 @@ fn predict(a: PredictArgs) -> Result<()> {
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Manifest(a) => write_manifest(a),
+        Command::Ood(OodCommand::Fit(a)) => ood_fit(a),
+        Command::Ood(OodCommand::Check(a)) => ood_check(a),
         Command::Bench(a) => bench(a),
         Command::Quantize(a) => quantize(a),
         Command::Predict(a) => predict(a),
@@ -669,6 +765,99 @@ fn run(cli: Cli) -> Result<()> {
         Command::Data(DataCommand::Stats(a)) => data_stats(a),
         Command::Data(DataCommand::Sheet(a)) => data_sheet(a),
     }
+}
+
+/// The out-of-domain statistics for `predict`: `--ood FILE`, checked against
+/// the Stage I in use; by default assets/ood.json where it is that Stage I's
+/// (else none, with a note); `none`: no check.
+fn ood_stats(arg: &str, stage1: &[u8]) -> Result<Option<egopm::model::ood::OodStats>> {
+    let default = arg == DEFAULT_OOD;
+    let path = PathBuf::from(arg);
+    if arg == "none" || (default && !path.exists()) {
+        return Ok(None);
+    }
+    let stats = egopm::model::ood::OodStats::from_bytes(&read_at_most(&path, egopm::io::MAX_SMALL_BYTES, "statistics")?, arg)?;
+    if stats.stage1_sha256 != egopm::io::sha256_hex(stage1) {
+        if default {
+            eprintln!("note: {arg} is for another Stage I: no out-of-domain check (give --ood FILE made by `egopm ood fit` for this one)");
+            return Ok(None);
+        }
+        return Err(Error::Invalid(format!("--ood {arg}: made with another Stage I than --weights (run `egopm ood fit --stage1 …`)")));
+    }
+    Ok(Some(stats))
+}
+
+fn ood_fit(a: OodFitArgs) -> Result<()> {
+    use egopm::model::ood::{quantile, DomainStats, Keep, OodStats, FORMAT, VERSION};
+    let bytes = read(&a.stage1)?;
+    let s1 = egopm::model::stage1::StageOne::from_bytes(&bytes, &a.stage1.display().to_string())?;
+    let (mut domains, mut vals) = (Vec::new(), Vec::new());
+    for dir in &a.data {
+        let ds = Dataset::open(dir)?;
+        check_splits(&ds, &[a.train_split.clone(), a.val_split.clone()])?;
+        let name = ds.manifest.domain.clone();
+        let pb = bar(ds.manifest.shards_of(&a.train_split).count(), &format!("{name} {}", a.train_split));
+        let train = egopm::eval::ood::describe_split(&s1, &ds, &a.train_split, a.every, a.max_frames, |d, _| pb.set_position(d as u64))?;
+        pb.finish_and_clear();
+        let keep = a.components.map_or(Keep::Variance(a.variance), Keep::Directions);
+        domains.push(DomainStats::fit(&name, &train, keep)?);
+        let pb = bar(ds.manifest.shards_of(&a.val_split).count(), &format!("{name} {}", a.val_split));
+        vals.push((name, egopm::eval::ood::describe_split(&s1, &ds, &a.val_split, a.every, a.max_frames, |d, _| pb.set_position(d as u64))?));
+        pb.finish_and_clear();
+    }
+    let mut stats = OodStats { format: FORMAT.into(), version: VERSION, stage1_sha256: egopm::io::sha256_hex(&bytes), domains,
+                               threshold: 1.0, calibration: serde_json::Value::Null };
+    let scores: Vec<(String, f32)> = vals.iter().flat_map(|(n, v)| v.iter().map(move |d| (n.clone(), d))).map(|(n, d)| Ok((n, stats.score(d)?.0))).collect::<Result<_>>()?;
+    let all: Vec<f32> = scores.iter().map(|s| s.1).collect();
+    stats.threshold = quantile(&all, a.quantile);
+    let per: serde_json::Map<String, serde_json::Value> = stats.domains.iter().map(|d| {
+        let v: Vec<f32> = scores.iter().filter(|s| s.0 == d.name).map(|s| s.1).collect();
+        let flagged = v.iter().filter(|&&x| x > stats.threshold).count();
+        (d.name.clone(), serde_json::json!({"train_frames": d.frames, "val_frames": v.len(), "val_flagged": flagged,
+                                            "val_median": quantile(&v, 0.5)}))
+    }).collect();
+    stats.calibration = serde_json::json!({"split": a.val_split, "quantile": a.quantile, "every": a.every, "domains": per});
+    std::fs::write(&a.out, serde_json::to_string(&stats).unwrap_or_default() + "\n").map_err(|e| Error::Io { path: a.out.clone(), source: e })?;
+    println!("threshold {:.3} (the {} quantile of {} {} frames' scores); {}", stats.threshold, a.quantile, all.len(), a.val_split,
+             serde_json::to_string(&stats.calibration["domains"]).unwrap_or_default());
+    println!("wrote {} (run `egopm manifest` to list it)", a.out.display());
+    Ok(())
+}
+
+fn ood_check(a: OodCheckArgs) -> Result<()> {
+    let stats = egopm::model::ood::OodStats::from_bytes(&read_at_most(&a.stats, egopm::io::MAX_SMALL_BYTES, "statistics")?, &a.stats.display().to_string())?;
+    let bytes = read(&a.stage1)?;
+    if egopm::io::sha256_hex(&bytes) != stats.stage1_sha256 {
+        return Err(Error::Invalid(format!("{} was made with another Stage I than {}", a.stats.display(), a.stage1.display())));
+    }
+    let s1 = egopm::model::stage1::StageOne::from_bytes(&bytes, &a.stage1.display().to_string())?;
+    let report = |what: &str, scores: &[f32]| {
+        let flagged = scores.iter().filter(|&&s| s > stats.threshold).count();
+        println!("{what:<28} {:>6} frames  flagged {:>5} ({:>5.1}%)  median score {:>8.2}", scores.len(), flagged,
+                 100.0 * flagged as f64 / scores.len().max(1) as f64, egopm::model::ood::quantile(scores, 0.5));
+    };
+    println!("threshold {:.3}", stats.threshold);
+    let mut dumped = serde_json::Map::new();
+    for dir in &a.data {
+        let ds = Dataset::open(dir)?;
+        check_splits(&ds, std::slice::from_ref(&a.split))?;
+        let pb = bar(ds.manifest.shards_of(&a.split).count(), &format!("{} {}", ds.manifest.domain, a.split));
+        let d = egopm::eval::ood::describe_split(&s1, &ds, &a.split, a.every, a.max_frames, |d, _| pb.set_position(d as u64))?;
+        pb.finish_and_clear();
+        let scores: Vec<f32> = d.iter().map(|d| stats.score(d).map(|s| s.0)).collect::<Result<_>>()?;
+        report(&format!("{} {}", ds.manifest.domain, a.split), &scores);
+        dumped.insert(format!("{} {}", ds.manifest.domain, a.split), serde_json::json!(d));
+    }
+    if let Some(dir) = &a.photos {
+        let d = egopm::eval::ood::describe_images(&s1, dir, a.resolution)?;
+        let scores: Vec<f32> = d.iter().map(|(_, d)| stats.score(d).map(|s| s.0)).collect::<Result<_>>()?;
+        report(&format!("photos ({})", dir.display()), &scores);
+        dumped.insert("photos".into(), serde_json::json!(d.iter().map(|x| &x.1).collect::<Vec<_>>()));
+    }
+    if let Some(p) = &a.dump {
+        std::fs::write(p, serde_json::Value::Object(dumped).to_string()).map_err(|e| Error::Io { path: p.clone(), source: e })?;
+    }
+    Ok(())
 }
 
 fn eval_stage1(a: EvalStage1Args) -> Result<()> {
@@ -906,23 +1095,10 @@ fn parse_action_boxes(s: &str, states: usize) -> Result<Vec<Option<Vec<[f32; 4]>
 /// A rollout's exports: the last input frame and every drawn state with its
 /// boxes and label, as an animated GIF (half a second a state) and a strip.
 fn write_rollout(out: &std::path::Path, last: &[u8], drawn: &[&[u8]], states: &[egopm::model::stage1::StatePrediction], size: u32) -> Result<()> {
-    use egopm::render::draw;
-    let mut frames: Vec<&[u8]> = vec![last];
-    frames.extend_from_slice(drawn);
-    let mut boxes = vec![Vec::new()];
-    boxes.extend(states.iter().map(|s| s.boxes.clone()));
-    let labels: Vec<String> = (0..frames.len()).map(|k| format!("t={}", k + 1)).collect();
-    let factor = (192 / size).max(1);
-    let pics = draw::rollout_frames(&frames, &boxes, &labels, size, factor)?;
-    draw::strip(&pics, 4).save(out.join("rollout-strip.png"))?;
-    let path = out.join("rollout.gif");
-    let file = std::fs::File::create(&path).map_err(|e| Error::Io { path: path.clone(), source: e })?;
-    let mut enc = image::codecs::gif::GifEncoder::new(std::io::BufWriter::new(file));
-    enc.set_repeat(image::codecs::gif::Repeat::Infinite)?;
-    let delay = image::Delay::from_numer_denom_ms(500, 1);
-    for p in &pics {
-        let rgba = image::DynamicImage::ImageRgb8(p.clone()).to_rgba8();
-        enc.encode_frame(image::Frame::from_parts(rgba, 0, 0, delay))?;
+    let files = egopm::render::draw::rollout_files(last, drawn, states, size)?;
+    for (name, bytes) in [("rollout-strip.png", &files.strip_png), ("rollout.gif", &files.gif)] {
+        let path = out.join(name);
+        std::fs::write(&path, bytes).map_err(|e| Error::Io { path: path.clone(), source: e })?;
     }
     Ok(())
 }
