@@ -297,13 +297,14 @@ export class EgoPm extends HTMLElement {
         this.setStatus(m.stage2 ? `model ready (${m.default_steps} denoising step${m.default_steps === 1 ? '' : 's'} a frame)` : 'model ready (boxes and narration; no frame model shipped)');
         this.resolveReady?.();
         break;
-      // the viewer shows t=2 and t=3; a rollout's later states go to its filmstrip when they are all drawn
+      // the viewer shows t=2 and t=3 (a rollout's later states go to its filmstrip once all are drawn); a
+      // re-imagined prediction is shown whole when it is done, one draw (a drag asks for many in a row)
       case 'action':
-        if (m.frame < 2) this.viewer.action(m.frame, m.boxes);
-        this.ui.narration.textContent = m.narration;
+        if (m.frame < 2 && run?.kind !== 'reimagine') this.viewer.action(m.frame, m.boxes);
+        if (run?.kind !== 'reimagine') this.ui.narration.textContent = m.narration;
         break;
       case 'step':
-        if (m.frame < 2) this.viewer.step(m.frame, m.index, m.total, m.size, m.rgba);
+        if (m.frame < 2 && run?.kind !== 'reimagine') this.viewer.step(m.frame, m.index, m.total, m.size, m.rgba);
         break;
       case 'prediction':
         this.show(m);
@@ -590,7 +591,9 @@ export class EgoPm extends HTMLElement {
       const moved = d.boxes.map((/** @type {number[]} */ c, /** @type {number} */ k) => (k === d.index ? [c[0] + mx, c[1] + my, c[2] + mx, c[3] + my] : c));
       while (this.edits.length < d.state) this.edits.push(null);
       this.edits[d.state] = moved;
-      this.viewer.action(d.state, moved);
+      // while a re-imagined prediction is on its way the box is drawn with it, box and frame together: a draw a
+      // pointer move as well costs a CPU-rendered canvas a third of the re-render rate (docs/RESULTS.md)
+      if (!this.reimagining) this.viewer.action(d.state, moved);
       this.editControl('reset').disabled = false;
       this.queueReimagine();
     } else {
