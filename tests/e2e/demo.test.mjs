@@ -10,7 +10,7 @@ import os from 'node:os';
 import path from 'node:path';
 import { fileURLToPath } from 'node:url';
 import { chromium } from 'playwright-core';
-import { serve } from './serve.mjs';
+import { serve, modelLoaded } from './serve.mjs';
 
 const ROOT = path.resolve(path.dirname(fileURLToPath(import.meta.url)), '../..');
 const ART = process.env.EGOPM_ARTIFACTS ?? path.join(ROOT, 'out/e2e');
@@ -58,12 +58,7 @@ async function open(url, init = undefined) {
   page.on('console', (m) => m.type() === 'error' && errors.push(m.text()));
   await page.goto(server.origin + url);
   // the model loads (download, checksum, Cache API, wasm)
-  await page.evaluate(() => new Promise((res, rej) => {
-    const m = /** @type {any} */ (document.querySelector('ego-pm'));
-    if (m.loaded) return res(undefined);
-    m.addEventListener('load', res, { once: true });
-    m.addEventListener('error', (e) => rej(new Error(e.detail.message)), { once: true });
-  }));
+  await modelLoaded(page);
   return { ctx, page, requests, errors };
 }
 
@@ -469,12 +464,7 @@ test('embed snippet from web/embed.html works in another page; the weights come 
   // a reload loads from the cache: no second download of the weights
   const before = requests.filter((u) => u.endsWith('stage1.safetensors')).length;
   await page.reload();
-  await page.evaluate(() => new Promise((res, rej) => {
-    const m = /** @type {any} */ (document.querySelector('ego-pm'));
-    if (m.loaded) return res(undefined);
-    m.addEventListener('load', res, { once: true });
-    m.addEventListener('error', (e) => rej(new Error(e.detail.message)), { once: true });
-  }));
+  await modelLoaded(page);
   assert.equal(requests.filter((u) => u.endsWith('stage1.safetensors')).length, before, 'weights fetched again');
   assert.deepEqual(requests.filter((u) => !u.startsWith(server.origin + '/') && !u.startsWith('blob:')), []);
   await ctx.close();
@@ -488,12 +478,7 @@ test('first load fetches each wasm and model file once; a reload transfers no wa
   ctx.on('response', (r) => log.push({ url: r.url(), status: r.status(), round,
     bytes: r.request().sizes().then((s) => s.responseBodySize).catch(() => 0) }));
   const page = await ctx.newPage();
-  const loaded = () => page.evaluate(() => new Promise((res, rej) => {
-    const m = /** @type {any} */ (document.querySelector('ego-pm'));
-    if (m.loaded) return res(undefined);
-    m.addEventListener('load', res, { once: true });
-    m.addEventListener('error', (e) => rej(new Error(e.detail.message)), { once: true });
-  }));
+  const loaded = () => modelLoaded(page);
   await page.goto(server.origin + '/index.html');
   await loaded();
   round = 1;
@@ -555,12 +540,7 @@ test('a browser without relaxed SIMD gets the plain simd128 build and the same p
     await page.setInputFiles('#file0', path.join(EX, 'push-t0.png'));
     await page.setInputFiles('#file1', path.join(EX, 'push-t1.png'));
     await page.fill('#prompt', 'push the puck to the goal');
-    await page.evaluate(() => new Promise((res, rej) => {
-      const m = /** @type {any} */ (document.querySelector('ego-pm'));
-      if (m.loaded) return res(undefined);
-      m.addEventListener('load', res, { once: true });
-      m.addEventListener('error', (e) => rej(new Error(e.detail.message)), { once: true });
-    }));
+    await modelLoaded(page);
     const done = collect(page);
     await page.click('#run');
     const r = await done;

@@ -45,3 +45,13 @@ export async function serve(root, extra = {}, headers = {}) {
   const addr = /** @type {import('node:net').AddressInfo} */ (server.address());
   return { origin: `http://127.0.0.1:${addr.port}`, close: () => new Promise((r) => server.close(() => r())) };
 }
+
+/** Resolves once the page's <ego-pm> has loaded its model; rejects with its load error. @param {import('playwright-core').Page} page */
+export function modelLoaded(page) {
+  return page.evaluate(() => new Promise((res, rej) => {
+    const m = /** @type {any} */ (document.querySelector('ego-pm'));
+    if (m.loaded) return res(undefined);
+    m.addEventListener('load', res, { once: true });
+    m.addEventListener('error', (e) => rej(new Error(e.detail.message)), { once: true });
+  }));
+}

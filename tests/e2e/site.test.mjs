@@ -14,7 +14,7 @@ import path from 'node:path';
 import { fileURLToPath } from 'node:url';
 import { promisify } from 'node:util';
 import { chromium } from 'playwright-core';
-import { serve } from './serve.mjs';
+import { serve, modelLoaded } from './serve.mjs';
 
 const ROOT = path.resolve(path.dirname(fileURLToPath(import.meta.url)), '../..');
 const SUB = '/lab/ego-pm/';
@@ -54,12 +54,7 @@ async function open(url) {
   const errors = [];
   page.on('pageerror', (e) => errors.push(String(e)));
   await page.goto(server.origin + url);
-  await page.evaluate(() => new Promise((res, rej) => {
-    const m = /** @type {any} */ (document.querySelector('ego-pm'));
-    if (m.loaded) return res(undefined);
-    m.addEventListener('load', res, { once: true });
-    m.addEventListener('error', (e) => rej(new Error(e.detail.message)), { once: true });
-  }));
+  await modelLoaded(page);
   return { ctx, page, bad, errors };
 }
 

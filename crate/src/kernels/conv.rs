@@ -376,19 +376,8 @@ mod avx2 {
 #[cfg(target_arch = "wasm32")]
 mod wasm {
     use super::{HALF, MR, NR};
+    use crate::kernels::math::madd;
     use core::arch::wasm32::*;
-
-    #[inline(always)]
-    fn madd(a: v128, b: v128, c: v128) -> v128 {
-        #[cfg(target_feature = "relaxed-simd")]
-        {
-            f32x4_relaxed_madd(a, b, c)
-        }
-        #[cfg(not(target_feature = "relaxed-simd"))]
-        {
-            f32x4_add(f32x4_mul(a, b), c)
-        }
-    }
 
     /// `M` channels by one half-tile (8 pixels from `base`): 2·M accumulators
     /// (12 for a full block, of the 15 registers V8 leaves free on x86-64),

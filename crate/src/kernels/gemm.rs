@@ -216,19 +216,8 @@ unsafe fn gemm_avx2(a: &[f32], lda: usize, m: usize, b: &Packed, bias: Option<&[
 #[cfg(target_arch = "wasm32")]
 mod wasm {
     use super::{store, Packed, NR};
+    use crate::kernels::math::madd;
     use core::arch::wasm32::*;
-
-    #[inline(always)]
-    fn madd(a: v128, b: v128, c: v128) -> v128 {
-        #[cfg(target_feature = "relaxed-simd")]
-        {
-            f32x4_relaxed_madd(a, b, c)
-        }
-        #[cfg(not(target_feature = "relaxed-simd"))]
-        {
-            f32x4_add(f32x4_mul(a, b), c)
-        }
-    }
 
     #[inline(always)]
     unsafe fn tile<const M: usize>(a: &[f32], lda: usize, panel: &[f32], k: usize) -> [[f32; NR]; M] {

@@ -112,3 +112,20 @@ pub fn dot(a: &[f32], b: &[f32]) -> f32 {
     }
     acc.iter().sum::<f32>() + tail
 }
+
+/// a·b + c on four lanes: fused (relaxed-simd's, which may round once) in a
+/// build that enables it, else a multiply then an add; the wasm tiles' one
+/// multiply-add.
+#[cfg(target_arch = "wasm32")]
+#[inline(always)]
+pub fn madd(a: core::arch::wasm32::v128, b: core::arch::wasm32::v128, c: core::arch::wasm32::v128) -> core::arch::wasm32::v128 {
+    use core::arch::wasm32::*;
+    #[cfg(target_feature = "relaxed-simd")]
+    {
+        f32x4_relaxed_madd(a, b, c)
+    }
+    #[cfg(not(target_feature = "relaxed-simd"))]
+    {
+        f32x4_add(f32x4_mul(a, b), c)
+    }
+}
