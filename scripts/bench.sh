@@ -68,10 +68,11 @@ node bench/wasm.mjs "${files[0]}" "${files[1]}" --pkg pkg,pkg-relaxed "$@" | tee
 "$EGOPM_PY" - "$out" <<'PY'
 import json, sys
 rows = [json.loads(l) for l in open(sys.argv[1]) if l.startswith("{")]
-print(f"\n{'where':<24}{'steps':>6}{'Stage I':>9}{'step':>8}{'decode':>8}{'per frame':>11}{'streamed':>10}{'total':>9}  (ms, medians)")
+print(f"\n{'where':<24}{'steps':>6}{'input':>7}{'Stage I':>9}{'step':>8}{'decode':>8}{'per frame':>11}{'streamed':>10}{'total':>9}"
+      f"{'re-imagined':>13}  (ms, medians)")
 for r in rows:
     where = r.get("where", "native") + (f" {r['pkg']}" if "pkg" in r else "") + f" {r['threads']}t"
-    print(f"{where:<24}{r['steps']:>6}{r['stage1']:>9.1f}{r['step']:>8.1f}{r['decode']:>8.1f}{r['per_frame']:>11.1f}"
-          f"{r['per_frame_streamed']:>10.1f}{r['total']:>9.1f}")
+    print(f"{where:<24}{r['steps']:>6}{r['input']:>7.1f}{r['stage1']:>9.1f}{r['step']:>8.1f}{r['decode']:>8.1f}{r['per_frame']:>11.1f}"
+          f"{r['per_frame_streamed']:>10.1f}{r['total']:>9.1f}{r['reimagine']:>13.1f}")
 PY
 rm -f "$out"

@@ -114,10 +114,16 @@ build_wasm() {
   setup_web
   say "building the wasm packages into pkg/ and pkg-relaxed/ (the worker's: simd128, and relaxed-simd) and pkg-viewer/ (the viewer's)"
   (cd "$ROOT" && wasm-pack --quiet build --release --target web --no-pack crate --out-dir ../pkg -- --no-default-features --features model)
-  (cd "$ROOT" && wasm-pack --quiet build --release --target web --no-pack crate --out-dir ../pkg-viewer -- --no-default-features)
+  (cd "$ROOT" && wasm-pack --quiet build --release --target web --no-pack crate --out-dir ../pkg-viewer -- --no-default-features --features viewer)
   # the model again with relaxed-simd (fused multiply-add; Chromium has it): the page picks it where the browser validates it
-  (cd "$ROOT" && RUSTFLAGS="-C target-feature=+simd128,+relaxed-simd" wasm-pack --quiet build --release --target web \
+  # (its own target directory: other RUSTFLAGS would otherwise rebuild everything each time)
+  (cd "$ROOT" && CARGO_TARGET_DIR="$CARGO_TARGET_DIR/relaxed-simd" RUSTFLAGS="-C target-feature=+simd128,+relaxed-simd" \
+     wasm-pack --quiet build --release --target web \
      --no-pack crate --out-dir ../pkg-relaxed -- --no-default-features --features model)
+  # the functions' symbol names out (stack traces only; 1.1 MB of the worker's module)
+  python3 "$ROOT/scripts/strip-wasm-names.py" "$ROOT"/pkg/egopm_bg.wasm "$ROOT"/pkg-relaxed/egopm_bg.wasm "$ROOT"/pkg-viewer/egopm_bg.wasm
+  # and each gzip-compressed beside itself, which the page fetches and inflates (web/cached.js)
+  gzip -9 -n -k -f "$ROOT"/pkg/egopm_bg.wasm "$ROOT"/pkg-relaxed/egopm_bg.wasm "$ROOT"/pkg-viewer/egopm_bg.wasm
   local m
   for m in pkg/egopm_bg.wasm pkg-relaxed/egopm_bg.wasm pkg-viewer/egopm_bg.wasm; do
     if grep -q "egopm-episodes" "$ROOT/$m"; then

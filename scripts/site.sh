@@ -8,7 +8,7 @@
 # tarball and load node_modules/egopm-widget/web/ego-pm.js.
 # OUT holds the demo page (index.html), the embedding guide (web/embed.html),
 # the widget, its worker and viewer (web/), the wasm packages (pkg/,
-# pkg-relaxed/, pkg-viewer/: the JS glue and the module, no TypeScript or
+# pkg-relaxed/, pkg-viewer/: the JS glue and the module, plain and gzip-compressed, no TypeScript or
 # package files), the shipped model (assets/model.json and the files it
 # lists) and the gallery (assets/examples/). Every URL inside is relative,
 # so the folder works from any sub-path of a static host (say
@@ -37,7 +37,7 @@ if [ $package = 1 ] && [ ! -x "$tsc" ]; then
   (. scripts/setup.sh && setup_browser_tests) # the e2e npm packages hold TypeScript
 fi
 for p in pkg pkg-relaxed pkg-viewer; do
-  [ -f "$p/egopm_bg.wasm" ] || { echo "$p/egopm_bg.wasm is missing: run without --no-build" >&2; exit 1; }
+  [ -f "$p/egopm_bg.wasm" ] && [ -f "$p/egopm_bg.wasm.gz" ] || { echo "$p/egopm_bg.wasm(.gz) is missing: run without --no-build" >&2; exit 1; }
 done
 mkdir -p "$out"
 out=$(cd "$out" && pwd)
@@ -47,7 +47,7 @@ cp index.html "$out/"
 cp web/*.js web/*.css web/*.html "$out/web/"
 for p in pkg pkg-relaxed pkg-viewer; do
   mkdir -p "$out/$p"
-  cp "$p/egopm.js" "$p/egopm_bg.wasm" "$out/$p/"
+  cp "$p/egopm.js" "$p/egopm_bg.wasm" "$p/egopm_bg.wasm.gz" "$out/$p/"
 done
 # the model: its manifest and exactly the files it lists
 cp assets/model.json assets/tokenizer.json "$out/assets/"

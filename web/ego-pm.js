@@ -9,7 +9,8 @@
 // cancel(), tryAgain() (the next seed), futures(k = 4) (k samples of the last
 // input side by side with their per-pixel spread), reimagine(actions) (the
 // last prediction drawn again under other boxes; dragging a predicted box in
-// the viewer does this while the pointer moves), reset() (back to the model's
+// the viewer, or drawing the hand's path on its input frame, does this while
+// the pointer moves), reset() (back to the model's
 // own prediction), dream(k = 12) (a rollout of k states in a filmstrip) and
 // exportFiles() (the shown prediction's GIF, PNG strip and JSON). Events (CustomEvent,
 // detail = the worker's message, see web/protocol.js): progress, load,
@@ -75,7 +76,7 @@ const TEMPLATE = `
   <p class="message" role="alert" part="message"></p>
   <p class="ood" role="status" part="ood" hidden></p>
   <div class="edit" part="edit" hidden>
-    <span class="hint">drag a predicted box (yellow t=2, magenta t=3) to re-imagine the frames under that action</span>
+    <span class="hint">drag a predicted box (yellow t=2, magenta t=3), or draw the hand's motion anywhere else on the input frame, to re-imagine the frames under that action</span>
     <button type="button" name="reset" disabled title="back to the model's own prediction">Reset</button>
     <label>dream on <input type="number" name="states" min="3" max="16" value="12"> states</label>
     <button type="button" name="dream">Dream on</button>
@@ -129,6 +130,9 @@ export class EgoPm extends HTMLElement {
     this.edits = [];
     /** @type {{state: number, index: number, x: number, y: number, boxes: number[][]} | null} */
     this.drag = null;
+    /** the hand's path being drawn on the input frame: where the pointer went down, there on the frame, the points so far
+     * @type {{x: number, y: number, start: number[], points: number[][]} | null} */
+    this.path = null;
     /** the actions waiting to be re-imagined while one runs (a drag coalesces to the latest) @type {any} */
     this.wantActions = null;
     this.reimagining = false;
@@ -569,16 +573,85 @@ export class EgoPm extends HTMLElement {
     this.emit('reset', this.base);
   }
 
-  /** Drags a predicted box: pointer down on it, move, release (the edit stays). @param {PointerEvent} e */
+  /**
+   * A motion drawn on the input frame as the hand's boxes, one set a
+   * predicted state: the hand moves as the pointer did, from where it was at
+   * t = 1 (the centre of the last input frame's first box; without input
+   * boxes, the model's own t = 2 box). State k of K is the model's own box
+   * of that state (its size kept, on the frame) centred at that start plus
+   * the path's displacement (k + 1)/K of the way along it. Other boxes stay
+   * the model's.
+   * @param {number[][]} points normalized [x, y], at least one
+   * @returns {number[][][]}
+   */
+  pathActions(points) {
+    /** @type {number[]} */
+    const along = [0];
+    for (let i = 1; i < points.length; i++) along.push(along[i - 1] + Math.hypot(points[i][0] - points[i - 1][0], points[i][1] - points[i - 1][1]));
+    const length = along[along.length - 1];
+    /** @param {number} f */
+    const at = (f) => {
+      const want = f * length;
+      let i = 1;
+      while (i < points.length - 1 && along[i] < want) i++;
+      if (points.length === 1 || length === 0) return points[points.length - 1];
+      const seg = along[i] - along[i - 1] || 1;
+      const u = Math.min(1, Math.max(0, (want - along[i - 1]) / seg));
+      return [points[i - 1][0] + u * (points[i][0] - points[i - 1][0]), points[i - 1][1] + u * (points[i][1] - points[i - 1][1])];
+    };
+    const states = this.base.states;
+    const from = this.lastRequest?.boxes?.[1]?.[0] ?? states[0].boxes[0];
+    const [ox, oy] = [(from[0] + from[2]) / 2 - points[0][0], (from[1] + from[3]) / 2 - points[0][1]];
+    return states.map((/** @type {any} */ st, /** @type {number} */ k) => {
+      const [px, py] = at((k + 1) / states.length);
+      const [cx, cy] = [px + ox, py + oy];
+      return st.boxes.map((/** @type {number[]} */ b, /** @type {number} */ j) => {
+        if (j > 0) return b.slice();
+        const [w, h] = [b[2] - b[0], b[3] - b[1]];
+        const x0 = Math.min(Math.max(cx - w / 2, 0), 1 - w), y0 = Math.min(Math.max(cy - h / 2, 0), 1 - h);
+        return [x0, y0, x0 + w, y0 + h];
+      });
+    });
+  }
+
+  /**
+   * Drags a predicted box (pointer down on it, move, release: the edit
+   * stays), or, from anywhere else on the input frame, draws the hand's
+   * motion (every predicted state's box follows it: `pathActions`).
+   * @param {PointerEvent} e
+   */
   pointer(e) {
     if (e.type === 'pointerdown') {
       if (!this.base?.frames || (this.running && this.running.kind !== 'reimagine')) return;
       const p = this.viewer.pick(e.clientX, e.clientY);
+      if (p && p.panel === 0 && (p.state === null || p.state === undefined)) {
+        this.path = { x: e.clientX, y: e.clientY, start: [p.x, p.y], points: [[p.x, p.y]] };
+        /** @type {Element} */ (e.target).setPointerCapture?.(e.pointerId);
+        e.preventDefault();
+        return;
+      }
       if (!p || p.state === null || p.state === undefined || p.state >= this.shown.states.length) return;
       const boxes = (this.edits[p.state] ?? this.shown.states[p.state].boxes).map((/** @type {number[]} */ b) => b.slice());
       this.drag = { state: p.state, index: p.index, x: e.clientX, y: e.clientY, boxes };
       /** @type {Element} */ (e.target).setPointerCapture?.(e.pointerId);
       e.preventDefault();
+      return;
+    }
+    if (this.path) {
+      if (e.type !== 'pointermove') {
+        this.path = null; // the edits stay; Reset drops them
+        return;
+      }
+      const { points, start } = this.path;
+      const [dx, dy] = this.viewer.delta(e.clientX - this.path.x, e.clientY - this.path.y);
+      const q = [Math.min(Math.max(start[0] + dx, 0), 1), Math.min(Math.max(start[1] + dy, 0), 1)];
+      const last = points[points.length - 1];
+      if (Math.hypot(q[0] - last[0], q[1] - last[1]) < 0.005) return;
+      points.push(q);
+      this.edits = this.pathActions(points);
+      if (!this.reimagining) this.edits.slice(0, 2).forEach((b, k) => this.viewer.action(k, b));
+      this.editControl('reset').disabled = false;
+      this.queueReimagine();
       return;
     }
     const d = this.drag;

@@ -5,7 +5,7 @@
 // through. Messages: web/protocol.js.
 /// <reference lib="webworker" />
 import init, { Session, sha256Hex } from '../pkg/egopm.js';
-import { cachedFetch } from './cached.js';
+import { wasmFetch } from './cached.js';
 
 const CACHE = 'egopm-models-v1';
 // The model's module in two builds of the same code (one JS glue): pkg-relaxed/ uses relaxed-simd's fused
@@ -14,7 +14,7 @@ const CACHE = 'egopm-models-v1';
 const RELAXED = WebAssembly.validate(new Uint8Array([0, 97, 115, 109, 1, 0, 0, 0, 1, 5, 1, 96, 0, 1, 123, 3, 2, 1, 0, 10,
   15, 1, 13, 0, 65, 1, 253, 15, 65, 2, 253, 15, 253, 128, 2, 11]));
 const WASM = RELAXED ? '../pkg-relaxed/egopm_bg.wasm' : '../pkg/egopm_bg.wasm';
-const ready = init({ module_or_path: cachedFetch(new URL(WASM, import.meta.url)) });
+const ready = init({ module_or_path: wasmFetch(new URL(WASM, import.meta.url)) });
 /** @type {Session | null} */
 let session = null;
 let pumping = false;
@@ -90,6 +90,19 @@ async function readAll(res, onBytes) {
   return out;
 }
 
+/** The SHA-256 of `b` in hex: the browser's own (Web Crypto, in secure contexts), else the module's. @param {Uint8Array} b */
+async function sha256(b) {
+  if (self.crypto?.subtle) {
+    try {
+      const d = new Uint8Array(await self.crypto.subtle.digest('SHA-256', b));
+      return Array.from(d, (x) => x.toString(16).padStart(2, '0')).join('');
+    } catch {
+      // the module's below
+    }
+  }
+  return sha256Hex(b);
+}
+
 /** @param {string} manifestUrl */
 async function load(manifestUrl) {
   if (!session) return;
@@ -116,7 +129,7 @@ async function load(manifestUrl) {
       const hit = cache && (await cache.match(key));
       if (hit) {
         b = new Uint8Array(await hit.arrayBuffer());
-        if (sha256Hex(b) !== f.sha256) {
+        if ((await sha256(b)) !== f.sha256) {
           await cache?.delete(key);
           b = null;
         }
@@ -125,7 +138,7 @@ async function load(manifestUrl) {
         const r = await fetch(url);
         if (!r.ok) throw new Error(`${url}: HTTP ${r.status}`);
         b = await readAll(r, (n) => post({ type: 'progress', phase: 'download', loaded: done + n, total, file: f.path }));
-        const sha = sha256Hex(b);
+        const sha = await sha256(b);
         if (sha !== f.sha256) {
           throw new Error(`${f.path}: SHA-256 ${sha.slice(0, 16)}… does not match the manifest's ${f.sha256.slice(0, 16)}…; the file is damaged or from another version`);
         }
@@ -135,7 +148,9 @@ async function load(manifestUrl) {
       post({ type: 'progress', phase: 'download', loaded: done, total, file: f.path });
       bytes[name] = b;
     }
-    const loaded = session.load(bytes.stage1, bytes.tokenizer, bytes.stage2);
+    // every file was checked against the manifest above: the module does not hash them again
+    const sha = (/** @type {string} */ n) => (manifest.files[n] ? manifest.files[n].sha256 : undefined);
+    const loaded = session.loadVerified(bytes.stage1, sha('stage1'), bytes.tokenizer, bytes.stage2, sha('stage2'));
     // the out-of-domain statistics before the `load` answer, so the first prediction is checked
     const failed = bytes.ood && loaded[0]?.type === 'load' ? session.loadOod(bytes.ood) : [];
     for (const r of failed.length ? failed : loaded) post(r);

@@ -31,7 +31,9 @@ pub struct BenchReport {
     /// Denoising steps a frame.
     pub steps: usize,
     pub load: f64,
-    /// Decoding the input frames and Φ_V, once a prediction.
+    /// Reading the input frames (given as RGBA, as the page sends a drawn
+    /// canvas) and encoding them (Φ_V, ψ, the last frame's latents), once a
+    /// prediction of a new input.
     pub input: f64,
     /// Stage I for one predicted frame (the mean of t = 2 and t = 3), with
     /// Stage II's conditions and Φ_V of the drawn t = 2.
@@ -46,6 +48,9 @@ pub struct BenchReport {
     pub per_frame_streamed: f64,
     /// A whole prediction (input, both frames, previews).
     pub total: f64,
+    /// The last prediction drawn again with its t = 2 box moved (a drag's
+    /// unit of work in the page: `reimagine`, the encoded input reused).
+    pub reimagine: f64,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -75,13 +80,20 @@ pub fn run<C: Fn() -> f64 + Copy>(clock: C, stage1: &[u8], tokenizer: &[u8], sta
     };
     let mut rows: Vec<[f64; 5]> = Vec::new();
     let mut steps_run = 0;
+    let rgba = |bytes: &[u8], name: &str| -> Result<image::RgbaImage> {
+        Ok(image::load_from_memory(bytes).map_err(|e| Error::Invalid(format!("the example's {name} frame: {e}")))?.to_rgba8())
+    };
+    let (prev, last) = (rgba(example.prev, "previous")?, rgba(example.last, "last")?);
     for id in 0..(warmup + runs) as u32 {
+        // every other prediction's last frame one bit apart in one pixel, so that each is a new input (the
+        // session reuses the encoding of an input it has just seen)
+        let mut last = last.clone();
+        last.get_pixel_mut(0, 0).0[0] ^= (id % 2) as u8;
+        let frame = |name: &str, f: image::RgbaImage| FrameInput::Rgba { name: name.into(), width: f.width(), height: f.height(),
+                                                                          data: f.into_raw().into() };
         let req = Request::Predict {
             id,
-            frames: [
-                FrameInput::Encoded { name: "prev.png".into(), bytes: example.prev.to_vec().into() },
-                FrameInput::Encoded { name: "last.png".into(), bytes: example.last.to_vec().into() },
-            ],
+            frames: [frame("prev.png", prev.clone()), frame("last.png", last)],
             prompt: example.prompt.into(),
             boxes: Some(example.boxes.clone()),
             steps,
@@ -106,6 +118,23 @@ pub fn run<C: Fn() -> f64 + Copy>(clock: C, stage1: &[u8], tokenizer: &[u8], sta
         let n = n_st as f64;
         rows.push([t.input, t.stage1 / 2.0, t.denoise / n, t.decode / n, t.total]);
     }
+    // re-imagined: t = 2's box moved left and right by turns, t = 3's as Stage I predicts it
+    let last = (warmup + runs - 1) as u32;
+    let mut reimagined = Vec::new();
+    for k in 0..(warmup + runs) as u32 {
+        let dx = if k % 2 == 0 { -0.05 } else { 0.05 };
+        let [x0, y0, x1, y1] = example.boxes[1][0];
+        let moved = [(x0 + dx).clamp(0.0, 1.0), y0, (x1 + dx).clamp(0.0, 1.0), y1];
+        let t = clock();
+        let mut out = s.handle(Request::Reimagine { id: last + 1 + k, of: last, actions: vec![Some(vec![moved])] });
+        out.extend(s.run_to_end());
+        if let Some(Response::Error { message, .. }) = out.iter().find(|r| matches!(r, Response::Error { .. })) {
+            return Err(Error::Invalid(format!("re-imagining failed: {message}")));
+        }
+        if k as usize >= warmup {
+            reimagined.push(clock() - t);
+        }
+    }
     let col = |i: usize| median(rows.iter().map(|r| r[i]).collect());
     let (stage1, step, decode) = (col(1), col(2), col(3));
     let k = steps_run as f64;
@@ -121,6 +150,7 @@ pub fn run<C: Fn() -> f64 + Copy>(clock: C, stage1: &[u8], tokenizer: &[u8], sta
         per_frame: stage1 + k * step + decode,
         per_frame_streamed: stage1 + k * (step + decode),
         total: col(4),
+        reimagine: median(reimagined),
     })
 }
 
@@ -232,8 +262,8 @@ impl std::fmt::Display for BenchReport {
         writeln!(f, "medians of {} runs after {} warm-up(s), {} denoising steps a frame, ms:", self.runs, self.warmup, self.steps)?;
         writeln!(f, "  load {:.1}  input {:.1}  Stage I/frame {:.1}  step {:.1}  decode {:.1}", self.load, self.input,
                  self.stage1, self.step, self.decode)?;
-        write!(f, "  per predicted frame {:.1} (streaming every step's preview: {:.1}); whole prediction {:.1}",
-               self.per_frame, self.per_frame_streamed, self.total)
+        write!(f, "  per predicted frame {:.1} (streaming every step's preview: {:.1}); whole prediction {:.1}; re-imagined {:.1}",
+               self.per_frame, self.per_frame_streamed, self.total, self.reimagine)
     }
 }
 

@@ -136,22 +136,40 @@ impl Pipeline {
 
     /// From the files' bytes; weights that name their tokenizer refuse another.
     pub fn from_bytes(stage1: &[u8], tokenizer: &[u8], stage2: Option<&[u8]>) -> Result<Self> {
+        Self::from_files(stage1, tokenizer, stage2, None)
+    }
+
+    /// From files whose SHA-256 the caller has checked against a model
+    /// manifest (the browser's worker does, with the browser's own SHA-256):
+    /// `stage1_sha256` is taken as given and the weight files' own checksums
+    /// are not computed again.
+    pub fn from_verified(stage1: &[u8], tokenizer: &[u8], stage2: Option<&[u8]>, stage1_sha256: &str) -> Result<Self> {
+        Self::from_files(stage1, tokenizer, stage2, Some(stage1_sha256))
+    }
+
+    fn from_files(stage1: &[u8], tokenizer: &[u8], stage2: Option<&[u8]>, verified: Option<&str>) -> Result<Self> {
         use crate::io::weights::WeightFile;
-        let wf1 = WeightFile::parse(stage1, "stage1", StageOne::KIND)?;
+        let parse = |b, name, kind| if verified.is_some() { WeightFile::parse_verified(b, name, kind) } else { WeightFile::parse(b, name, kind) };
+        let wf1 = parse(stage1, "stage1", StageOne::KIND)?;
         wf1.check_tokenizer(tokenizer, "stage1")?;
         let s1 = StageOne::from_weights(&wf1, "stage1")?;
         let tok = TextTokenizer::from_bytes(tokenizer)?;
         let s2 = match stage2 {
             Some(b) => {
-                let wf2 = WeightFile::parse(b, "stage2", StageTwo::KIND)?;
+                let wf2 = parse(b, "stage2", StageTwo::KIND)?;
                 wf2.check_tokenizer(tokenizer, "stage2")?;
                 Some(StageTwo::from_weights(&wf2, "stage2")?)
             }
             None => None,
         };
         let mut p = Pipeline::new(s1, tok, s2)?;
-        p.stage1_sha256 = Some(crate::io::sha256_hex(stage1));
+        p.stage1_sha256 = Some(verified.map_or_else(|| crate::io::sha256_hex(stage1), str::to_string));
         Ok(p)
+    }
+
+    /// The SHA-256 of the Stage I file the pipeline was read from (none for one built from models).
+    pub fn stage1_sha256(&self) -> Option<&str> {
+        self.stage1_sha256.as_deref()
     }
 
     /// Checks predictions' input frames against `stats` (made by `egopm ood
@@ -518,6 +536,25 @@ impl Run {
         }
         check_actions(actions, self.states)?;
         Ok(Run { overrides: actions.to_vec(), times: RunTimes::default(), known_first: first, ..self.clone() })
+    }
+
+    /// The same run drawn from another seed's starting noise: another
+    /// future of the same input (the page's Try again and futures), its
+    /// encoding shared, not computed again. The run must not have started.
+    /// `first`: as for [`Run::with_actions`] (used only where Stage I is
+    /// greedy, so that its t = 2 does not depend on the seed).
+    pub fn reseeded(&self, seed: u64, first: Option<StepOutput>) -> Result<Run> {
+        if self.frame != 0 || !self.outs.is_empty() || !matches!(self.phase, Phase::Stage1) {
+            return Err(Error::Invalid("a run that has started cannot be given another seed".into()));
+        }
+        let mut run = Run { times: RunTimes::default(), known_first: None, ..self.clone() };
+        if let Some(d) = run.drawing.as_mut() {
+            d.spec.noise = gaussian_noise(seed, d.spec.noise.dims4()?)?;
+        }
+        if matches!(run.sampling, Sampling::Greedy) {
+            run.known_first = first;
+        }
+        Ok(run)
     }
 
     /// Stage I's own output for t = 2 as it came out of Stage I (before

@@ -416,7 +416,7 @@ fn bench_times_the_shipped_student_per_stage() {
     let cfg: egopm::model::stage2::StageTwoConfig = egopm::io::weights::WeightFile::parse(&bytes, "s2", "stage2").unwrap().config("s2").unwrap();
     assert_eq!(j["steps"], cfg.steps, "the student's own step count");
     let (f, n) = (|k: &str| j[k].as_f64().unwrap(), cfg.steps as f64);
-    assert!(f("stage1") > 0.0 && f("step") > 0.0 && f("decode") > 0.0, "{j}");
+    assert!(f("stage1") > 0.0 && f("step") > 0.0 && f("decode") > 0.0 && f("input") > 0.0 && f("reimagine") > 0.0, "{j}");
     let want = f("stage1") + n * f("step") + f("decode");
     // streaming decodes a preview at every step but the last (the last one is the frame)
     let streamed = want + (n - 1.0) * f("decode");

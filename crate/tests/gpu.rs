@@ -1,4 +1,4 @@
-#![cfg(not(target_arch = "wasm32"))]
+#![cfg(all(not(target_arch = "wasm32"), feature = "viewer"))]
 //! The wgpu viewer draws the same pixels as the CPU rasterizer: the CLI's
 //! overlay (a real prediction's layout: frames, boxes, trajectory, labels,
 //! narration) rendered offscreen through wgpu (Vulkan or GL; lavapipe on a

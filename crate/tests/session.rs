@@ -177,6 +177,42 @@ fn reimagine_draws_the_last_prediction_again_under_another_action() {
     assert_eq!(error_of(&s.handle(Request::Reimagine { id: 10, of: 5, actions: vec![] })).0, ErrorKind::Busy);
 }
 
+/// `push_request` with another seed.
+fn push_seeded(id: u32, seed: u32) -> Request {
+    let Request::Predict { frames, prompt, boxes, steps, guidance, states, actions, .. } = push_request(id, Some(2)) else { unreachable!() };
+    Request::Predict { id, frames, prompt, boxes, steps, seed: Some(seed), guidance, states, actions }
+}
+
+#[test]
+fn the_same_input_with_another_seed_reuses_its_encoding_and_draws_what_a_fresh_session_draws() {
+    let mut s = tiny_session();
+    s.handle(push_seeded(1, 5));
+    let (_, _, seed5) = prediction_of(&s.run_to_end());
+    s.handle(push_seeded(2, 6));
+    let again = s.run_to_end();
+    assert!(matches!(again.last(), Some(Response::Prediction { seed: 6, .. })), "{:?}", again.last());
+    let (_, states6, seed6) = prediction_of(&again);
+    assert_ne!(seed6, seed5, "another seed, another future");
+    // what a session that never saw seed 5 draws for seed 6: the same states and frames
+    let mut fresh = tiny_session();
+    fresh.handle(push_seeded(1, 6));
+    let out = fresh.run_to_end();
+    assert_eq!(prediction_of(&out), (1, states6.clone(), seed6.clone()));
+    // (that the encoding and Stage I's t = 2 are not computed again is measured, not asserted: `egopm bench`'s
+    // predictions change one pixel every other time so that each encodes its input)
+    // and the reimagined one of the reseeded prediction draws with its own seed's noise
+    s.handle(Request::Reimagine { id: 3, of: 2, actions: vec![] });
+    assert_eq!(prediction_of(&s.run_to_end()).2, seed6);
+    // another prompt is another input
+    let Request::Predict { frames, boxes, steps, guidance, states, actions, .. } = push_seeded(4, 6) else { unreachable!() };
+    s.handle(Request::Predict { id: 4, frames, prompt: "push the puck to the left".into(), boxes, steps, seed: Some(6), guidance, states, actions });
+    let other = s.run_to_end();
+    let mut fresh = tiny_session();
+    let Request::Predict { frames, boxes, steps, guidance, states, actions, .. } = push_seeded(4, 6) else { unreachable!() };
+    fresh.handle(Request::Predict { id: 4, frames, prompt: "push the puck to the left".into(), boxes, steps, seed: Some(6), guidance, states, actions });
+    assert_eq!(prediction_of(&other), prediction_of(&fresh.run_to_end()));
+}
+
 #[test]
 fn a_rollout_answers_a_frame_and_a_state_per_predicted_state() {
     let mut s = tiny_session();
@@ -242,6 +278,27 @@ fn bad_input_is_an_input_error_and_the_session_keeps_working() {
     assert!(*prompt_truncated);
     assert!(notes.iter().any(|n| n.contains("resized from 100x80")), "{notes:?}");
     assert!(notes.iter().any(|n| n.contains("differ in size")), "{notes:?}");
+}
+
+#[test]
+fn a_load_of_files_checked_against_the_manifest_reports_what_a_hashing_load_reports() {
+    let m = egopm::io::manifest::parse(&read("assets/model.json"), "model.json").unwrap();
+    let f = |k: &str| (read(&format!("assets/{}", m[k].path)), m[k].sha256.clone());
+    let ((s1, h1), (s2, h2), tok) = (f("stage1"), f("stage2"), read("assets/tokenizer.json"));
+    let mut a = Session::new(clock as fn() -> f64);
+    let mut b = Session::new(clock as fn() -> f64);
+    let info = |r: Response| match r {
+        Response::Load { stage1, stage2, resolution, default_steps, .. } => (stage1, stage2, resolution, default_steps),
+        other => panic!("{other:?}"),
+    };
+    let (ra, rb) = (info(a.load(&s1, &tok, Some(&s2))), info(b.load_verified((&s1, &h1), &tok, Some((&s2, &h2)))));
+    assert_eq!(ra, rb);
+    assert_eq!((ra.0.sha256.as_str(), ra.1.as_ref().unwrap().sha256.as_str()), (h1.as_str(), h2.as_str()), "the manifest's hashes are the files'");
+    // the out-of-domain statistics know this Stage I by the hash given
+    assert_eq!(b.load_ood(&read("assets/ood.json")), None);
+    a.handle(push_request(1, None));
+    b.handle(push_request(1, None));
+    assert_eq!(prediction_of(&a.run_to_end()), prediction_of(&b.run_to_end()));
 }
 
 #[test]

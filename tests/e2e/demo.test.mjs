@@ -78,6 +78,42 @@ function collect(page) {
   }));
 }
 
+/** The push example through the page's controls (both frames, the prompt, Run) -> what `collect` resolves with. */
+async function predictPush(page) {
+  await page.setInputFiles('#file0', path.join(EX, 'push-t0.png'));
+  await page.setInputFiles('#file1', path.join(EX, 'push-t1.png'));
+  await page.fill('#prompt', 'push the puck to the goal');
+  const done = collect(page);
+  await page.click('#run');
+  return done;
+}
+
+/**
+ * With the pointer down, pointer moves from (x, y) by dx frame widths (`unit` CSS pixels each) every 8 ms for
+ * `ms` (as a 120 Hz pointer does), dispatched in the page so the re-renders, not the test's round trips, set the
+ * pace; resolves once the last position is drawn with [[start time, re-imagined count], [end time, count,
+ * the worker's timings of each re-imagined prediction]].
+ */
+function sweep(page, { x, y, dx, unit, ms }) {
+  return page.evaluate(({ x, y, dx, unit, ms }) => new Promise((res) => {
+    const m = /** @type {any} */ (document.querySelector('ego-pm'));
+    const c = m.viewer.canvas;
+    const start = [performance.now(), m.reimagined];
+    const worker = [];
+    m.addEventListener('prediction', (e) => worker.push(e.detail.timings_ms));
+    const tick = setInterval(() => {
+      const f = Math.min(1, (performance.now() - start[0]) / ms);
+      c.dispatchEvent(new PointerEvent('pointermove', { clientX: x + dx * unit * f, clientY: y, bubbles: true, composed: true, pointerId: 1 }));
+      if (f >= 1) {
+        clearInterval(tick);
+        // the last position is drawn once the queue drains
+        const wait = () => (m.reimagining || m.running ? setTimeout(wait, 2) : res([start, [performance.now(), m.reimagined, worker]]));
+        wait();
+      }
+    }, 8);
+  }), { x, y, dx, unit, ms });
+}
+
 /** Resolves with the next error event's detail. */
 function nextError(page) {
   return page.evaluate(() => new Promise((res) => {
@@ -189,12 +225,7 @@ function locate(frame, ref, box, size, radius) {
 
 test('counterfactual drag: the t=2 box dragged, the frames re-imagined while it moves (rate measured), the drawn gripper follows; Reset restores them exactly', async () => {
   const { ctx, page, errors } = await open('/index.html');
-  await page.setInputFiles('#file0', path.join(EX, 'push-t0.png'));
-  await page.setInputFiles('#file1', path.join(EX, 'push-t1.png'));
-  await page.fill('#prompt', 'push the puck to the goal');
-  const done = collect(page);
-  await page.click('#run');
-  checkPrediction(await done);
+  checkPrediction(await predictPush(page));
   // where t=2's box sits on the viewer's t=2 panel, in page coordinates (the layout is the scene's: pick() agrees)
   const at = await page.evaluate(() => {
     const m = /** @type {any} */ (document.querySelector('ego-pm'));
@@ -206,31 +237,13 @@ test('counterfactual drag: the t=2 box dragged, the frames re-imagined while it 
   });
   assert.equal(at.pick?.panel, 1, JSON.stringify(at.pick));
   assert.equal(at.pick?.state, 0, JSON.stringify(at.pick));
-  // drag left by 0.15 of the frame: the pointer goes down on the box, then moves every 8 ms for 2 s (as a
-  // 120 Hz pointer does), dispatched in the page so the re-renders, not the test's own round trips, set the pace.
-  // Left, because the shipped student follows a moved box in only some directions (on this example left and
-  // down by 0.15, not right: docs/RESULTS.md, "The page's interactive features")
+  // drag left by 0.15 of the frame: the pointer goes down on the box, then moves for 2 s (`sweep`). Left, because
+  // the shipped student follows a moved box in only some directions (on this example left and down by 0.15, not
+  // right: docs/RESULTS.md, "The page's interactive features")
   const DX = -0.15;
   await page.mouse.move(at.x, at.y);
   await page.mouse.down();
-  const [t0, t1] = await page.evaluate(({ x, y, dx, unit }) => new Promise((res) => {
-    const m = /** @type {any} */ (document.querySelector('ego-pm'));
-    const c = m.viewer.canvas;
-    const start = [performance.now(), m.reimagined];
-    const worker = [];
-    m.addEventListener('prediction', (e) => worker.push(e.detail.timings_ms));
-    const T = 2000;
-    const tick = setInterval(() => {
-      const f = Math.min(1, (performance.now() - start[0]) / T);
-      c.dispatchEvent(new PointerEvent('pointermove', { clientX: x + dx * unit * f, clientY: y, bubbles: true, composed: true, pointerId: 1 }));
-      if (f >= 1) {
-        clearInterval(tick);
-        // the last position is drawn once the queue drains
-        const wait = () => (m.reimagining || m.running ? setTimeout(wait, 2) : res([start, [performance.now(), m.reimagined, worker]]));
-        wait();
-      }
-    }, 8);
-  }), { x: at.x, y: at.y, dx: DX, unit: at.cssPerUnit });
+  const [t0, t1] = await sweep(page, { x: at.x, y: at.y, dx: DX, unit: at.cssPerUnit, ms: 2000 });
   await page.mouse.up();
   const rate = (t1[1] - t0[1]) / ((t1[0] - t0[0]) / 1000);
   const med = (v) => [...v].sort((a, b) => a - b)[v.length >> 1];
@@ -265,15 +278,58 @@ test('counterfactual drag: the t=2 box dragged, the frames re-imagined while it 
   await ctx.close();
 });
 
+test('the hand\'s motion drawn on the input frame: from t=1\'s box, t=2\'s box moved halfway along the stroke, t=3\'s to its end, the frames re-imagined while it is drawn', async () => {
+  const { ctx, page, errors } = await open('/index.html');
+  checkPrediction(await predictPush(page));
+  // a point of the input panel off every box, and the panel's scale
+  const at = await page.evaluate(() => {
+    const m = /** @type {any} */ (document.querySelector('ego-pm'));
+    m.viewer.canvas.scrollIntoView({ block: 'center' });
+    const c = m.viewer.canvas, r = c.getBoundingClientRect(), side = m.viewer.scene.panel();
+    const [sx, sy] = [r.width / c.width, r.height / c.height];
+    for (const [u, v] of [[0.7, 0.75], [0.75, 0.3], [0.3, 0.8], [0.8, 0.8]]) {
+      const x = r.left + u * side * sx, y = r.top + (14 + v * side) * sy;
+      const p = m.viewer.pick(x, y);
+      if (p && p.panel === 0 && (p.state === null || p.state === undefined)) return { x, y, u: p.x, v: p.y, unit: side * sx };
+    }
+    return null;
+  });
+  assert.ok(at, 'a point on the input frame off the boxes');
+  const DX = -0.15;
+  await page.mouse.move(at.x, at.y);
+  await page.mouse.down();
+  const [t0, t1] = await sweep(page, { x: at.x, y: at.y, dx: DX, unit: at.unit, ms: 1000 });
+  await page.mouse.up();
+  console.log(`# path: ${t1[1] - t0[1]} re-imagined predictions while a 1 s path was drawn (${((t1[1] - t0[1]) / ((t1[0] - t0[0]) / 1000)).toFixed(1)} a second)`);
+  assert.ok(t1[1] - t0[1] >= 3, `re-imagined ${t1[1] - t0[1]} times while the path was drawn`);
+  const r = await page.evaluate(() => {
+    const m = /** @type {any} */ (document.querySelector('ego-pm'));
+    const c = (/** @type {number[]} */ b) => [(b[0] + b[2]) / 2, (b[1] + b[3]) / 2];
+    return { shown: m.shown.states.map((/** @type {any} */ s) => c(s.boxes[0])), base: m.base.states.map((/** @type {any} */ s) => s.boxes[0]),
+             from: c(m.lastRequest.boxes?.[1]?.[0] ?? m.base.states[0].boxes[0]),
+             moved: m.shown.states.map((/** @type {any} */ s) => s.boxes[0]), changed: m.shown.frames[1].some((/** @type {number} */ v, /** @type {number} */ i) => v !== m.base.frames[1][i]),
+             id: m.shown.id, baseId: m.base.id };
+  });
+  assert.notEqual(r.id, r.baseId, 'the shown prediction is a re-imagined one');
+  // the boxes keep the model's sizes; their centres moved from t=1's by half the stroke and by all of it (inside the frame)
+  const within = (c, half) => Math.min(Math.max(c, half), 1 - half);
+  for (const [k, f] of [[0, 0.5], [1, 1]]) {
+    const b = r.base[k];
+    const want = [within(r.from[0] + DX * f, (b[2] - b[0]) / 2), within(r.from[1], (b[3] - b[1]) / 2)];
+    assert.ok(Math.abs(r.shown[k][0] - want[0]) < 0.01 && Math.abs(r.shown[k][1] - want[1]) < 0.01,
+      `t=${k + 2}'s box centred at ${r.shown[k]}, the path's point ${want}`);
+    assert.ok(Math.abs((r.moved[k][2] - r.moved[k][0]) - (r.base[k][2] - r.base[k][0])) < 1e-5, 'the box keeps its width');
+  }
+  assert.ok(r.changed, 't=3 drawn under the path');
+  await page.screenshot({ path: path.join(ART, 'path.png'), fullPage: true });
+  assert.deepEqual(errors.filter((e) => !/Failed to load resource/.test(e)), []);
+  await ctx.close();
+});
+
 test('dream on: a 12-state rollout plays in a filmstrip; its GIF decodes to 13 frames (t=1 and t=2 … t=13), the strip and JSON export', async () => {
   const { ctx, page, errors } = await open('/index.html');
-  await page.setInputFiles('#file0', path.join(EX, 'push-t0.png'));
-  await page.setInputFiles('#file1', path.join(EX, 'push-t1.png'));
-  await page.fill('#prompt', 'push the puck to the goal');
+  checkPrediction(await predictPush(page));
   let done = collect(page);
-  await page.click('#run');
-  checkPrediction(await done);
-  done = collect(page);
   await page.fill('ego-pm input[name=states]', '12');
   await page.click('ego-pm button[name=dream]');
   const r = await done;
@@ -486,26 +542,47 @@ test('first load fetches each wasm and model file once; a reload transfers no wa
   await loaded();
   await page.waitForLoadState('networkidle');
   const rows = await Promise.all(log.map(async (r) => ({ ...r, bytes: await r.bytes })));
-  const big = /\.(wasm|safetensors)$|tokenizer\.json$/;
+  const big = /\.(wasm|wasm\.gz|safetensors)$|tokenizer\.json$/;
   const first = rows.filter((r) => r.round === 0);
   const again = rows.filter((r) => r.round === 1);
   // each module and model file once (a small JS module both the page and the worker import is asked for by each)
   for (const u of new Set(first.filter((r) => big.test(r.url)).map((r) => r.url))) {
     assert.equal(first.filter((r) => r.url === u).length, 1, `${u} fetched more than once on the first load`);
   }
-  const wasm = first.filter((r) => r.url.endsWith('.wasm'));
-  assert.equal(wasm.length, 2, `the viewer's and the worker's modules: ${JSON.stringify(wasm.map((r) => r.url))}`);
-  // Chromium has relaxed-simd: the worker's probe picks the build with fused multiply-add
-  assert.ok(wasm.some((r) => r.url.endsWith('/pkg-relaxed/egopm_bg.wasm')), `the relaxed-simd build: ${JSON.stringify(wasm.map((r) => r.url))}`);
+  // the modules compressed (web/cached.js inflates them): no uncompressed one is fetched
+  const wasm = first.filter((r) => /\.wasm(\.gz)?$/.test(r.url));
+  assert.deepEqual(wasm.map((r) => r.url.replace(/.*\/(pkg[^/]*\/)/, '$1')).sort(), ['pkg-relaxed/egopm_bg.wasm.gz', 'pkg-viewer/egopm_bg.wasm.gz'],
+    `the viewer's and the worker's modules, compressed (Chromium has relaxed-simd: the worker's probe picks the build with fused multiply-add)`);
   const sum = (rs) => rs.reduce((s, r) => s + r.bytes, 0);
   const reloadBig = again.filter((r) => big.test(r.url));
   assert.deepEqual(reloadBig.filter((r) => r.status === 200 && r.bytes > 0).map((r) => `${r.url} ${r.status} ${r.bytes}`), [],
     'a reload downloaded wasm or model bytes again');
   const by = (rs, re) => sum(rs.filter((r) => re.test(r.url)));
-  console.log(`# first load: ${first.length} requests, ${sum(first)} bytes (wasm ${by(first, /\.wasm$/)}, weights ${by(first, /\.safetensors$/)}, ` +
+  console.log(`# first load: ${first.length} requests, ${sum(first)} bytes (wasm ${by(first, /\.wasm(\.gz)?$/)}, weights ${by(first, /\.safetensors$/)}, ` +
     `JS ${by(first, /\.js$/)}); reload: ${again.length} requests, ${sum(again)} bytes ` +
     `(${again.filter((r) => r.status === 304).length} answered 304, weights from the Cache API: ${again.filter((r) => /safetensors/.test(r.url)).length} requests)`);
   assert.ok(sum(again) < 100_000, `a reload transferred ${sum(again)} bytes`);
+  assert.ok(sum(first) <= 10_000_000, `the first load transferred ${sum(first)} bytes (more than 10 MB)`);
+  // the first prediction with the weights cached: a reload, then an example clicked once the model is up;
+  // times from the navigation's start (logged: timings are measured, not asserted)
+  round = 2;
+  await page.reload();
+  const t = await page.evaluate(() => new Promise((res, rej) => {
+    const m = /** @type {any} */ (document.querySelector('ego-pm'));
+    const go = () => {
+      const loaded = performance.now();
+      m.addEventListener('prediction', (e) => res({ loaded, predicted: performance.now(), timings: e.detail.timings_ms }), { once: true });
+      m.addEventListener('error', (e) => rej(new Error(e.detail.message)), { once: true });
+      const click = () => {
+        const b = /** @type {HTMLButtonElement | null} */ (document.querySelector('#gallery button[data-example="push"]'));
+        if (b) b.click(); else setTimeout(click, 5);
+      };
+      click();
+    };
+    if (m.loaded) go(); else m.addEventListener('load', go, { once: true });
+  }));
+  console.log(`# first prediction with cached weights: ${t.predicted.toFixed(0)} ms after the reload's navigation began ` +
+    `(the model loaded at ${t.loaded.toFixed(0)} ms; input ${(t.timings.input / 2).toFixed(1)} ms a frame, whole prediction ${t.timings.total.toFixed(1)} ms)`);
   await ctx.close();
 });
 
@@ -532,7 +609,7 @@ test('a browser without relaxed SIMD gets the plain simd128 build and the same p
   const run = async (b) => {
     const ctx = await b.newContext();
     const wasm = [];
-    ctx.on('request', (r) => r.url().endsWith('.wasm') && wasm.push(new URL(r.url()).pathname));
+    ctx.on('request', (r) => /\.wasm(\.gz)?$/.test(r.url()) && wasm.push(new URL(r.url()).pathname));
     const page = await ctx.newPage();
     const errors = [];
     page.on('pageerror', (e) => errors.push(String(e)));
@@ -550,9 +627,9 @@ test('a browser without relaxed SIMD gets the plain simd128 build and the same p
   const a = await run(plain);
   const b = await run(browser);
   assert.deepEqual(a.errors, []);
-  assert.ok(a.wasm.includes('/pkg/egopm_bg.wasm') && !a.wasm.some((u) => u.includes('pkg-relaxed')),
+  assert.ok(a.wasm.includes('/pkg/egopm_bg.wasm.gz') && !a.wasm.some((u) => u.includes('pkg-relaxed')),
     `without relaxed-simd the worker loads pkg/: ${JSON.stringify(a.wasm)}`);
-  assert.ok(b.wasm.includes('/pkg-relaxed/egopm_bg.wasm'), `with it, pkg-relaxed/: ${JSON.stringify(b.wasm)}`);
+  assert.ok(b.wasm.includes('/pkg-relaxed/egopm_bg.wasm.gz'), `with it, pkg-relaxed/: ${JSON.stringify(b.wasm)}`);
   checkPrediction(a.r);
   // fused and unfused multiply-add round differently: the same narration, boxes within a pixel's width
   assert.deepEqual(a.r.states.map((s) => s.narration), b.r.states.map((s) => s.narration));

@@ -1,9 +1,11 @@
 """Photographs for the out-of-domain check: crops of the natural photographs
 that scikit-image ships in its wheel (no download), written as PNG files.
 
-    python -m tools.photos.make --out DIR [--crops 12] [--seed 0]
+    python -m tools.photos.make --out DIR [--set all|choose|report] [--crops 12] [--seed 0]
 
-Each photo gives `--crops` square crops (a random side of 35-100% of its
+The 16 photographs fall into two sets of 8 (every other one of PHOTOS):
+`choose`, on which the check's settings are picked, and `report`, on which
+its figure is reported (`all`: both). Each photo gives `--crops` square crops (a random side of 35-100% of its
 shorter edge, at a random place; grayscale photos as RGB), so the check
 sees many views of everyday scenes: people, animals, food, vehicles,
 buildings, textures, the sky. `egopm ood check --photos DIR` reads them as
@@ -40,15 +42,19 @@ def crops(img: np.ndarray, n: int, rng: np.random.Generator) -> list[np.ndarray]
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--set", choices=["all", "choose", "report"], default="all",
+                   help="the photographs to crop: every other one from the first (choose), from the second (report), or all")
     p.add_argument("--crops", type=int, default=12)
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
     import skimage.data
 
-    rng = np.random.default_rng(a.seed)
     a.out.mkdir(parents=True, exist_ok=True)
+    names = PHOTOS if a.set == "all" else PHOTOS[0 if a.set == "choose" else 1::2]
     n = 0
-    for name in PHOTOS:
+    for name in names:
+        # each photograph's crops from its own generator: the same crops whichever set it is made in
+        rng = np.random.default_rng([a.seed, PHOTOS.index(name)])
         img = getattr(skimage.data, name)()
         if isinstance(img, tuple):  # the stereo pair: its left view
             img = img[0]
@@ -57,7 +63,7 @@ def main(argv=None) -> int:
         for k, c in enumerate(crops(img, a.crops, rng)):
             Image.fromarray(c).save(a.out / f"{name}-{k:02d}.png")
             n += 1
-    print(f"wrote {n} crops of {len(PHOTOS)} scikit-image photographs into {a.out}")
+    print(f"wrote {n} crops of {len(names)} scikit-image photographs ({a.set}) into {a.out}")
     return 0
 
 

@@ -88,6 +88,17 @@ pub struct WeightFile<'a> {
 impl<'a> WeightFile<'a> {
     /// Checks the header: kind, version and the checksum of the tensor data.
     pub fn parse(bytes: &'a [u8], name: &str, kind: &str) -> Result<Self> {
+        Self::parse_with(bytes, name, kind, true)
+    }
+
+    /// [`WeightFile::parse`] of a file whose whole SHA-256 the caller has
+    /// checked against a manifest (`egopm` writes manifests of checked
+    /// files): the tensor data's own checksum is not computed again.
+    pub fn parse_verified(bytes: &'a [u8], name: &str, kind: &str) -> Result<Self> {
+        Self::parse_with(bytes, name, kind, false)
+    }
+
+    fn parse_with(bytes: &'a [u8], name: &str, kind: &str, check_data: bool) -> Result<Self> {
         let (_, meta) = SafeTensors::read_metadata(bytes)
             .map_err(|e| Error::format(name, format!("not a readable safetensors file ({e}); truncated or corrupt?")))?;
         let m = meta.metadata().clone().unwrap_or_default();
@@ -113,7 +124,7 @@ impl<'a> WeightFile<'a> {
         };
         let want = get("sha256")?;
         let n = header_len(bytes, name)?;
-        let got = sha256_hex(&bytes[8 + n..]);
+        let got = if check_data { sha256_hex(&bytes[8 + n..]) } else { want.clone() };
         if got != want {
             return Err(Error::format(name, format!("checksum mismatch: tensor data hashes to {got}, the header says {want}; the file is corrupt or was edited")));
         }

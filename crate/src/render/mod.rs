@@ -4,5 +4,6 @@
 
 #[cfg(feature = "model")]
 pub mod draw;
+#[cfg(feature = "viewer")]
 pub mod gpu;
 pub mod scene;

@@ -36,6 +36,19 @@ impl Session {
         to_js(vec![self.inner.load(stage1, tokenizer, stage2.as_deref())])
     }
 
+    /// `load` of files the worker has checked against the manifest's
+    /// SHA-256s (given here): they are not hashed again in wasm.
+    #[wasm_bindgen(js_name = loadVerified)]
+    pub fn load_verified(&mut self, stage1: &[u8], stage1_sha256: &str, tokenizer: &[u8], stage2: Option<Vec<u8>>,
+                         stage2_sha256: Option<String>) -> Result<js_sys::Array, JsError> {
+        let s2 = match (&stage2, &stage2_sha256) {
+            (Some(b), Some(h)) => Some((b.as_slice(), h.as_str())),
+            (None, None) => None,
+            _ => return Err(JsError::new("loadVerified: give stage2 with its SHA-256, or neither")),
+        };
+        to_js(vec![self.inner.load_verified((stage1, stage1_sha256), tokenizer, s2)])
+    }
+
     /// Adds the model's out-of-domain statistics (the manifest's `ood`
     /// file) -> no responses, or the `load` error.
     #[wasm_bindgen(js_name = loadOod)]

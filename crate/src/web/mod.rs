@@ -12,5 +12,5 @@ pub mod session;
 
 #[cfg(all(target_arch = "wasm32", feature = "model"))]
 mod bindings;
-#[cfg(target_arch = "wasm32")]
+#[cfg(all(target_arch = "wasm32", feature = "viewer"))]
 mod viewer;

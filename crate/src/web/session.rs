@@ -22,6 +22,15 @@ impl Models {
     pub fn from_bytes(stage1: &[u8], tokenizer: &[u8], stage2: Option<&[u8]>) -> Result<Self> {
         let pipeline = Pipeline::from_bytes(stage1, tokenizer, stage2)?;
         let info = |b: &[u8]| ModelInfo { bytes: b.len(), sha256: sha256_hex(b) };
+        let s1 = ModelInfo { bytes: stage1.len(), sha256: pipeline.stage1_sha256().map_or_else(|| sha256_hex(stage1), str::to_string) };
+        Ok(Models { pipeline, info: (s1, stage2.map(info)) })
+    }
+
+    /// From files the caller has checked against these SHA-256s (the
+    /// manifest's; [`Pipeline::from_verified`]): nothing is hashed again.
+    pub fn from_verified(stage1: (&[u8], &str), tokenizer: &[u8], stage2: Option<(&[u8], &str)>) -> Result<Self> {
+        let pipeline = Pipeline::from_verified(stage1.0, tokenizer, stage2.map(|s| s.0), stage1.1)?;
+        let info = |(b, sha): (&[u8], &str)| ModelInfo { bytes: b.len(), sha256: sha.to_string() };
         Ok(Models { pipeline, info: (info(stage1), stage2.map(info)) })
     }
 
@@ -31,6 +40,7 @@ impl Models {
 }
 
 /// A prediction's settings past its input.
+#[derive(Clone, PartialEq)]
 struct Options {
     steps: Option<usize>,
     guidance: Option<[f64; 2]>,
@@ -64,6 +74,19 @@ struct Last {
     notes: Vec<String>,
     /// The last input frame, RGB at the model's resolution (a rollout's first picture).
     input: Arc<Vec<u8>>,
+    /// What the run was started from, but for the seed: a prediction of
+    /// the same starts from `base` with other noise, not encoded again.
+    key: InputKey,
+}
+
+/// A prediction's input as the model reads it (the decoded frames at its
+/// resolution, the prompt, the boxes) and its settings, the seed aside.
+#[derive(Clone, PartialEq)]
+struct InputKey {
+    frames: [Vec<u8>; 2],
+    prompt: String,
+    boxes: Option<[Vec<[f32; 4]>; 2]>,
+    opts: Options,
 }
 
 /// A finished prediction's pictures, for `export`: the last prediction's
@@ -122,9 +145,22 @@ impl<C: Fn() -> f64> Session<C> {
     /// Loads the models from bytes (a running prediction is cancelled).
     pub fn load(&mut self, stage1: &[u8], tokenizer: &[u8], stage2: Option<&[u8]>) -> Response {
         let t = (self.clock)();
+        self.take(t, Models::from_bytes(stage1, tokenizer, stage2))
+    }
+
+    /// [`Session::load`] of files the caller has checked against these
+    /// SHA-256s (the worker checks every file against the model manifest):
+    /// they are not hashed again ([`Models::from_verified`]).
+    pub fn load_verified(&mut self, stage1: (&[u8], &str), tokenizer: &[u8], stage2: Option<(&[u8], &str)>) -> Response {
+        let t = (self.clock)();
+        self.take(t, Models::from_verified(stage1, tokenizer, stage2))
+    }
+
+    /// The models loaded since `t`, or the load's error.
+    fn take(&mut self, t: f64, models: Result<Models>) -> Response {
         (self.active, self.last) = (None, None);
         self.finished.clear();
-        match Models::from_bytes(stage1, tokenizer, stage2) {
+        match models {
             Ok(m) => {
                 let default_steps = m.pipeline.stage2.as_ref().map(|s| s.cfg.steps).unwrap_or(0);
                 let r = Response::Load {
@@ -173,8 +209,10 @@ impl<C: Fn() -> f64> Session<C> {
                 let seed = seed.unwrap_or(0);
                 let start = (self.clock)();
                 let opts = Options { steps, guidance, states: states.unwrap_or(2), actions: actions.unwrap_or_default() };
-                let begun = self.start(&frames, &prompt, boxes, opts, seed, start).and_then(|(run, input, notes, timings)| {
-                    self.last = Some(Last { id, base: run.clone(), first: None, seed, notes: notes.clone(), input: input.clone() });
+                let begun = self.start(&frames, &prompt, boxes, opts, seed, start).and_then(|(run, input, notes, timings, key)| {
+                    // the same input again (another seed): Stage I's t = 2 kept (`run` shares the encoding)
+                    let first = self.last.take().filter(|l| l.key == key).and_then(|l| l.first);
+                    self.last = Some(Last { id, base: run.clone(), first, seed, notes: notes.clone(), input: input.clone(), key });
                     self.begin(id, false, run, input, seed, notes, timings, start)
                 });
                 self.settle(id, begun)
@@ -229,10 +267,12 @@ impl<C: Fn() -> f64> Session<C> {
         }
     }
 
-    /// The input decoded and encoded: the run before its first step, the
-    /// notes on the input and the input's time.
+    /// The input decoded and encoded (or, for the last prediction's input
+    /// and settings, its encoding reused with this seed's noise): the run
+    /// before its first step, the notes on the input, the input's time and
+    /// what identifies the input.
     fn start(&self, inputs: &[FrameInput; 2], prompt: &str, boxes: Option<[Vec<[f32; 4]>; 2]>, opts: Options, seed: u32,
-             start: f64) -> Result<(Run, Arc<Vec<u8>>, Vec<String>, Timings)> {
+             start: f64) -> Result<(Run, Arc<Vec<u8>>, Vec<String>, Timings, InputKey)> {
         let m = self.models.as_ref().ok_or_else(|| Error::Invalid("the model is not loaded yet".into()))?;
         let size = m.resolution();
         if prompt.trim().is_empty() {
@@ -254,13 +294,20 @@ impl<C: Fn() -> f64> Session<C> {
         if let Some(n) = opts.steps.filter(|n| !(1..=1000).contains(n)) {
             return Err(Error::Invalid(format!("steps must be between 1 and 1000, got {n}")));
         }
-        let mut req = crate::pipeline::Request::new([&fr[0].rgb, &fr[1].rgb], boxes, prompt, seed as u64);
-        (req.steps, req.guidance, req.states) = (opts.steps, opts.guidance, opts.states);
-        req.actions = opts.actions;
+        let [f0, f1] = fr;
+        let key = InputKey { frames: [f0.rgb, f1.rgb], prompt: prompt.to_string(), boxes, opts };
+        if let Some(l) = self.last.as_ref().filter(|l| l.key == key) {
+            let run = l.base.reseeded(seed as u64, l.first.clone())?;
+            timings.input = (self.clock)() - start;
+            return Ok((run, l.input.clone(), notes, timings, key));
+        }
+        let mut req = crate::pipeline::Request::new([&key.frames[0], &key.frames[1]], key.boxes.clone(), prompt, seed as u64);
+        (req.steps, req.guidance, req.states) = (key.opts.steps, key.opts.guidance, key.opts.states);
+        req.actions = key.opts.actions.clone();
         let run = p.start(&req)?;
         timings.input += run.times().input;
-        let [_, last] = fr;
-        Ok((run, Arc::new(last.rgb), notes, timings))
+        let last = Arc::new(key.frames[1].clone());
+        Ok((run, last, notes, timings, key))
     }
 
     /// A run that has not started, begun: with Stage II the first progress
