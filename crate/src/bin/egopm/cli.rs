@@ -84,7 +84,7 @@ struct OodFitArgs {
     #[arg(long, default_value_t = 0.99)]
     quantile: f64,
     /// Principal directions a domain's statistics keep: the fewest that explain this fraction of its train frames' variance.
-    #[arg(long, default_value_t = 0.999, conflicts_with = "components")]
+    #[arg(long, default_value_t = 0.9995, conflicts_with = "components")]
     variance: f64,
     /// Principal directions a domain's statistics keep, by number (in place of --variance).
     #[arg(long)]
