@@ -113,6 +113,29 @@ pub fn dot(a: &[f32], b: &[f32]) -> f32 {
     acc.iter().sum::<f32>() + tail
 }
 
+/// The mean and the biased variance of `x` (two passes, each with eight
+/// independent sums, so they vectorize: a sum in one chain waits on every
+/// addition before it). 0 for both when `x` is empty.
+pub fn mean_var(x: &[f32]) -> (f32, f32) {
+    if x.is_empty() {
+        return (0.0, 0.0);
+    }
+    let n = x.len() as f32;
+    let lanes = |f: &dyn Fn(f32) -> f32| {
+        let mut acc = [0f32; 8];
+        let c = x.chunks_exact(8);
+        let tail: f32 = c.remainder().iter().map(|&v| f(v)).sum();
+        for v in c {
+            for k in 0..8 {
+                acc[k] += f(v[k]);
+            }
+        }
+        acc.iter().sum::<f32>() + tail
+    };
+    let mean = lanes(&|v| v) / n;
+    (mean, lanes(&|v| (v - mean) * (v - mean)) / n)
+}
+
 /// a·b + c on four lanes: fused (relaxed-simd's, which may round once) in a
 /// build that enables it, else a multiply then an add; the wasm tiles' one
 /// multiply-add.

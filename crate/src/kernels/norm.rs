@@ -1,7 +1,7 @@
 //! Normalizations over row-major buffers: LayerNorm of rows and GroupNorm
 //! of one image (with the SiLU that follows it in the UNet fused).
 
-use super::math::silu;
+use super::math::{mean_var, silu};
 
 /// LayerNorm of every row of `x` (rows of `gamma.len()`) into `out`
 /// (resized to `x`'s length): the biased variance, then the affine.
@@ -10,9 +10,7 @@ pub fn layer_norm(x: &[f32], gamma: &[f32], beta: &[f32], eps: f32, out: &mut Ve
     out.clear();
     out.resize(x.len(), 0.0);
     for (xr, or) in x.chunks_exact(c).zip(out.chunks_exact_mut(c)) {
-        let n = c as f32;
-        let mean = xr.iter().sum::<f32>() / n;
-        let var = xr.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
+        let (mean, var) = mean_var(xr);
         let inv = 1.0 / (var + eps).sqrt();
         for (((o, v), w), b) in or.iter_mut().zip(xr).zip(gamma).zip(beta) {
             *o = (v - mean) * inv * w + b;
@@ -30,9 +28,7 @@ pub fn group_norm(x: &[f32], c: usize, hw: usize, groups: usize, gamma: &[f32], 
             "group_norm: bad sizes");
     let per = c / groups * hw;
     for (g, (xg, og)) in x.chunks_exact(per).zip(out.chunks_exact_mut(per)).enumerate() {
-        let n = per as f32;
-        let mean = xg.iter().sum::<f32>() / n;
-        let var = xg.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
+        let (mean, var) = mean_var(xg);
         let inv = 1.0 / (var + eps).sqrt();
         for (ch, (xc, oc)) in xg.chunks_exact(hw).zip(og.chunks_exact_mut(hw)).enumerate() {
             let (ga, be) = (gamma[g * (c / groups) + ch], beta[g * (c / groups) + ch]);
