@@ -38,6 +38,8 @@ if [ $package = 1 ] && [ ! -x "$tsc" ]; then
 fi
 for p in pkg pkg-relaxed pkg-viewer; do
   [ -f "$p/egopm_bg.wasm" ] && [ -f "$p/egopm_bg.wasm.gz" ] || { echo "$p/egopm_bg.wasm(.gz) is missing: run without --no-build" >&2; exit 1; }
+  # the compressed copy is what browsers fetch: it must be this module (a wasm-pack build by hand leaves an old one)
+  gzip -dc "$p/egopm_bg.wasm.gz" | cmp -s - "$p/egopm_bg.wasm" || { echo "$p/egopm_bg.wasm.gz is not $p/egopm_bg.wasm compressed: run without --no-build" >&2; exit 1; }
 done
 mkdir -p "$out"
 out=$(cd "$out" && pwd)

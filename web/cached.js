@@ -15,6 +15,8 @@
 // or damaged, it fetches X.wasm itself.
 
 const CACHE = 'egopm-modules-v2';
+// the copies an earlier version kept (the uncompressed modules), dropped once
+self.caches?.delete('egopm-modules-v1').catch(() => {});
 
 /**
  * `url` through the cache; `inflate` (optional) turns a fresh response's
@@ -54,6 +56,22 @@ async function inflated(res) {
     if (v) headers[h] = v;
   }
   return new Response(bytes, { headers });
+}
+
+/**
+ * Instantiates a wasm-bindgen module (`init`, its glue's default export) from `url` (X.wasm, through
+ * `wasmFetch`); if that fails (a cached or compressed copy that does not match the glue: a host that
+ * answers 304 by an old Last-Modified, a stale X.wasm.gz), the cached copies are dropped and X.wasm
+ * itself is fetched once more.
+ * @param {(opts: {module_or_path: Promise<Response>}) => Promise<any>} init @param {URL} url
+ */
+export async function initModule(init, url) {
+  try {
+    return await init({ module_or_path: wasmFetch(url) });
+  } catch {
+    await self.caches?.delete(CACHE).catch(() => {});
+    return init({ module_or_path: cachedFetch(url) });
+  }
 }
 
 /** A wasm module (`url` names X.wasm) as a Response for WebAssembly.instantiateStreaming. @param {URL} url @returns {Promise<Response>} */

@@ -131,8 +131,10 @@ export class EgoPm extends HTMLElement {
     /** @type {{state: number, index: number, x: number, y: number, boxes: number[][]} | null} */
     this.drag = null;
     /** the hand's path being drawn on the input frame: where the pointer went down, there on the frame, the points so far
-     * @type {{x: number, y: number, start: number[], points: number[][]} | null} */
+     * @type {{id: number, x: number, y: number, start: number[], points: number[][]} | null} */
     this.path = null;
+    /** the request of the prediction `base` is (its input boxes: where a drawn motion starts) @type {any} */
+    this.baseRequest = null;
     /** the actions waiting to be re-imagined while one runs (a drag coalesces to the latest) @type {any} */
     this.wantActions = null;
     this.reimagining = false;
@@ -196,7 +198,7 @@ export class EgoPm extends HTMLElement {
     f.elements.namedItem('cancel')?.addEventListener('click', this.onCancel);
     f.elements.namedItem('again')?.addEventListener('click', this.onAgain);
     f.elements.namedItem('futures')?.addEventListener('click', this.onFutures);
-    for (const t of ['pointerdown', 'pointermove', 'pointerup', 'pointercancel']) this.ui.viewer().addEventListener(t, this.onPointer);
+    for (const t of ['pointerdown', 'pointermove', 'pointerup', 'pointercancel', 'lostpointercapture']) this.ui.viewer().addEventListener(t, this.onPointer);
     this.ui.edit.addEventListener('click', this.onEdit);
     this.ui.strip.addEventListener('click', this.onEdit);
     this.stripControl('scrub').addEventListener('input', this.onScrub);
@@ -209,7 +211,7 @@ export class EgoPm extends HTMLElement {
     f.elements.namedItem('cancel')?.removeEventListener('click', this.onCancel);
     f.elements.namedItem('again')?.removeEventListener('click', this.onAgain);
     f.elements.namedItem('futures')?.removeEventListener('click', this.onFutures);
-    for (const t of ['pointerdown', 'pointermove', 'pointerup', 'pointercancel']) this.ui.viewer().removeEventListener(t, this.onPointer);
+    for (const t of ['pointerdown', 'pointermove', 'pointerup', 'pointercancel', 'lostpointercapture']) this.ui.viewer().removeEventListener(t, this.onPointer);
     this.ui.edit.removeEventListener('click', this.onEdit);
     this.ui.strip.removeEventListener('click', this.onEdit);
     this.stripControl('scrub').removeEventListener('input', this.onScrub);
@@ -319,6 +321,7 @@ export class EgoPm extends HTMLElement {
         } else {
           if (run?.id === m.id) {
             this.base = m;
+            this.baseRequest = run.request;
             this.edits = [];
             this.editGen++;
           }
@@ -408,7 +411,9 @@ export class EgoPm extends HTMLElement {
         };
         this.play(false);
         this.ui.strip.hidden = true;
-        this.lastRequest = { ...input };
+        // the boxes copied: a caller (the demo page) may edit its arrays in place after the call
+        this.lastRequest = { ...input, boxes: input.boxes ? input.boxes.map((/** @type {number[][]} */ f) => f.map((b) => b.slice())) : input.boxes };
+        if (this.running?.id === id) this.running.request = this.lastRequest;
         this.viewer.start(frames[1], input.boxes ?? null);
         this.ui.narration.textContent = '';
         this.ui.timings.textContent = '';
@@ -582,7 +587,7 @@ export class EgoPm extends HTMLElement {
    * the path's displacement (k + 1)/K of the way along it. Other boxes stay
    * the model's.
    * @param {number[][]} points normalized [x, y], at least one
-   * @returns {number[][][]}
+   * @returns {(number[][] | null)[]}
    */
   pathActions(points) {
     /** @type {number[]} */
@@ -600,9 +605,12 @@ export class EgoPm extends HTMLElement {
       return [points[i - 1][0] + u * (points[i][0] - points[i - 1][0]), points[i - 1][1] + u * (points[i][1] - points[i - 1][1])];
     };
     const states = this.base.states;
-    const from = this.lastRequest?.boxes?.[1]?.[0] ?? states[0].boxes[0];
-    const [ox, oy] = [(from[0] + from[2]) / 2 - points[0][0], (from[1] + from[3]) / 2 - points[0][1]];
+    // where the hand was: the shown prediction's input box at t = 1, else its own t = 2 box, else (no box at
+    // all) where the stroke began
+    const from = this.baseRequest?.boxes?.[1]?.[0] ?? states[0].boxes[0];
+    const [ox, oy] = from ? [(from[0] + from[2]) / 2 - points[0][0], (from[1] + from[3]) / 2 - points[0][1]] : [0, 0];
     return states.map((/** @type {any} */ st, /** @type {number} */ k) => {
+      if (!st.boxes.length) return null; // no hand predicted in this state: the model's own (none)
       const [px, py] = at((k + 1) / states.length);
       const [cx, cy] = [px + ox, py + oy];
       return st.boxes.map((/** @type {number[]} */ b, /** @type {number} */ j) => {
@@ -625,7 +633,7 @@ export class EgoPm extends HTMLElement {
       if (!this.base?.frames || (this.running && this.running.kind !== 'reimagine')) return;
       const p = this.viewer.pick(e.clientX, e.clientY);
       if (p && p.panel === 0 && (p.state === null || p.state === undefined)) {
-        this.path = { x: e.clientX, y: e.clientY, start: [p.x, p.y], points: [[p.x, p.y]] };
+        this.path = { id: e.pointerId, x: e.clientX, y: e.clientY, start: [p.x, p.y], points: [[p.x, p.y]] };
         /** @type {Element} */ (e.target).setPointerCapture?.(e.pointerId);
         e.preventDefault();
         return;
@@ -638,6 +646,7 @@ export class EgoPm extends HTMLElement {
       return;
     }
     if (this.path) {
+      if (e.pointerId !== this.path.id) return; // another finger
       if (e.type !== 'pointermove') {
         this.path = null; // the edits stay; Reset drops them
         return;
@@ -649,7 +658,7 @@ export class EgoPm extends HTMLElement {
       if (Math.hypot(q[0] - last[0], q[1] - last[1]) < 0.005) return;
       points.push(q);
       this.edits = this.pathActions(points);
-      if (!this.reimagining) this.edits.slice(0, 2).forEach((b, k) => this.viewer.action(k, b));
+      if (!this.reimagining) this.edits.slice(0, 2).forEach((b, k) => b && this.viewer.action(k, b));
       this.editControl('reset').disabled = false;
       this.queueReimagine();
       return;

@@ -11,7 +11,7 @@
 // 'webgl2', '2d'; default 'auto' tries them in that order).
 // the viewer's own small module (no model): the worker loads the model's, pkg/
 import init, { GpuViewer, ViewerScene } from '../pkg-viewer/egopm.js';
-import { wasmFetch } from './cached.js';
+import { initModule } from './cached.js';
 
 /** @typedef {[number, number, number, number]} Box */
 /** @typedef {'webgpu' | 'webgl2' | '2d'} Backend */
@@ -62,7 +62,7 @@ export class Viewer {
 
   /** @param {() => string | null} choose @returns {Promise<Backend>} */
   async boot(choose) {
-    wasm ??= init({ module_or_path: wasmFetch(new URL('../pkg-viewer/egopm_bg.wasm', import.meta.url)) });
+    wasm ??= initModule(init, new URL('../pkg-viewer/egopm_bg.wasm', import.meta.url));
     await wasm;
     const renderer = choose() ?? 'auto';
     this.scene = new ViewerScene(this.size, this.hasFrames);

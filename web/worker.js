@@ -5,7 +5,7 @@
 // through. Messages: web/protocol.js.
 /// <reference lib="webworker" />
 import init, { Session, sha256Hex } from '../pkg/egopm.js';
-import { wasmFetch } from './cached.js';
+import { initModule } from './cached.js';
 
 const CACHE = 'egopm-models-v1';
 // The model's module in two builds of the same code (one JS glue): pkg-relaxed/ uses relaxed-simd's fused
@@ -14,7 +14,7 @@ const CACHE = 'egopm-models-v1';
 const RELAXED = WebAssembly.validate(new Uint8Array([0, 97, 115, 109, 1, 0, 0, 0, 1, 5, 1, 96, 0, 1, 123, 3, 2, 1, 0, 10,
   15, 1, 13, 0, 65, 1, 253, 15, 65, 2, 253, 15, 253, 128, 2, 11]));
 const WASM = RELAXED ? '../pkg-relaxed/egopm_bg.wasm' : '../pkg/egopm_bg.wasm';
-const ready = init({ module_or_path: wasmFetch(new URL(WASM, import.meta.url)) });
+const ready = initModule(init, new URL(WASM, import.meta.url));
 /** @type {Session | null} */
 let session = null;
 let pumping = false;

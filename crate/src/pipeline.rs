@@ -541,19 +541,20 @@ impl Run {
     /// The same run drawn from another seed's starting noise: another
     /// future of the same input (the page's Try again and futures), its
     /// encoding shared, not computed again. The run must not have started.
-    /// `first`: as for [`Run::with_actions`] (used only where Stage I is
-    /// greedy, so that its t = 2 does not depend on the seed).
+    /// `first`: as for [`Run::with_actions`]. Only for a greedy Stage I (a
+    /// sampling one takes its own seed from its request: start that again).
     pub fn reseeded(&self, seed: u64, first: Option<StepOutput>) -> Result<Run> {
         if self.frame != 0 || !self.outs.is_empty() || !matches!(self.phase, Phase::Stage1) {
             return Err(Error::Invalid("a run that has started cannot be given another seed".into()));
+        }
+        if !matches!(self.sampling, Sampling::Greedy) {
+            return Err(Error::Invalid("a run whose Stage I samples takes its seed from its request; start it again".into()));
         }
         let mut run = Run { times: RunTimes::default(), known_first: None, ..self.clone() };
         if let Some(d) = run.drawing.as_mut() {
             d.spec.noise = gaussian_noise(seed, d.spec.noise.dims4()?)?;
         }
-        if matches!(run.sampling, Sampling::Greedy) {
-            run.known_first = first;
-        }
+        run.known_first = first;
         Ok(run)
     }
 

@@ -278,7 +278,7 @@ test('counterfactual drag: the t=2 box dragged, the frames re-imagined while it 
   await ctx.close();
 });
 
-test('the hand\'s motion drawn on the input frame: from t=1\'s box, t=2\'s box moved halfway along the stroke, t=3\'s to its end, the frames re-imagined while it is drawn', async () => {
+test('the hand\'s motion drawn on the input frame: t=2\'s box moved by half the stroke, t=3\'s by all of it, the frames re-imagined while it is drawn', async () => {
   const { ctx, page, errors } = await open('/index.html');
   checkPrediction(await predictPush(page));
   // a point of the input panel off every box, and the panel's scale
@@ -306,12 +306,14 @@ test('the hand\'s motion drawn on the input frame: from t=1\'s box, t=2\'s box m
     const m = /** @type {any} */ (document.querySelector('ego-pm'));
     const c = (/** @type {number[]} */ b) => [(b[0] + b[2]) / 2, (b[1] + b[3]) / 2];
     return { shown: m.shown.states.map((/** @type {any} */ s) => c(s.boxes[0])), base: m.base.states.map((/** @type {any} */ s) => s.boxes[0]),
-             from: c(m.lastRequest.boxes?.[1]?.[0] ?? m.base.states[0].boxes[0]),
+             from: c(m.base.states[0].boxes[0]), inputBoxes: m.baseRequest?.boxes ?? null,
              moved: m.shown.states.map((/** @type {any} */ s) => s.boxes[0]), changed: m.shown.frames[1].some((/** @type {number} */ v, /** @type {number} */ i) => v !== m.base.frames[1][i]),
              id: m.shown.id, baseId: m.base.id };
   });
   assert.notEqual(r.id, r.baseId, 'the shown prediction is a re-imagined one');
-  // the boxes keep the model's sizes; their centres moved from t=1's by half the stroke and by all of it (inside the frame)
+  // no input boxes were given: the motion starts from the model's own t=2 box; the boxes keep the model's sizes,
+  // their centres moved by half the stroke and by all of it (inside the frame)
+  assert.equal(r.inputBoxes, null);
   const within = (c, half) => Math.min(Math.max(c, half), 1 - half);
   for (const [k, f] of [[0, 0.5], [1, 1]]) {
     const b = r.base[k];
@@ -583,6 +585,25 @@ test('first load fetches each wasm and model file once; a reload transfers no wa
   }));
   console.log(`# first prediction with cached weights: ${t.predicted.toFixed(0)} ms after the reload's navigation began ` +
     `(the model loaded at ${t.loaded.toFixed(0)} ms; input ${(t.timings.input / 2).toFixed(1)} ms a frame, whole prediction ${t.timings.total.toFixed(1)} ms)`);
+  await ctx.close();
+});
+
+test('a compressed module that does not match its glue (a stale .gz on the host) falls back to the plain module', async () => {
+  const ctx = await browser.newContext();
+  const wasm = [];
+  ctx.on('request', (r) => /\.wasm(\.gz)?$/.test(r.url()) && wasm.push(new URL(r.url()).pathname));
+  // the worker's compressed module replaced by the viewer's (a valid gzip of a valid module, the wrong one)
+  const wrong = await fs.readFile(path.join(ROOT, 'pkg-viewer/egopm_bg.wasm.gz'));
+  await ctx.route('**/pkg-relaxed/egopm_bg.wasm.gz', (r) => r.fulfill({ status: 200, body: wrong, headers: { 'content-type': 'application/octet-stream' } }));
+  const page = await ctx.newPage();
+  const errors = [];
+  page.on('pageerror', (e) => errors.push(String(e)));
+  await page.goto(server.origin + '/index.html');
+  await modelLoaded(page);
+  checkPrediction(await predictPush(page));
+  assert.ok(wasm.includes('/pkg-relaxed/egopm_bg.wasm.gz') && wasm.includes('/pkg-relaxed/egopm_bg.wasm'),
+    `the compressed module, then the plain one: ${JSON.stringify(wasm)}`);
+  assert.deepEqual(errors, []);
   await ctx.close();
 });
 

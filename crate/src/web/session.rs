@@ -27,7 +27,8 @@ impl Models {
     }
 
     /// From files the caller has checked against these SHA-256s (the
-    /// manifest's; [`Pipeline::from_verified`]): nothing is hashed again.
+    /// manifest's; [`Pipeline::from_verified`]): the weight files are not
+    /// hashed again (only the small tokenizer, against the weights' header).
     pub fn from_verified(stage1: (&[u8], &str), tokenizer: &[u8], stage2: Option<(&[u8], &str)>) -> Result<Self> {
         let pipeline = Pipeline::from_verified(stage1.0, tokenizer, stage2.map(|s| s.0), stage1.1)?;
         let info = |(b, sha): (&[u8], &str)| ModelInfo { bytes: b.len(), sha256: sha.to_string() };
