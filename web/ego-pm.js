@@ -317,7 +317,7 @@ export class EgoPm extends HTMLElement {
         this.ui.timings.textContent = `${timingText(m.timings_ms)} · drawn with ${this.viewer.backend ?? '…'}`;
         if (run?.kind === 'reimagine' && run.id === m.id) {
           this.reimagined++;
-          this.setStatus(`re-imagined under the moved box (${m.timings_ms.total.toFixed(0)} ms)`);
+          this.setStatus(`re-imagined under the edited action (${m.timings_ms.total.toFixed(0)} ms)`);
         } else {
           if (run?.id === m.id) {
             this.base = m;
