@@ -607,6 +607,42 @@ test('a compressed module that does not match its glue (a stale .gz on the host)
   await ctx.close();
 });
 
+test('without Web Crypto (a page served over plain http) the worker checks the weights with the module\'s SHA-256', async () => {
+  // an insecure context has crypto.getRandomValues (the module's random seeds) but no crypto.subtle
+  const NO_CRYPTO = 'Object.defineProperty(self.crypto, "subtle", { value: undefined, configurable: true });\n';
+  const context = async (damage) => {
+    const ctx = await browser.newContext();
+    await ctx.route('**/web/worker.js', async (r) => {
+      const res = await r.fetch();
+      await r.fulfill({ response: res, body: NO_CRYPTO + (await res.text()), headers: { ...res.headers(), 'cache-control': 'no-store' } });
+    });
+    if (damage) {
+      await ctx.route('**/student/stage1.safetensors', async (r) => {
+        const body = Buffer.from(await (await r.fetch()).body());
+        body[body.length - 1] ^= 1;
+        await r.fulfill({ status: 200, body, headers: { 'content-type': 'application/octet-stream' } });
+      });
+    }
+    return ctx;
+  };
+  let ctx = await context(false);
+  let page = await ctx.newPage();
+  await page.goto(server.origin + '/index.html');
+  await modelLoaded(page);
+  const workers = page.workers();
+  assert.equal(workers.length, 1);
+  assert.equal(await workers[0].evaluate(() => self.crypto.subtle === undefined && typeof self.crypto.getRandomValues), 'function',
+    'the worker has no Web Crypto digest');
+  checkPrediction(await predictPush(page));
+  await ctx.close();
+  // and a damaged file is still refused by its hash
+  ctx = await context(true);
+  page = await ctx.newPage();
+  await page.goto(server.origin + '/index.html');
+  await assert.rejects(modelLoaded(page), /does not match the manifest/);
+  await ctx.close();
+});
+
 test('a browser without relaxed SIMD gets the plain simd128 build and the same prediction', async () => {
   // This Chromium's V8 has relaxed SIMD on whatever its flags say (156: --no-experimental-wasm-relaxed-simd and
   // --no-wasm-relaxed-simd leave WebAssembly.validate accepting it), so such a browser is emulated: in the worker,
