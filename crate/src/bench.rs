@@ -119,14 +119,14 @@ pub fn run<C: Fn() -> f64 + Copy>(clock: C, stage1: &[u8], tokenizer: &[u8], sta
         rows.push([t.input, t.stage1 / 2.0, t.denoise / n, t.decode / n, t.total]);
     }
     // re-imagined: t = 2's box moved left and right by turns, t = 3's as Stage I predicts it
-    let last = (warmup + runs - 1) as u32;
+    let of = (warmup + runs - 1) as u32; // the last prediction
     let mut reimagined = Vec::new();
     for k in 0..(warmup + runs) as u32 {
         let dx = if k % 2 == 0 { -0.05 } else { 0.05 };
         let [x0, y0, x1, y1] = example.boxes[1][0];
         let moved = [(x0 + dx).clamp(0.0, 1.0), y0, (x1 + dx).clamp(0.0, 1.0), y1];
         let t = clock();
-        let mut out = s.handle(Request::Reimagine { id: last + 1 + k, of: last, actions: vec![Some(vec![moved])] });
+        let mut out = s.handle(Request::Reimagine { id: of + 1 + k, of, actions: vec![Some(vec![moved])] });
         out.extend(s.run_to_end());
         if let Some(Response::Error { message, .. }) = out.iter().find(|r| matches!(r, Response::Error { .. })) {
             return Err(Error::Invalid(format!("re-imagining failed: {message}")));

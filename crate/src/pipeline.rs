@@ -550,11 +550,10 @@ impl Run {
         if !matches!(self.sampling, Sampling::Greedy) {
             return Err(Error::Invalid("a run whose Stage I samples takes its seed from its request; start it again".into()));
         }
-        let mut run = Run { times: RunTimes::default(), known_first: None, ..self.clone() };
+        let mut run = Run { times: RunTimes::default(), known_first: first, ..self.clone() };
         if let Some(d) = run.drawing.as_mut() {
             d.spec.noise = gaussian_noise(seed, d.spec.noise.dims4()?)?;
         }
-        run.known_first = first;
         Ok(run)
     }
 

@@ -73,18 +73,17 @@ struct Last {
     first: Option<crate::model::stage1::StepOutput>,
     seed: u32,
     notes: Vec<String>,
-    /// The last input frame, RGB at the model's resolution (a rollout's first picture).
-    input: Arc<Vec<u8>>,
     /// What the run was started from, but for the seed: a prediction of
     /// the same starts from `base` with other noise, not encoded again.
     key: InputKey,
 }
 
 /// A prediction's input as the model reads it (the decoded frames at its
-/// resolution, the prompt, the boxes) and its settings, the seed aside.
+/// resolution, RGB, the last one a rollout's first picture; the prompt,
+/// the boxes) and its settings, the seed aside.
 #[derive(Clone, PartialEq)]
 struct InputKey {
-    frames: [Vec<u8>; 2],
+    frames: [Arc<Vec<u8>>; 2],
     prompt: String,
     boxes: Option<[Vec<[f32; 4]>; 2]>,
     opts: Options,
@@ -213,7 +212,7 @@ impl<C: Fn() -> f64> Session<C> {
                 let begun = self.start(&frames, &prompt, boxes, opts, seed, start).and_then(|(run, input, notes, timings, key)| {
                     // the same input again (another seed): Stage I's t = 2 kept (`run` shares the encoding)
                     let first = self.last.take().filter(|l| l.key == key).and_then(|l| l.first);
-                    self.last = Some(Last { id, base: run.clone(), first, seed, notes: notes.clone(), input: input.clone(), key });
+                    self.last = Some(Last { id, base: run.clone(), first, seed, notes: notes.clone(), key });
                     self.begin(id, false, run, input, seed, notes, timings, start)
                 });
                 self.settle(id, begun)
@@ -225,7 +224,7 @@ impl<C: Fn() -> f64> Session<C> {
                 let start = (self.clock)();
                 let begun = match &self.last {
                     Some(l) if l.id == of => l.base.with_actions(&actions, l.first.clone()).and_then(|run| {
-                        self.begin(id, true, run, l.input.clone(), l.seed, l.notes.clone(), Timings::default(), start)
+                        self.begin(id, true, run, l.key.frames[1].clone(), l.seed, l.notes.clone(), Timings::default(), start)
                     }),
                     Some(l) => Err(Error::Invalid(format!("prediction {of} is not the last one ({}); predict again or reimagine that one", l.id))),
                     None => Err(Error::Invalid(format!("no prediction {of} to reimagine: predict first"))),
@@ -296,19 +295,18 @@ impl<C: Fn() -> f64> Session<C> {
             return Err(Error::Invalid(format!("steps must be between 1 and 1000, got {n}")));
         }
         let [f0, f1] = fr;
-        let key = InputKey { frames: [f0.rgb, f1.rgb], prompt: prompt.to_string(), boxes, opts };
+        let key = InputKey { frames: [Arc::new(f0.rgb), Arc::new(f1.rgb)], prompt: prompt.to_string(), boxes, opts };
         if let Some(l) = self.last.as_ref().filter(|l| l.key == key) {
             let run = l.base.reseeded(seed as u64, l.first.clone())?;
             timings.input = (self.clock)() - start;
-            return Ok((run, l.input.clone(), notes, timings, key));
+            return Ok((run, key.frames[1].clone(), notes, timings, key));
         }
-        let mut req = crate::pipeline::Request::new([&key.frames[0], &key.frames[1]], key.boxes.clone(), prompt, seed as u64);
+        let mut req = crate::pipeline::Request::new([key.frames[0].as_slice(), key.frames[1].as_slice()], key.boxes.clone(), prompt, seed as u64);
         (req.steps, req.guidance, req.states) = (key.opts.steps, key.opts.guidance, key.opts.states);
         req.actions = key.opts.actions.clone();
         let run = p.start(&req)?;
         timings.input += run.times().input;
-        let last = Arc::new(key.frames[1].clone());
-        Ok((run, last, notes, timings, key))
+        Ok((run, key.frames[1].clone(), notes, timings, key))
     }
 
     /// A run that has not started, begun: with Stage II the first progress
