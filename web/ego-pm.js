@@ -150,7 +150,8 @@ export class EgoPm extends HTMLElement {
     /** @type {import('./protocol.js').LoadResponse | null} */
     this.loaded = null;
     this.nextId = 1;
-    /** @type {{id: number, resolve: (p: any) => void, reject: (e: any) => void, request: any, kind: string, gen: number} | null} */
+    /** the run in flight; a predict's `posted` once its request went to the worker, `cancel` if cancel() came before
+     * @type {{id: number, resolve: (p: any) => void, reject: (e: any) => void, request: any, kind: string, gen: number, posted?: boolean, cancel?: boolean} | null} */
     this.running = null;
     /** @type {any} */
     this.lastRequest = null;
@@ -396,7 +397,7 @@ export class EgoPm extends HTMLElement {
         throw new EgoPmError('input', 'the prompt is empty; say what the hand should do');
       }
       const id = this.nextId++;
-      const p = new Promise((resolve, reject) => { this.running = { id, resolve, reject, request: null, kind: 'predict', gen: 0 }; });
+      const p = new Promise((resolve, reject) => { this.running = { id, resolve, reject, request: null, kind: 'predict', gen: 0, posted: false, cancel: false }; });
       this.setBusy(true);
       this.showError('', '');
       try {
@@ -404,6 +405,16 @@ export class EgoPm extends HTMLElement {
           frameInput(input.frames[0], 'previous frame'), frameInput(input.frames[1], 'last frame'),
         ]));
         await this.ready;
+        const run = this.running;
+        if (run?.id !== id) return await p; // settled meanwhile (the widget removed, the model reloaded)
+        if (run.cancel) {
+          // cancelled while its frames were read: nothing was sent to the worker, so the widget answers it
+          const m = { type: 'cancelled', id };
+          this.setStatus('cancelled');
+          this.emit('cancelled', m);
+          this.finish(() => run.reject(new EgoPmError('cancelled', 'cancelled')));
+          return await p;
+        }
         const request = {
           type: 'predict', id, frames, prompt: input.prompt, boxes: input.boxes ?? null,
           steps: input.steps ?? this.steps, seed: (input.seed ?? this.seed) >>> 0, guidance: input.guidance ?? null,
@@ -418,6 +429,7 @@ export class EgoPm extends HTMLElement {
         this.ui.narration.textContent = '';
         this.ui.timings.textContent = '';
         this.setStatus('predicting…');
+        run.posted = true;
         this.worker?.postMessage(request, [...frames.map((f) => (f.kind === 'encoded' ? f.bytes.buffer : f.data.buffer))]);
       } catch (err) {
         const e = err instanceof EgoPmError ? err : new EgoPmError('input', String(/** @type {any} */ (err)?.message ?? err));
@@ -443,9 +455,12 @@ export class EgoPm extends HTMLElement {
     }
   }
 
-  /** Stops the running prediction between two steps. */
+  /** Stops the running prediction between two steps (or before it starts, while its frames are read). */
   cancel() {
-    if (this.running) this.worker?.postMessage({ type: 'cancel', id: this.running.id });
+    const run = this.running;
+    if (!run) return;
+    if (run.kind === 'predict' && !run.posted) run.cancel = true;
+    else this.worker?.postMessage({ type: 'cancel', id: run.id });
   }
 
   /** Starts the model worker afresh and loads the model again (after a failed load). */

@@ -171,20 +171,42 @@ test('demo page: upload two frames, prompt, Run: boxes, narration, every step; b
   checkPrediction(await done);
   await page.screenshot({ path: path.join(ART, 'demo-example.png'), fullPage: true });
 
-  // Cancel between two steps: the run stops with `cancelled`, Run while running is refused, the next run works
-  const cancelled = page.evaluate(() => new Promise((res, rej) => {
+  // Cancel at once: Run, then in the same task a second predict (refused as busy) and cancel(), while the run's
+  // frames are still being read: the widget answers `cancelled` itself and nothing reaches the worker
+  const early = await page.evaluate(() => new Promise((res, rej) => {
     const m = /** @type {any} */ (document.querySelector('ego-pm'));
-    m.addEventListener('step', () => m.cancel(), { once: true });
-    m.addEventListener('cancelled', (e) => res(e.detail), { once: true });
-    m.addEventListener('prediction', () => rej(new Error('the run was not cancelled')), { once: true });
-  }));
-  // Run, then at once (in the same task, before any step can be cancelled) a second predict: refused as busy
-  const busy = await page.evaluate(() => {
+    const no = () => rej(new Error('the run was not cancelled'));
+    m.addEventListener('prediction', no, { once: true });
+    m.addEventListener('cancelled', (/** @type {any} */ e) => { m.removeEventListener('prediction', no); res(e.detail); }, { once: true });
     /** @type {any} */ (document.querySelector('#run')).click();
-    return /** @type {any} */ (document.querySelector('ego-pm')).predict({ frames: [new Blob(), new Blob()], prompt: 'x' }).then(() => null, (e) => e.kind);
+    const busy = m.predict({ frames: [new Blob(), new Blob()], prompt: 'x' });
+    m.cancel();
+    busy.then(() => rej(new Error('a second run was accepted')), (/** @type {any} */ e) => e.kind === 'busy' || rej(new Error(`the second run: ${e.kind}`)));
+  }));
+  assert.equal(early.type, 'cancelled');
+  assert.match(await page.locator('ego-pm .status').textContent(), /cancelled/);
+
+  // Cancel between two steps: a 12-state rollout cancelled at its first step (hundreds of ms of work left, so
+  // the cancel is in before it ends) stops with `cancelled`, before its last step
+  const mid = await page.evaluate(async () => {
+    const m = /** @type {any} */ (document.querySelector('ego-pm'));
+    const blob = async (/** @type {string} */ n) => (await fetch(`assets/examples/${n}`)).blob();
+    const frames = [await blob('door-open-t0.png'), await blob('door-open-t1.png')];
+    const steps = [];
+    const onStep = (/** @type {any} */ e) => { if (steps.push(e.detail.frame) === 1) m.cancel(); };
+    m.addEventListener('step', onStep);
+    try {
+      await m.predict({ frames, prompt: 'open the door', states: 12 });
+      return { kind: 'prediction', steps };
+    } catch (/** @type {any} */ e) {
+      return { kind: e.kind, steps };
+    } finally {
+      m.removeEventListener('step', onStep);
+    }
   });
-  assert.equal(busy, 'busy');
-  assert.equal((await cancelled).type, 'cancelled');
+  console.log(`# cancel: at once, answered by the widget; at the first step of a 12-state rollout, after the steps of states ${JSON.stringify(mid.steps)}`);
+  assert.equal(mid.kind, 'cancelled', JSON.stringify(mid));
+  assert.ok(mid.steps.length >= 1 && Math.max(...mid.steps) < 11, `it stopped before the last state's step: steps of the states ${mid.steps}`);
   done = collect(page);
   await page.click('#run');
   checkPrediction(await done);
