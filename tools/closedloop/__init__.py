@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 
 _TOOLS = Path(__file__).resolve().parents[1]
-for p in (_TOOLS, _TOOLS / "metaworld"):  # episodes (shared), mwgen (the dataset's env, camera, boxes)
+for p in (_TOOLS, _TOOLS / "metaworld", _TOOLS / "egohand"):  # episodes (shared), mwgen, handgen (the datasets' scenes)
     if str(p) not in sys.path:
         sys.path.append(str(p))
 

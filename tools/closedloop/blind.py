@@ -86,6 +86,7 @@ def load(path: Path) -> Net:
     d = torch.load(path, weights_only=True)
     net = Net(d["n_tasks"], d["mean"], d["scale"])
     net.load_state_dict(d["weights"])
+    net.tasks = d.get("tasks")
     return net.eval()
 
 

@@ -9,7 +9,7 @@ the controller of `control.py` drives toward.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -22,10 +22,11 @@ class State:
     """What the policy may see of one state (the dataset's labels of a frame)."""
 
     rgb128: np.ndarray  # (128, 128, 3) uint8, the dataset's rendering
-    box: np.ndarray | None  # gripper box, normalized xyxy (None: out of view)
-    ee: np.ndarray  # (3,) env.tcp_center
-    grip: float  # obs[3]
+    box: np.ndarray | None  # gripper box (the right hand's in ego-hand), normalized xyxy (None: out of view)
+    ee: np.ndarray  # (3,) env.tcp_center (ego-hand: the right wrist)
+    grip: float  # obs[3] (ego-hand: the right hand's grasp state, 0 open .. 1 closed)
     step: int  # environment step
+    others: list = field(default_factory=list)  # the boxes of the dataset's other slots (ego-hand: the left hand)
 
 
 @dataclass
@@ -56,7 +57,7 @@ class EgoPM(Policy):
 
     def predict(self, prev: State | None, cur: State) -> Prediction:
         p = prev or cur
-        boxes = [[] if s.box is None else [s.box.tolist()] for s in (p, cur)]
+        boxes = [[] if s.box is None else [b.tolist() for b in (s.box, *s.others) if b is not None] for s in (p, cur)]
         states = [[*map(float, s.ee), float(s.grip)] for s in (p, cur)]
         out = self.model.predict([self.frame(p), self.frame(cur)], self.prompt, boxes=boxes, robot_state=states,
                                  first_masked=prev is None, draw=False)
@@ -86,6 +87,11 @@ class Blind(Policy):
         from .blind import load
 
         self.net = load(path)
+
+    def reset(self, task: str, task_index: int, prompt: str) -> None:
+        # the task's index in the blind model's own task list (the dataset it was trained on)
+        tasks = getattr(self.net, "tasks", None)
+        super().reset(task, tasks.index(task) if tasks else task_index, prompt)
 
     def predict(self, prev: State | None, cur: State) -> Prediction:
         target, box = self.net.predict_state(prev, cur, self.task_index)

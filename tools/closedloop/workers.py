@@ -13,7 +13,7 @@ ROOT = Path(__file__).resolve().parents[2]
 _worker: dict = {}
 
 
-def init(policy: str, blind: str | None, kp: float, grip_close: float, replan: str) -> None:
+def init(policy: str, blind: str | None, kp: float, grip_close: float, replan: str, domain: str = "meta-world") -> None:
     os.environ.setdefault("LP_NUM_THREADS", "1")
     warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high")
     import torch
@@ -22,19 +22,34 @@ def init(policy: str, blind: str | None, kp: float, grip_close: float, replan: s
     from tools.closedloop.control import Gains
     from tools.closedloop.policies import make
 
-    _worker["policy"] = None if policy == "expert" else make(policy, ROOT, Path(blind) if blind else None)
+    if policy == "expert-tracked":
+        from tools.closedloop.egohand import TrackScript
+
+        _worker["policy"] = TrackScript()
+    else:
+        _worker["policy"] = None if policy == "expert" else make(policy, ROOT, Path(blind) if blind else None)
     _worker["gains"] = Gains(kp, grip_close)
     _worker["replan"] = replan
+    _worker["domain"] = domain
     _worker["runners"] = {}
 
 
 def episode(job):
     task, seed, trace = job
+    runners = _worker["runners"]
+    if _worker["domain"] == "ego-hand":
+        from tools.closedloop.egohand import HandEpisode
+
+        if task not in runners:
+            runners[task] = HandEpisode(task)
+        t = time.time()
+        out = runners[task].run(seed, _worker["policy"], _worker["gains"], _worker["replan"], trace=trace)
+        out["seconds"] = time.time() - t
+        return out
     from mwgen.episode import TaskRunner
     from mwgen.tasks import TASK_BY_NAME
     from tools.closedloop.episode import run
 
-    runners = _worker["runners"]
     if task not in runners:
         runners[task] = TaskRunner(TASK_BY_NAME[task])
     t = time.time()

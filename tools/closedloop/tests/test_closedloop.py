@@ -74,3 +74,74 @@ def test_two_episode_smoke(tmp_path):
     assert (tmp_path / "student-state-val.png").stat().st_size > 10_000
     assert cli.main(args) == 0  # resumed: nothing run twice
     assert len((tmp_path / "student-state-val.jsonl").read_text().splitlines()) == 2
+
+
+# --- the ego-hand tasks (tools/closedloop/egohand.py) ---------------------------------------------
+
+
+class _Stay:
+    """A policy that keeps the wrist where it is and remembers what it saw."""
+
+    name = "stay"
+
+    def reset(self, task, task_index, prompt):
+        self.prompt, self.seen = prompt, []
+
+    def predict(self, prev, cur):
+        from tools.closedloop.policies import Prediction
+
+        self.seen.append(cur)
+        return Prediction(np.r_[cur.ee, cur.grip], cur.box)
+
+
+def test_the_hand_loop_sees_what_the_dataset_stored():
+    """The first state of an ego-hand closed-loop episode is the dataset's first frame of the same
+    seed (assets/episodes-egohand: the first test episode of drawer-place, two hands), its boxes,
+    wrist and grasp state, and its prompt the episode's instruction."""
+    from tools.closedloop.egohand import HandEpisode
+
+    from safetensors import safe_open
+
+    path = ROOT / "assets/episodes-egohand/test/drawer-place-000.safetensors"
+    sh = load_file(path)
+    with safe_open(str(path), "np") as f:
+        ep = json.loads(f.metadata()["egopm"])["episodes"][0]
+    assert ep["seed"] == 200000
+    stay = _Stay()
+    r = HandEpisode("drawer-place").run(200000, stay, Gains())
+    s = stay.seen[0]
+    assert np.array_equal(downsample(s.rgb128), sh["rgb_64"][0])
+    np.testing.assert_allclose(s.box, sh["boxes"][0, 0], atol=1e-6)
+    assert len(s.others) == 1
+    np.testing.assert_allclose(s.others[0], sh["boxes"][0, 1], atol=1e-6)  # the left hand
+    np.testing.assert_allclose(s.ee, sh["ee_xyz"][0], atol=1e-6)
+    assert abs(s.grip - sh["gripper"][0]) < 1e-6
+    assert r["prompt"] == ep["instruction"]
+    assert not r["success"] and r["grasps_taken"] == 0  # a wrist that stays grasps nothing
+
+
+def test_the_hand_expert_and_the_tracked_expert_succeed():
+    """The script succeeds by itself and through the controller and the grasp rule (its grasp taken
+    where the hand reached the object); constant velocity from rest never moves the wrist."""
+    from tools.closedloop.egohand import HandEpisode, TrackScript
+    from tools.closedloop.policies import ConstantVelocity
+
+    h = HandEpisode("pick-place")
+    expert = h.run(100000, None, Gains())
+    assert expert["success"] and expert["predictions"] == 0
+    tracked = h.run(100000, TrackScript(), Gains())
+    assert tracked["success"] and tracked["grasps_taken"] == 1 and not tracked["grasp_pending"]
+    still = h.run(100000, ConstantVelocity(), Gains())
+    assert not still["success"] and still["grasps_taken"] == 0  # the script grasped and let go of air
+
+
+def test_hand_smoke(tmp_path):
+    """The command on the ego-hand domain: the shipped student on one val episode, its table and strip."""
+    args = ["--domain", "ego-hand", "--policy", "student", "--split", "val", "--episodes", "1", "--tasks", "reach-touch",
+            "--workers", "1", "--strips", "--out", str(tmp_path)]
+    assert cli.main(args) == 0
+    rows = [json.loads(x) for x in (tmp_path / "ego-hand-student-state-val.jsonl").read_text().splitlines()]
+    assert [r["task"] for r in rows] == ["reach-touch"]
+    assert rows[0]["predictions"] == (rows[0]["steps"] + 7) // 8
+    assert "| reach-touch | 1 |" in (tmp_path / "ego-hand-student-state-val.md").read_text()
+    assert (tmp_path / "ego-hand-student-state-val.png").stat().st_size > 10_000
