@@ -35,16 +35,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from handgen.episode import ACTION_SCALE, EpisodeConfig, EpisodeRunner, grasp_state
+from handgen.episode import ACTION_SCALE, EpisodeConfig, EpisodeRunner, Script, grasp_state
 from handgen.hand import pose_vector
 from handgen.motion import PlanError
 from handgen.render import Camera, FrameRenderer, HandGeometry, hand_box
 from handgen.sim import HandState
 from handgen.tasks import TASK_BY_NAME, TASKS
 
-from . import STRIDE
 from .control import Gains
-from .episode import Trace
+from .episode import Replanner
 from .policies import Policy, Prediction, State
 
 TASK_NAMES = [t.name for t in TASKS]
@@ -159,57 +158,28 @@ class HandEpisode:
         cam = Camera.of(sim.model)
         geoms = {s: HandGeometry(sim.model, sim.geoms_of_body(f"{s}_hand")) for s in scene.hands}
         open_q, closed_q = pose_vector("wrap", 0.0), pose_vector("wrap", 1.0)
-        tr = Trace()
-        history: dict[int, State] = {}
-        pred, pending_box, n_pred, success_step, error = None, None, 0, -1, None
-        script = spec.script(ctx)
-        seg, k, last_phase, step = None, 0, spec.phases[0], 0
-        intent = sim.hand["right"].copy()
+        # the tracker predicts from the script, not from what it sees: no replanning points of its own
+        tracker = policy if isinstance(policy, TrackScript) else None
+        rp = Replanner(None if tracker else policy, replan, trace)
+        script = Script(spec, ctx, sim)
+        intent = sim.hand["right"].copy()  # the script's pose of the right hand (it holds it between its motions)
+        success_step, error, step = -1, None, 0
         try:
             for step in range(MAX_STEPS):
-                while seg is None or k >= seg.steps:
-                    try:
-                        seg = next(script)
-                    except StopIteration:
-                        seg = ctx.hold(last_phase, 1e6)
-                    k = 0
-                    if seg.on_start is not None:
-                        seg.on_start()
-                    if seg.attention is not None:
-                        sim.attention = seg.attention
-                last_phase = seg.phase
-                targets = {s: p((k + 1) / seg.steps) for s, p in seg.paths.items()}
-                if "right" in targets:
-                    intent = targets["right"]  # the script's pose of the right hand (it holds it between its motions)
-                at_state = step % STRIDE == 0
-                tracker = isinstance(policy, TrackScript)
-                if tracker:  # the script's wrist this step and its fingers' grasp state, seen through no camera
-                    policy.target = np.r_[intent.pos, grasp_state(intent.q, open_q, closed_q)]
-                    pred = policy.predict(None, None)
-                need = policy is not None and not tracker and (at_state or replan == "step")
-                if need or (trace and at_state):
-                    cur = self.observe(sim, frames, cam, geoms, step, open_q, closed_q)
-                    history[step] = cur
-                    history.pop(step - (2 * STRIDE if replan == "state" else STRIDE + 1), None)
-                    if trace and at_state:
-                        tr.steps.append(step)
-                        tr.frames.append(cur.rgb128)
-                        tr.boxes.append(cur.box)
-                        tr.predicted.append(pending_box)
-                    if need:
-                        pred = policy.predict(history.get(step - STRIDE), cur)
-                        n_pred += 1
-                    if trace and at_state:
-                        tr.narrations.append(pred.narration if pred is not None else "")
-                        pending_box = None if pred is None else pred.box
+                targets = script.targets()
+                intent = targets.get("right", intent)
+                if rp.wants(step):
+                    rp.see(step, self.observe(sim, frames, cam, geoms, step, open_q, closed_q))
+                if tracker is not None:  # where the script puts the wrist this step, how closed its fingers are
+                    tracker.target = np.r_[intent.pos, grasp_state(intent.q, open_q, closed_q)]
+                    rp.pred = tracker.predict(None, None)
                 if policy is not None:
                     now = sim.hand["right"]
-                    pose = intent  # the script's orientation and fingers
-                    move = gains.action(pred.target, now.pos)[:3].astype(np.float64) * ACTION_SCALE
-                    targets["right"] = HandState(now.pos + move, pose.R, pose.q)
+                    move = gains.action(rp.pred.target, now.pos)[:3].astype(np.float64) * ACTION_SCALE
+                    targets["right"] = HandState(now.pos + move, intent.R, intent.q)  # the script's orientation, fingers
                     grasps.update()
                 sim.step(targets)
-                k += 1
+                script.advance()
                 if spec.success(ctx):
                     success_step = step + 1
                     break
@@ -218,11 +188,11 @@ class HandEpisode:
         finally:
             frames.close()
         out = {"task": spec.name, "seed": seed, "prompt": prompt, "success": success_step >= 0, "steps": step + 1,
-               "success_step": success_step, "predictions": n_pred, "attempt": attempt, "phase": last_phase}
+               "success_step": success_step, "predictions": rp.n_pred, "attempt": attempt, "phase": script.phase}
         if grasps is not None:
             out.update(grasps_taken=grasps.taken, grasp_pending=grasps.pending is not None)
         if error:
             out["error"] = error
         if trace:
-            out["trace"] = tr
+            out["trace"] = rp.tr
         return out

@@ -29,6 +29,41 @@ class Trace:
     narrations: list = field(default_factory=list)
 
 
+class Replanner:
+    """An episode's replanning points: at each state (every STRIDE steps; with replan "step", every
+    step) the policy predicts from the state STRIDE steps before and this one; with `trace`, the
+    states are kept for the strips with the box predicted for each at the state before."""
+
+    def __init__(self, policy: Policy | None, replan: str, trace: bool):
+        self.policy, self.replan, self.trace = policy, replan, trace
+        self.tr = Trace()
+        self.history: dict[int, State] = {}
+        self.pred, self.pending_box, self.n_pred = None, None, 0
+
+    def wants(self, step: int) -> bool:
+        """Whether `step` needs an observation (a prediction, or a state of the trace)."""
+        at_state = step % STRIDE == 0
+        return (self.policy is not None and (at_state or self.replan == "step")) or (self.trace and at_state)
+
+    def see(self, step: int, cur: State) -> None:
+        """The observation of a step `wants`: kept, predicted from, traced."""
+        at_state = step % STRIDE == 0
+        self.history[step] = cur
+        self.history.pop(step - (2 * STRIDE if self.replan == "state" else STRIDE + 1), None)  # keep what `prev` needs
+        tr = self.tr
+        if self.trace and at_state:
+            tr.steps.append(step)
+            tr.frames.append(cur.rgb128)
+            tr.boxes.append(cur.box)
+            tr.predicted.append(self.pending_box)
+        if self.policy is not None and (at_state or self.replan == "step"):
+            self.pred = self.policy.predict(self.history.get(step - STRIDE), cur)
+            self.n_pred += 1
+        if self.trace and at_state:
+            tr.narrations.append(self.pred.narration if self.pred is not None else "")
+            self.pending_box = None if self.pred is None else self.pred.box
+
+
 def prompt_of(task: str, seed: int) -> str:
     spec = TASK_BY_NAME[task]
     return spec.instructions[seed % len(spec.instructions)]  # as the dataset's episodes pick it
@@ -53,29 +88,13 @@ def run(runner: TaskRunner, seed: int, policy: Policy | None, gains: Gains, repl
     prompt = prompt_of(task, seed)
     if policy is not None:
         policy.reset(task, TASK_NAMES.index(task), prompt)
-    tr = Trace()
-    history: dict[int, State] = {}
-    pred, pending_box, n_pred = None, None, 0
+    rp = Replanner(policy, replan, trace)
     success_step = -1
     step = 0
     for step in range(MAX_STEPS):
-        at_state = step % STRIDE == 0
-        need = policy is not None and (at_state or replan == "step")
-        if need or (trace and at_state):
-            cur = observe(runner, obs, step)
-            history[step] = cur
-            history.pop(step - (2 * STRIDE if replan == "state" else STRIDE + 1), None)  # keep what `prev` needs
-            if trace and at_state:
-                tr.steps.append(step)
-                tr.frames.append(cur.rgb128)
-                tr.boxes.append(cur.box)
-                tr.predicted.append(pending_box)
-            if need:
-                pred = policy.predict(history.get(step - STRIDE), cur)
-                n_pred += 1
-            if trace and at_state:
-                tr.narrations.append(pred.narration if pred is not None else "")
-                pending_box = None if pred is None else pred.box
+        if rp.wants(step):
+            rp.see(step, observe(runner, obs, step))
+        pred = rp.pred
         if policy is None:
             action = np.clip(runner.policy.get_action(obs.copy()), -1.0, 1.0).astype(np.float32)
         else:
@@ -85,7 +104,7 @@ def run(runner: TaskRunner, seed: int, policy: Policy | None, gains: Gains, repl
             success_step = step + 1
             break
     out = {"task": task, "seed": seed, "prompt": prompt, "success": success_step >= 0, "steps": step + 1,
-           "success_step": success_step, "predictions": n_pred}
+           "success_step": success_step, "predictions": rp.n_pred}
     if trace:
-        out["trace"] = tr
+        out["trace"] = rp.tr
     return out

@@ -5,7 +5,8 @@
 RUN names a run's JSONL in DIR without the extension (default: every
 `*-test.jsonl` there, the expert first). Prints a markdown table: success
 per task and policy, the mean over tasks, and the tasks each beats the
-blind model on.
+blind model on. Runs of the ego-hand domain (`ego-hand-…`) are tabled over
+its tasks, the others over MT10's; give one domain's runs at a time.
 """
 
 from __future__ import annotations
@@ -14,11 +15,19 @@ import json
 import sys
 from pathlib import Path
 
-from mwgen.tasks import TASKS  # noqa: F401  (the package puts mwgen on the path)
+import tools.closedloop  # noqa: F401  (puts mwgen and handgen on the path)
 
-import tools.closedloop  # noqa: F401
+ORDER = ["expert", "expert-tracked", "student", "teacher", "blind", "constant-velocity"]
+EGO = "ego-hand-"
 
-ORDER = ["expert", "student", "teacher", "blind", "constant-velocity"]
+
+def policy_of(name: str) -> str:
+    return name.removeprefix(EGO)
+
+
+def rank(name: str) -> tuple:
+    p = policy_of(name)
+    return (max((i for i, o in enumerate(ORDER) if p.startswith(o + "-")), default=99), name)
 
 
 def load(path: Path) -> list[dict]:
@@ -31,12 +40,19 @@ def main(argv=None) -> int:
         print(__doc__)
         return 2
     d = Path(argv[0])
-    names = argv[1:] or sorted((p.stem for p in d.glob("*-test.jsonl")),
-                               key=lambda n: (next((i for i, o in enumerate(ORDER) if n.startswith(o + "-")), 99), n))
+    names = argv[1:] or sorted((p.stem for p in d.glob("*-test.jsonl")), key=rank)
+    ego = {n.startswith(EGO) for n in names}
+    if len(ego) > 1:
+        print("give the runs of one domain at a time (ego-hand-… or the Meta-World ones)", file=sys.stderr)
+        return 2
+    if True in ego:
+        from handgen.tasks import TASKS
+    else:
+        from mwgen.tasks import TASKS
     runs = {n: load(d / f"{n}.jsonl") for n in names}
     tasks = [t.name for t in TASKS]
     rate = {n: {t: [r["success"] for r in rs if r["task"] == t] for t in tasks} for n, rs in runs.items()}
-    blind = next((n for n in names if n.startswith("blind-")), None)
+    blind = next((n for n in names if policy_of(n).startswith("blind-")), None)
     print("| task | " + " | ".join(names) + " |")
     print("|---|" + "---|" * len(names))
     for t in tasks:

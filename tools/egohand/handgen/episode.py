@@ -123,6 +123,33 @@ def build_scene(spec: TaskSpec, seed: int, attempt: int):
     return scene, lay["roles"], lay["words"], rng
 
 
+class Script:
+    """A task's script stepped one environment step at a time: `targets()` gives the hands' poses at
+    the end of this step, starting the next segment where one ends (the script may plan on the
+    current state there; once it is done, a hold of its last phase); `advance()` after the step."""
+
+    def __init__(self, spec: TaskSpec, ctx: Ctx, sim: Sim):
+        self.gen, self.ctx, self.sim = spec.script(ctx), ctx, sim
+        self.seg, self.k, self.phase = None, 0, spec.phases[0]
+
+    def targets(self) -> dict:
+        while self.seg is None or self.k >= self.seg.steps:
+            try:
+                self.seg = next(self.gen)
+            except StopIteration:
+                self.seg = self.ctx.hold(self.phase, 1e6)
+            self.k = 0
+            if self.seg.on_start is not None:
+                self.seg.on_start()
+            if self.seg.attention is not None:
+                self.sim.attention = self.seg.attention
+        self.phase = self.seg.phase
+        return {s: p((self.k + 1) / self.seg.steps) for s, p in self.seg.paths.items()}
+
+    def advance(self) -> None:
+        self.k += 1
+
+
 class EpisodeRunner:
     """Runs seeded episodes of one task (each in its own freshly built model).
 
@@ -173,29 +200,14 @@ class EpisodeRunner:
         spec = self.spec
         cam = Camera.of(sim.model)
         hand_geoms = {s: HandGeometry(sim.model, sim.geoms_of_body(f"{s}_hand")) for s in scene.hands}
-        script = spec.script(ctx)
-        seg, k = None, 0
-        last_phase = spec.phases[0]
+        script = Script(spec, ctx, sim)
         rows = {n: [] for n in ("rgb", "box", "cnt", "ee", "grip", "act", "phase", "step")}
         first_success, done_frames, step = -1, 0, 0
         closed_q = {s: pose_vector("wrap", 1.0) for s in scene.hands}
         open_q = {s: pose_vector("wrap", 0.0) for s in scene.hands}
         while True:
-            # the segment for this step (the script may plan on the current state here)
-            while seg is None or k >= seg.steps:
-                try:
-                    seg = next(script)
-                except StopIteration:
-                    seg = ctx.hold(last_phase, 1e6)
-                k = 0
-                if seg.on_start is not None:
-                    seg.on_start()
-                if seg.attention is not None:
-                    sim.attention = seg.attention
-            a = (k + 1) / seg.steps
-            targets = {s: p(a) for s, p in seg.paths.items()}
-            phase = "done" if first_success >= 0 else seg.phase
-            last_phase = seg.phase
+            targets = script.targets()
+            phase = "done" if first_success >= 0 else script.phase
             if step % cfg.frame_skip == 0:
                 boxes = np.zeros((MAX_BOXES, 4), np.float32)
                 for i, s in enumerate(("right", "left")):
@@ -224,7 +236,7 @@ class EpisodeRunner:
             if step >= cfg.max_env_steps:
                 break
             sim.step(targets)
-            k += 1
+            script.advance()
             step += 1
             if first_success < 0 and spec.success(ctx):
                 first_success = step
