@@ -19,4 +19,4 @@ from episodes.shards import FORMAT_VERSION  # noqa: E402  (the same as tools/met
 
 #: Version of this generator. Episodes with the same seed and the same
 #: generator version are byte-identical.
-GENERATOR_VERSION = "egohand-1.1.0"
+GENERATOR_VERSION = "egohand-1.0.0"

@@ -546,22 +546,16 @@ def handle_hook(ctx: Ctx, side: str) -> tuple[HandState, HandState, HandState]:
     ph = np.array([0.118 * s, 0.012 * s * sgn(side), -0.032 * s])
     at = HandState(bar - R @ ph, R, q_open)
     handle = [m.geom("handle").id]
-    # clear of the drawer's collision geoms but the bar (its visual capsules lie on the bar itself: counted
-    # as the drawer, they pushed the hand 4 cm off the handle, where the fingers closed on air) and not into the bar
-    drawer_geoms = [g for g in ctx.col("drawer") if g != handle[0]]
-
-    def clear(st: HandState) -> bool:
-        ctx.plan.put(side, st)
-        g = ctx.plan.all_geoms[side]
-        return ctx.plan.dist(g, drawer_geoms) >= 0.001 and ctx.plan.dist(g, handle) >= 0.0005
-
     ctx.plan.sync()
-    if not clear(at):
+    ctx.plan.put(side, at)
+    drawer_geoms = ctx.sim.geoms_of_body("drawer")
+    if ctx.plan.dist(ctx.plan.all_geoms[side], drawer_geoms) < 0.001:
         # back off toward the person until clear
         st = at.copy()
         for _ in range(20):
             st.pos = st.pos + opening * 0.003 + np.array([0, 0, 0.002])
-            if clear(st):
+            ctx.plan.put(side, st)
+            if ctx.plan.dist(ctx.plan.all_geoms[side], drawer_geoms) >= 0.001:
                 break
         at = st
     c = ctx.plan.close_on(side, at, "hook", handle, margin=0.0015)
