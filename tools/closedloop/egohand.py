@@ -12,9 +12,12 @@ domain's controller, `clip(KP · (target − wrist), −1, 1)` times the dataset
 `ACTION_SCALE` (1 cm a step, as Meta-World's mocap moves), so the wrist
 position is the policy's and only the orientation and the fingers are the
 script's. A grasp holds only where the hand really is at what it grasps:
-when the script takes hold of an object (or hooks the drawer's handle), the
-grasp stays pending until the hand's geoms are within `GRASP_REACH` of the
-object's (the handle's), and it is let go when the script opens the hand.
+when the script takes hold of an object, the grasp stays pending until the
+hand's geoms are within `GRASP_REACH` of the object's; when it hooks the
+drawer (its handle, or its front to push it shut), until the wrist is within
+`GRASP_REACH` of where the script's wrist was when it hooked (the generator's
+hook is kinematic and its fingers close up to 4 cm from the bar: tools/egohand
+README, "Known flaws"); a grasp is let go when the script opens the hand.
 The policy's predicted grasp state does not gate it: it is how closed the
 four fingers are, which while holding is 0.1-0.4 of a fist depending on the
 object's size and while reaching 0-0.5 (the test split's 5th percentiles and
@@ -68,7 +71,8 @@ class Grasps:
         self._attach, self._detach = sim.attach, sim.detach
         self._hook, self._unhook = sim.hook_drawer, sim.unhook_drawer
         sim.attach, sim.detach, sim.hook_drawer, sim.unhook_drawer = self.attach, self.detach, self.hook, self.unhook
-        self.pending = None  # ("object", name) or ("drawer", None): what the script has grasped and the hand not yet
+        self.pending = None  # ("object", name) or ("drawer", wrist): what the script has grasped and the hand not yet
+        self.script_wrist = None  # where the script's right wrist is this step (set by the loop)
         self.hooked = False
         self.taken = 0  # grasps that took hold
 
@@ -86,7 +90,7 @@ class Grasps:
     def hook(self, side: str):
         if side != "right":
             return self._hook(side)
-        self.pending = ("drawer", None)
+        self.pending = ("drawer", self.script_wrist.copy())
         self.update()
 
     def unhook(self):
@@ -104,14 +108,17 @@ class Grasps:
         """Once a step: a pending grasp takes hold where the hand is at it."""
         if self.pending is None:
             return
-        kind, name = self.pending
-        geoms = [self.sim.model.geom("handle").id] if kind == "drawer" else self.sim.geoms_of_body(name)
-        if self.near(geoms):
+        kind, what = self.pending
+        if kind == "drawer":
+            at = np.linalg.norm(self.sim.hand["right"].pos - what) < GRASP_REACH
+        else:
+            at = self.near(self.sim.geoms_of_body(what))
+        if at:
             if kind == "drawer":
                 self._hook("right")
                 self.hooked = True
             else:
-                self._attach("right", name)
+                self._attach("right", what)
             self.pending = None
             self.taken += 1
 
@@ -166,6 +173,8 @@ class HandEpisode:
         success_step, error, step = -1, None, 0
         try:
             for step in range(MAX_STEPS):
+                if grasps is not None:
+                    grasps.script_wrist = intent.pos  # a hook started by this step's segment is at the pose before it
                 targets = script.targets()
                 intent = targets.get("right", intent)
                 if rp.wants(step):
