@@ -25,6 +25,7 @@ class Trace:
     steps: list = field(default_factory=list)
     frames: list = field(default_factory=list)  # (128, 128, 3) uint8 at each state
     boxes: list = field(default_factory=list)  # the actual box (or None)
+    others: list = field(default_factory=list)  # the actual boxes of the other slots (ego-hand: the left hand)
     predicted: list = field(default_factory=list)  # the box predicted for this state at the one before (or None)
     narrations: list = field(default_factory=list)
 
@@ -55,6 +56,7 @@ class Replanner:
             tr.steps.append(step)
             tr.frames.append(cur.rgb128)
             tr.boxes.append(cur.box)
+            tr.others.append(list(cur.others))
             tr.predicted.append(self.pending_box)
         if self.policy is not None and (at_state or self.replan == "step"):
             self.pred = self.policy.predict(self.history.get(step - STRIDE), cur)

@@ -1,6 +1,7 @@
 """Contact strips: for each task a success and a failure, a frame every few
-states with the actual gripper box (green) and the one predicted for that
-state at the state before (magenta), and the narration predicted there."""
+states with the actual gripper box (green; ego-hand: the right hand's, the
+left hand's in cyan) and the one predicted for that state at the state
+before (magenta), and the narration predicted there."""
 
 from __future__ import annotations
 
@@ -33,6 +34,8 @@ def row(result: dict, trace) -> Image.Image:
         x0 = c * CELL
         img.paste(Image.fromarray(trace.frames[i]).resize((CELL, CELL), Image.NEAREST), (x0, LABEL))
         _box(d, trace.boxes[i], x0, (0, 200, 0))
+        for b in trace.others[i] if trace.others else ():
+            _box(d, b, x0, (0, 200, 230))
         _box(d, trace.predicted[i], x0, (230, 0, 230))
         d.text((x0 + 2, LABEL + 2), f"step {trace.steps[i]}", fill="white")
         words = trace.narrations[i].split()
