@@ -20,7 +20,9 @@ def _box(d: ImageDraw.ImageDraw, b, x0: int, colour) -> None:
     if b is None:
         return
     b = np.asarray(b) * CELL
-    d.rectangle([x0 + b[0], LABEL + b[1], x0 + b[2], LABEL + b[3]], outline=colour, width=2)
+    # a model's box may come with its corners swapped (the blind model's): drawn as the rectangle they span
+    (l, r), (t, u) = sorted((b[0], b[2])), sorted((b[1], b[3]))
+    d.rectangle([x0 + l, LABEL + t, x0 + r, LABEL + u], outline=colour, width=2)
 
 
 def row(result: dict, trace) -> Image.Image:
@@ -34,7 +36,7 @@ def row(result: dict, trace) -> Image.Image:
         x0 = c * CELL
         img.paste(Image.fromarray(trace.frames[i]).resize((CELL, CELL), Image.NEAREST), (x0, LABEL))
         _box(d, trace.boxes[i], x0, (0, 200, 0))
-        for b in trace.others[i] if trace.others else ():
+        for b in (trace.others[i] if trace.others else ()):
             _box(d, b, x0, (0, 200, 230))
         _box(d, trace.predicted[i], x0, (230, 0, 230))
         d.text((x0 + 2, LABEL + 2), f"step {trace.steps[i]}", fill="white")

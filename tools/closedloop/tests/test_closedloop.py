@@ -145,3 +145,16 @@ def test_hand_smoke(tmp_path):
     assert rows[0]["predictions"] == (rows[0]["steps"] + 7) // 8
     assert "| reach-touch | 1 |" in (tmp_path / "ego-hand-student-state-val.md").read_text()
     assert (tmp_path / "ego-hand-student-state-val.png").stat().st_size > 10_000
+
+
+def test_strips_draw_a_box_with_swapped_corners(tmp_path):
+    """A predicted box whose corners come swapped (the blind model's may) is drawn, not an error."""
+    from tools.closedloop.episode import Trace
+    from tools.closedloop.strips import draw
+
+    tr = Trace(steps=[0, 8], frames=[np.zeros((128, 128, 3), np.uint8)] * 2, boxes=[np.array([0.1, 0.1, 0.3, 0.3])] * 2,
+               others=[[np.array([0.5, 0.5, 0.7, 0.7])]] * 2, predicted=[None, np.array([0.4, 0.6, 0.2, 0.3])],
+               narrations=["", "the hand reaches"])
+    r = {"task": "reach-touch", "seed": 1, "prompt": "touch it", "success": False, "steps": 16, "success_step": -1}
+    draw({("reach-touch", 1): (r, tr)}, ["reach-touch"], tmp_path / "s.png")
+    assert (tmp_path / "s.png").stat().st_size > 1000
