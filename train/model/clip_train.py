@@ -15,6 +15,7 @@ of the ten canonical instructions scores highest.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import random
 import sys
@@ -110,10 +111,13 @@ def main(argv=None) -> int:
     out = a.out or cache_dir() / "runs" / f"clip-{a.config}"
     export = a.export or (ROOT / "assets/clip.safetensors" if a.config == "base" else out / "clip.safetensors")
 
-    cfg = PRESETS[a.config]
     tok = load_tokenizer(a.tokenizer)
-    if tok.get_vocab_size() != cfg.vocab_size:
-        raise SystemExit(f"config vocab_size {cfg.vocab_size} != tokenizer's {tok.get_vocab_size()}")
+    # the text embedding is the tokenizer's size (a tokenizer of both domains' texts has more ids than the shipped one)
+    cfg = dataclasses.replace(PRESETS[a.config], vocab_size=tok.get_vocab_size()).validate()
+    specials = {"[PAD]": cfg.pad_id, "[BOS]": cfg.bos_id, "[EOS]": cfg.eos_id}
+    bad = {t: i for t, i in specials.items() if tok.token_to_id(t) != i}
+    if bad:
+        raise SystemExit(f"the tokenizer's special ids are not the config's {bad}: {a.tokenizer} is not an egopm tokenizer")
     ds = Dataset(data)
     t0 = time.time()
     train_fr = Frames(ds, a.train_split)
