@@ -8,6 +8,7 @@ controller (`control.py`) drives the arm toward the predicted end-effector
 position and gripper opening until the task succeeds or 500 steps pass.
 
     python -m tools.closedloop --policy student --episodes 15 --out DIR
+    python -m tools.closedloop --domain ego-hand ...   # the ego-hand tasks, the right wrist driven (egohand.py)
 
 (`python -m tools.closedloop --help`; the table and strips: docs/RESULTS.md,
 "Closed loop").
