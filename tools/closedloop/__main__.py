@@ -90,7 +90,7 @@ def main(argv=None) -> int:
     if a.domain == "ego-hand" and a.blind is None and a.policy == "blind":
         from tools.closedloop.blind import default_path
 
-        a.blind = str(default_path().parent.parent / "blind-egohand/blind_state.pt")
+        a.blind = str(default_path("ego-hand"))
     a.out.mkdir(parents=True, exist_ok=True)
     tag = ("ego-hand-" if a.domain == "ego-hand" else "") + f"{a.policy}-{a.replan}-{a.split}" + (
         "" if (a.kp, a.grip_close) == (Gains.kp, Gains.grip_close) else f"-kp{a.kp:g}-g{a.grip_close:g}")

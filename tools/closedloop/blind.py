@@ -32,8 +32,10 @@ TIME_SCALE = 0.02
 FRAME_SKIP = 4
 
 
-def default_path() -> Path:
-    return Path(os.environ.get("EGOPM_CACHE", Path.home() / ".cache/egopm")) / "runs/blind-state/blind_state.pt"
+def default_path(domain: str = "meta-world") -> Path:
+    """Where the blind model of a domain is written and read (ego-hand: trained with `--data` the ego-hand dataset)."""
+    run = "blind-egohand" if domain == "ego-hand" else "blind-state"
+    return Path(os.environ.get("EGOPM_CACHE", Path.home() / ".cache/egopm")) / "runs" / run / "blind_state.pt"
 
 
 class Net(torch.nn.Module):

@@ -73,7 +73,6 @@ class Grasps:
         sim.attach, sim.detach, sim.hook_drawer, sim.unhook_drawer = self.attach, self.detach, self.hook, self.unhook
         self.pending = None  # ("object", name) or ("drawer", wrist): what the script has grasped and the hand not yet
         self.script_wrist = None  # where the script's right wrist is this step (set by the loop)
-        self.hooked = False
         self.taken = 0  # grasps that took hold
 
     def attach(self, side: str, obj: str):
@@ -96,8 +95,7 @@ class Grasps:
     def unhook(self):
         if self.pending and self.pending[0] == "drawer":
             self.pending = None
-        if self.hooked or self.sim.drawer_follow is not None:
-            self.hooked = False
+        if self.sim.drawer_follow is not None:
             self._unhook()
 
     def near(self, geoms) -> bool:
@@ -116,7 +114,6 @@ class Grasps:
         if at:
             if kind == "drawer":
                 self._hook("right")
-                self.hooked = True
             else:
                 self._attach("right", what)
             self.pending = None
@@ -124,15 +121,11 @@ class Grasps:
 
 
 class TrackScript(Policy):
-    """The scripted expert through the controller and the grasp rules (see the module's docs)."""
+    """The scripted expert through the controller and the grasp rules (see the module's docs): its
+    prediction, every step, is the script's own wrist and grasp state, which `HandEpisode.run` reads
+    (it sees no frames)."""
 
     name = "expert-tracked"
-
-    def __init__(self):
-        self.target = np.zeros(4)
-
-    def predict(self, prev: State | None, cur: State) -> Prediction:
-        return Prediction(self.target.copy(), None)
 
 
 class HandEpisode:
@@ -179,12 +172,12 @@ class HandEpisode:
                 intent = targets.get("right", intent)
                 if rp.wants(step):
                     rp.see(step, self.observe(sim, frames, cam, geoms, step, open_q, closed_q))
+                pred = rp.pred
                 if tracker is not None:  # where the script puts the wrist this step, how closed its fingers are
-                    tracker.target = np.r_[intent.pos, grasp_state(intent.q, open_q, closed_q)]
-                    rp.pred = tracker.predict(None, None)
+                    pred = Prediction(np.r_[intent.pos, grasp_state(intent.q, open_q, closed_q)], None)
                 if policy is not None:
                     now = sim.hand["right"]
-                    move = gains.action(rp.pred.target, now.pos)[:3].astype(np.float64) * ACTION_SCALE
+                    move = gains.action(pred.target, now.pos)[:3].astype(np.float64) * ACTION_SCALE
                     targets["right"] = HandState(now.pos + move, intent.R, intent.q)  # the script's orientation, fingers
                     grasps.update()
                 sim.step(targets)
