@@ -52,6 +52,56 @@ def test_smoke_training_runs_and_exports(tmp_path):
     assert torch.allclose(prev, out_) and torch.allclose(x0, out_)
 
 
+def test_changed_weights_stress_what_moves(tmp_path):
+    """Static positions keep weight 1 (the batch's mean change is the unit),
+    moving ones weigh more, capped; a flow run with the weight trains and
+    records it; --init from it loads all but ψ."""
+    import json
+
+    import torch
+
+    from train.model.stage2.data import changed_weights
+
+    z_last = torch.randn(2, 4, 3, 3)
+    z_next = z_last.clone()
+    z_next[0, :, 1, 1] += 1.0  # one position moves a little, one a lot
+    z_next[1, :, 0, 2] += 100.0
+    w = changed_weights(z_next, z_last, 2.0)
+    assert w.shape == (2, 1, 3, 3)
+    static = torch.ones_like(w, dtype=torch.bool)
+    static[0, 0, 1, 1] = static[1, 0, 0, 2] = False
+    assert torch.allclose(w[static], torch.ones(int(static.sum())))
+    assert 1 < w[0, 0, 1, 1] < w[1, 0, 0, 2] == pytest.approx(1 + 2.0 * 3)
+    assert torch.allclose(changed_weights(z_last, z_last, 2.0), torch.ones_like(w))
+
+    os.environ["EGOPM_CACHE"] = str(tmp_path / "cache")
+    subset = str(parity.ROOT / "assets/episodes")
+    vae_out, out = tmp_path / "vae", tmp_path / "flow"
+    common = ["--data", subset, "--train-split", "test", "--threads", "1"]
+    assert vae_train.main(["--config", "smoke", *common, "--eval-split", "test", "--steps", "2", "--out", str(vae_out)]) == 0
+    assert stage2_train.main(["--config", "smoke", *common, "--steps", "2", "--prediction", "flow", "--changed-weight", "1.5",
+                              "--stage1", str(parity.FIXTURES / "stage1_tiny_cosmo.safetensors"),
+                              "--vae", str(vae_out / "vae.safetensors"),
+                              "--clip", str(parity.FIXTURES / "clip_tiny.safetensors"), "--out", str(out)]) == 0
+    losses = [float(r.split(",")[1]) for r in (out / "loss.csv").read_text().splitlines()[1:]]
+    assert len(losses) == 2 and all(x == x and x > 0 for x in losses)
+    run_args = torch.load(out / "checkpoint.pt", weights_only=False)["run"]
+    assert run_args["changed_weight"] == 1.5
+
+    # --init takes the UNet and the conditioner, never ψ: a run on a new CLIP keeps the new text encoder
+    from train.model.stage2 import StageTwo, StageTwoConfig
+
+    st = torch.load(out / "checkpoint.pt", weights_only=False)
+    st["model"] = {k: v + 1 if k.startswith(("text.", "unet.")) else v for k, v in st["model"].items()}
+    (tmp_path / "other").mkdir()
+    torch.save(st, tmp_path / "other/checkpoint.pt")
+    s2 = StageTwo(StageTwoConfig.from_dict(json.loads(st["config"])))
+    text = {k: v.clone() for k, v in s2.text.state_dict().items()}
+    stage2_train.init_from(s2, tmp_path / "other")
+    assert all(torch.equal(v, text[k]) for k, v in s2.text.state_dict().items())
+    assert torch.equal(s2.unet.conv_out.weight, st["model"]["unet.conv_out.weight"])
+
+
 def test_distillation_smoke_runs_every_part(tmp_path):
     """The student's distillation (train/distill/) on smoke teachers: Stage I
     with half the layers, a narrower decoder, Stage II's warm start and a

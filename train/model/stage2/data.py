@@ -47,6 +47,17 @@ def keep_last_maps(s2: StageTwo, rng: np.random.Generator, b: int, drop_last_map
     return rng.random(b) >= drop_last_map
 
 
+def changed_weights(z_next: torch.Tensor, z_last: torch.Tensor, weight: float, cap: float = 3.0) -> torch.Tensor:
+    """(b, 1, h, w) loss weights that stress where the frame changes: 1 +
+    weight * min(d / mean d, cap), d the latent change |z_{n+1} - z_n| (RMS
+    over channels) at each position and its mean over the batch. Only a
+    fraction of the frame moves from one state to the next (13-24% of the
+    pixels in Meta-World, the hand and what it holds), and an unweighted loss
+    is mostly spent on copying the static rest from z_n."""
+    d = (z_next - z_last).pow(2).mean(1, keepdim=True).sqrt()
+    return 1 + weight * (d / d.mean().clamp_min(1e-8)).clamp(max=cap)
+
+
 def drop_rows(rng: np.random.Generator, b: int, p: float) -> np.ndarray | None:
     """(b,) bool: the rows whose condition is dropped (classifier-free
     guidance's training), a `p` share; None (nothing drawn) when p is 0."""

@@ -22,6 +22,10 @@ a 1-step schedule, its input z_n noised there exactly as at inference), so
 it runs through the same pipeline, CLI and evaluation as the diffusion
 teacher.
 
+`--changed-weight W` weights each latent position's loss by how much it
+changes from z_n to z_{n+1} (`data.changed_weights`), so that the UNet's
+capacity goes to what moves rather than to copying the static rest.
+
 `--ablate cca` / `--ablate action` train the paper's Table 5 ablations with
 the same recipe: the conditioner's CCAs without their block mask, or no
 action condition at all (action embeddings zeroed, no box maps).
@@ -46,7 +50,7 @@ from train.model.clip import ClipConfig
 from train.model.stage1 import StageOne, StageOneConfig
 from train.model.stage1.data import Split
 from train.model.stage2 import ConditionConfig, StageTwo, StageTwoConfig
-from train.model.stage2.data import conditions, drop_rows, keep_last_maps, latents
+from train.model.stage2.data import changed_weights, conditions, drop_rows, keep_last_maps, latents
 from train.model.stage2.unet import UnetConfig
 from train.model.stage2.vae import Vae, VaeConfig
 from train.model.tokenizer import load as load_tokenizer
@@ -63,15 +67,17 @@ RUN_PRESETS = {
 
 
 def init_from(s2: StageTwo, run_dir: Path) -> str:
-    """Loads a Stage II checkpoint's weights into s2, except the (frozen) VAE,
-    which stays the one given; a conv_in with fewer input channels fills
-    the first ones and leaves the new ones at zero. -> what was loaded."""
+    """Loads a Stage II checkpoint's weights into s2, except the frozen VAE
+    and ψ (the text encoder), which stay the ones given (a new CLIP and
+    tokenizer: the conditioner learns their features from the old ones'
+    start); a conv_in with fewer input channels fills the first ones and
+    leaves the new ones at zero. -> what was loaded."""
     if run_dir.suffix == ".safetensors":  # a Stage II weight file (a shipped teacher)
         st = {"model": load_weights(run_dir, "stage2")[0], "step": "its end"}
     else:
         st = torch.load(run_dir / "checkpoint.pt", weights_only=False)
     own = s2.state_dict()
-    src = {k: v for k, v in st["model"].items() if not k.startswith("vae.")}
+    src = {k: v for k, v in st["model"].items() if not k.startswith(("vae.", "text."))}
     fresh = [k for k in ("unet.conv_in.weight", "unet.conv_in.bias", "unet.conv_out.weight", "unet.conv_out.bias")
              if k in src and src[k].shape != own[k].shape and s2.unet.cfg.latent_channels != _latents_of(src)]
     for k in fresh:  # another latent space (a new VAE's channels): the UNet's ends start afresh
@@ -83,7 +89,7 @@ def init_from(s2: StageTwo, run_dir: Path) -> str:
             raise SystemExit(f"{run_dir}: its UNet's conv_in {tuple(w.shape)} does not fit {tuple(new.shape)}")
         new[:, : w.shape[1]] = w
         src["unet.conv_in.weight"] = new
-    missing = [k for k in own if not k.startswith("vae.") and k not in src and k not in fresh]
+    missing = [k for k in own if not k.startswith(("vae.", "text.")) and k not in src and k not in fresh]
     if missing:
         raise SystemExit(f"{run_dir}: its checkpoint lacks {missing[:5]}…; --init needs the same UNet and conditioner")
     s2.load_state_dict({**own, **src})
@@ -128,6 +134,8 @@ def main(argv=None) -> int:
                    help="share of samples whose last-frame box map is blanked (box-map UNets)")
     p.add_argument("--eval-split", default=None, help="evaluate the exported model on this split (train.eval.stage2)")
     p.add_argument("--eval-windows", type=int, default=256, help="--eval-split windows to evaluate")
+    p.add_argument("--changed-weight", type=float, default=0.0,
+                   help="weight the loss where the latents change from z_n to z_{n+1} (data.changed_weights); 0: uniform")
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     ddp.init()
@@ -170,7 +178,7 @@ def main(argv=None) -> int:
                 "vae": vae_sha}
     if unet.box_maps:
         run_args["drop_last_map"] = a.drop_last_map
-    for k in ("drop_text", "drop_action"):
+    for k in ("drop_text", "drop_action", "changed_weight"):
         if getattr(a, k):
             run_args[k] = getattr(a, k)
     if a.init is not None:
@@ -195,7 +203,12 @@ def main(argv=None) -> int:
             loss = F.l1_loss(s2.unet(s2.scheduler.add_noise(z_last, noise, t), t, c, z_last, maps), z0)
         else:
             z_t = s2.scheduler.add_noise(z0, noise, t)
-            loss = F.mse_loss(s2.unet(z_t, t, c, z_last, maps), s2.scheduler.target(z0, noise, t))
+            err = (s2.unet(z_t, t, c, z_last, maps) - s2.scheduler.target(z0, noise, t)).pow(2)
+            if a.changed_weight:
+                w = changed_weights(z0, z_last, a.changed_weight)
+                loss = (w * err).mean() / w.mean()
+            else:
+                loss = err.mean()
         run.train_step(loss, ckpt_every=a.ckpt_every)
     run.close()
     if not run.main:
