@@ -255,6 +255,17 @@ def vae_fixture(out: Path = FIXTURES) -> None:
     with torch.no_grad():
         io = {"x": x, "z": z, "encoded": m.encode(x), "decoded": m.decode(z)}
     save_file({k: v.contiguous() for k, v in io.items()}, str(out / "vae_tiny_deep_io.safetensors"))
+    # the student's encoder: no convolution at full or half resolution (its frame 4x4-unshuffled)
+    torch.manual_seed(2)
+    cfg = VaeConfig(image_size=32, latent_channels=8, enc_channels=[0, 0, 6, 10], dec_channels=[12, 8, 8, 0],
+                    scaling_factor=0.8)
+    m = Vae(cfg).eval()
+    perturb(m)
+    save_weights(out / "vae_tiny_unshuffle.safetensors", m, "vae", cfg.to_json())
+    with torch.no_grad():
+        mean, logvar = m.encoder(x)
+        io = {"x": x, "mean": mean, "logvar": logvar, "encoded": m.encode(x)}
+    save_file({k: v.contiguous() for k, v in io.items()}, str(out / "vae_tiny_unshuffle_io.safetensors"))
 
 
 def unet_fixture(out: Path = FIXTURES) -> None:

@@ -71,3 +71,21 @@ fn three_downsamplings_match_pytorch() {
         assert!(d < 1e-4, "{name}: max |candle - torch| = {d}");
     }
 }
+
+#[test]
+fn unshuffled_encoder_matches_pytorch() {
+    // the student's encoder: widths [0, 0, ..]: the frame 4x4-unshuffled, no convolution at full or half resolution
+    let m = Vae::from_bytes(&fixture("vae_tiny_unshuffle.safetensors"), "vae_tiny_unshuffle.safetensors").unwrap();
+    assert_eq!((m.cfg.unshuffled(), m.cfg.levels()), (2, 3));
+    let io = common::tensors("vae_tiny_unshuffle_io.safetensors");
+    let (mean, logvar) = m.encoder.forward(&io["x"]).unwrap();
+    for (name, ours) in [("mean", mean), ("logvar", logvar), ("encoded", m.encode(&io["x"]).unwrap())] {
+        assert_eq!(ours.dims(), io[name].dims());
+        let d = max_abs_diff(&ours, &io[name]);
+        assert!(d < 1e-4, "{name}: max |candle - torch| = {d}");
+    }
+    // zeros that do not lead are refused with a message
+    let mut cfg = m.cfg.clone();
+    cfg.enc_channels = vec![6, 0, 6, 10];
+    assert!(cfg.validate().unwrap_err().to_string().contains("must lead"));
+}

@@ -8,10 +8,10 @@ import sys
 
 from train import ddp
 from train.distill import __doc__ as DOC
-from train.distill import assemble, decoder, stage1, stage2
+from train.distill import assemble, decoder, encoder, stage1, stage2
 from train.distill.common import add_common_args, runs_dir
 
-PARTS = {"stage1": stage1, "decoder": decoder, "stage2": stage2, "assemble": assemble}
+PARTS = {"stage1": stage1, "decoder": decoder, "encoder": encoder, "stage2": stage2, "assemble": assemble}
 
 
 def parser() -> tuple[argparse.ArgumentParser, dict]:
@@ -38,6 +38,8 @@ def smoke(a, parts: dict) -> int:
     """Every part in seconds on the given (smoke) teachers, under student-smoke-* runs."""
     given = {k: v for k, v in vars(a).items() if k not in ("part", "steps", "batch", "lr", "out", "export")}
     for part, extra in [("stage1", {}), ("decoder", {"dec_channels": [8, 8, 0]}),
+                        ("encoder", {"enc_channels": [0, 8, 8], "max_frames": 64, "eval_split": a.train_split,
+                                     "eval_frames": 16}),
                         ("stage2", {"to": 0, "unet": "small"}), ("stage2", {"to": 1, "unet": "small"})]:
         ns = parts[part].parse_args([])
         vars(ns).update({**given, "steps": a.steps or 3, "batch": a.batch or 4, "lr": a.lr or 1e-4,

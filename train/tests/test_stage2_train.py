@@ -104,9 +104,9 @@ def test_changed_weights_stress_what_moves(tmp_path):
 
 def test_distillation_smoke_runs_every_part(tmp_path):
     """The student's distillation (train/distill/) on smoke teachers: Stage I
-    with half the layers, a narrower decoder, Stage II's warm start and a
-    one-step student from the teacher's trajectories; the
-    exported configs are the teacher's with the student's changes."""
+    with half the layers, a narrower decoder, an unshuffled encoder, Stage
+    II's warm start and a one-step student from the teacher's trajectories;
+    the exported configs are the teacher's with the student's changes."""
     import json
 
     import torch
@@ -152,6 +152,24 @@ def test_distillation_smoke_runs_every_part(tmp_path):
     ws, shipped = load_weights(runs / "student-smoke-stage2-n1/student-stage2.safetensors", "stage2")
     assert shipped == {**r1, "vae": {**t2["vae"], "dec_channels": [8, 8, 0]}}
     assert all(torch.equal(ws[k], w1[k]) for k in w1 if not k.startswith("vae.decoder."))
+    # the student's encoder (its frame 2x2-unshuffled) with the teacher's decoder, then put into the student
+    ew, ec = load_weights(runs / "student-smoke-encoder/vae.safetensors", "vae")
+    tv, tvc = load_weights(vae_out / "vae.safetensors", "vae")
+    assert ec == {**tvc, "enc_channels": [0, 8, 8]} and "encoder.block1.conv1.weight" in ew
+    assert all(torch.equal(ew[k], tv[k]) for k in tv if k.startswith("decoder."))
+    ev = json.loads((runs / "student-smoke-encoder/eval.json").read_text())
+    assert ev["frames"] > 0 and ev["psnr_student"] > 0 and ev["psnr_teacher"] > 0
+    both = tmp_path / "both.safetensors"
+    n1 = runs / "student-smoke-stage2-n1"
+    assert distill(["assemble", "--out", str(n1), "--decoder", str(runs / "student-smoke-decoder/vae.safetensors"),
+                    "--encoder", str(runs / "student-smoke-encoder/vae.safetensors"), "--export", str(both)]) == 0
+    wb, cb = load_weights(both, "stage2")
+    assert cb["vae"] == {**t2["vae"], "dec_channels": [8, 8, 0], "enc_channels": [0, 8, 8]}
+    assert all(torch.equal(wb[f"vae.{k}"], ew[k]) for k in ew if k.startswith("encoder."))
+    assert all(torch.equal(wb[k], ws[k]) for k in ws if not k.startswith("vae.encoder."))
+    with pytest.raises(SystemExit, match="not an encoder of these latents"):  # another latent space
+        distill(["assemble", "--out", str(n1), "--decoder", str(runs / "student-smoke-decoder/vae.safetensors"),
+                 "--encoder", str(parity.FIXTURES / "vae_tiny_deep.safetensors"), "--export", str(both)])
 
 
 def test_one_ddim_step_to_the_distillation_target_lands_on_the_two_step_result():

@@ -1,3 +1,4 @@
+import pytest
 import torch
 from safetensors.torch import load_file
 
@@ -9,7 +10,8 @@ def test_fixture_is_current(tmp_path):
     parity.vae_fixture(tmp_path)
     for f in ["vae_tiny_io.safetensors", "vae_tiny.safetensors", "vae_tiny_shuffle.safetensors",
               "vae_tiny_shuffle_io.safetensors", "vae_tiny_composite.safetensors", "vae_tiny_composite_io.safetensors",
-              "vae_tiny_deep.safetensors", "vae_tiny_deep_io.safetensors"]:
+              "vae_tiny_deep.safetensors", "vae_tiny_deep_io.safetensors", "vae_tiny_unshuffle.safetensors",
+              "vae_tiny_unshuffle_io.safetensors"]:
         ours, shipped = load_file(str(tmp_path / f)), load_file(str(parity.FIXTURES / f))
         assert ours.keys() == shipped.keys() and all(torch.allclose(ours[k], shipped[k], atol=1e-5) for k in ours), \
             f"{f}: rerun python -m train.parity"
@@ -24,6 +26,19 @@ def test_shapes_and_range():
     assert y.shape == x.shape and y.min() >= 0 and y.max() <= 1
     names = set(m.state_dict())
     assert {"encoder.conv_in.weight", "encoder.block1.conv2.bias", "decoder.up2.weight", "decoder.conv_out.bias"} <= names
+
+
+def test_unshuffled_encoder_skips_the_first_resolutions():
+    """Leading encoder widths of 0: the frame's pixel blocks become channels
+    and the first convolution runs at that resolution; zeros elsewhere are refused."""
+    cfg = VaeConfig(image_size=32, latent_channels=8, enc_channels=[0, 0, 6, 10], dec_channels=[12, 8, 8, 0])
+    m = Vae(cfg)
+    assert cfg.unshuffled == 2 and m.encoder.conv_in.weight.shape == (6, 48, 3, 3)
+    assert {n for n, _ in m.encoder.named_children()} == {"conv_in", "block2", "down3", "block3", "conv_out"}
+    assert m.encode(torch.rand(2, 3, 32, 32)).shape == (2, 8, 4, 4)
+    for bad in ([6, 0, 6, 10], [0, 0, 0, 0]):
+        with pytest.raises(ValueError):
+            VaeConfig(image_size=32, latent_channels=8, enc_channels=bad, dec_channels=[12, 8, 8, 0]).validate()
 
 
 def test_smoke_training_learns_and_exports(tmp_path):

@@ -3,9 +3,12 @@ Prediction": the LDM runs in the latent space of a VAE). The PyTorch mirror
 of `crate/src/model/stage2/vae.rs`; the module tree is the weight names.
 
 S x S RGB in [0, 1] -> S/2^L x S/2^L x `latent_channels` latents, L the
-number of stride-2 convolutions (`enc_channels` lists L + 1 widths, full
+number of 2x downsamplings (`enc_channels` lists L + 1 widths, full
 resolution first: three widths for 64x64 -> 16x16, four for 128x128 ->
-16x16), and back through L nearest-neighbour upsamplings (`dec_channels`,
+16x16; leading widths of 0, k of them, skip those resolutions: the frame's
+2^k x 2^k pixel blocks are rearranged into channels, a pixel unshuffle, and
+the first convolution runs at 1/2^k resolution, the student's encoder; the
+others are stride-2 convolutions), and back through L nearest-neighbour upsamplings (`dec_channels`,
 L + 1 widths from the latent resolution up; with a last width of 0, L - 1
 upsamplings, then the last convolution draws 2x2 pixels per half-resolution
 cell: 12 channels rearranged to 3 at full resolution, a pixel shuffle, so
@@ -62,8 +65,11 @@ class VaeConfig(JsonConfig):
         if n < 3 or n > 5 or len(self.dec_channels) != n:
             raise ValueError("enc_channels and dec_channels need the same number of widths, 3 to 5 (one per "
                              "resolution: 2 to 4 downsamplings)")
-        if min(self.enc_channels) < 1 or min(self.dec_channels[:-1]) < 1 or self.dec_channels[-1] < 0:
-            raise ValueError("channel widths must be positive (a last decoder width of 0: no full-resolution stage)")
+        k = self.unshuffled
+        if (min(self.enc_channels[k:]) < 1 or min(self.enc_channels) < 0 or min(self.dec_channels[:-1]) < 1
+                or self.dec_channels[-1] < 0):
+            raise ValueError("channel widths must be positive (a last decoder width of 0: no full-resolution stage; "
+                             "leading encoder widths of 0: no convolution at those resolutions, the last positive)")
         if self.image_size % (1 << self.levels):
             raise ValueError(f"image_size {self.image_size} is not a multiple of {1 << self.levels}")
         if not self.scaling_factor > 0:
@@ -76,6 +82,14 @@ class VaeConfig(JsonConfig):
     def levels(self) -> int:
         """The number of 2x downsamplings between the frame and its latents."""
         return len(self.enc_channels) - 1
+
+    @property
+    def unshuffled(self) -> int:
+        """The encoder's leading resolutions without a convolution (its widths of 0)."""
+        k = 0
+        while k < len(self.enc_channels) - 1 and self.enc_channels[k] == 0:
+            k += 1
+        return k
 
     @property
     def latent_size(self) -> int:
@@ -103,17 +117,21 @@ class Encoder(nn.Module):
         super().__init__()
         c = cfg.enc_channels
         self.levels = cfg.levels
-        self.conv_in = conv(3, c[0])
-        self.block0 = ResBlock(c[0])
-        for i in range(1, len(c)):  # down1, block1, down2, block2, ...
+        self.first = k = cfg.unshuffled  # conv_in and block{k} at 1/2^k resolution
+        self.conv_in = conv(3 << (2 * k), c[k])
+        setattr(self, f"block{k}", ResBlock(c[k]))
+        for i in range(k + 1, len(c)):  # down{k+1}, block{k+1}, ...
             setattr(self, f"down{i}", conv(c[i - 1], c[i], 2))
             setattr(self, f"block{i}", ResBlock(c[i]))
         self.conv_out = conv(c[-1], 2 * cfg.latent_channels)
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(b, 3, S, S) in [0, 1] -> mean, logvar (b, C, S/2^L, S/2^L)."""
-        h = self.block0(self.conv_in(x * 2.0 - 1.0))
-        for i in range(1, self.levels + 1):
+        x = x * 2.0 - 1.0
+        if self.first:
+            x = F.pixel_unshuffle(x, 1 << self.first)
+        h = getattr(self, f"block{self.first}")(self.conv_in(x))
+        for i in range(self.first + 1, self.levels + 1):
             h = getattr(self, f"block{i}")(getattr(self, f"down{i}")(F.silu(h)))
         mean, logvar = self.conv_out(F.silu(h)).chunk(2, 1)
         return mean, logvar.clamp(-30.0, 20.0)

@@ -1,8 +1,12 @@
 //! Stage II's autoencoder (encoder E, decoder D). Mirror: `train/model/stage2/vae.py`.
 //!
 //! S x S RGB in [0, 1] -> S/2^L x S/2^L x `latent_channels` latents through L
-//! stride-2 convolutions (`enc_channels` lists L + 1 widths, full resolution
-//! first: three for 64x64 -> 16x16, four for 128x128 -> 16x16), and back
+//! 2x downsamplings (`enc_channels` lists L + 1 widths, full resolution
+//! first: three for 64x64 -> 16x16, four for 128x128 -> 16x16; k leading
+//! widths of 0 skip those resolutions: the frame's 2^k x 2^k pixel blocks
+//! become channels, a pixel unshuffle, and the first convolution runs at
+//! 1/2^k resolution, the student's encoder; the others are stride-2
+//! convolutions), and back
 //! through L nearest-neighbour upsamplings (`dec_channels`, from the latent
 //! resolution up; with a last width of 0, L - 1, and the last convolution
 //! draws each half-resolution cell's 2x2 pixels: a pixel shuffle, no
@@ -37,7 +41,8 @@ pub struct VaeConfig {
     pub image_size: usize,
     pub latent_channels: usize,
     /// Widths at each resolution, full first (the decoder's listed from the
-    /// latents up; its full-resolution width 0: a pixel-shuffle output).
+    /// latents up; its full-resolution width 0: a pixel-shuffle output; the
+    /// encoder's leading widths 0: a pixel-unshuffled input).
     pub enc_channels: Vec<usize>,
     pub dec_channels: Vec<usize>,
     /// Latents are multiplied by this before diffusion.
@@ -58,7 +63,11 @@ impl VaeConfig {
                 self.dec_channels.len()
             ));
         }
-        let all = self.enc_channels.iter().chain(&self.dec_channels[..n - 1]).chain([&self.latent_channels, &self.image_size]);
+        let k = self.unshuffled();
+        if self.enc_channels[..k].iter().any(|&c| c != 0) || self.enc_channels[k..].contains(&0) {
+            return bad("the encoder's widths of 0 must lead, and its last width be positive".into());
+        }
+        let all = self.enc_channels[k..].iter().chain(&self.dec_channels[..n - 1]).chain([&self.latent_channels, &self.image_size]);
         if self.dec_channels[n - 1] > 4096 {
             return bad("sizes must be in 1..=4096 (the last decoder width may be 0)".into());
         }
@@ -80,6 +89,12 @@ impl VaeConfig {
     /// The number of 2x downsamplings between the frame and its latents.
     pub fn levels(&self) -> usize {
         self.enc_channels.len().saturating_sub(1)
+    }
+
+    /// The encoder's leading resolutions without a convolution (its widths of 0).
+    pub fn unshuffled(&self) -> usize {
+        let n = self.enc_channels.len().saturating_sub(1);
+        self.enc_channels[..n].iter().take_while(|&&c| c == 0).count()
     }
 
     pub fn latent_size(&self) -> usize {
@@ -114,9 +129,12 @@ impl Module for ResBlock {
 /// E.
 #[derive(Debug, Clone)]
 pub struct Encoder {
+    /// The input's pixel blocks rearranged into channels first (2^k; 1: none).
+    unshuffle: usize,
     conv_in: Conv3,
-    block0: ResBlock,
-    /// (down_i, block_i) for i = 1..=L.
+    /// block_k, at the first convolved resolution.
+    first: ResBlock,
+    /// (down_i, block_i) for i = k+1..=L.
     downs: Vec<(Conv3, ResBlock)>,
     conv_out: Conv3,
 }
@@ -124,10 +142,12 @@ pub struct Encoder {
 impl Encoder {
     pub fn new(cfg: &VaeConfig, vb: &Vars) -> Result<Self> {
         let c = &cfg.enc_channels;
+        let k = cfg.unshuffled();
         Ok(Encoder {
-            conv_in: conv(3, c[0], 1, &vb.pp("conv_in"))?,
-            block0: ResBlock::new(c[0], &vb.pp("block0"))?,
-            downs: (1..c.len())
+            unshuffle: 1 << k,
+            conv_in: conv(3 << (2 * k), c[k], 1, &vb.pp("conv_in"))?,
+            first: ResBlock::new(c[k], &vb.pp(format!("block{k}")))?,
+            downs: (k + 1..c.len())
                 .map(|i| Ok((conv(c[i - 1], c[i], 2, &vb.pp(format!("down{i}")))?, ResBlock::new(c[i], &vb.pp(format!("block{i}")))?)))
                 .collect::<Result<_>>()?,
             conv_out: conv(c[c.len() - 1], 2 * cfg.latent_channels, 1, &vb.pp("conv_out"))?,
@@ -137,7 +157,8 @@ impl Encoder {
     /// # Shapes
     /// (b, 3, S, S) in [0, 1] -> (mean, logvar), each (b, C, S/2^L, S/2^L).
     pub fn forward(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
-        let mut h = self.block0.forward(&self.conv_in.forward(&x.affine(2.0, -1.0)?)?)?;
+        let x = pixel_unshuffle(&x.affine(2.0, -1.0)?, self.unshuffle)?;
+        let mut h = self.first.forward(&self.conv_in.forward(&x)?)?;
         for (down, block) in &self.downs {
             h = block.forward(&down.forward_fused(&h, false, SILU)?)?;
         }
@@ -145,6 +166,19 @@ impl Encoder {
         let c = out.dim(1)? / 2;
         Ok((out.narrow(1, 0, c)?, out.narrow(1, c, c)?.clamp(-30.0, 20.0)?))
     }
+}
+
+/// (b, c, H, W) -> (b, c·r², H/r, W/r), channel c·r² + i·r + j holding
+/// pixel (r·y + i, r·x + j) of channel c (torch's `pixel_unshuffle`).
+fn pixel_unshuffle(x: &Tensor, r: usize) -> Result<Tensor> {
+    if r == 1 {
+        return Ok(x.clone());
+    }
+    let (b, c, h, w) = x.dims4()?;
+    if h % r != 0 || w % r != 0 {
+        candle_core::bail!("pixel_unshuffle: a {h}x{w} frame is not a multiple of {r}");
+    }
+    x.reshape((b * c, h / r, r, w / r, r))?.permute((0, 2, 4, 1, 3))?.contiguous()?.reshape((b, c * r * r, h / r, w / r))
 }
 
 /// D.
