@@ -2,9 +2,11 @@
 The student is the same module code as the teachers with a smaller config;
 only what is slow shrinks (measured: `egopm bench`, docs/RESULTS.md).
 
-    python -m train.distill stage1          # Stage I: 2 of the teacher's 4 layers, then KD (`stage1`)
+    python -m train.distill vision          # Φ_V: 1 of the teacher's 4 blocks, on its pooled tokens (`vision`)
+    python -m train.distill stage1          # Stage I: 2 of the teacher's 4 layers, then KD (`stage1`; --vision F)
     python -m train.distill stage2 --to 2   # the teacher's UNet, 2 steps along its own trajectories (`stage2`)
     python -m train.distill decoder         # the VAE decoder, no full-resolution stage (`decoder`)
+    python -m train.distill encoder         # the VAE encoder, no full- or half-resolution stage (`encoder`)
     python -m train.distill assemble --to 2 # that Stage II with the distilled decoder (`assemble`; --export F)
     python -m train.distill assemble --out RUN --to 1   # RUN's Stage II with it, run at 1 step
     python -m train.distill decoder --predicted 0.5 --init-decoder F    # with an x0 teacher: the decoder on its
@@ -20,6 +22,15 @@ only what is slow shrinks (measured: `egopm bench`, docs/RESULTS.md).
   queries with are the teacher's). Loss: L_CoSMo on the data plus, at every
   narration and <ACT> target, KL(teacher || student) of the next-token
   distribution and the squared difference of the hidden states.
+- **Φ_V** (`vision`, for the page's input time): the teacher's vision tower
+  with its last N blocks, trained on the teacher's pooled tokens (MSE);
+  `stage1 --vision F` builds the student Stage I on it, which then reads
+  its features while the teacher reads its own (`Split.teacher_feats`),
+  and Stage II's student distils on the student Stage I's features.
+- **Encoder** (`encoder`): the teacher's scaled latent means by MSE, from
+  an encoder whose first convolution reads the frame's 4x4 pixel blocks
+  (a pixel unshuffle); the latent space stays the teacher's, `assemble
+  --encoder F` puts it into the student.
 - **Decoder**: D_student(z) against D_teacher(z) and the frame (L1 and
   image-gradient L1) on the train split's latents, half of them perturbed
   like a denoising step's x0; the encoder is the teacher's, so the latent

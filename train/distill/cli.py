@@ -8,10 +8,11 @@ import sys
 
 from train import ddp
 from train.distill import __doc__ as DOC
-from train.distill import assemble, decoder, encoder, stage1, stage2
+from train.distill import assemble, decoder, encoder, stage1, stage2, vision
 from train.distill.common import add_common_args, runs_dir
 
-PARTS = {"stage1": stage1, "decoder": decoder, "encoder": encoder, "stage2": stage2, "assemble": assemble}
+PARTS = {"vision": vision, "stage1": stage1, "decoder": decoder, "encoder": encoder, "stage2": stage2,
+         "assemble": assemble}
 
 
 def parser() -> tuple[argparse.ArgumentParser, dict]:

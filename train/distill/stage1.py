@@ -1,17 +1,20 @@
 """The student's Stage I: the teacher's width (Stage II reads its hidden
 states and action embeddings, so they stay comparable), half its layers
 (started from teacher blocks `STAGE1_LAYERS`), optionally a shorter prefix
-(a coarser `--vision-pool`, the prompt's padding masked); Φ_V, the token
-embeddings and the action encoder frozen. Loss: L_CoSMo on the data plus,
-at every narration and <ACT> target, KL(teacher || student) of the
-next-token distribution and the squared difference of the hidden states.
+(a coarser `--vision-pool`, the prompt's padding masked), optionally a
+smaller Φ_V (`--vision F`: the vision part's CLIP file; the student reads
+its features, the teacher its own); Φ_V, the token embeddings and the
+action encoder frozen. Loss: L_CoSMo on the data plus, at every narration
+and <ACT> target, KL(teacher || student) of the next-token distribution and
+the squared difference of the hidden states.
 
-    python -m train.distill stage1 [--vision-pool 4 --mask-prompt-pad] [--stage1-layers 0 3] [--out DIR]
+    python -m train.distill stage1 [--vision-pool 4 --mask-prompt-pad] [--vision F] [--stage1-layers 0 3] [--out DIR]
 """
 
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import torch
 
@@ -20,7 +23,7 @@ from train.data import Dataset
 from train.distill.common import add_common_args, finish, prepare, runs_dir
 from train.io.weights import load_module
 from train.model.stage1 import StageOne, StageOneConfig
-from train.model.stage1.data import Split
+from train.model.stage1.data import Split, load_vision
 from train.model.stage1.train import cosmo_step
 from train.model.tokenizer import load as load_tokenizer
 from train.runs import log, seeded_run
@@ -36,6 +39,8 @@ def add_args(p) -> None:
                    help=f"the teacher blocks the student's start from (its depth; default {STAGE1_LAYERS})")
     p.add_argument("--vision-pool", type=int, default=None,
                    help="the student's pooling of Φ_V's patch grid (the teacher's: 2, 17 tokens a frame; 4: 5)")
+    p.add_argument("--vision", type=Path, default=None,
+                   help="the student's Φ_V: a CLIP file from the vision part (default: the teacher's Φ_V)")
     p.add_argument("--mask-prompt-pad", action="store_true",
                    help="the prompt's [PAD]s are no position's keys, so inference leaves them out")
 
@@ -72,14 +77,20 @@ def vision_slot(cfg: StageOneConfig, s: int) -> int:
     return 1 + s * cfg.state_len + 2
 
 
-def student_stage1(teacher: StageOne, layers: list[int], changes: dict | None = None) -> StageOne:
+def student_stage1(teacher: StageOne, layers: list[int], changes: dict | None = None, vision=None) -> StageOne:
     """The teacher's config with `layers` of its blocks and `changes` (a
     coarser `vision_pool`, `mask_prompt_pad`), started from its weights (the
-    positional embeddings through `layout_map`)."""
-    cfg = StageOneConfig.from_dict({**json.loads(teacher.cfg.to_json()), "layers": len(layers), **(changes or {})})
+    positional embeddings through `layout_map`); with `vision` (a
+    VisionEncoder) that Φ_V and its config in place of the teacher's."""
+    d = {**json.loads(teacher.cfg.to_json()), "layers": len(layers), **(changes or {})}
+    if vision is not None:
+        d["clip"] = json.loads(vision.cfg.to_json())
+    cfg = StageOneConfig.from_dict(d)
     s = StageOne(cfg)
     own = s.state_dict()
     src = teacher.state_dict()
+    if vision is not None:
+        src = {**src, **{f"vision.{k}": v for k, v in vision.state_dict().items()}}
     for k in own:
         if k.startswith("blocks."):
             i, rest = k.split(".", 2)[1:]
@@ -95,6 +106,19 @@ def student_stage1(teacher: StageOne, layers: list[int], changes: dict | None = 
     return s
 
 
+def student_split(ds: Dataset, split: str, teacher: StageOne, t_sha: str, vision=None, v_sha: str | None = None,
+                  tok=None) -> Split:
+    """The split at the teacher's pooling with the student's features: the
+    teacher's Φ_V (`vision` None), or `vision`'s, with the teacher's own
+    features beside them (`Split.teacher_feats`) for the teacher's terms."""
+    t_sp = Split(ds, split, teacher.vision, teacher.cfg, tok, t_sha, log=log)
+    if vision is None:
+        return t_sp
+    sp = Split(ds, split, vision, teacher.cfg, tok, v_sha, log=log)
+    sp.teacher_feats = t_sp.feats
+    return sp
+
+
 def run(a) -> int:
     prepare(a, 3000, 24, 3e-4)
     tok = load_tokenizer(a.tokenizer)
@@ -108,15 +132,23 @@ def run(a) -> int:
         changes["vision_pool"] = a.vision_pool
     if a.mask_prompt_pad:
         changes["mask_prompt_pad"] = True
-    model = student_stage1(teacher, layers, changes)
+    vision = v_sha = None
+    if a.vision is not None:
+        vision, v_cfg, v_sha = load_vision(a.vision)
+        if v_cfg.image_size != teacher.cfg.clip.image_size or v_cfg.vision_width != teacher.cfg.clip.vision_width:
+            raise SystemExit(f"{a.vision}: its Φ_V reads {v_cfg.image_size}x{v_cfg.image_size} frames into width "
+                             f"{v_cfg.vision_width}, the teacher's {teacher.cfg.clip.image_size} and "
+                             f"{teacher.cfg.clip.vision_width}")
+    model = student_stage1(teacher, layers, changes, vision)
     cfg = model.cfg
     ds = Dataset(a.data)
     with ddp.rank_zero_first():
-        sp = Split(ds, a.train_split, teacher.vision, teacher.cfg, tok, t_sha, log=log)
+        sp = student_split(ds, a.train_split, teacher, t_sha, vision, v_sha, tok)
     out = a.out or runs_dir("stage1", a.smoke)
     trainable = [x for x in model.parameters() if x.requires_grad]
     run_args = {"steps": a.steps, "batch": a.batch, "lr": a.lr, "seed": a.seed, "teacher": t_sha, "layers": layers,
-                "kd": KD_WEIGHT, "hidden": HIDDEN_WEIGHT, **({"changes": changes} if changes else {})}
+                "kd": KD_WEIGHT, "hidden": HIDDEN_WEIGHT, **({"changes": changes} if changes else {}),
+                **({"vision": v_sha} if v_sha else {})}
     cols = ["step", "loss", "cosmo", "kl", "hidden", "lr"]
     run, rng = seeded_run(out, model, trainable, a.seed, steps=a.steps, lr=a.lr, config_json=cfg.to_json(),
                           run_args=run_args, columns=cols, log=log)

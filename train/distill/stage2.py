@@ -20,6 +20,7 @@ decoded by a frozen decoder against the true frame.
 
 from __future__ import annotations
 
+import copy
 import json
 from pathlib import Path
 
@@ -31,6 +32,7 @@ from train import ddp
 from train.data import Dataset
 from train.distill.common import (add_common_args, cache_lookup, cache_store, finish, hash_file, prepare, runs_dir,
                                   teacher_latents)
+from train.distill.stage1 import student_split
 from train.io.weights import load_module, load_weights
 from train.model.clip import ClipConfig
 from train.model.stage1 import StageOne, StageOneConfig
@@ -125,6 +127,23 @@ def teacher_trajectories(a, ds: Dataset, t1: StageOne, t2: StageTwo, sp: Split, 
     return cache_store(path, {k: torch.cat(v) for k, v in out.items()})
 
 
+def teacher_view(sp: Split) -> Split:
+    """The split as the teacher reads it: its own Φ_V features where the
+    student's Stage I has another Φ_V (`Split.teacher_feats`), the same
+    windows and labels."""
+    if sp.teacher_feats is None:
+        return sp
+    view = copy.copy(sp)
+    view.feats, view.teacher_feats = sp.teacher_feats, None
+    return view
+
+
+def own_vision(s1: StageOne, t1: StageOne) -> bool:
+    """Whether the student's Stage I has a Φ_V of its own (train.distill vision)."""
+    own = t1.vision.state_dict()
+    return s1.cfg.clip != t1.cfg.clip or any(not torch.equal(v, own[k]) for k, v in s1.vision.state_dict().items())
+
+
 def paired_conditions(a, s1, model, t1, t2, sp, tok, clip_cfg, rng, b: int):
     """`b` random train windows (the global batch; this rank's rows kept)
     and their conditions for the student (its Stage I, `model`'s
@@ -137,7 +156,7 @@ def paired_conditions(a, s1, model, t1, t2, sp, tok, clip_cfg, rng, b: int):
     W, second, keep = (ddp.shard(x) for x in (W, second, keep))
     c_s, fl, fn, maps = conditions(s1, model, sp, W, second, tok, clip_cfg, keep)
     with torch.no_grad():
-        c_t, _, _, maps_t = conditions(t1, t2, sp, W, second, tok, clip_cfg, keep)
+        c_t, _, _, maps_t = conditions(t1, t2, teacher_view(sp), W, second, tok, clip_cfg, keep)
     return c_s, c_t, fl, fn, maps, maps_t
 
 
@@ -188,8 +207,8 @@ def run(a) -> int:
     clip_cfg = ClipConfig.from_dict(json.loads(t2.cfg.to_json())["clip"])
     sched = t2.scheduler
     ds = Dataset(a.data)
-    with ddp.rank_zero_first():
-        sp = Split(ds, a.train_split, t1.vision, t1.cfg, tok, t1_sha, log=log)
+    with ddp.rank_zero_first():  # the student's features, and the teacher's beside them where they differ
+        sp = student_split(ds, a.train_split, t1, t1_sha, s1.vision if own_vision(s1, t1) else None, s1_sha, tok)
         z_all = teacher_latents(ds, a, t2)
     n, teacher_steps = a.to, t2.cfg.steps
     if sched.cfg.prediction == "sample":
@@ -217,7 +236,7 @@ def run(a) -> int:
         for name, p in model.named_parameters():
             p.requires_grad_(not name.startswith(("text.", "vae.")))
         with ddp.rank_zero_first():
-            traj = teacher_trajectories(a, ds, t1, t2, sp, tok, clip_cfg, z_all)
+            traj = teacher_trajectories(a, ds, t1, t2, teacher_view(sp), tok, clip_cfg, z_all)
     cfg = StageTwoConfig.from_dict({**json.loads(model.cfg.to_json()), "steps": n or teacher_steps})
     model.cfg = cfg
     out = a.out or runs_dir(stage2_run(n, a.unet), a.smoke)

@@ -172,6 +172,69 @@ def test_distillation_smoke_runs_every_part(tmp_path):
                  "--encoder", str(parity.FIXTURES / "vae_tiny_deep.safetensors"), "--export", str(both)])
 
 
+def test_student_vision_feeds_the_student_stage1_and_stage2(tmp_path):
+    """The vision part: a 1-block Φ_V from the teacher's last block, exported
+    as a CLIP file (the text encoder the teacher's); the student Stage I built
+    on it reads its features while the teacher reads its own, and Stage II's
+    warm start distils on the student's features."""
+    import json
+
+    import torch
+
+    from train.distill.stage1 import student_split
+    from train.distill.stage2 import own_vision, teacher_view
+    from train.model.stage1 import StageOne, StageOneConfig
+    from train.io.weights import load_module
+
+    os.environ["EGOPM_CACHE"] = str(tmp_path / "cache")
+    subset = str(parity.ROOT / "assets/episodes")
+    common = ["--data", subset, "--train-split", "test", "--threads", "1"]
+    stage1, clip = str(parity.FIXTURES / "stage1_tiny_cosmo.safetensors"), str(parity.FIXTURES / "clip_tiny.safetensors")
+    out = tmp_path / "vision"
+    assert distill(["vision", *common, "--stage1", stage1, "--clip", clip, "--vision-layers", "1", "--steps", "3",
+                    "--batch", "4", "--max-frames", "64", "--eval-split", "test", "--eval-frames", "16",
+                    "--out", str(out)]) == 0
+    vw, vc = load_weights(out / "clip.safetensors", "clip")
+    cw, cc = load_weights(clip, "clip")
+    assert vc == {**cc, "vision_layers": 1}
+    assert all(torch.equal(vw[k], cw[k]) for k in cw if not k.startswith("vision."))
+    ev = json.loads((out / "eval.json").read_text())
+    assert ev["frames"] > 0 and -1 <= ev["cosine"] <= 1 and ev["mse"] >= 0
+    with pytest.raises(SystemExit, match="blocks"):
+        distill(["vision", *common, "--stage1", stage1, "--clip", clip, "--vision-layers", "9", "--steps", "1",
+                 "--out", str(tmp_path / "v9")])
+
+    s1_out = tmp_path / "s1"
+    assert distill(["stage1", *common, "--stage1", stage1, "--vision", str(out / "clip.safetensors"), "--steps", "2",
+                    "--batch", "4", "--out", str(s1_out)]) == 0
+    s1, s1_sha = load_module(StageOne, StageOneConfig, s1_out / "stage1.safetensors", "stage1")
+    t1, t1_sha = load_module(StageOne, StageOneConfig, stage1, "stage1")
+    assert s1.cfg.clip.vision_layers == 1 and own_vision(s1, t1) and not own_vision(t1, t1)
+    from train.data import Dataset
+    from train.model.tokenizer import load as load_tokenizer
+
+    sp = student_split(Dataset(subset), "test", t1, t1_sha, s1.vision, s1_sha, load_tokenizer(None))
+    tv = teacher_view(sp)
+    assert sp.feats.shape == tv.feats.shape and not torch.equal(sp.feats, tv.feats)
+    assert tv.windows is sp.windows and teacher_view(tv) is tv
+    with torch.no_grad():  # the teacher's view holds the teacher's features, the split the student's
+        x = torch.from_numpy(Dataset(subset).load_shard(list(Dataset(subset).shards("test"))[0])["rgb_64"][:2])
+        x = x.permute(0, 3, 1, 2).float() / 255
+        from train.model.stage1 import pool_tokens
+        assert torch.allclose(tv.feats[:2].float(), pool_tokens(t1.vision.tokens(x), t1.cfg), atol=1e-2)
+        assert torch.allclose(sp.feats[:2].float(), pool_tokens(s1.vision.tokens(x), t1.cfg), atol=1e-2)
+
+    vae_out, s2_out = tmp_path / "vae", tmp_path / "s2"
+    assert vae_train.main(["--config", "smoke", *common, "--eval-split", "test", "--steps", "2", "--out", str(vae_out)]) == 0
+    assert stage2_train.main(["--config", "smoke", *common, "--steps", "2", "--stage1", stage1,
+                              "--vae", str(vae_out / "vae.safetensors"), "--clip", clip, "--out", str(s2_out)]) == 0
+    r0 = tmp_path / "r0"
+    assert distill(["stage2", *common, "--to", "0", "--unet", "small", "--stage1", stage1,
+                    "--student-stage1", str(s1_out / "stage1.safetensors"), "--stage2", str(s2_out / "stage2.safetensors"),
+                    "--vae", str(vae_out / "vae.safetensors"), "--steps", "2", "--batch", "4", "--out", str(r0)]) == 0
+    assert (r0 / "stage2.safetensors").exists()
+
+
 def test_one_ddim_step_to_the_distillation_target_lands_on_the_two_step_result():
     """x̃ (train/distill/): the x0 for which one DDIM step from (z_t, t)
     reaches the teacher's two-step z_next."""

@@ -89,6 +89,8 @@ class Split:
         self.grip = torch.from_numpy(np.concatenate(grip))
         if len(self.feats) != len(self.boxes):
             raise ValueError(f"feature cache {fpath} does not match the data; delete it")
+        # a student with its own Φ_V distils from a teacher reading the teacher's features (train.distill)
+        self.teacher_feats: torch.Tensor | None = None
         uniq = sorted(set(self.narr_text))
         ids = {s: encode_text(tok, s)[: cfg.max_narration_tokens] for s in uniq}
         self.narr_ids = [ids[s] for s in self.narr_text]

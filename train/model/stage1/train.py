@@ -117,7 +117,9 @@ def step_loss(model: StageOne, sp: Split, cfg, prompts, frames, vis_masked, act_
     hidden states at the narration and <ACT> positions (what Stage II reads
     as T_A and the action embedding)."""
     feats, acts = gather_states(sp, frames, cfg, has_state)
-    t_feats = feats  # the split's pooling, the teacher's (StageOne.embed pools them to a coarser student's)
+    # the split's pooling, the teacher's (StageOne.embed pools them to a coarser student's); the teacher's own
+    # Φ_V features where the student reads another's
+    t_feats = feats if sp.teacher_feats is None else sp.teacher_feats[torch.from_numpy(np.maximum(frames, 0))].float()
     if actions_override is not None:
         for s, a in actions_override.items():
             acts[:, s] = a
