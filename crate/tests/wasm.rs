@@ -7,6 +7,9 @@
 //! per-stage wasm timings.
 #![cfg(target_arch = "wasm32")]
 
+#[path = "common/pipeline.rs"]
+mod pipeline_check;
+
 use egopm::web::protocol::{FrameInput, Request, Response};
 use egopm::web::session::Session;
 use wasm_bindgen_test::*;
@@ -83,6 +86,19 @@ fn shipped_model_in_the_browser_matches_native() {
         }
     }
     web_sys::console::log_1(&format!("wasm timings (ms, 3rd run, {steps:?} steps a frame): load {load_ms:.0}, {timings_ms:?}").into());
+}
+
+/// The 128x128 generative path in the browser: rectified flow's Euler
+/// steps guided on the action and the text, a three-downsampling VAE, Stage
+/// I reading the frames' 2x2 means, on tiny random models against
+/// `train/pipeline.py` (the same check and tolerance as `tests/pipeline.rs`
+/// natively: boxes, narration ids, frames and every preview).
+#[wasm_bindgen_test]
+fn the_flow_pipeline_at_128_in_the_browser_matches_pytorch() {
+    let io = candle_core::safetensors::load_buffer(include_bytes!("fixtures/pipeline_tiny_flow_io.safetensors"),
+                                                   &candle_core::Device::Cpu).unwrap();
+    pipeline_check::check_against_pytorch(include_bytes!("fixtures/stage1_tiny_cosmo.safetensors"),
+                                          include_bytes!("fixtures/stage2_tiny_flow.safetensors"), &io);
 }
 
 /// "Dream on" in the browser: a 12-state rollout and its exported strip

@@ -2,6 +2,7 @@
 //! `python -m train.parity`) and tensor comparison.
 #![allow(dead_code)]
 
+pub mod pipeline;
 pub mod reference;
 
 use std::collections::HashMap;
