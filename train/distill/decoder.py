@@ -94,14 +94,16 @@ def decoder_weights(path: Path) -> tuple[dict, dict]:
 
 
 def teacher_predictions(a, ds: Dataset, t1: StageOne, t2: StageTwo, sp: Split, tok, clip_cfg, z_all, log) -> dict:
-    """The x0-prediction teacher's one-step frames (latents) for
-    --trajectories random train windows, on its Stage I's teacher-forced
-    conditions from z_n noised as at inference: {"z": (n, C, s, s), "next":
-    the true next frame's index, "last": the last observed frame's}. Cached
-    under $EGOPM_CACHE/features."""
+    """The teacher's frames (latents) for --trajectories random train
+    windows, on its Stage I's teacher-forced conditions: an x0-prediction
+    teacher's one step from z_n noised as at inference, a generative
+    teacher's whole sampling over its steps with its guidance scales (as
+    `egopm predict` draws them, one noise a window); {"z": (n, C, s, s),
+    "next": the true next frame's index, "last": the last observed
+    frame's}. Cached under $EGOPM_CACHE/features."""
     sched = t2.scheduler
     if sched.cfg.prediction != "sample":
-        raise SystemExit("--predicted needs an x0-prediction teacher (--stage2)")
+        return sampled_predictions(a, ds, t1, t2, sp, tok, clip_cfg, z_all, log)
     path, hit = cache_lookup("predictions", "pred:", a, ds)
     if hit is not None and "last" in hit:
         return hit
@@ -120,6 +122,29 @@ def teacher_predictions(a, ds: Dataset, t1: StageOne, t2: StageTwo, sp: Split, t
             nxt.append(fn)
             lst.append(fl)
             log(f"teacher predictions {start + b}/{a.trajectories}")
+    return cache_store(path, {"z": torch.cat(zs), "next": torch.cat(nxt), "last": torch.cat(lst)})
+
+
+def sampled_predictions(a, ds: Dataset, t1: StageOne, t2: StageTwo, sp: Split, tok, clip_cfg, z_all, log) -> dict:
+    """`teacher_predictions` of a generative (ε, v or flow) teacher."""
+    path, hit = cache_lookup("predictions", f"sampled:{t2.cfg.steps}:{t2.cfg.strength}:", a, ds)
+    if hit is not None:
+        return hit
+    rng = np.random.default_rng(a.seed + 2)
+    g = torch.Generator().manual_seed(a.seed + 2)
+    zs, nxt, lst = [], [], []
+    with torch.no_grad():
+        for start in range(0, a.trajectories, 64):
+            b = min(64, a.trajectories - start)
+            W = sp.windows[sp.sample(rng, b)]
+            (c, maps), fl, fn, guide = conditions(t1, t2, sp, W, rng.random(b) < 0.5, tok, clip_cfg,
+                                                 guide=t2.cfg.guidance)
+            z_last = z_all[fl].float()
+            noise = torch.randn(z_last.shape, generator=g)
+            zs.append(t2.sample(z_last, c, noise, t2.cfg.steps, t2.cfg.strength, None, maps, guide))
+            nxt.append(fn)
+            lst.append(fl)
+            log(f"teacher samples {start + b}/{a.trajectories}")
     return cache_store(path, {"z": torch.cat(zs), "next": torch.cat(nxt), "last": torch.cat(lst)})
 
 

@@ -101,6 +101,20 @@ def test_changed_weights_stress_what_moves(tmp_path):
     assert all(torch.equal(v, text[k]) for k, v in s2.text.state_dict().items())
     assert torch.equal(s2.unet.conv_out.weight, st["model"]["unet.conv_out.weight"])
 
+    # a composite student decoder on the flow teacher's sampled frames (its whole sampling, cached)
+    dec = tmp_path / "dec"
+    args = ["decoder", *common, "--stage1", str(parity.FIXTURES / "stage1_tiny_cosmo.safetensors"),
+            "--stage2", str(out / "stage2.safetensors"), "--vae", str(vae_out / "vae.safetensors"),
+            "--dec-channels", "8", "8", "0", "--predicted", "0.9", "--composite", "--trajectories", "6",
+            "--steps", "2", "--batch", "4", "--out", str(dec)]
+    assert distill(args) == 0
+    cached = list((tmp_path / "cache/features").glob("predictions-*.pt"))
+    assert len(cached) == 1
+    pred = torch.load(cached[0])
+    assert pred["z"].shape[0] == 6 and torch.isfinite(pred["z"]).all() and len(pred["next"]) == len(pred["last"]) == 6
+    _, dc = load_weights(dec / "vae.safetensors", "vae")
+    assert dc["composite"] and dc["dec_channels"] == [8, 8, 0]
+
 
 def test_distillation_smoke_runs_every_part(tmp_path):
     """The student's distillation (train/distill/) on smoke teachers: Stage I
