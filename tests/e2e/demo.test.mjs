@@ -5,6 +5,7 @@
 // out/e2e/). Run: node --test tests/e2e/
 import { test, before, after } from 'node:test';
 import assert from 'node:assert/strict';
+import crypto from 'node:crypto';
 import fs from 'node:fs/promises';
 import os from 'node:os';
 import path from 'node:path';
@@ -29,9 +30,25 @@ before(async () => {
   const manifest = JSON.parse(await fs.readFile(path.join(ROOT, 'assets/model.json'), 'utf8'));
   for (const f of Object.values(manifest.files)) f.path = `/assets/${f.path}`;
   manifest.files.stage1.sha256 = '0'.repeat(64);
+  // a generative model: the tiny rectified-flow fixtures (random weights, 128x128 frames, guidance on)
+  const file = async (p) => {
+    const b = await fs.readFile(path.join(ROOT, p));
+    return { path: `/${p}`, bytes: b.length, sha256: crypto.createHash('sha256').update(b).digest('hex') };
+  };
+  const flow = {
+    format: 'egopm-model', version: 1, files: {
+      stage1: await file('crate/tests/fixtures/stage1_tiny_cosmo.safetensors'),
+      stage2: await file('crate/tests/fixtures/stage2_tiny_flow.safetensors'),
+      tokenizer: await file('assets/tokenizer.json'),
+    },
+  };
   server = await serve(ROOT, {
     '/__host.html': `<!doctype html><html><body><h1>another project's page</h1>\n${snippet.replaceAll('https://YOUR-HOST/egopm', '')}\n</body></html>`,
     '/__bad/model.json': JSON.stringify(manifest),
+    '/__flow/model.json': JSON.stringify(flow),
+    '/__flow.html': '<!doctype html><html><head><link rel="icon" href="data:,"></head><body>' +
+      '<script type="module" src="/web/ego-pm.js"></script>' +
+      '<ego-pm model="/__flow/model.json" controls seed="0"></ego-pm></body></html>',
   });
   await fs.mkdir(ART, { recursive: true });
   browser = await chromium.launch({
@@ -410,6 +427,47 @@ async function photo(name) {
   }
   throw new Error(`no skimage/data/${name} in ${venv}: run scripts/setup.sh (tools/photos/requirements.txt)`);
 }
+
+test('a generative model in the page: each step\'s preview differs from the one before and the last is the frame; Try again draws another future; Futures shows 4 side by side with a spread map', async () => {
+  // the tiny flow fixtures (random weights): what is checked is the sampler's plumbing, not what it draws
+  const { ctx, page, errors } = await open('/__flow.html');
+  const r = await page.evaluate(async () => {
+    const m = /** @type {any} */ (document.querySelector('ego-pm'));
+    const blob = async (u) => (await fetch(u)).blob();
+    const frames = [await blob('/assets/examples/push-t0.png'), await blob('/assets/examples/push-t1.png')];
+    const previews = [];
+    const onStep = (e) => { if (e.detail.frame === 0) previews.push(Array.from(e.detail.rgba)); };
+    m.addEventListener('step', onStep);
+    const first = await m.predict({ frames, prompt: 'push the puck to the goal' });
+    m.removeEventListener('step', onStep);
+    const next = new Promise((res) => m.addEventListener('prediction', (e) => res(e.detail), { once: true }));
+    m.tryAgain();
+    const again = await next;
+    const fut = await m.futures(4);
+    const shown = m.shadowRoot.querySelectorAll('.futures canvas').length;
+    const diff = (a, b) => a.reduce((s, v, i) => s + Math.abs(v - b[i]), 0) / a.length;
+    return {
+      size: first.size, steps: previews.length, seeds: [first.seed, again.seed], fseeds: fut.seeds, shown,
+      consecutive: previews.slice(1).map((p, i) => diff(p, previews[i])),
+      lastVsFrame: diff(previews[previews.length - 1], Array.from(first.frames[0])),
+      againVsFirst: diff(Array.from(again.frames[0]), Array.from(first.frames[0])),
+      spread: fut.spread.reduce((s, v, i) => (i % 4 === 3 ? s : s + v), 0) / (fut.spread.length * 0.75),
+    };
+  });
+  console.log(`# generative: ${r.steps} previews of t=2 at ${r.size}x${r.size}, consecutive mean |Δ| ` +
+    `${r.consecutive.map((d) => d.toFixed(1)).join(', ')}; Try again ${r.againVsFirst.toFixed(1)} from the first; spread ${r.spread.toFixed(1)}`);
+  assert.equal(r.size, 128);
+  assert.ok(r.steps >= 2, `${r.steps} previews`);
+  assert.ok(r.consecutive.every((d) => d > 0.01), `each preview differs from the one before: ${r.consecutive}`);
+  assert.ok(r.lastVsFrame < 0.5, `the last preview is the frame (${r.lastVsFrame})`);
+  assert.ok(r.againVsFirst > 1 && r.seeds[1] === r.seeds[0] + 1, `Try again: seed ${r.seeds}, ${r.againVsFirst} apart`);
+  assert.equal(r.fseeds.length, 4);
+  assert.equal(r.shown, 5, 'four futures and the spread map');
+  assert.ok(r.spread > 1, `the spread map shows where the futures differ (${r.spread})`);
+  await page.screenshot({ path: path.join(ART, 'page-futures.png') });
+  assert.deepEqual(errors, []);
+  await ctx.close();
+});
 
 test('out-of-domain warning: two photographs are flagged beside the prediction; the simulated example is not', async () => {
   const { ctx, page, errors } = await open('/index.html');
