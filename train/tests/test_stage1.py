@@ -175,6 +175,13 @@ def test_smoke_training_learns_resumes_and_exports(tmp_path, subset):
     assert len((out / "loss.csv").read_text().splitlines()) == steps + 1
     state, cfg = load_weights(out / "stage1.safetensors", "stage1")
     assert S.StageOneConfig.from_dict(cfg).width == 32 and "act_dec.fc3.weight" in state
+    # a longer run continued from the export on a fresh schedule: it starts where the first ended
+    more = tmp_path / "more"
+    assert stage1_train.main([*args[:-1], str(more), "--init", str(out / "stage1.safetensors"), "--steps", "3"]) == 0
+    first = [float(r.split(",")[1]) for r in (more / "loss.csv").read_text().splitlines()[1:]][0]
+    assert first < np.mean(losses[:10]) - 1.0, (first, losses[:10])
+    with pytest.raises(SystemExit, match="another config"):
+        stage1_train.main([*args[:-1], str(tmp_path / "x"), "--config", "no-cosmo", "--init", str(out / "stage1.safetensors")])
 
 
 def test_predict_rollout_shapes_for_every_config(subset):

@@ -8,7 +8,9 @@ vision features.
 Configs: base (the shipped model), no-cosmo and text-action (the ablations),
 tiny/smoke (a small model for tests). Progress lines with loss and ETA;
 checkpoints (resumable: rerun the same command) and loss.csv in --out
-(default $EGOPM_CACHE/runs/stage1-<config>); weights exported as safetensors
+(default $EGOPM_CACHE/runs/stage1-<config>); `--init F` starts from a Stage I
+file's weights (the same config and vision encoder: a longer run continued
+on a fresh schedule); weights exported as safetensors
 (kind "stage1", config in the header) to --export (default
 assets/stage1.safetensors for base). At the end it evaluates Hand IoU and
 narration accuracy on --eval-windows windows of --eval-split (`train.eval.stage1`;
@@ -208,6 +210,23 @@ def cosmo_step(model: StageOne, sp: Split, widx: np.ndarray, rng: np.random.Gene
     return loss, {"lang1": lang1.item(), "act1": act1.item(), "lang2": lang2.item(), "act2": act2.item()}
 
 
+def init_from(model: StageOne, path: Path) -> str:
+    """Loads a Stage I file's weights into `model`, which must have its config
+    and vision encoder (the run's CLIP). -> its SHA-256."""
+    import hashlib
+
+    from train.io.weights import load_weights
+
+    state, cfg = load_weights(path, "stage1")
+    if StageOneConfig.from_dict(cfg) != model.cfg:
+        raise SystemExit(f"--init {path}: its Stage I has another config than --config with this CLIP and tokenizer")
+    own = model.vision.state_dict()
+    if any(not torch.equal(state[f"vision.{k}"], v) for k, v in own.items()):
+        raise SystemExit(f"--init {path}: its vision encoder is not --clip's")
+    model.load_state_dict(state)
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="base", choices=sorted(RUN_PRESETS))
@@ -218,6 +237,7 @@ def main(argv=None) -> int:
     add_run_args(p, ckpt_every=100)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--eval-windows", type=int, default=512, help="--eval-split windows to evaluate at the end (0 = all)")
+    p.add_argument("--init", type=Path, default=None, help="start from this Stage I file's weights (the same config)")
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     ddp.init()
@@ -242,9 +262,11 @@ def main(argv=None) -> int:
     torch.manual_seed(a.seed)
     model = StageOne(cfg)
     model.vision.load_state_dict(vision.state_dict())
-    trainable = [x for x in model.parameters() if x.requires_grad]
     run_args = {"steps": steps, "batch": bsz, "lr": a.lr, "seed": a.seed, "data": str(data),
                 "train_split": a.train_split, "clip_sha256": clip_sha}
+    if a.init is not None:
+        run_args["init"] = init_from(model, a.init)
+    trainable = [x for x in model.parameters() if x.requires_grad]
     cols = ["step", "loss", "lang1", "act1", "lang2", "act2", "lr"]
     run, rng = seeded_run(out, model, trainable, a.seed, steps=steps, lr=a.lr, config_json=cfg.to_json(),
                           run_args=run_args, columns=cols, log=log)
