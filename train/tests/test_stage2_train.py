@@ -436,3 +436,35 @@ def refused(argv, capsys):
     with pytest.raises(SystemExit):
         distill(argv)
     assert "unrecognized arguments" in capsys.readouterr().err
+
+
+def test_latents_resume_from_the_shards_already_encoded(tmp_path):
+    """An interrupted encoding keeps each finished shard: a rerun reads them
+    instead of encoding again (here a shard planted with zeros comes back as
+    zeros), and the parts go once the whole split is cached."""
+    import numpy as np
+    import torch
+
+    from train.data import Dataset
+    from train.model.stage2.data import latents
+    from train.model.stage2.vae import Vae, VaeConfig
+
+    os.environ["EGOPM_CACHE"] = str(tmp_path / "cache")
+    ds = Dataset(parity.ROOT / "assets/episodes")
+    vae = Vae(VaeConfig()).eval()
+    whole = latents(ds, "test", vae, "sha-a")
+    n0 = len(ds.load_shard(list(ds.shards("test"))[0])["rgb_64"])
+    assert whole.shape == (sum(len(ds.load_shard(i)["rgb_64"]) for i in ds.shards("test")), 4, 16, 16)
+    parts = list((tmp_path / "cache/features").glob("latents-test-*.parts"))
+    assert parts == [] and len(list((tmp_path / "cache/features").glob("latents-test-*.npy"))) == 1
+    # another VAE file: a fresh entry, whose first shard an interrupted run left behind
+    import hashlib
+
+    latents_dir = tmp_path / "cache/features"
+    key = hashlib.sha256(f"sha-b:{ds.manifest['generator_version']}:test:{ds.root.resolve()}".encode()).hexdigest()[:16]
+    key_dir = latents_dir / f"latents-test-{key}.parts"
+    key_dir.mkdir(parents=True)
+    np.save(key_dir / "00000.npy", np.zeros((n0, 4, 16, 16), dtype=np.float16))
+    again = latents(ds, "test", vae, "sha-b")
+    assert torch.equal(again[:n0], torch.zeros(n0, 4, 16, 16, dtype=torch.float16))
+    assert torch.equal(again[n0:], whole[n0:]) and not key_dir.exists()

@@ -20,20 +20,38 @@ from train.model.stage2 import StageTwo
 from train.model.stage2.vae import Vae
 
 
-def latents(ds: Dataset, split: str, vae: Vae, sha: str) -> torch.Tensor:
-    """E(v) of every frame of a split (scaled), cached on disk as float16."""
+def latents(ds: Dataset, split: str, vae: Vae, sha: str, log=None) -> torch.Tensor:
+    """E(v) of every frame of a split (scaled), cached on disk as float16.
+    Each shard's latents are kept as they are done (`….parts/`), so an
+    interrupted encoding (a 128x128 encoder takes about an hour over a
+    train split here) resumes where it stopped; `log` gets a line every ten
+    shards."""
     key = hashlib.sha256(f"{sha}:{ds.manifest['generator_version']}:{split}:{ds.root.resolve()}".encode()).hexdigest()[:16]
     path = cache_dir() / "features" / f"latents-{split}-{key}.npy"
     if path.exists():
         return torch.from_numpy(np.load(path))
+    parts = path.with_suffix(".parts")
+    parts.mkdir(parents=True, exist_ok=True)
     out = []
     size = vae.cfg.image_size
+    shards = list(ds.shards(split))
     with torch.no_grad():
-        for i in ds.shards(split):
+        for n, i in enumerate(shards):
+            part = parts / f"{n:05d}.npy"
+            if part.exists():
+                out.append(torch.from_numpy(np.load(part)))
+                continue
             x = torch.from_numpy(ds.load_shard(i)[f"rgb_{size}"]).permute(0, 3, 1, 2).float() / 255.0
-            out += [vae.encode(x[s:s + 256]).half() for s in range(0, len(x), 256)]
+            z = torch.cat([vae.encode(x[s:s + 256]).half() for s in range(0, len(x), 256)])
+            write_atomically(part, lambda tmp: np.save(tmp, z.numpy()))
+            out.append(z)
+            if log is not None and (n % 10 == 0 or n == len(shards) - 1):
+                log(f"  latents {split}: shard {n + 1}/{len(shards)}")
     z = torch.cat(out)
     write_atomically(path, lambda tmp: np.save(tmp, z.numpy()))
+    for f in parts.glob("*.npy"):
+        f.unlink()
+    parts.rmdir()
     return z
 
 
