@@ -81,7 +81,10 @@ def assemble(stage2: Path, decoder: Path, export: Path, steps: int | None = None
     if encoder is not None:
         e, ecfg = load_weights(encoder, "vae")
         same = ("image_size", "latent_channels", "scaling_factor")
-        if any(ecfg[k] != vcfg[k] for k in same) or len(ecfg["enc_channels"]) != len(vcfg["enc_channels"]):
+        # the encoder part's file carries the teacher's decoder beside the student's encoder: the same latent space
+        teacher_dec = {k[len("vae."):]: x for k, x in t2.items() if k.startswith("vae.decoder.")}
+        if (any(ecfg[k] != vcfg[k] for k in same) or len(ecfg["enc_channels"]) != len(vcfg["enc_channels"])
+                or any(k not in e or not same_weights(x, e[k]) for k, x in teacher_dec.items())):
             raise SystemExit(f"{encoder} encodes {[ecfg[k] for k in same]} in {len(ecfg['enc_channels']) - 1} "
                              f"downsamplings, the teacher {[vcfg[k] for k in same]} in "
                              f"{len(vcfg['enc_channels']) - 1}: not an encoder of these latents")

@@ -70,7 +70,9 @@ def teacher_latents(ds: Dataset, a, t2: StageTwo) -> torch.Tensor:
     own = t2.vae.state_dict()
     if vae.cfg.to_json() != t2.vae.cfg.to_json() or any(not torch.equal(v, own[k]) for k, v in vae.state_dict().items()):
         raise SystemExit(f"{a.vae} is not the VAE inside {a.stage2}; pass the teacher's with --vae")
-    return latents(ds, a.train_split, vae, sha)
+    from train.runs import log
+
+    return latents(ds, a.train_split, vae, sha, log=log)
 
 
 def finish(run, model, export: Path, kind: str, config_json: str, log, what: str = "") -> int:

@@ -135,10 +135,11 @@ def run(a) -> int:
     vision = v_sha = None
     if a.vision is not None:
         vision, v_cfg, v_sha = load_vision(a.vision)
-        if v_cfg.image_size != teacher.cfg.clip.image_size or v_cfg.vision_width != teacher.cfg.clip.vision_width:
-            raise SystemExit(f"{a.vision}: its Φ_V reads {v_cfg.image_size}x{v_cfg.image_size} frames into width "
-                             f"{v_cfg.vision_width}, the teacher's {teacher.cfg.clip.image_size} and "
-                             f"{teacher.cfg.clip.vision_width}")
+        tc = teacher.cfg.clip
+        if (v_cfg.image_size, v_cfg.patch_size, v_cfg.vision_width) != (tc.image_size, tc.patch_size, tc.vision_width):
+            raise SystemExit(f"{a.vision}: its Φ_V reads {v_cfg.image_size}x{v_cfg.image_size} frames in "
+                             f"{v_cfg.patch_size}-pixel patches into width {v_cfg.vision_width}, the teacher's "
+                             f"{tc.image_size}, {tc.patch_size} and {tc.vision_width} (the splits pool on its grid)")
     model = student_stage1(teacher, layers, changes, vision)
     cfg = model.cfg
     ds = Dataset(a.data)

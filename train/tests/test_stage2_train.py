@@ -87,6 +87,8 @@ def test_changed_weights_stress_what_moves(tmp_path):
     assert len(losses) == 2 and all(x == x and x > 0 for x in losses)
     run_args = torch.load(out / "checkpoint.pt", weights_only=False)["run"]
     assert run_args["changed_weight"] == 1.5
+    with pytest.raises(SystemExit, match="regression"):  # the L1 baseline takes no weight: refused, not ignored
+        stage2_train.main(["--config", "smoke", *common, "--regression", "--changed-weight", "1", "--out", str(tmp_path / "r")])
 
     # --init takes the UNet and the conditioner, never ψ: a run on a new CLIP keeps the new text encoder
     from train.model.stage2 import StageTwo, StageTwoConfig
@@ -184,6 +186,16 @@ def test_distillation_smoke_runs_every_part(tmp_path):
     with pytest.raises(SystemExit, match="not an encoder of these latents"):  # another latent space
         distill(["assemble", "--out", str(n1), "--decoder", str(runs / "student-smoke-decoder/vae.safetensors"),
                  "--encoder", str(parity.FIXTURES / "vae_tiny_deep.safetensors"), "--export", str(both)])
+    # the same shapes, distilled from another VAE (its file's decoder is not this teacher's): refused too
+    from train.io.weights import save_weights
+    from train.model.stage2.vae import Vae, VaeConfig
+
+    other = Vae(VaeConfig.from_dict(ec))
+    other.load_state_dict({k: v + 0.5 if k.startswith("decoder.") else v for k, v in ew.items()})
+    save_weights(tmp_path / "other-enc.safetensors", other, "vae", other.cfg.to_json())
+    with pytest.raises(SystemExit, match="not an encoder of these latents"):
+        distill(["assemble", "--out", str(n1), "--decoder", str(runs / "student-smoke-decoder/vae.safetensors"),
+                 "--encoder", str(tmp_path / "other-enc.safetensors"), "--export", str(both)])
 
 
 def test_student_vision_feeds_the_student_stage1_and_stage2(tmp_path):

@@ -5,7 +5,9 @@ and narrations)."""
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import shutil
 
 import numpy as np
 import torch
@@ -38,20 +40,24 @@ def latents(ds: Dataset, split: str, vae: Vae, sha: str, log=None) -> torch.Tens
     with torch.no_grad():
         for n, i in enumerate(shards):
             part = parts / f"{n:05d}.npy"
-            if part.exists():
-                out.append(torch.from_numpy(np.load(part)))
-                continue
+            frames = ds.manifest["shards"][i]["frames"]
+            try:  # (another process filling the same entry may finish and remove the parts meanwhile)
+                z = torch.from_numpy(np.load(part))
+                if len(z) == frames:
+                    out.append(z)
+                    continue
+            except (FileNotFoundError, ValueError, OSError):
+                pass
             x = torch.from_numpy(ds.load_shard(i)[f"rgb_{size}"]).permute(0, 3, 1, 2).float() / 255.0
             z = torch.cat([vae.encode(x[s:s + 256]).half() for s in range(0, len(x), 256)])
-            write_atomically(part, lambda tmp: np.save(tmp, z.numpy()))
+            with contextlib.suppress(FileNotFoundError):  # the parts folder removed by another process's finish
+                write_atomically(part, lambda tmp: np.save(tmp, z.numpy()))
             out.append(z)
             if log is not None and (n % 10 == 0 or n == len(shards) - 1):
                 log(f"  latents {split}: shard {n + 1}/{len(shards)}")
     z = torch.cat(out)
     write_atomically(path, lambda tmp: np.save(tmp, z.numpy()))
-    for f in parts.glob("*.npy"):
-        f.unlink()
-    parts.rmdir()
+    shutil.rmtree(parts, ignore_errors=True)
     return z
 
 

@@ -139,6 +139,8 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     ddp.init()
+    if a.regression and a.changed_weight:
+        raise SystemExit("--changed-weight weights the diffusion loss; the --regression baseline's L1 takes none")
     overrides, steps, bsz = RUN_PRESETS[a.config]
     steps, bsz = a.steps or steps, a.batch or bsz
     prediction = "sample" if a.regression else a.prediction
@@ -154,7 +156,7 @@ def main(argv=None) -> int:
     ds = Dataset(data)
     with ddp.rank_zero_first():  # rank 0 fills the feature and latent caches
         sp = Split(ds, a.train_split, s1.vision, s1.cfg, tok, s1_sha, log=log)
-        z_all = latents(ds, a.train_split, vae, vae_sha)
+        z_all = latents(ds, a.train_split, vae, vae_sha, log=log)
     if a.ablate == "action":  # no action condition: no box maps either (they are the action's boxes)
         overrides = {**overrides, "box_maps": 0}
     unet = UnetConfig(latent_channels=vae.cfg.latent_channels, **overrides)
