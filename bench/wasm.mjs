@@ -3,7 +3,8 @@
 // files and an example window of assets/examples/examples.json (--example ID,
 // default push, as `egopm bench`), and prints the report of `egopm::bench`
 // (medians per stage, one thread: the page's wasm has no threads) as JSON.
-//   node bench/wasm.mjs STAGE1 STAGE2 [--example ID] [--steps N] [--warmup N] [--runs N] [--pkg A,B,…] [--rounds N]
+//   node bench/wasm.mjs STAGE1 STAGE2 [--example ID] [--tokenizer F] [--steps N] [--warmup N] [--runs N] [--pkg A,B,…] [--rounds N]
+// --tokenizer: the tokenizer the model files go with (default assets/tokenizer.json; as `egopm bench --tokenizer`).
 // --pkg names the builds to time (directories of the repository holding egopm.js, default pkg; e.g.
 // pkg,pkg-relaxed, or an older commit's build beside this one's): each round runs each of them in turn,
 // in one browser, and prints a JSON line per build and round.
@@ -25,6 +26,10 @@ const exampleId = (() => {
   const i = args.indexOf('--example');
   return i < 0 ? 'push' : args.splice(i, 2)[1];
 })();
+const tokenizer = (() => {
+  const i = args.indexOf('--tokenizer');
+  return i < 0 ? 'assets/tokenizer.json' : args.splice(i, 2)[1];
+})();
 const pkgs = (() => {
   const i = args.indexOf('--pkg');
   return i < 0 ? ['pkg'] : args.splice(i, 2)[1].split(',');
@@ -41,7 +46,7 @@ const rel = (p) => '/' + path.relative(ROOT, path.resolve(p)).split(path.sep).jo
 const example = JSON.parse(fs.readFileSync(path.join(ROOT, 'assets/examples/examples.json'), 'utf8'))
   .examples.find((e) => e.id === exampleId);
 if (!example) throw new Error(`no example ${exampleId} in assets/examples/examples.json`);
-for (const p of [stage1, stage2]) {
+for (const p of [stage1, stage2, tokenizer]) {
   if (rel(p).startsWith('/..')) throw new Error(`${p}: the model files must lie inside the repository (it is served)`);
 }
 
@@ -66,11 +71,11 @@ try {
         };
         const [s1, tok, s2, prev, last] = await Promise.all(files.map(get));
         return JSON.parse(egopm.bench(s1, tok, s2, prev, last, prompt, boxes, steps ?? undefined, warmup, runs));
-      }, { pkg, files: [rel(stage1), '/assets/tokenizer.json', rel(stage2), ...example.frames.map((f) => `/assets/examples/${f}`)],
+      }, { pkg, files: [rel(stage1), rel(tokenizer), rel(stage2), ...example.frames.map((f) => `/assets/examples/${f}`)],
         prompt: example.prompt, boxes: JSON.stringify(example.boxes.map((b) => [b])), steps, warmup, runs });
       await page.close();
       console.log(JSON.stringify({ ...report, example: exampleId, threads: 1, where: 'wasm', pkg, round, browser: browser.version(),
-        stage1_file: stage1, stage2_file: stage2 }));
+        stage1_file: stage1, stage2_file: stage2, tokenizer_file: tokenizer }));
     }
   }
 } finally {

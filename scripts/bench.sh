@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Per-stage timings of a model, natively (1 and 2 threads) and in headless
 # Chromium's wasm (one thread; both builds, simd128 and relaxed-simd), on the push example, from one command:
-#   scripts/bench.sh [STAGE1 STAGE2] [--steps N] [--warmup N] [--runs N]
+#   scripts/bench.sh [STAGE1 STAGE2] [--tokenizer F] [--steps N] [--warmup N] [--runs N]
 # (default: the shipped files named by assets/model.json). Prints one JSON
 # line per setting (medians; see `egopm bench --help`) and a table. Run it on
 # an idle machine: the figures are wall-clock times.

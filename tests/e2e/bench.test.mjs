@@ -18,6 +18,7 @@ test('bench/wasm.mjs times the shipped student in the browser', async () => {
   assert.equal(r.where, 'wasm');
   assert.equal(r.example, 'push');
   assert.equal(r.stage1_file, 'assets/student/stage1.safetensors');
+  assert.equal(r.tokenizer_file, 'assets/tokenizer.json');
   assert.equal(r.runs, 1);
   assert.equal(r.steps, 2);
   for (const k of ['load', 'input', 'stage1', 'step', 'decode', 'per_frame', 'per_frame_streamed', 'total']) {
@@ -34,6 +35,17 @@ test('bench/wasm.mjs --pkg times each build in turn (simd128, relaxed-simd), eac
   const rows = stdout.trim().split('\n').map((l) => JSON.parse(l));
   assert.deepEqual(rows.map((r) => [r.pkg, r.round]), [['pkg', 0], ['pkg-relaxed', 0]]);
   await assert.rejects(run('--runs', '1', '--pkg', 'no-such-pkg'), (e) => /no no-such-pkg\/egopm\.js/.test(String(e.stderr)));
+});
+
+test('bench/wasm.mjs --tokenizer names the tokenizer the model goes with; another model\'s tokenizer is refused', async () => {
+  // the tiny fixtures' Stage I goes with the shipped tokenizer; a file that is not a tokenizer is refused by the load
+  const { stdout } = await run('crate/tests/fixtures/stage1_tiny_cosmo.safetensors', 'crate/tests/fixtures/stage2_tiny_flow.safetensors',
+    '--tokenizer', 'assets/tokenizer.json', '--warmup', '0', '--runs', '1');
+  const r = JSON.parse(stdout.trim().split('\n').at(-1));
+  assert.equal(r.tokenizer_file, 'assets/tokenizer.json');
+  assert.equal(r.stage2_file, 'crate/tests/fixtures/stage2_tiny_flow.safetensors');
+  await assert.rejects(run('--tokenizer', 'assets/model.json', '--runs', '1'), (e) => /tokenizer/i.test(String(e.stderr)));
+  await assert.rejects(run('--tokenizer', '/etc/hostname', '--runs', '1'), (e) => /inside the repository/.test(String(e.stderr)));
 });
 
 test('bench/wasm.mjs refuses an example that does not exist', async () => {
