@@ -1,3 +1,5 @@
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -182,6 +184,19 @@ def test_smoke_training_learns_resumes_and_exports(tmp_path, subset):
     assert first < np.mean(losses[:10]) - 1.0, (first, losses[:10])
     with pytest.raises(SystemExit, match="another config"):
         stage1_train.main([*args[:-1], str(tmp_path / "x"), "--config", "no-cosmo", "--init", str(out / "stage1.safetensors")])
+    # continued with longer narrations: the old position rows kept, the new ones fresh, the rest the same
+    longer = tmp_path / "longer"
+    assert stage1_train.main([*args[:-1], str(longer), "--init", str(out / "stage1.safetensors"), "--steps", "1", "--lr", "0",
+                              "--narration-tokens", "9"]) == 0
+    grown, gcfg = load_weights(longer / "stage1.safetensors", "stage1")
+    c0 = S.StageOneConfig.from_dict(cfg)
+    assert S.StageOneConfig.from_dict(gcfg).max_narration_tokens == 9 and c0.max_narration_tokens == 5
+    assert grown["pos_embed"].shape[0] == state["pos_embed"].shape[0] + 4
+    assert torch.equal(grown["pos_embed"][: state["pos_embed"].shape[0]], state["pos_embed"])
+    assert all(torch.equal(grown[k], v) for k, v in state.items() if k != "pos_embed")
+    with pytest.raises(SystemExit, match="longer --narration-tokens"):
+        stage1_train.main([*args[:-1], str(tmp_path / "y"), "--init", str(longer / "stage1.safetensors"),
+                           "--narration-tokens", "5"])
 
 
 def test_predict_rollout_shapes_for_every_config(subset):
@@ -222,3 +237,45 @@ def test_save_load_round_trip(tmp_path):
     assert torch.equal(m(*args)[0], back(*args)[0])
     with pytest.raises(ValueError):
         load_weights(tmp_path / "s1.safetensors", "clip")
+
+
+def test_head_round_refits_the_decoder_alone_and_folds_the_standardization(tmp_path, subset):
+    from train.io.weights import save_weights
+    from train.model.stage1 import head
+
+    cfg, sp, vision = subset
+    torch.manual_seed(0)
+    m = S.StageOne(cfg).eval()
+    m.vision.load_state_dict(vision.state_dict())
+    h = torch.randn(7, cfg.width) * 3 + 1
+    std = head.Standardized(m.act_dec, h.mean(0), h.std(0))
+    assert torch.allclose(std(h), m.act_dec(h), atol=1e-5)  # the same function at the start
+    with torch.no_grad():
+        for p in std.parameters():
+            p.add_(torch.randn_like(p) * 0.1)
+    from train.model.stage1.action import Mlp3
+
+    folded = Mlp3(cfg.width, cfg.action_hidden, S.ACTION_DIM - 1)
+    folded.load_state_dict(std.fold())
+    assert torch.allclose(folded(h), std(h), atol=1e-4)  # the export reads the raw state
+    # the inputs of step 2 as inference gives them; the other hands' entries dropped where asked
+    d = head.rollout_states(m, sp, sp.windows[:5], None)
+    assert d["h"].shape == (10, cfg.width) and bool(d["ok"].all())
+    assert torch.equal(d["target"][:5], torch.from_numpy(sp.windows[:5, 3]))
+    assert not d["anchor"][:5][:, head.OTHER_HANDS].any()
+    f = tmp_path / "s1.safetensors"
+    save_weights(f, m, "stage1", cfg.to_json())
+    tok = parity.ROOT / "assets/tokenizer.json"
+    assert head.main(["--stage1", str(f), "--data", str(SUBSET), "--tokenizer", str(tok), "--train-split", "test",
+                      "--eval-split", "test", "--windows", "48", "--eval-windows", "24", "--epochs", "3",
+                      "--out", str(tmp_path / "head")]) == 0
+    before, _ = load_weights(f, "stage1")
+    after, c = load_weights(tmp_path / "head/stage1.safetensors", "stage1")
+    assert S.StageOneConfig.from_dict(c) == cfg and set(after) == set(before)
+    assert all(torch.equal(after[k], v) for k, v in before.items() if not k.startswith("act_dec."))
+    ev = json.loads((tmp_path / "head/eval.json").read_text())
+    assert len(ev["history"]) == 3 and 0 <= ev["best_epoch"] <= 3
+    if ev["best_epoch"] == 0:  # no epoch beat the file's own decoder on val: it stays
+        assert all(torch.equal(after[k], before[k]) for k in before)
+    else:
+        assert any(not torch.equal(after[k], before[k]) for k in before if k.startswith("act_dec."))

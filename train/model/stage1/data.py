@@ -92,7 +92,12 @@ class Split:
         # a student with its own Φ_V distils from a teacher reading the teacher's features (train.distill)
         self.teacher_feats: torch.Tensor | None = None
         uniq = sorted(set(self.narr_text))
-        ids = {s: encode_text(tok, s)[: cfg.max_narration_tokens] for s in uniq}
+        full = {s: encode_text(tok, s) for s in uniq}
+        cut = sum(len(v) > cfg.max_narration_tokens for v in full.values())
+        if cut:
+            log(f"  {split}: {cut} of {len(uniq)} narrations are longer than max_narration_tokens "
+                f"{cfg.max_narration_tokens} and are cut (Stage I train --narration-tokens)")
+        ids = {s: v[: cfg.max_narration_tokens] for s, v in full.items()}
         self.narr_ids = [ids[s] for s in self.narr_text]
         self.prompt_ids = [encode_text(tok, ep["instruction"])[: cfg.max_prompt_tokens] for ep in self.episodes]
         self.windows = np.array(self.windows, dtype=np.int64)

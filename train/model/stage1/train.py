@@ -28,6 +28,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -61,8 +62,9 @@ RUN_PRESETS = {
 }
 
 
-def make_config(preset: str, clip_cfg, tok) -> StageOneConfig:
-    """The preset's config with the tokenizer's vocabulary, special and digit ids."""
+def make_config(preset: str, clip_cfg, tok, **overrides) -> StageOneConfig:
+    """The preset's config with the tokenizer's vocabulary, special and digit
+    ids, and `overrides` (e.g. max_narration_tokens) over the preset."""
     names = ["pad_id", "bos_id", "eos_id", "mask_id", "act_id", "img_start_id", "img_end_id", "state_start_id",
              "state_end_id", "prompt_id", "narr_id"]
     ids = {n: tok.token_to_id(t) for n, t in zip(names, SPECIAL_TOKENS)}
@@ -70,7 +72,7 @@ def make_config(preset: str, clip_cfg, tok) -> StageOneConfig:
     if None in ids.values() or None in digits:
         raise SystemExit("the tokenizer lacks a special token or a digit; retrain it with python -m train.model.tokenizer")
     return StageOneConfig(clip=clip_cfg, vocab_size=tok.get_vocab_size(), digit_ids=digits, **ids,
-                          **PRESETS[preset]).validate()
+                          **{**PRESETS[preset], **overrides}).validate()
 
 
 def gather_states(sp: Split, frames: np.ndarray, cfg: StageOneConfig, has_state: np.ndarray | None = None):
@@ -210,20 +212,31 @@ def cosmo_step(model: StageOne, sp: Split, widx: np.ndarray, rng: np.random.Gene
     return loss, {"lang1": lang1.item(), "act1": act1.item(), "lang2": lang2.item(), "act2": act2.item()}
 
 
+# what --init may change: a longer narration (new position rows, the old ones kept)
+GROWABLE = ("max_narration_tokens",)
+
+
 def init_from(model: StageOne, path: Path) -> str:
     """Loads a Stage I file's weights into `model`, which must have its config
-    and vision encoder (the run's CLIP). -> its SHA-256."""
+    and vision encoder (the run's CLIP), except that `model` may allow longer
+    narrations (`GROWABLE`): the file's position embeddings fill the first
+    rows, the new rows keep their fresh initialization. -> its SHA-256."""
     import hashlib
 
     from train.io.weights import load_weights
 
     state, cfg = load_weights(path, "stage1")
-    if StageOneConfig.from_dict(cfg) != model.cfg:
-        raise SystemExit(f"--init {path}: its Stage I has another config than --config with this CLIP and tokenizer")
+    theirs = StageOneConfig.from_dict(cfg)
+    if replace(theirs, **{k: getattr(model.cfg, k) for k in GROWABLE}) != model.cfg or \
+            theirs.max_narration_tokens > model.cfg.max_narration_tokens:
+        raise SystemExit(f"--init {path}: its Stage I has another config than --config with this CLIP and tokenizer "
+                         f"(only a longer --narration-tokens may differ)")
     own = model.vision.state_dict()
     if any(not torch.equal(state[f"vision.{k}"], v) for k, v in own.items()):
         raise SystemExit(f"--init {path}: its vision encoder is not --clip's")
-    model.load_state_dict(state)
+    pe = model.pos_embed.detach().clone()
+    pe[: len(state["pos_embed"])] = state["pos_embed"]
+    model.load_state_dict({**state, "pos_embed": pe})
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
@@ -237,7 +250,10 @@ def main(argv=None) -> int:
     add_run_args(p, ckpt_every=100)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--eval-windows", type=int, default=512, help="--eval-split windows to evaluate at the end (0 = all)")
-    p.add_argument("--init", type=Path, default=None, help="start from this Stage I file's weights (the same config)")
+    p.add_argument("--init", type=Path, default=None,
+                   help="start from this Stage I file's weights (the same config, or a shorter narration)")
+    p.add_argument("--narration-tokens", type=int, default=None,
+                   help="the longest narration in tokens (default the preset's 12; longer narrations are cut)")
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     ddp.init()
@@ -250,7 +266,8 @@ def main(argv=None) -> int:
 
     tok = load_tokenizer(a.tokenizer)
     vision, clip_cfg, clip_sha = load_vision(a.clip)
-    cfg = make_config(preset, clip_cfg, tok)
+    cfg = make_config(preset, clip_cfg, tok, **({} if a.narration_tokens is None else
+                                                 {"max_narration_tokens": a.narration_tokens}))
     ds = Dataset(data)
     t0 = time.time()
     with ddp.rank_zero_first():  # rank 0 fills the feature cache

@@ -1,0 +1,233 @@
+"""A head round for Stage I: the action decoder (`act_dec`) refitted on the
+frozen model's `<ACT>` hidden states, the rest of the file unchanged.
+
+    python -m train.model.stage1.head --stage1 F --data DIR [--windows N] [--epochs E] --out DIR [--export F]
+
+Why: in L_CoSMo the decoder is one small MLP at the end of a model whose
+states drift while it learns, and on the joint (two-domain) Stage I it lags
+what those states hold: an MLP refitted on the frozen `<ACT>` states of
+12,000 ego-hand train windows reaches val Hand IoU 0.76 at t = 2 where the
+model's own decoder gives 0.62 (docs/TRAINING.md, "The joint chain"). The
+architecture is the paper's and the Rust side's as it is (the same `Mlp3`
+over the same state); only the decoder's weights change.
+
+The round: N train windows (domains, then tasks, balanced, as Stage I's
+batches), each rolled out as inference runs Algorithm 1 (step 2 sees t = 2
+as a [MASK] frame with the file's own predicted action), with the inputs
+varied as users give them ([MASK] at t = 0 and no boxes at Stage I's
+training rates, no robot state half the time, the first hand's box alone
+half the time; `rollout_states`), the narration teacher-forced. The `<ACT>`
+states of both steps are kept with the actions the decoder anchors on.
+Then the decoder alone trains on them with the same L_act (L1 +
+λ2·(1 - GIoU) on the present boxes, L1 on the normalized robot state, BCE
+on presence), on states standardized per channel (folded into its first
+layer at export, so the exported `Mlp3` reads the raw state), from the
+file's decoder; AdamW, cosine decay. Each epoch is scored on the val
+split's windows with `egopm eval stage1`'s inputs (the first box, no
+robot state), and the epoch of the best val Hand IoU (mean of t = 2 and
+t = 3, slot 0) is exported: choose on val. The states are cached in --out.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from train.data import Dataset, default_data
+from train.geometry import box_iou
+from train.io.weights import load_module, save_weights
+from train.model.stage1 import StageOne, StageOneConfig, prefix_ids
+from train.model.stage1.action import ACTION_DIM, N_BOXES, STATE_DIM, Mlp3, decode_action, presence_logits
+from train.model.stage1.data import Split
+from train.model.stage1.losses import LAMBDA2, action_loss
+from train.model.stage1.train import (P_FRAME_STEP2, P_MASK_T0, P_NO_BOXES, P_NO_STATE, acts_target, gather_states,
+                                      tail_and_targets)
+from train.model.tokenizer import load as load_tokenizer
+from train.runs import log
+
+
+P_FIRST_BOX_ONLY = 0.5  # the input actions carry the first hand's box alone (as `egopm eval stage1` and the CLI give)
+# an action vector's entries of the hands after the first: their boxes and presence
+OTHER_HANDS = torch.zeros(ACTION_DIM, dtype=torch.bool)
+OTHER_HANDS[4:4 * N_BOXES] = True
+OTHER_HANDS[4 * N_BOXES + 1:5 * N_BOXES] = True
+
+
+@torch.no_grad()
+def rollout_states(model: StageOne, sp: Split, W: np.ndarray, rng: np.random.Generator | None, batch: int = 64):
+    """The `<ACT>` states of both rollout steps of windows W, the inputs as
+    inference gives them: t = 2's frame is [MASK] in step 2 and its action
+    the file's own prediction. With `rng` the inputs vary as users give
+    them (Stage I's [MASK] at t = 0 and no-boxes rates, no robot state half
+    the time, the first hand's box alone half the time); without it they
+    are `egopm eval stage1`'s (the first box, no robot state; t = 0 masked
+    only where the window has none). -> dict of (2·len(W), …) tensors: h,
+    the anchor action, whether the anchor is usable, the target frames;
+    step 1's rows first."""
+    cfg = model.cfg
+    if cfg.states != 2 or cfg.action_mode != "embedding":
+        raise SystemExit("the head round is for the CoSMo model with action embeddings (states 2)")
+    out = {"h": [[], []], "anchor": [[], []], "ok": [[], []], "target": [[], []]}
+    for s in range(0, len(W), batch):
+        w = W[s:s + batch]
+        b = len(w)
+        draw = (lambda p: rng.random(b) < p) if rng is not None else (lambda p: np.full(b, p >= 1.0))
+        no_boxes, masked = draw(P_NO_BOXES), draw(P_MASK_T0)
+        has_state = ~draw(P_NO_STATE) if rng is not None else np.zeros(b, dtype=bool)
+        first_only = torch.from_numpy(draw(P_FIRST_BOX_ONLY) if rng is not None else np.ones(b, dtype=bool))
+        prompts = [sp.prompt_ids[e] for e in w[:, 0]]
+        mask_t0 = (w[:, 1] < 0) | masked
+        no, yes = np.zeros(b, dtype=bool), np.ones(b, dtype=bool)
+        steps = [(np.stack([w[:, 1], w[:, 2]], 1), np.stack([mask_t0, no], 1), np.stack([mask_t0 | no_boxes, no_boxes], 1), w[:, 3]),
+                 (np.stack([w[:, 2], w[:, 3]], 1), np.stack([no, yes], 1), np.stack([no_boxes, no], 1), w[:, 4])]
+        pred1 = None
+        for k, (fr, vm, am, tf) in enumerate(steps):
+            feats, acts = gather_states(sp, fr, cfg, has_state)
+            # the other hands' boxes and presence left out where only the first box is given
+            acts = torch.where(first_only[:, None, None] & OTHER_HANDS[None, None], 0.0, acts)
+            if pred1 is not None:
+                acts[:, 1] = pred1
+            amt = torch.from_numpy(am)
+            ids, _, act_pos = tail_and_targets(cfg, prefix_ids(cfg, prompts, None, amt),
+                                               [sp.narr_ids[int(t)] for t in tf], None)
+            _, h = model(ids, feats, torch.from_numpy(vm), acts, amt)
+            h_act = h[torch.arange(b), act_pos]
+            ok = ~amt[:, 1]
+            if k == 0:
+                pred1 = decode_action(model.decode(h_act), cfg, acts[:, 1], ok)
+            for key, v in (("h", h_act), ("anchor", acts[:, 1]), ("ok", ok), ("target", torch.from_numpy(tf))):
+                out[key][k].append(v)
+    return {k: torch.cat([torch.cat(v[0]), torch.cat(v[1])]) for k, v in out.items()}
+
+
+def head_loss(raw: torch.Tensor, d: dict, sp: Split, cfg: StageOneConfig) -> torch.Tensor:
+    """Stage I's L_act (and the presence BCE) of decoder outputs `raw` on states `d`."""
+    pred = decode_action(raw, cfg, d["anchor"], d["ok"])
+    tf = d["target"]
+    gt = acts_target(sp, tf, cfg)
+    pb = pred[:, : 4 * N_BOXES].unflatten(-1, (N_BOXES, 4))
+    present = sp.present[tf]
+    loss = action_loss(pb, sp.boxes[tf], present, pred[:, 5 * N_BOXES: 5 * N_BOXES + STATE_DIM],
+                       gt[:, 5 * N_BOXES: 5 * N_BOXES + STATE_DIM], LAMBDA2)
+    return loss + F.binary_cross_entropy_with_logits(presence_logits(raw), present.float())
+
+
+def slot0_iou(raw: torch.Tensor, d: dict, sp: Split, cfg: StageOneConfig) -> tuple[float, float]:
+    """Mean IoU of the first box at t = 2 (step 1's rows) and t = 3 (step 2's)."""
+    pred = decode_action(raw, cfg, d["anchor"], d["ok"])[:, :4]
+    iou = box_iou(pred, sp.boxes[d["target"], 0])
+    n = len(iou) // 2
+    return float(iou[:n].mean()), float(iou[n:].mean())
+
+
+class Standardized(torch.nn.Module):
+    """`Mlp3` over (h - mean) / std; `fold()` gives the plain `Mlp3` on h."""
+
+    def __init__(self, dec: Mlp3, mean: torch.Tensor, std: torch.Tensor):
+        super().__init__()
+        self.mean, self.std = mean, std
+        self.net = Mlp3(dec.fc1.in_features, dec.fc1.out_features, dec.fc3.out_features)
+        self.net.load_state_dict(dec.state_dict())
+        with torch.no_grad():  # the same function as `dec` at the start
+            self.net.fc1.bias += self.net.fc1.weight @ mean
+            self.net.fc1.weight *= std[None]
+
+    def forward(self, h):
+        return self.net((h - self.mean) / self.std)
+
+    def fold(self) -> dict:
+        w, b = self.net.fc1.weight.detach(), self.net.fc1.bias.detach()
+        s = {k: v.detach().clone() for k, v in self.net.state_dict().items()}
+        s["fc1.weight"] = w / self.std[None]
+        s["fc1.bias"] = b - (w / self.std[None]) @ self.mean
+        return s
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--stage1", type=Path, required=True, help="the Stage I file whose decoder to refit")
+    p.add_argument("--data", type=Path, default=None)
+    p.add_argument("--tokenizer", type=Path, default=None)
+    p.add_argument("--train-split", default="train")
+    p.add_argument("--eval-split", default="val")
+    p.add_argument("--windows", type=int, default=16000, help="train windows (two rollout states each)")
+    p.add_argument("--eval-windows", type=int, default=1500)
+    p.add_argument("--epochs", type=int, default=40)
+    p.add_argument("--batch", type=int, default=256)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--out", type=Path, required=True, help="the run's folder (states cached there, eval.json)")
+    p.add_argument("--export", type=Path, default=None, help="default OUT/stage1.safetensors")
+    a = p.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    torch.manual_seed(a.seed)
+    model, sha = load_module(StageOne, StageOneConfig, a.stage1, "stage1")
+    cfg = model.cfg
+    ds = Dataset(a.data or default_data())
+    tok = load_tokenizer(a.tokenizer)
+    a.out.mkdir(parents=True, exist_ok=True)
+    data = {}
+    for split, n, rng in ((a.train_split, a.windows, np.random.default_rng(a.seed)), (a.eval_split, a.eval_windows, None)):
+        cache = a.out / f"states-{split}-{sha[:12]}-{n}-{a.seed}.pt"
+        sp = Split(ds, split, model.vision, cfg, tok, sha, log=log)
+        if cache.exists():
+            d = torch.load(cache)
+        else:
+            t0 = time.time()
+            W = sp.windows[sp.sample(rng, n)] if rng is not None else \
+                sp.windows[np.sort(np.random.default_rng(a.seed).permutation(len(sp.windows))[:n])]
+            d = rollout_states(model, sp, W, rng)
+            torch.save(d, cache)
+            log(f"{split}: the <ACT> states of {len(W)} windows in {time.time() - t0:.0f}s")
+        data[split] = (sp, d)
+    (sp_tr, tr), (sp_ev, ev) = data[a.train_split], data[a.eval_split]
+    with torch.no_grad():
+        before = slot0_iou(model.decode(ev["h"]), ev, sp_ev, cfg)
+    log(f"{a.eval_split} Hand IoU of the file's decoder (teacher-forced narration): {before[0]:.3f} / {before[1]:.3f}")
+    head = Standardized(model.act_dec, tr["h"].mean(0), tr["h"].std(0) + 1e-4)
+    opt = torch.optim.AdamW(head.parameters(), a.lr, weight_decay=1e-4)
+    n = len(tr["h"])
+    per = -(-n // a.batch)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, a.epochs * per)
+    best = (sum(before) / 2, 0, model.act_dec.state_dict())
+    history = []
+    for ep in range(1, a.epochs + 1):
+        perm = torch.randperm(n)
+        total = 0.0
+        for s in range(0, n, a.batch):
+            i = perm[s:s + a.batch]
+            loss = head_loss(head(tr["h"][i]), {k: v[i] for k, v in tr.items()}, sp_tr, cfg)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+            total += loss.item() * len(i)
+        with torch.no_grad():
+            raw = head(ev["h"])
+            iou = slot0_iou(raw, ev, sp_ev, cfg)
+            vl = head_loss(raw, ev, sp_ev, cfg).item()
+        history.append({"epoch": ep, "train_loss": total / n, "val_loss": vl, "iou_t2": iou[0], "iou_t3": iou[1]})
+        log(f"epoch {ep}/{a.epochs}: train L_act {total / n:.4f}, {a.eval_split} L_act {vl:.4f}, "
+            f"Hand IoU {iou[0]:.3f} / {iou[1]:.3f}")
+        if sum(iou) / 2 > best[0]:
+            best = (sum(iou) / 2, ep, head.fold())
+    model.act_dec.load_state_dict(best[2])
+    export = a.export or a.out / "stage1.safetensors"
+    save_weights(export, model, "stage1", cfg.to_json())
+    (a.out / "eval.json").write_text(json.dumps({"stage1": str(a.stage1), "before": before, "best_epoch": best[1],
+                                                 "history": history}, indent=1) + "\n")
+    log(f"exported {export}: the decoder of epoch {best[1]} ({a.eval_split} Hand IoU {best[0]:.3f} mean of t=2/t=3, "
+        f"the file's own {sum(before) / 2:.3f})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
