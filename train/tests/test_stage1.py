@@ -266,7 +266,8 @@ def test_head_round_refits_the_decoder_alone_and_folds_the_standardization(tmp_p
     f = tmp_path / "s1.safetensors"
     save_weights(f, m, "stage1", cfg.to_json())
     tok = parity.ROOT / "assets/tokenizer.json"
-    assert head.main(["--stage1", str(f), "--data", str(SUBSET), "--tokenizer", str(tok), "--train-split", "test",
+    assert head.main(["--stage1", str(f), "--clip", str(parity.ROOT / "assets/clip.safetensors"), "--data", str(SUBSET),
+                      "--tokenizer", str(tok), "--train-split", "test",
                       "--eval-split", "test", "--windows", "48", "--eval-windows", "24", "--epochs", "3",
                       "--out", str(tmp_path / "head")]) == 0
     before, _ = load_weights(f, "stage1")

@@ -1,7 +1,7 @@
 """A head round for Stage I: the action decoder (`act_dec`) refitted on the
 frozen model's `<ACT>` hidden states, the rest of the file unchanged.
 
-    python -m train.model.stage1.head --stage1 F --data DIR [--windows N] [--epochs E] --out DIR [--export F]
+    python -m train.model.stage1.head --stage1 F --clip F --data DIR [--windows N] [--epochs E] --out DIR [--export F]
 
 Why: in L_CoSMo the decoder is one small MLP at the end of a model whose
 states drift while it learns, and on the joint (two-domain) Stage I it lags
@@ -45,7 +45,7 @@ from train.geometry import box_iou
 from train.io.weights import load_module, save_weights
 from train.model.stage1 import StageOne, StageOneConfig, prefix_ids
 from train.model.stage1.action import ACTION_DIM, N_BOXES, STATE_DIM, Mlp3, decode_action, presence_logits
-from train.model.stage1.data import Split
+from train.model.stage1.data import Split, load_vision
 from train.model.stage1.losses import LAMBDA2, action_loss
 from train.model.stage1.train import (P_FRAME_STEP2, P_MASK_T0, P_NO_BOXES, P_NO_STATE, acts_target, gather_states,
                                       tail_and_targets)
@@ -155,6 +155,8 @@ def main(argv=None) -> int:
     p.add_argument("--stage1", type=Path, required=True, help="the Stage I file whose decoder to refit")
     p.add_argument("--data", type=Path, default=None)
     p.add_argument("--tokenizer", type=Path, default=None)
+    p.add_argument("--clip", type=Path, default=None,
+                   help="the CLIP file the Stage I was trained on: its Φ_V feature caches are reused (else computed anew)")
     p.add_argument("--train-split", default="train")
     p.add_argument("--eval-split", default="val")
     p.add_argument("--windows", type=int, default=16000, help="train windows (two rollout states each)")
@@ -171,13 +173,19 @@ def main(argv=None) -> int:
     torch.manual_seed(a.seed)
     model, sha = load_module(StageOne, StageOneConfig, a.stage1, "stage1")
     cfg = model.cfg
+    feat_sha = sha
+    if a.clip is not None:
+        vision, _, feat_sha = load_vision(a.clip)
+        mine = model.vision.state_dict()
+        if any(not torch.equal(v, mine[k]) for k, v in vision.state_dict().items()):
+            raise SystemExit(f"--clip {a.clip}: its Φ_V is not the one in {a.stage1}")
     ds = Dataset(a.data or default_data())
     tok = load_tokenizer(a.tokenizer)
     a.out.mkdir(parents=True, exist_ok=True)
     data = {}
     for split, n, rng in ((a.train_split, a.windows, np.random.default_rng(a.seed)), (a.eval_split, a.eval_windows, None)):
         cache = a.out / f"states-{split}-{sha[:12]}-{n}-{a.seed}.pt"
-        sp = Split(ds, split, model.vision, cfg, tok, sha, log=log)
+        sp = Split(ds, split, model.vision, cfg, tok, feat_sha, log=log)
         if cache.exists():
             d = torch.load(cache)
         else:
