@@ -86,6 +86,8 @@ def main(argv=None) -> int:
     p.add_argument("--clip", type=Path, default=ROOT / "assets/clip.safetensors")
     p.add_argument("--train-split", default="train")
     p.add_argument("--eval-split", default="test")
+    p.add_argument("--no-time", action="store_true",
+                   help="without the time index (its input zero): what the boxes and the task alone give")
     add_run_args(p, steps=4000, batch=256, ckpt_every=500)
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
@@ -99,7 +101,7 @@ def main(argv=None) -> int:
     with ddp.rank_zero_first():
         tr = Split(ds, a.train_split, vision, scfg, tok, sha, log=log)
         ev = Split(ds, a.eval_split, vision, scfg, tok, sha, log=log)
-    cfg = BlindConfig(n_tasks=len(tr.task_names))
+    cfg = BlindConfig(n_tasks=len(tr.task_names), **({"time_scale": 0.0} if a.no_time else {}))
     torch.manual_seed(a.seed)
     model = Blind(cfg)
     run_args = {"steps": a.steps, "batch": a.batch, "seed": a.seed, "clip_sha256": sha}
