@@ -146,12 +146,27 @@ $('futures').addEventListener('click', async () => {
   }
 });
 
-// the gallery of committed test-split examples
+// the gallery of committed test-split examples, a row a domain (Meta-World's robot arm, the human hands)
+const DOMAINS = /** @type {Record<string, string>} */ ({ metaworld: 'Meta-World (robot arm)', 'ego-hand': 'Ego-hand (human hands, head camera)' });
 const EX = new URL('assets/examples/', document.baseURI);
 fetch(new URL('examples.json', EX))
   .then((r) => r.json())
   .then((/** @type {any} */ list) => {
+    /** @type {Record<string, HTMLElement>} */
+    const rows = {};
     for (const ex of list.examples) {
+      const domain = ex.domain ?? 'metaworld';
+      if (!rows[domain]) {
+        const row = document.createElement('div');
+        row.className = 'domain';
+        row.dataset.domain = domain;
+        const label = document.createElement('span');
+        label.className = 'domain-name';
+        label.textContent = DOMAINS[domain] ?? domain;
+        row.append(label);
+        $('gallery').append(row);
+        rows[domain] = row;
+      }
       const b = document.createElement('button');
       b.title = `${ex.task}: ${ex.prompt}`;
       b.dataset.example = ex.id;
@@ -159,14 +174,14 @@ fetch(new URL('examples.json', EX))
       b.addEventListener('click', async () => {
         const blobs = await Promise.all(ex.frames.map((/** @type {string} */ f) => fetch(new URL(f, EX)).then((r) => r.blob())));
         await Promise.all(blobs.map((bl, i) => setFrame(i, bl)));
-        boxes[0] = [ex.boxes[0]];
-        boxes[1] = [ex.boxes[1]];
+        // every hand's box where the example has them (two hands, two tracks), else the first
+        for (const i of [0, 1]) boxes[i] = (ex.hands?.[i] ?? [ex.boxes[i]]).map((/** @type {number[]} */ bx) => bx.slice());
         drawSlot(0); drawSlot(1);
         $('prompt').value = ex.prompt;
         $('truth').textContent = `ground truth (t = 2, t = 3): ${ex.truth.narration.join(' / ')}`;
         run();
       });
-      $('gallery').append(b);
+      rows[domain].append(b);
     }
   })
   .catch(() => say('the example gallery did not load (assets/examples/examples.json)'));

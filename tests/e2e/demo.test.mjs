@@ -494,6 +494,36 @@ test('out-of-domain warning: two photographs are flagged beside the prediction; 
   await ctx.close();
 });
 
+test('the gallery holds both domains; an ego-hand example with two hands sends both hands\' boxes and draws two tracks', async () => {
+  const { ctx, page, errors } = await open('/index.html?renderer=2d');
+  const examples = JSON.parse(await fs.readFile(path.join(EX, 'examples.json'), 'utf8')).examples;
+  for (const domain of ['metaworld', 'ego-hand']) {
+    const want = examples.filter((/** @type {any} */ e) => e.domain === domain).map((/** @type {any} */ e) => e.id);
+    assert.ok(want.length >= 8, `${domain}: ${want.length} examples`);
+    const got = await page.locator(`#gallery .domain[data-domain="${domain}"] button`).evaluateAll((bs) => bs.map((b) => b.dataset.example));
+    assert.deepEqual(got, want, `the ${domain} row of the gallery`);
+  }
+  const two = examples.find((/** @type {any} */ e) => e.domain === 'ego-hand' && e.hands[0].length === 2 && e.hands[1].length === 2);
+  assert.ok(two, 'an ego-hand example with two hands in both input frames');
+  const done = collect(page);
+  await page.click(`#gallery button[data-example="${two.id}"]`);
+  const r = await done;
+  checkPrediction(r);
+  const seen = await page.evaluate(() => {
+    const m = /** @type {any} */ (document.querySelector('ego-pm'));
+    const { data } = m.viewer.pixels();
+    let orange = 0;
+    for (let k = 0; k < data.length; k += 4) if (data[k] === 255 && data[k + 1] === 140 && data[k + 2] === 0) orange++;
+    return { boxes: m.lastRequest.boxes, orange };
+  });
+  assert.deepEqual(seen.boxes, two.hands, 'both hands\' boxes of both input frames reach the model');
+  assert.ok(seen.orange > 20, `the second hand's track is drawn (${seen.orange} px)`);
+  console.log(`# two hands: ${two.id}, the second track ${seen.orange} px; predicted boxes a state: ${r.states.map((/** @type {any} */ s) => s.boxes.length)}`);
+  await page.screenshot({ path: path.join(ART, 'demo-ego-two-hands.png'), fullPage: true });
+  assert.deepEqual(errors, []);
+  await ctx.close();
+});
+
 test('the viewer draws the same pixels with WebGPU, WebGL2 and a 2D canvas (the CPU raster of the same scene)', async () => {
   for (const renderer of ['webgpu', 'webgl2', '2d']) {
     const { ctx, page, errors } = await open(`/index.html?renderer=${renderer}`);

@@ -32,6 +32,8 @@ pub const LABEL: Rgba = [210, 210, 210, 255];
 pub const YELLOW: Rgba = [255, 220, 0, 255];
 pub const MAGENTA: Rgba = [255, 60, 200, 255];
 pub const CYAN: Rgba = [0, 230, 255, 255];
+/// The second hand's trajectory (the first hand's is [`CYAN`]).
+pub const ORANGE: Rgba = [255, 140, 0, 255];
 
 /// Height of one 8x8-font text line in pixels (glyph + 2 px gap).
 pub const LINE_HEIGHT: u32 = 10;
@@ -351,12 +353,15 @@ impl Overlay {
                 None => sc.fill(x, top, x + s, top + s, PANEL),
             }
         }
-        // the trajectory under the boxes: the first box of each time step
+        // a trajectory under the boxes for each hand: its box of each time step (the second hand's where
+        // the inputs or the predictions have one: two hands, two tracks)
         let centre = |b: &BBox| (((b[0] + b[2]) * 0.5 * s).round(), top + ((b[1] + b[3]) * 0.5 * s).round());
-        let path: Vec<(f32, f32)> =
-            self.inputs.iter().chain(self.predicted.iter()).filter_map(|v| v.first().map(centre)).collect();
-        for p in path.windows(2) {
-            sc.line(p[0], p[1], 2.0, CYAN);
+        for (hand, colour) in [CYAN, ORANGE].into_iter().enumerate() {
+            let path: Vec<(f32, f32)> =
+                self.inputs.iter().chain(self.predicted.iter()).filter_map(|v| v.get(hand).map(centre)).collect();
+            for p in path.windows(2) {
+                sc.line(p[0], p[1], 2.0, colour);
+            }
         }
         for (boxes, c) in self.inputs.iter().zip([GRAY, WHITE]) {
             for b in boxes {
@@ -413,6 +418,25 @@ mod tests {
         assert!(Image::new(2, 2, vec![0; 3]).is_err());
         assert!(Image::from_rgb(1, 1, &[1, 2]).is_err());
         assert!(Scene::new(0, 5, WHITE).is_err());
+    }
+
+    #[test]
+    fn two_hands_draw_two_tracks() {
+        let mut o = Overlay::new(64, false).unwrap();
+        let lit = |o: &Overlay, c: Rgba| {
+            let sc = o.scene().unwrap();
+            let r = sc.rasterize();
+            r.chunks(4).filter(|p| *p == c).count()
+        };
+        o.inputs = [vec![[0.1, 0.1, 0.2, 0.2]], vec![[0.3, 0.1, 0.4, 0.2]]];
+        o.predicted = vec![vec![[0.5, 0.1, 0.6, 0.2]]];
+        assert!(lit(&o, CYAN) > 0);
+        assert_eq!(lit(&o, ORANGE), 0, "one hand: one track");
+        o.inputs = [vec![[0.1, 0.1, 0.2, 0.2], [0.1, 0.6, 0.2, 0.7]], vec![[0.3, 0.1, 0.4, 0.2], [0.3, 0.6, 0.4, 0.7]]];
+        let one = lit(&o, ORANGE);
+        assert!(one > 0, "the second hand's inputs: its track");
+        o.predicted = vec![vec![[0.5, 0.1, 0.6, 0.2], [0.5, 0.6, 0.6, 0.7]]];
+        assert!(lit(&o, ORANGE) > one, "and on through its predicted box");
     }
 
     #[test]

@@ -5,26 +5,26 @@ frozen model's `<ACT>` hidden states, the rest of the file unchanged.
 
 Why: in L_CoSMo the decoder is one small MLP at the end of a model whose
 states drift while it learns, and on the joint (two-domain) Stage I it lags
-what those states hold: an MLP refitted on the frozen `<ACT>` states of
-12,000 ego-hand train windows reaches val Hand IoU 0.76 at t = 2 where the
-model's own decoder gives 0.62 (docs/TRAINING.md, "The joint chain"). The
-architecture is the paper's and the Rust side's as it is (the same `Mlp3`
-over the same state); only the decoder's weights change.
+what those states hold; refitting it on the frozen states costs minutes
+(docs/TRAINING.md, "The joint chain", has what it bought). The architecture
+is the paper's and the Rust side's as it is (the same `Mlp3` over the same
+state); only the decoder's weights change.
 
 The round: N train windows (domains, then tasks, balanced, as Stage I's
 batches), each rolled out as inference runs Algorithm 1 (step 2 sees t = 2
 as a [MASK] frame with the file's own predicted action), with the inputs
 varied as users give them ([MASK] at t = 0 and no boxes at Stage I's
 training rates, no robot state half the time, the first hand's box alone
-half the time; `rollout_states`), the narration teacher-forced. The `<ACT>`
+half the time; `rollout_states`), the narration teacher-forced (or with
+`--narration generated` the model's own, as at inference). The `<ACT>`
 states of both steps are kept with the actions the decoder anchors on.
 Then the decoder alone trains on them with the same L_act (L1 +
 λ2·(1 - GIoU) on the present boxes, L1 on the normalized robot state, BCE
 on presence), on states standardized per channel (folded into its first
 layer at export, so the exported `Mlp3` reads the raw state), from the
 file's decoder; AdamW, cosine decay. Each epoch is scored on the val
-split's windows with `egopm eval stage1`'s inputs (the first box, no
-robot state), and the epoch of the best val Hand IoU (mean of t = 2 and
+split's windows as `egopm eval stage1` runs them (the first box, no
+robot state, the model's own narration), and the epoch of the best val Hand IoU (mean of t = 2 and
 t = 3, slot 0) is exported: choose on val. The states are cached in --out.
 """
 
@@ -61,7 +61,8 @@ OTHER_HANDS[4 * N_BOXES + 1:5 * N_BOXES] = True
 
 
 @torch.no_grad()
-def rollout_states(model: StageOne, sp: Split, W: np.ndarray, rng: np.random.Generator | None, batch: int = 64):
+def rollout_states(model: StageOne, sp: Split, W: np.ndarray, rng: np.random.Generator | None, batch: int = 64,
+                   generated: bool = False):
     """The `<ACT>` states of both rollout steps of windows W, the inputs as
     inference gives them: t = 2's frame is [MASK] in step 2 and its action
     the file's own prediction. With `rng` the inputs vary as users give
@@ -70,7 +71,9 @@ def rollout_states(model: StageOne, sp: Split, W: np.ndarray, rng: np.random.Gen
     are `egopm eval stage1`'s (the first box, no robot state; t = 0 masked
     only where the window has none). -> dict of (2·len(W), …) tensors: h,
     the anchor action, whether the anchor is usable, the target frames;
-    step 1's rows first."""
+    step 1's rows first. The narration before each `<ACT>` is the true one,
+    or with `generated` the model's own greedy one (as at inference: where
+    it is wrong, so is what the `<ACT>` state was conditioned on)."""
     cfg = model.cfg
     if cfg.states != 2 or cfg.action_mode != "embedding":
         raise SystemExit("the head round is for the CoSMo model with action embeddings (states 2)")
@@ -95,13 +98,17 @@ def rollout_states(model: StageOne, sp: Split, W: np.ndarray, rng: np.random.Gen
             if pred1 is not None:
                 acts[:, 1] = pred1
             amt = torch.from_numpy(am)
-            ids, _, act_pos = tail_and_targets(cfg, prefix_ids(cfg, prompts, None, amt),
-                                               [sp.narr_ids[int(t)] for t in tf], None)
-            _, h = model(ids, feats, torch.from_numpy(vm), acts, amt)
-            h_act = h[torch.arange(b), act_pos]
             ok = ~amt[:, 1]
+            if generated:
+                _, act, h_act, _ = model.generate(prefix_ids(cfg, prompts, None, amt), feats, torch.from_numpy(vm), acts, amt)
+            else:
+                ids, _, act_pos = tail_and_targets(cfg, prefix_ids(cfg, prompts, None, amt),
+                                                   [sp.narr_ids[int(t)] for t in tf], None)
+                _, h = model(ids, feats, torch.from_numpy(vm), acts, amt)
+                h_act = h[torch.arange(b), act_pos]
+                act = decode_action(model.decode(h_act), cfg, acts[:, 1], ok)
             if k == 0:
-                pred1 = decode_action(model.decode(h_act), cfg, acts[:, 1], ok)
+                pred1 = act
             for key, v in (("h", h_act), ("anchor", acts[:, 1]), ("ok", ok), ("target", torch.from_numpy(tf))):
                 out[key][k].append(v)
     return {k: torch.cat([torch.cat(v[0]), torch.cat(v[1])]) for k, v in out.items()}
@@ -162,6 +169,9 @@ def main(argv=None) -> int:
     p.add_argument("--windows", type=int, default=16000, help="train windows (two rollout states each)")
     p.add_argument("--eval-windows", type=int, default=1500)
     p.add_argument("--epochs", type=int, default=40)
+    p.add_argument("--narration", choices=["true", "generated"], default="true",
+                   help="the narration before each <ACT> in the train states: the true one, or the model's own "
+                        "(as at inference; about 20 times slower); the val states always have the model's own")
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
@@ -184,7 +194,8 @@ def main(argv=None) -> int:
     a.out.mkdir(parents=True, exist_ok=True)
     data = {}
     for split, n, rng in ((a.train_split, a.windows, np.random.default_rng(a.seed)), (a.eval_split, a.eval_windows, None)):
-        cache = a.out / f"states-{split}-{sha[:12]}-{n}-{a.seed}.pt"
+        gen = rng is None or a.narration == "generated"
+        cache = a.out / f"states-{split}-{sha[:12]}-{n}-{a.seed}{'-gen' if gen else ''}.pt"
         sp = Split(ds, split, model.vision, cfg, tok, feat_sha, log=log)
         if cache.exists():
             d = torch.load(cache)
@@ -192,14 +203,14 @@ def main(argv=None) -> int:
             t0 = time.time()
             W = sp.windows[sp.sample(rng, n)] if rng is not None else \
                 sp.windows[np.sort(np.random.default_rng(a.seed).permutation(len(sp.windows))[:n])]
-            d = rollout_states(model, sp, W, rng)
+            d = rollout_states(model, sp, W, rng, generated=gen)
             torch.save(d, cache)
             log(f"{split}: the <ACT> states of {len(W)} windows in {time.time() - t0:.0f}s")
         data[split] = (sp, d)
     (sp_tr, tr), (sp_ev, ev) = data[a.train_split], data[a.eval_split]
     with torch.no_grad():
         before = slot0_iou(model.decode(ev["h"]), ev, sp_ev, cfg)
-    log(f"{a.eval_split} Hand IoU of the file's decoder (teacher-forced narration): {before[0]:.3f} / {before[1]:.3f}")
+    log(f"{a.eval_split} Hand IoU of the file's decoder: {before[0]:.3f} / {before[1]:.3f}")
     head = Standardized(model.act_dec, tr["h"].mean(0), tr["h"].std(0) + 1e-4)
     opt = torch.optim.AdamW(head.parameters(), a.lr, weight_decay=1e-4)
     n = len(tr["h"])
