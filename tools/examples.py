@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +38,8 @@ DEFAULT_DATA = [ROOT / "assets/episodes", ROOT / "assets/episodes-egohand"]
 def examples_of(ds: Dataset, resolution: int, out: Path) -> list[dict]:
     """One example a task of `ds`'s test split, its frames written into `out`."""
     domain = ds.manifest.get("domain", "metaworld")
+    if domain == "joint":
+        raise SystemExit(f"{ds.root} is a joint dataset: give its parts ({', '.join(str(q.root) for q in ds.parts)}) as --data")
     rows = []
     done = set()
     for i in ds.shards("test"):
@@ -80,9 +83,13 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, default=ROOT / "assets/examples")
     a = p.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
-    for old in a.out.glob("*.png"):
-        old.unlink()
-    rows = [r for d in a.data for r in examples_of(Dataset(d), a.resolution, a.out)]
+    # made beside the old set, which is replaced only once every dataset has given its examples
+    with tempfile.TemporaryDirectory(dir=a.out.parent) as tmp:
+        rows = [r for d in a.data for r in examples_of(Dataset(d), a.resolution, Path(tmp))]
+        for old in a.out.glob("*.png"):
+            old.unlink()
+        for new in Path(tmp).glob("*.png"):
+            new.replace(a.out / new.name)
     (a.out / "examples.json").write_text(json.dumps({"resolution": a.resolution, "examples": rows}, indent=1) + "\n")
     print(f"wrote {len(rows)} examples to {a.out}")
     return 0

@@ -1,8 +1,8 @@
 // @ts-check
 // The widget's viewer: the last input frame with the input boxes (t = 0 gray,
 // t = 1 white), the predicted boxes (t = 2 yellow, t = 3 magenta) and the
-// trajectory through their centres (cyan); then t = 2 and t = 3 as they form,
-// one preview per denoising step.
+// trajectory through their centres (cyan; a second hand's orange); then t = 2
+// and t = 3 as they form, one preview per denoising step.
 //
 // What is shown and where is Rust (egopm::scene::Overlay, the layout the
 // CLI's overlay.png uses too); it is drawn with wgpu on WebGPU if the

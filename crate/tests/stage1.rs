@@ -352,7 +352,9 @@ fn shipped_weights_load_and_predict_the_examples() {
     let ex: serde_json::Value =
         serde_json::from_slice(&std::fs::read(root().join("../assets/examples/examples.json")).unwrap()).unwrap();
     let mut ious = Vec::new();
-    for e in ex["examples"].as_array().unwrap() {
+    // the shipped Stage I is Meta-World's: the ego-hand examples are another domain's (scored when a joint model ships)
+    let mw = ex["examples"].as_array().unwrap().iter().filter(|e| e["domain"].as_str().unwrap_or("metaworld") == "metaworld");
+    for e in mw {
         let frame = |k: usize| {
             let p = root().join("../assets/examples").join(e["frames"][k].as_str().unwrap());
             egopm::io::frames::decode_frame(&std::fs::read(p).unwrap(), "f", 64).unwrap().rgb
@@ -370,6 +372,7 @@ fn shipped_weights_load_and_predict_the_examples() {
             assert!(!p.states[k].narration.is_empty());
         }
     }
+    assert!(ious.len() >= 20, "the examples hold {} Meta-World states, not the ten examples' 20", ious.len());
     let mean = ious.iter().sum::<f32>() / ious.len() as f32;
     assert!(mean > 0.3, "the shipped model's mean IoU on the examples is {mean}");
 }

@@ -518,6 +518,12 @@ test('the gallery holds both domains; an ego-hand example with two hands sends b
   });
   assert.deepEqual(seen.boxes, two.hands, 'both hands\' boxes of both input frames reach the model');
   assert.ok(seen.orange > 20, `the second hand's track is drawn (${seen.orange} px)`);
+  // the warning says whether the shipped model's statistics know the hands' domain
+  const manifest = JSON.parse(await fs.readFile(path.join(ROOT, 'assets/model.json'), 'utf8'));
+  const ood = JSON.parse(await fs.readFile(path.join(ROOT, 'assets', manifest.files.ood.path), 'utf8'));
+  const known = ood.domains.some((/** @type {any} */ d) => d.name === 'ego-hand');
+  assert.equal(await page.locator('ego-pm .ood').isVisible(), !known,
+    known ? 'the model knows the ego-hand domain: no warning' : 'a Meta-World-only model warns on the hands');
   console.log(`# two hands: ${two.id}, the second track ${seen.orange} px; predicted boxes a state: ${r.states.map((/** @type {any} */ s) => s.boxes.length)}`);
   await page.screenshot({ path: path.join(ART, 'demo-ego-two-hands.png'), fullPage: true });
   assert.deepEqual(errors.filter((e) => !/Failed to load resource/.test(e)), []);

@@ -98,3 +98,26 @@ def test_the_split_of_a_joint_dataset_balances_its_domains(tmp_path):
     w = sp.sample(np.random.default_rng(0), 4000)
     other = np.array([sp.task_names[sp.episodes[sp.windows[i][0]]["task"]].startswith("other/") for i in w])
     assert 0.45 < other.mean() < 0.55
+
+
+def test_gallery_examples_are_current_and_a_joint_dataset_is_refused(tmp_path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("examples", ROOT / "tools/examples.py")
+    examples = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(examples)
+    out = tmp_path / "examples"
+    assert examples.main(["--out", str(out)]) == 0
+    shipped = ROOT / "assets/examples"
+    names = sorted(p.name for p in shipped.iterdir())
+    assert sorted(p.name for p in out.iterdir()) == names
+    for n in names:
+        assert (out / n).read_bytes() == (shipped / n).read_bytes(), f"{n} differs: regenerate with python tools/examples.py"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["examples"], "the staging folder is left behind"
+    from train.data.joint import write as write_joint
+
+    joint = tmp_path / "joint"
+    write_joint(joint, [SUBSET, ROOT / "assets/episodes-egohand"])
+    with pytest.raises(SystemExit, match="joint dataset"):
+        examples.main(["--data", str(joint), "--out", str(tmp_path / "j")])
+    assert (out / "examples.json").exists()

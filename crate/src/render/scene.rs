@@ -9,7 +9,7 @@
 //! frame, then t = 2 and t = 3 as they form), a label above each, the
 //! narrations underneath. Colours: input boxes t = 0 gray and t = 1 white,
 //! predicted boxes t = 2 yellow and t = 3 magenta, the trajectory through
-//! the box centres cyan.
+//! the first hand's box centres cyan, a second hand's orange.
 //!
 //! Coverage rule, shared by both rasterizers: a quad `[x0, y0, x1, y1]`
 //! covers the pixels whose centres lie in `[x0, x1) × [y0, y1)`, and an image

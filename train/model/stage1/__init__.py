@@ -92,6 +92,8 @@ class StageOneConfig(JsonConfig):
         g = self.clip.image_size // self.clip.patch_size
         if self.vision_pool < 1 or g % self.vision_pool:
             raise ValueError(f"vision_pool {self.vision_pool} does not divide the {g}x{g} patch grid")
+        if self.max_narration_tokens < 1:
+            raise ValueError(f"max_narration_tokens must be at least 1, not {self.max_narration_tokens}")
         if self.states not in (1, 2):
             raise ValueError(f"states must be 1 or 2, not {self.states}")
         if self.action_mode not in ("embedding", "text"):

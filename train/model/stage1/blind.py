@@ -92,8 +92,9 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     ddp.init()
-    out = a.out or cache_dir() / "runs" / "blind"
-    export = a.export or ROOT / "assets/blind.safetensors"
+    # --no-time is a diagnosis: by default it writes beside the shipped baseline, never over it
+    out = a.out or cache_dir() / "runs" / ("blind-no-time" if a.no_time else "blind")
+    export = a.export or (out / "blind.safetensors" if a.no_time else ROOT / "assets/blind.safetensors")
     ds = Dataset(a.data or default_data())
     tok = load_tokenizer(a.tokenizer)
     vision, clip_cfg, sha = load_vision(a.clip)

@@ -23,14 +23,20 @@ Then the decoder alone trains on them with the same L_act (L1 +
 on presence), on states standardized per channel (folded into its first
 layer at export, so the exported `Mlp3` reads the raw state), from the
 file's decoder; AdamW, cosine decay. Each epoch is scored on the val
-split's windows as `egopm eval stage1` runs them (the first box, no
-robot state, the model's own narration), and the epoch of the best val Hand IoU (mean of t = 2 and
-t = 3, slot 0) is exported: choose on val. The states are cached in --out.
+split's windows rolled out as `egopm eval stage1` runs them (the first box,
+no robot state, the model's own narration), and the epoch of the best val
+Hand IoU (mean of t = 2 and t = 3, slot 0) is exported: choose on val. One
+difference: the states are rolled out once, so step 2 of the score reads
+the file's own decoder's t = 2 action where the exported file reads its
+refitted one (t = 3's score is an approximation; `train.eval.stage1` on the
+exported file gives the true figures). The states are cached in --out,
+keyed by the file, the dataset, the tokenizer, the windows and the seed.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import sys
 import time
@@ -47,7 +53,7 @@ from train.model.stage1 import StageOne, StageOneConfig, prefix_ids
 from train.model.stage1.action import ACTION_DIM, N_BOXES, STATE_DIM, Mlp3, decode_action, presence_logits
 from train.model.stage1.data import Split, load_vision
 from train.model.stage1.losses import LAMBDA2, action_loss
-from train.model.stage1.train import (P_FRAME_STEP2, P_MASK_T0, P_NO_BOXES, P_NO_STATE, acts_target, gather_states,
+from train.model.stage1.train import (P_MASK_T0, P_NO_BOXES, P_NO_STATE, acts_target, gather_states,
                                       tail_and_targets)
 from train.model.tokenizer import load as load_tokenizer
 from train.runs import log
@@ -195,7 +201,8 @@ def main(argv=None) -> int:
     data = {}
     for split, n, rng in ((a.train_split, a.windows, np.random.default_rng(a.seed)), (a.eval_split, a.eval_windows, None)):
         gen = rng is None or a.narration == "generated"
-        cache = a.out / f"states-{split}-{sha[:12]}-{n}-{a.seed}{'-gen' if gen else ''}.pt"
+        inputs = hashlib.sha256(f"{ds.root.resolve()}\n{tok.to_str()}".encode()).hexdigest()[:8]
+        cache = a.out / f"states-{split}-{sha[:12]}-{inputs}-{n}-{a.seed}{'-gen' if gen else ''}.pt"
         sp = Split(ds, split, model.vision, cfg, tok, feat_sha, log=log)
         if cache.exists():
             d = torch.load(cache)
@@ -204,7 +211,8 @@ def main(argv=None) -> int:
             W = sp.windows[sp.sample(rng, n)] if rng is not None else \
                 sp.windows[np.sort(np.random.default_rng(a.seed).permutation(len(sp.windows))[:n])]
             d = rollout_states(model, sp, W, rng, generated=gen)
-            torch.save(d, cache)
+            torch.save(d, cache.with_suffix(".part"))  # whole or not at all: an interrupted run leaves no cache
+            cache.with_suffix(".part").replace(cache)
             log(f"{split}: the <ACT> states of {len(W)} windows in {time.time() - t0:.0f}s")
         data[split] = (sp, d)
     (sp_tr, tr), (sp_ev, ev) = data[a.train_split], data[a.eval_split]

@@ -253,7 +253,7 @@ def main(argv=None) -> int:
     p.add_argument("--init", type=Path, default=None,
                    help="start from this Stage I file's weights (the same config, or a shorter narration)")
     p.add_argument("--narration-tokens", type=int, default=None,
-                   help="the longest narration in tokens (default the preset's 12; longer narrations are cut)")
+                   help="the longest narration in tokens (default the preset's: 12 for base; longer narrations are cut)")
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     ddp.init()
