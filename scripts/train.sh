@@ -5,6 +5,7 @@
 #   bash scripts/train.sh                      # every stage; reruns skip what is done and resume the rest
 #   bash scripts/train.sh vae-sharp stage2-x0  # only these stages
 #   bash scripts/train.sh --config smoke       # every stage for a few steps on assets/episodes (minutes)
+#   bash scripts/train.sh --config joint       # the joint chain: both domains, the generative Stage II (docs/TRAINING.md)
 #   bash scripts/train.sh --nproc 2            # each trainer on 2 processes (torchrun, data-parallel)
 #   bash scripts/train.sh --list               # the stages and their commands
 # Other options: python -m train.recipe --help. The stages that need the

@@ -17,7 +17,8 @@ the test split is for the final figures only (`egopm eval`, the
 `test-eval` stage). With `--nproc N` (or `--launcher "torchrun ..."` for
 several machines) the trainers run under torchrun, data-parallel.
 
-Configs: `full`, the shipped recipe on the dataset of docs/DATA.md (the
+Configs: `joint` (and `joint-smoke`), the joint chain of both domains (`plan_joint`,
+docs/TRAINING.md "The joint chain"); `full`, the shipped recipe on the dataset of docs/DATA.md (the
 times README and docs/RESULTS.md state for its stages on the 2-core
 development machine add up to about 7.4 hours, without the eight
 composite-decoder rounds whose times are not recorded), and `smoke`, every stage for a few steps on the
@@ -77,6 +78,7 @@ class Config:
     val_windows: int  # windows of the val split a Stage II evaluation draws
     steps: dict = field(default_factory=dict)  # a stage's steps where the smoke run shortens them
     ego: Path | None = None  # the ego-hand dataset beside `data` (the 128x128 autoencoder trains on both domains)
+    joint: bool = False  # the joint chain (`plan_joint`): one model for both domains, the generative Stage II
 
 
 def steps(cfg: Config, n: int) -> int:
@@ -85,6 +87,8 @@ def steps(cfg: Config, n: int) -> int:
 
 def plan(cfg: Config, R: Path) -> list[Stage]:
     """The stages, in order (R: the run directory)."""
+    if cfg.joint:
+        return plan_joint(cfg, R)
     D = ["--data", str(cfg.data)]
     T = R / "tokenizer/tokenizer.json"
     tok = ["--tokenizer", str(T)]
@@ -255,6 +259,94 @@ def plan(cfg: Config, R: Path) -> list[Stage]:
     return out
 
 
+def plan_joint(cfg: Config, R: Path) -> list[Stage]:
+    """The joint chain of issues 21 and 22 (docs/TRAINING.md, "The joint chain"), as far as its
+    stages are settled: both domains joined, their tokenizer and CLIP, each domain's blind
+    baseline, the 128x128 autoencoder and its adversarial decoder round, Stage I with whole
+    narrations and its head round, the rectified-flow teacher, and the student's encoder, Φ_V
+    and Stage I (with its own head round). The guidance scales, the few-step student UNet and
+    its decoder follow by hand until they are settled too."""
+    sm = cfg.smoke
+    s = lambda n: str(steps(cfg, n))
+    b = lambda n: str(cfg.steps.get("batch", n) if sm else n)
+    f = lambda stage, name: str(R / stage / name)
+    J = R / "data-joint"
+    parts = [str(cfg.data), str(cfg.ego)]
+    D = ["--data", str(J)]
+    T = R / "tokenizer/tokenizer.json"
+    tok = ["--tokenizer", str(T)]
+    split, ev = ["--train-split", cfg.train], ["--eval-split", cfg.val]
+    clip = f("clip", "clip.safetensors")
+    out = []
+    add = lambda *a, **k: out.append(Stage(*a, **k))
+    add("joint-data", "both domains as one dataset (a manifest naming the two; nothing copied)",
+        ["train.data.joint", "--out", str(J), *parts], [str(J / "manifest.json")], trainer=False)
+    add("tokenizer", "the tokenizer of both domains' texts",
+        ["train.model.tokenizer", "--manifest", str(J / "manifest.json"), "--out", str(T),
+         "--fixtures", f("tokenizer", "tokenizer_cases.json")], [str(T)], trainer=False)
+    add("clip", "CLIP on both domains: Φ_V and ψ",
+        ["train.model.clip_train", "--config", "tiny" if sm else "base", "--steps", s(1500), "--batch", b(128), *D,
+         *split, *ev, *tok, "--out", f("clip", ""), "--export", clip], [clip], steps=1500,
+        val=("file", f("clip", "zero_shot.json")))
+    for name, data in (("metaworld", cfg.data), ("egohand", cfg.ego)):
+        blind = f(f"blind-{name}", "blind.safetensors")
+        add(f"blind-{name}", f"the blind box-only baseline of the {name} domain",
+            ["train.model.stage1.blind", "--steps", s(4000), "--batch", b(256), "--clip", clip, "--data", str(data),
+             *split, *ev, *tok, "--out", f(f"blind-{name}", ""), "--export", blind], [blind], steps=4000,
+            val=("file", f(f"blind-{name}", "eval.json")))
+    crops = [] if sm else ["--max-frames", "30000", "--crop", "64"]
+    hd, hd_gan = f("vae-hd-wide", "vae.safetensors"), f("vae-hd-gan", "vae.safetensors")
+    add("vae-hd-wide", "the 128x128 autoencoder (8x down, 16 latent channels) on 64x64 crops of both domains",
+        ["train.model.stage2.vae_train", "--config", "hd-smoke" if sm else "hd-wide", "--data", *parts, *crops,
+         "--grad", "1.0", "--lr", "1e-3", "--batch", b(24), "--steps", s(9000), *split, *ev,
+         "--out", f("vae-hd-wide", ""), "--export", hd], [hd], steps=9000, val=("file", f("vae-hd-wide", "eval.json")))
+    add("vae-hd-gan", "its decoder against a patch discriminator (encoder, latents and scale kept): the teacher's VAE",
+        ["train.model.stage2.vae_train", "--config", "hd-smoke" if sm else "hd-wide", "--data", *parts, *crops,
+         "--init", f("vae-hd-wide", ""), "--decoder-only", "--grad", "1.0", "--adv", "0.5", "--lr", "1e-4",
+         "--batch", b(16), "--steps", s(1500), *split, *ev, "--out", f("vae-hd-gan", ""), "--export", hd_gan],
+        [hd_gan], steps=1500, val=("file", f("vae-hd-gan", "eval.json")))
+    stage1, head = f("stage1", "stage1.safetensors"), f("stage1-head", "stage1.safetensors")
+    add("stage1", "the Stage I teacher on both domains, whole narrations (32 tokens)",
+        ["train.model.stage1.train", "--config", "smoke" if sm else "base", "--narration-tokens", "32",
+         "--steps", s(8000), "--batch", b(32), "--clip", clip, *D, *split, *ev,
+         "--eval-windows", "16" if sm else "512", *tok, "--out", f("stage1", ""), "--export", stage1], [stage1],
+        steps=8000, val=("file", f("stage1", "eval.json")))
+    rounds = ["--windows", "16", "--eval-windows", "8", "--epochs", "2"] if sm else ["--windows", "8000", "--epochs", "30"]
+    add("stage1-head", "its action decoder refitted on the frozen <ACT> states (the head round)",
+        ["train.model.stage1.head", "--stage1", stage1, "--clip", clip, *D, *tok, *split, *ev, *rounds,
+         "--out", f("stage1-head", ""), "--export", head], [head], trainer=False,
+        val=("file", f("stage1-head", "eval.json")))
+    flow = f("teacher-flow", "stage2.safetensors")
+    add("teacher-flow", "the generative Stage II teacher: rectified flow on the 128x128 latents, classifier-free "
+        "guidance (text and action dropped 10% each), the loss weighted towards what changes",
+        ["train.model.stage2.train", "--config", "smoke" if sm else "maps", *D, "--stage1", head, "--vae", hd_gan,
+         "--clip", clip, *tok, *split, *ev, "--eval-windows", str(cfg.val_windows), "--prediction", "flow",
+         "--drop-text", "0.1", "--drop-action", "0.1", "--changed-weight", "1.0",
+         *([] if sm else ["--init", str(ROOT / "assets/stage2.safetensors")]), "--lr", "3e-4", "--steps", s(6000),
+         "--batch", b(32), "--out", f("teacher-flow", ""), "--export", flow], [flow], steps=6000,
+        val=("file", f("teacher-flow", "eval.json")))
+    enc = f("student-encoder", "vae.safetensors")
+    add("student-encoder", "the student's encoder (the page's input): no convolution at full or half resolution",
+        ["train.distill", "encoder", "--vae", hd_gan, *D, *split, *ev, "--enc-channels", *(["0", "0", "8", "8"] if sm else
+                                                                                       ["0", "0", "16", "48"]),
+         "--steps", s(2000), "--batch", b(32), "--out", f("student-encoder", "")], [enc], steps=2000,
+        val=("file", f("student-encoder", "eval.json")))
+    vision = f("student-vision", "clip.safetensors")
+    add("student-vision", "the student's Φ_V: 1 of the teacher's vision blocks",
+        ["train.distill", "vision", "--stage1", head, "--clip", clip, *D, *split, *ev, "--vision-layers", "1",
+         "--steps", s(3000), "--batch", b(64), "--out", f("student-vision", "")], [vision], steps=3000,
+        val=("file", f("student-vision", "eval.json")))
+    s1, s1_head = f("student-stage1", "stage1.safetensors"), f("student-stage1-head", "stage1.safetensors")
+    add("student-stage1", "the Stage I student on that Φ_V: 2 layers, 5 vision tokens a frame, the prompt's padding masked",
+        ["train.distill", "stage1", "--stage1", head, "--vision", vision, "--vision-pool", "4", "--mask-prompt-pad",
+         *D, *split, *tok, "--steps", s(3000), "--batch", b(24), "--out", f("student-stage1", "")], [s1], steps=3000)
+    add("student-stage1-head", "the Stage I student's head round",
+        ["train.model.stage1.head", "--stage1", s1, "--clip", vision, *D, *tok, *split, *ev, *rounds,
+         "--out", f("student-stage1-head", ""), "--export", s1_head], [s1_head], trainer=False,
+        val=("file", f("student-stage1-head", "eval.json")))
+    return out
+
+
 INSTALL = {  # stage output -> the shipped file it reproduces
     ("tokenizer", "tokenizer.json"): "assets/tokenizer.json", ("clip", "clip.safetensors"): "assets/clip.safetensors",
     ("stage1", "stage1.safetensors"): "assets/stage1.safetensors", ("blind", "blind.safetensors"): "assets/blind.safetensors",
@@ -264,13 +356,17 @@ INSTALL = {  # stage output -> the shipped file it reproduces
 }
 
 
-def config(name: str, data: Path | None) -> Config:
-    if name == "smoke":
-        return Config("smoke", data or ROOT / "assets/episodes", "test", "test", "test", True, 4,
-                      {"all": 2, "batch": 4})
-    ego = os.environ.get("EGOPM_EGOHAND")  # docs/DATA.md: bash scripts/generate-egohand.sh
+CONFIGS = ("full", "smoke", "joint", "joint-smoke")
+
+
+def config(name: str, data: Path | None, ego: Path | None = None) -> Config:
+    joint = name.startswith("joint")
+    if name.endswith("smoke"):
+        return Config(name, data or ROOT / "assets/episodes", "test", "test", "test", True, 4,
+                      {"all": 2, "batch": 4}, ego=ego or (ROOT / "assets/episodes-egohand" if joint else None), joint=joint)
+    ego = ego or os.environ.get("EGOPM_EGOHAND")  # docs/DATA.md: bash scripts/generate-egohand.sh
     ego = Path(ego) if ego else Path.home() / ".cache/egopm/data-egohand"
-    return Config("full", data or default_data(), "train", "val", "test", False, 256, ego=ego)
+    return Config(name, data or default_data(), "train", "val", "test", False, 256, ego=ego, joint=joint)
 
 
 class Recipe:
@@ -475,9 +571,13 @@ def egopm_command(arg: str | None, disabled: bool) -> list | None:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("stages", nargs="*", help="run these stages only (default: every stage but the optional ones)")
-    p.add_argument("--config", choices=["full", "smoke"], default="full")
+    p.add_argument("--config", choices=CONFIGS, default="full",
+                   help="full: the shipped model's recipe; joint: the joint chain (both domains; plan_joint); "
+                        "*smoke: every stage for a few steps on the committed subsets")
     p.add_argument("--data", type=Path, default=None, help="the dataset (default: full $EGOPM_DATA or "
                                                             "~/.cache/egopm/data; smoke assets/episodes)")
+    p.add_argument("--egohand", type=Path, default=None, help="the ego-hand dataset (default: $EGOPM_EGOHAND or "
+                                                               "~/.cache/egopm/data-egohand; smoke assets/episodes-egohand)")
     p.add_argument("--out", type=Path, default=None, help="the run directory (default $EGOPM_CACHE/runs/recipe[-smoke])")
     p.add_argument("--nproc", type=int, default=1, help="processes a trainer runs on (torchrun --standalone)")
     p.add_argument("--launcher", default=None,
@@ -488,8 +588,8 @@ def main(argv=None) -> int:
     p.add_argument("--redo", action="store_true", help="rerun the named stages even where their outputs exist")
     p.add_argument("--list", action="store_true", help="print the stages and their commands")
     a = p.parse_args(argv)
-    cfg = config(a.config, a.data)
-    out = a.out or cache_dir() / "runs" / ("recipe" if a.config == "full" else "recipe-smoke")
+    cfg = config(a.config, a.data, a.egohand)
+    out = a.out or cache_dir() / "runs" / {"full": "recipe", "smoke": "recipe-smoke"}.get(a.config, a.config)
     launcher = shlex.split(a.launcher) if a.launcher else (
         [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", str(a.nproc)]
         if a.nproc > 1 else None)

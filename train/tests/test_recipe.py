@@ -47,3 +47,44 @@ def test_smoke_recipe_runs_every_stage_and_resumes(tmp_path, monkeypatch, capsys
     printed = capsys.readouterr().out
     assert printed.count("done before, skipped") == sum(1 for s in stages if not s.optional and not s.egopm)
     assert time.time() - t0 < 60
+
+
+def test_joint_smoke_recipe_chains_both_domains_and_resumes(tmp_path, monkeypatch, capsys):
+    """The joint chain (`--config joint-smoke`): both committed subsets joined, every stage a few
+    steps, each with its figures on the split it is chosen on, and what it makes is what the
+    chain needs next: a flow teacher, Stage I files with whole narrations, the student's one-block
+    Φ_V under its Stage I, the adversarial round keeping the autoencoder's encoder."""
+    import torch
+
+    monkeypatch.setenv("EGOPM_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "run"
+    args = ["--config", "joint-smoke", "--out", str(out), "--no-egopm"]
+    assert recipe.main(args) == 0
+    rep = json.loads((out / "report.json").read_text())
+    stages = recipe.plan(recipe.config("joint-smoke", None), out)
+    assert [s.name for s in stages][:3] == ["joint-data", "tokenizer", "clip"]
+    for st in stages:
+        r = rep["stages"][st.name]
+        assert r["status"] == "done" and all(os.path.exists(p) for p in st.outputs), st.name
+        if st.val is not None:
+            assert r["val"] and "failed" not in r["val"] and "missing" not in r["val"], (st.name, r["val"])
+    parts = json.loads((out / "data-joint/manifest.json").read_text())["parts"]
+    assert [os.path.basename(p) for p in parts] == ["episodes", "episodes-egohand"]
+    assert set(rep["stages"]["vae-hd-wide"]["val"]["domains"]) == {"metaworld", "ego-hand"}
+    _, flow = load_weights(out / "teacher-flow/stage2.safetensors", "stage2")
+    assert flow["scheduler"]["prediction"] == "flow"
+    _, head = load_weights(out / "stage1-head/stage1.safetensors", "stage1")
+    _, student = load_weights(out / "student-stage1-head/stage1.safetensors", "stage1")
+    _, vision = load_weights(out / "student-vision/clip.safetensors", "clip")
+    assert head["max_narration_tokens"] == student["max_narration_tokens"] == 32
+    assert student["vision_pool"] == 4 and student["mask_prompt_pad"] and vision["vision_layers"] == 1
+    assert student["clip"]["vision_layers"] == 1
+    wide, _ = load_weights(out / "vae-hd-wide/vae.safetensors", "vae")
+    gan, _ = load_weights(out / "vae-hd-gan/vae.safetensors", "vae")
+    enc = [k for k in wide if k.startswith("enc")]
+    assert enc and all(torch.equal(wide[k], gan[k]) for k in enc), "the adversarial round changed the encoder"
+    assert any(not torch.equal(wide[k], gan[k]) for k in wide if k.startswith("dec"))
+
+    capsys.readouterr()
+    assert recipe.main(args) == 0  # everything done: skipped
+    assert capsys.readouterr().out.count("done before, skipped") == len(stages)
