@@ -268,6 +268,7 @@ test('counterfactual drag: the t=2 box dragged, the frames re-imagined while it 
   // where t=2's box sits on the viewer's t=2 panel, in page coordinates (the layout is the scene's: pick() agrees)
   const at = await page.evaluate(() => {
     const m = /** @type {any} */ (document.querySelector('ego-pm'));
+    m.viewer.canvas.scrollIntoView({ block: 'center' }); // the gallery's rows may push it below the fold
     const c = m.viewer.canvas, r = c.getBoundingClientRect(), side = m.viewer.scene.panel();
     const b = m.base.states[0].boxes[0];
     const [sx, sy] = [r.width / c.width, r.height / c.height];
@@ -284,6 +285,7 @@ test('counterfactual drag: the t=2 box dragged, the frames re-imagined while it 
   await page.mouse.down();
   const [t0, t1] = await sweep(page, { x: at.x, y: at.y, dx: DX, unit: at.cssPerUnit, ms: 2000 });
   await page.mouse.up();
+  assert.ok(t1[2].length > 0, `no re-imagined prediction arrived during the drag (${t1[1] - t0[1]} re-imagined)`);
   const rate = (t1[1] - t0[1]) / ((t1[0] - t0[0]) / 1000);
   const med = (v) => [...v].sort((a, b) => a - b)[v.length >> 1];
   console.log(`# drag: ${t1[1] - t0[1]} re-imagined frames in ${(t1[0] - t0[0]).toFixed(0)} ms: ${rate.toFixed(1)} re-renders a second ` +
