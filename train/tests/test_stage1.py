@@ -193,6 +193,9 @@ def test_smoke_training_learns_resumes_and_exports(tmp_path, subset):
     assert S.StageOneConfig.from_dict(gcfg).max_narration_tokens == 9 and c0.max_narration_tokens == 5
     assert grown["pos_embed"].shape[0] == state["pos_embed"].shape[0] + 4
     assert torch.equal(grown["pos_embed"][: state["pos_embed"].shape[0]], state["pos_embed"])
+    fresh = grown["pos_embed"][state["pos_embed"].shape[0]:]
+    assert fresh.abs().min() > 0 and 0.2 * state["pos_embed"].std() < fresh.std() < 5 * state["pos_embed"].std(), \
+        "the new position rows are initialized as the model's own (not zero, not of another scale)"
     assert all(torch.equal(grown[k], v) for k, v in state.items() if k != "pos_embed")
     with pytest.raises(SystemExit, match="longer --narration-tokens"):
         stage1_train.main([*args[:-1], str(tmp_path / "y"), "--init", str(longer / "stage1.safetensors"),
