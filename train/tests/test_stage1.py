@@ -279,6 +279,17 @@ def test_head_round_refits_the_decoder_alone_and_folds_the_standardization(tmp_p
     assert all(torch.equal(after[k], v) for k, v in before.items() if not k.startswith("act_dec."))
     ev = json.loads((tmp_path / "head/eval.json").read_text())
     assert len(ev["history"]) == 3 and 0 <= ev["best_epoch"] <= 3
+    # the best epochs were rolled out again with their own t=2 action, and the export is the best of them:
+    # its score is what the exported file gives when rolled out as `egopm eval stage1` runs it
+    scores = {r["epoch"]: sum(r["iou"]) / 2 for r in ev["rescored"]}
+    assert 0 in scores and ev["best_epoch"] in scores and scores[ev["best_epoch"]] == max(scores.values())
+    exported = S.StageOne(cfg).eval()
+    exported.load_state_dict(after)
+    W = sp.windows[np.sort(np.random.default_rng(0).permutation(len(sp.windows))[:24])]
+    d = head.rollout_states(exported, sp, W, None, generated=True)
+    with torch.no_grad():
+        iou = head.slot0_iou(exported.decode(d["h"]), d, sp, cfg)
+    assert abs(sum(iou) / 2 - ev["best_iou_mean"]) < 1e-5, (iou, ev["best_iou_mean"])
     if ev["best_epoch"] == 0:  # no epoch beat the file's own decoder on val: it stays
         assert all(torch.equal(after[k], before[k]) for k in before)
     else:

@@ -25,12 +25,14 @@ layer at export, so the exported `Mlp3` reads the raw state), from the
 file's decoder; AdamW, cosine decay. Each epoch is scored on the val
 split's windows rolled out as `egopm eval stage1` runs them (the first box,
 no robot state, the model's own narration), and the epoch of the best val
-Hand IoU (mean of t = 2 and t = 3, slot 0) is exported: choose on val. One
-difference: the states are rolled out once, so step 2 of the score reads
+Hand IoU (mean of t = 2 and t = 3, slot 0) is exported: choose on val.
+The val states are rolled out once, so the per-epoch score's step 2 reads
 the file's own decoder's t = 2 action where the exported file reads its
-refitted one (t = 3's score is an approximation; `train.eval.stage1` on the
-exported file gives the true figures). The states are cached in --out,
-keyed by the file, the dataset, the tokenizer, the windows and the seed.
+refitted one; the best `--rescore` epochs are therefore rolled out again,
+each with its own t = 2 action, and the best of them and of the file's own
+decoder is exported (`rescored` in eval.json). The states are cached in
+--out, keyed by the file, the dataset, the tokenizer, the windows and the
+seed.
 """
 
 from __future__ import annotations
@@ -178,6 +180,9 @@ def main(argv=None) -> int:
     p.add_argument("--narration", choices=["true", "generated"], default="true",
                    help="the narration before each <ACT> in the train states: the true one, or the model's own "
                         "(as at inference; about 20 times slower); the val states always have the model's own")
+    p.add_argument("--rescore", type=int, default=3,
+                   help="roll out the best N epochs again, each with its own t=2 action, and export the best of "
+                        "them and the file's own decoder (0: the per-epoch score alone)")
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
@@ -204,12 +209,15 @@ def main(argv=None) -> int:
         inputs = hashlib.sha256(f"{ds.root.resolve()}\n{tok.to_str()}".encode()).hexdigest()[:8]
         cache = a.out / f"states-{split}-{sha[:12]}-{inputs}-{n}-{a.seed}{'-gen' if gen else ''}.pt"
         sp = Split(ds, split, model.vision, cfg, tok, feat_sha, log=log)
+        # the val windows are drawn without the train rng: the same ones whether or not the cache exists
+        W = None if rng is not None else sp.windows[np.sort(np.random.default_rng(a.seed).permutation(len(sp.windows))[:n])]
+        if rng is None:
+            val_windows = W
         if cache.exists():
             d = torch.load(cache)
         else:
             t0 = time.time()
-            W = sp.windows[sp.sample(rng, n)] if rng is not None else \
-                sp.windows[np.sort(np.random.default_rng(a.seed).permutation(len(sp.windows))[:n])]
+            W = sp.windows[sp.sample(rng, n)] if rng is not None else W
             d = rollout_states(model, sp, W, rng, generated=gen)
             torch.save(d, cache.with_suffix(".part"))  # whole or not at all: an interrupted run leaves no cache
             cache.with_suffix(".part").replace(cache)
@@ -224,7 +232,7 @@ def main(argv=None) -> int:
     n = len(tr["h"])
     per = -(-n // a.batch)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, a.epochs * per)
-    best = (sum(before) / 2, 0, model.act_dec.state_dict())
+    candidates = [(sum(before) / 2, 0, {k: v.clone() for k, v in model.act_dec.state_dict().items()})]
     history = []
     for ep in range(1, a.epochs + 1):
         perm = torch.randperm(n)
@@ -244,12 +252,34 @@ def main(argv=None) -> int:
         history.append({"epoch": ep, "train_loss": total / n, "val_loss": vl, "iou_t2": iou[0], "iou_t3": iou[1]})
         log(f"epoch {ep}/{a.epochs}: train L_act {total / n:.4f}, {a.eval_split} L_act {vl:.4f}, "
             f"Hand IoU {iou[0]:.3f} / {iou[1]:.3f}")
-        if sum(iou) / 2 > best[0]:
-            best = (sum(iou) / 2, ep, head.fold())
+        candidates.append((sum(iou) / 2, ep, head.fold()))
+    # the per-epoch score read step 2's states as the file's own decoder left them; the best few epochs
+    # (and the file's decoder) are rolled out again with their own t = 2 action, as the exported file runs
+    top = sorted(candidates, key=lambda c: -c[0])[: max(a.rescore, 1)]
+    if all(c[1] != 0 for c in top) and a.rescore:
+        top.append(candidates[0])
+    rescored = []
+    for approx, ep, state in top:
+        if not a.rescore:
+            rescored.append({"epoch": ep, "approx": approx, "iou": None})
+            continue
+        if ep == 0:
+            iou = before  # the val states were rolled out with the file's own decoder: exact already
+        else:
+            model.act_dec.load_state_dict(state)
+            d = rollout_states(model, sp_ev, val_windows, None, generated=True)
+            with torch.no_grad():
+                iou = slot0_iou(model.decode(d["h"]), d, sp_ev, cfg)
+        rescored.append({"epoch": ep, "approx": approx, "iou": iou})
+        log(f"epoch {ep} rolled out with its own t=2 action: {a.eval_split} Hand IoU {iou[0]:.3f} / {iou[1]:.3f} "
+            f"(the per-epoch score {approx:.3f})")
+    pick = max(range(len(top)), key=lambda i: sum(rescored[i]["iou"]) / 2 if a.rescore else top[i][0])
+    best = (sum(rescored[pick]["iou"]) / 2 if a.rescore else top[pick][0], top[pick][1], top[pick][2])
     model.act_dec.load_state_dict(best[2])
     export = a.export or a.out / "stage1.safetensors"
     save_weights(export, model, "stage1", cfg.to_json())
     (a.out / "eval.json").write_text(json.dumps({"stage1": str(a.stage1), "before": before, "best_epoch": best[1],
+                                                 "best_iou_mean": best[0], "rescored": rescored,
                                                  "history": history}, indent=1) + "\n")
     log(f"exported {export}: the decoder of epoch {best[1]} ({a.eval_split} Hand IoU {best[0]:.3f} mean of t=2/t=3, "
         f"the file's own {sum(before) / 2:.3f})")
