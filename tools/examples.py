@@ -84,7 +84,7 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
     # made beside the old set, which is replaced only once every dataset has given its examples
-    with tempfile.TemporaryDirectory(dir=a.out.parent) as tmp:
+    with tempfile.TemporaryDirectory(dir=a.out, prefix=".staging-") as tmp:
         rows = [r for d in a.data for r in examples_of(Dataset(d), a.resolution, Path(tmp))]
         for old in a.out.glob("*.png"):
             old.unlink()

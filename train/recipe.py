@@ -1,7 +1,7 @@
 """The whole training recipe: every stage that made the shipped teachers
 and student, from the dataset, in order, in one command.
 
-    python -m train.recipe [STAGE ...] [--config full|smoke] [--out DIR] [--nproc N] [--egopm CMD | --no-egopm]
+    python -m train.recipe [STAGE ...] [--config full|smoke|joint|joint-smoke] [--out DIR] [--nproc N] [--egopm CMD | --no-egopm]
     python -m train.recipe --list            # the stages and their commands
     bash scripts/train.sh [STAGE ...] [...]   # the same, after scripts/setup.sh
 
@@ -578,7 +578,8 @@ def main(argv=None) -> int:
                                                             "~/.cache/egopm/data; smoke assets/episodes)")
     p.add_argument("--egohand", type=Path, default=None, help="the ego-hand dataset (default: $EGOPM_EGOHAND or "
                                                                "~/.cache/egopm/data-egohand; smoke assets/episodes-egohand)")
-    p.add_argument("--out", type=Path, default=None, help="the run directory (default $EGOPM_CACHE/runs/recipe[-smoke])")
+    p.add_argument("--out", type=Path, default=None,
+                   help="the run directory (default $EGOPM_CACHE/runs/recipe, recipe-smoke, joint or joint-smoke)")
     p.add_argument("--nproc", type=int, default=1, help="processes a trainer runs on (torchrun --standalone)")
     p.add_argument("--launcher", default=None,
                    help='the launcher of the trainers, e.g. "torchrun --nnodes 2 --node-rank 0 --nproc-per-node 8 '

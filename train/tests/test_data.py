@@ -110,10 +110,10 @@ def test_gallery_examples_are_current_and_a_joint_dataset_is_refused(tmp_path):
     assert examples.main(["--out", str(out)]) == 0
     shipped = ROOT / "assets/examples"
     names = sorted(p.name for p in shipped.iterdir())
-    assert sorted(p.name for p in out.iterdir()) == names
+    assert sorted(p.name for p in out.iterdir()) == names, "the staging folder is left behind, or files differ"
     for n in names:
         assert (out / n).read_bytes() == (shipped / n).read_bytes(), f"{n} differs: regenerate with python tools/examples.py"
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["examples"], "the staging folder is left behind"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["examples"]
     from train.data.joint import write as write_joint
 
     joint = tmp_path / "joint"

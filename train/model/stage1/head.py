@@ -31,8 +31,8 @@ the file's own decoder's t = 2 action where the exported file reads its
 refitted one; the best `--rescore` epochs are therefore rolled out again,
 each with its own t = 2 action, and the best of them and of the file's own
 decoder is exported (`rescored` in eval.json). The states are cached in
---out, keyed by the file, the dataset, the tokenizer, the windows and the
-seed.
+--out, keyed by the file, the dataset's manifest, the tokenizer, the windows
+and the seed.
 """
 
 from __future__ import annotations
@@ -204,10 +204,12 @@ def main(argv=None) -> int:
     tok = load_tokenizer(a.tokenizer)
     a.out.mkdir(parents=True, exist_ok=True)
     data = {}
-    for split, n, rng in ((a.train_split, a.windows, np.random.default_rng(a.seed)), (a.eval_split, a.eval_windows, None)):
+    # keyed by role, not split name: the smoke runs train and score on one split
+    inputs = hashlib.sha256(f"{json.dumps(ds.manifest, sort_keys=True)}\n{tok.to_str()}".encode()).hexdigest()[:8]
+    for role, split, n, rng in (("train", a.train_split, a.windows, np.random.default_rng(a.seed)),
+                                ("eval", a.eval_split, a.eval_windows, None)):
         gen = rng is None or a.narration == "generated"
-        inputs = hashlib.sha256(f"{ds.root.resolve()}\n{tok.to_str()}".encode()).hexdigest()[:8]
-        cache = a.out / f"states-{split}-{sha[:12]}-{inputs}-{n}-{a.seed}{'-gen' if gen else ''}.pt"
+        cache = a.out / f"states-{role}-{split}-{sha[:12]}-{inputs}-{n}-{a.seed}{'-gen' if gen else ''}.pt"
         sp = Split(ds, split, model.vision, cfg, tok, feat_sha, log=log)
         # the val windows are drawn without the train rng: the same ones whether or not the cache exists
         W = None if rng is not None else sp.windows[np.sort(np.random.default_rng(a.seed).permutation(len(sp.windows))[:n])]
@@ -222,8 +224,8 @@ def main(argv=None) -> int:
             torch.save(d, cache.with_suffix(".part"))  # whole or not at all: an interrupted run leaves no cache
             cache.with_suffix(".part").replace(cache)
             log(f"{split}: the <ACT> states of {len(W)} windows in {time.time() - t0:.0f}s")
-        data[split] = (sp, d)
-    (sp_tr, tr), (sp_ev, ev) = data[a.train_split], data[a.eval_split]
+        data[role] = (sp, d)
+    (sp_tr, tr), (sp_ev, ev) = data["train"], data["eval"]
     with torch.no_grad():
         before = slot0_iou(model.decode(ev["h"]), ev, sp_ev, cfg)
     log(f"{a.eval_split} Hand IoU of the file's decoder: {before[0]:.3f} / {before[1]:.3f}")
