@@ -257,26 +257,24 @@ def main(argv=None) -> int:
         candidates.append((sum(iou) / 2, ep, head.fold()))
     # the per-epoch score read step 2's states as the file's own decoder left them; the best few epochs
     # (and the file's decoder) are rolled out again with their own t = 2 action, as the exported file runs
-    top = sorted(candidates, key=lambda c: -c[0])[: max(a.rescore, 1)]
-    if all(c[1] != 0 for c in top) and a.rescore:
-        top.append(candidates[0])
+    best = max(candidates, key=lambda c: c[0])  # --rescore 0: the per-epoch score alone
     rescored = []
-    for approx, ep, state in top:
-        if not a.rescore:
-            rescored.append({"epoch": ep, "approx": approx, "iou": None})
-            continue
-        if ep == 0:
-            iou = before  # the val states were rolled out with the file's own decoder: exact already
-        else:
-            model.act_dec.load_state_dict(state)
-            d = rollout_states(model, sp_ev, val_windows, None, generated=True)
-            with torch.no_grad():
-                iou = slot0_iou(model.decode(d["h"]), d, sp_ev, cfg)
-        rescored.append({"epoch": ep, "approx": approx, "iou": iou})
-        log(f"epoch {ep} rolled out with its own t=2 action: {a.eval_split} Hand IoU {iou[0]:.3f} / {iou[1]:.3f} "
-            f"(the per-epoch score {approx:.3f})")
-    pick = max(range(len(top)), key=lambda i: sum(rescored[i]["iou"]) / 2 if a.rescore else top[i][0])
-    best = (sum(rescored[pick]["iou"]) / 2 if a.rescore else top[pick][0], top[pick][1], top[pick][2])
+    if a.rescore:
+        top = sorted(candidates, key=lambda c: -c[0])[: a.rescore]
+        top += [candidates[0]] if all(c[1] != 0 for c in top) else []
+        for approx, ep, state in top:
+            if ep == 0:
+                iou = before  # the val states were rolled out with the file's own decoder: exact already
+            else:
+                model.act_dec.load_state_dict(state)
+                d = rollout_states(model, sp_ev, val_windows, None, generated=True)
+                with torch.no_grad():
+                    iou = slot0_iou(model.decode(d["h"]), d, sp_ev, cfg)
+            rescored.append({"epoch": ep, "approx": approx, "iou": iou})
+            log(f"epoch {ep} rolled out with its own t=2 action: {a.eval_split} Hand IoU {iou[0]:.3f} / {iou[1]:.3f} "
+                f"(the per-epoch score {approx:.3f})")
+        i = max(range(len(top)), key=lambda i: sum(rescored[i]["iou"]) / 2)
+        best = (sum(rescored[i]["iou"]) / 2, top[i][1], top[i][2])
     model.act_dec.load_state_dict(best[2])
     export = a.export or a.out / "stage1.safetensors"
     save_weights(export, model, "stage1", cfg.to_json())
