@@ -262,9 +262,10 @@ def plan(cfg: Config, R: Path) -> list[Stage]:
 def plan_joint(cfg: Config, R: Path) -> list[Stage]:
     """The joint chain of issues 21 and 22 (docs/TRAINING.md, "The joint chain"), as far as its
     stages are settled: both domains joined, their tokenizer and CLIP, each domain's blind
-    baseline, the 128x128 autoencoder and its adversarial decoder round, Stage I with whole
-    narrations and its head round, the rectified-flow teacher, and the student's encoder, Φ_V
-    and Stage I (with its own head round). The guidance scales, the few-step student UNet and
+    baseline, Stage I with whole narrations and its head round (first, so that its figures, which
+    issue 22's bars read against the blind models, come while the autoencoder trains), the 128x128
+    autoencoder and its adversarial decoder round, the rectified-flow teacher, and the student's
+    encoder, Φ_V and Stage I (with its own head round). The guidance scales, the few-step student UNet and
     its decoder follow by hand until they are settled too."""
     sm = cfg.smoke
     s = lambda n: str(steps(cfg, n))
@@ -294,17 +295,6 @@ def plan_joint(cfg: Config, R: Path) -> list[Stage]:
             ["train.model.stage1.blind", "--steps", s(4000), "--batch", b(256), "--clip", clip, "--data", str(data),
              *split, *ev, *tok, "--out", f(f"blind-{name}", ""), "--export", blind], [blind], steps=4000,
             val=("file", f(f"blind-{name}", "eval.json")))
-    crops = [] if sm else ["--max-frames", "30000", "--crop", "64"]
-    hd, hd_gan = f("vae-hd-wide", "vae.safetensors"), f("vae-hd-gan", "vae.safetensors")
-    add("vae-hd-wide", "the 128x128 autoencoder (8x down, 16 latent channels) on 64x64 crops of both domains",
-        ["train.model.stage2.vae_train", "--config", "hd-smoke" if sm else "hd-wide", "--data", *parts, *crops,
-         "--grad", "1.0", "--lr", "1e-3", "--batch", b(24), "--steps", s(9000), *split, *ev,
-         "--out", f("vae-hd-wide", ""), "--export", hd], [hd], steps=9000, val=("file", f("vae-hd-wide", "eval.json")))
-    add("vae-hd-gan", "its decoder against a patch discriminator (encoder, latents and scale kept): the teacher's VAE",
-        ["train.model.stage2.vae_train", "--config", "hd-smoke" if sm else "hd-wide", "--data", *parts, *crops,
-         "--init", f("vae-hd-wide", ""), "--decoder-only", "--grad", "1.0", "--adv", "0.5", "--lr", "1e-4",
-         "--batch", b(16), "--steps", s(1500), *split, *ev, "--out", f("vae-hd-gan", ""), "--export", hd_gan],
-        [hd_gan], steps=1500, val=("file", f("vae-hd-gan", "eval.json")))
     stage1, head = f("stage1", "stage1.safetensors"), f("stage1-head", "stage1.safetensors")
     add("stage1", "the Stage I teacher on both domains, whole narrations (32 tokens)",
         ["train.model.stage1.train", "--config", "smoke" if sm else "base", "--narration-tokens", "32",
@@ -316,6 +306,17 @@ def plan_joint(cfg: Config, R: Path) -> list[Stage]:
         ["train.model.stage1.head", "--stage1", stage1, "--clip", clip, *D, *tok, *split, *ev, *rounds,
          "--out", f("stage1-head", ""), "--export", head], [head], trainer=False,
         val=("file", f("stage1-head", "eval.json")))
+    crops = [] if sm else ["--max-frames", "30000", "--crop", "64"]
+    hd, hd_gan = f("vae-hd-wide", "vae.safetensors"), f("vae-hd-gan", "vae.safetensors")
+    add("vae-hd-wide", "the 128x128 autoencoder (8x down, 16 latent channels) on 64x64 crops of both domains",
+        ["train.model.stage2.vae_train", "--config", "hd-smoke" if sm else "hd-wide", "--data", *parts, *crops,
+         "--grad", "1.0", "--lr", "1e-3", "--batch", b(24), "--steps", s(9000), *split, *ev,
+         "--out", f("vae-hd-wide", ""), "--export", hd], [hd], steps=9000, val=("file", f("vae-hd-wide", "eval.json")))
+    add("vae-hd-gan", "its decoder against a patch discriminator (encoder, latents and scale kept): the teacher's VAE",
+        ["train.model.stage2.vae_train", "--config", "hd-smoke" if sm else "hd-wide", "--data", *parts, *crops,
+         "--init", f("vae-hd-wide", ""), "--decoder-only", "--grad", "1.0", "--adv", "0.5", "--lr", "1e-4",
+         "--batch", b(16), "--steps", s(1500), *split, *ev, "--out", f("vae-hd-gan", ""), "--export", hd_gan],
+        [hd_gan], steps=1500, val=("file", f("vae-hd-gan", "eval.json")))
     flow = f("teacher-flow", "stage2.safetensors")
     add("teacher-flow", "the generative Stage II teacher: rectified flow on the 128x128 latents, classifier-free "
         "guidance (text and action dropped 10% each), the loss weighted towards what changes",
