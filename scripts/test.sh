@@ -17,6 +17,9 @@ cargo test --workspace --locked
 echo "== wasm-pack test --headless --chrome (the shipped model in the browser vs native)"
 setup_browser_tests
 (cd crate && wasm-pack test --headless --chrome --release . --locked --no-default-features --features model --test wasm)
+echo "== the same with relaxed-simd (the page's build in Chromium: its fused multiply-add tiles)"
+(cd crate && CARGO_TARGET_DIR="$CARGO_TARGET_DIR/relaxed-simd" RUSTFLAGS="-C target-feature=+simd128,+relaxed-simd" \
+   wasm-pack test --headless --chrome --release . --locked --no-default-features --features model --test wasm)
 
 echo "== build pkg/ and run the end-to-end browser tests (node --test tests/e2e/)"
 build_wasm

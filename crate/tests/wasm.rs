@@ -7,6 +7,8 @@
 //! per-stage wasm timings.
 #![cfg(target_arch = "wasm32")]
 
+#[path = "common/kernel_cases.rs"]
+mod kernel_cases;
 #[path = "common/pipeline.rs"]
 mod pipeline_check;
 
@@ -50,6 +52,14 @@ fn request_states(id: u32, states: Option<usize>) -> Request {
         states,
         actions: None,
     }
+}
+
+/// The wasm tiles (this build's: simd128, or relaxed-simd where built with
+/// it) against plain loops, on the sizes the native test runs.
+#[wasm_bindgen_test]
+fn the_wasm_kernels_match_plain_loops() {
+    kernel_cases::packed_product_matches_plain_loops();
+    kernel_cases::convolutions_match_plain_loops();
 }
 
 #[wasm_bindgen_test]

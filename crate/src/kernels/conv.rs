@@ -7,8 +7,9 @@
 //! weights are packed once ([`ConvWeights`]) so that a tile's weights for
 //! one k lie side by side. Bias, an extra bias a channel and a residual are
 //! fused into the tile's store. AVX2 and FMA are picked at run time
-//! natively; wasm runs the same tiles on `simd128` (with `relaxed-simd`'s
-//! fused multiply-add in a build that enables it); plain loops elsewhere.
+//! natively; wasm runs a block's tile in passes of at most 8 accumulators
+//! on `simd128` (with `relaxed-simd`'s fused multiply-add in a build that
+//! enables it); plain loops elsewhere.
 
 use std::cell::RefCell;
 
@@ -379,42 +380,80 @@ mod wasm {
     use crate::kernels::math::madd;
     use core::arch::wasm32::*;
 
-    /// `M` channels by one half-tile (8 pixels from `base`): 2·M accumulators
-    /// (12 for a full block, of the 15 registers V8 leaves free on x86-64),
-    /// two loads of the input and M splats of weights for 2·M multiply-adds a k.
+    /// Channels `r0..r0 + M` of a block of `mr` by one half-tile (8 pixels
+    /// from `base`): 2·M accumulators, two loads of the input and M splats
+    /// of weights for 2·M multiply-adds a k.
     #[inline(always)]
-    unsafe fn half<const M: usize>(a: &[f32], k: usize, src: &[f32], offsets: &[usize], base: usize, t: &mut [[f32; NR]; MR],
-                                   at: usize) {
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn half<const M: usize>(a: &[f32], mr: usize, r0: usize, k: usize, src: &[f32], offsets: &[usize], base: usize,
+                                   t: &mut [[f32; NR]; MR], at: usize) {
         let (ap, sp) = (a.as_ptr(), src.as_ptr());
         let mut c = [[f32x4_splat(0.0); 2]; M];
         for (kk, &o) in offsets.iter().enumerate().take(k) {
-            // SAFETY (caller): o + base + 8 <= src.len(); (kk + 1)·M <= a.len().
+            // SAFETY (caller): o + base + 8 <= src.len(); kk·mr + r0 + M <= k·mr = a.len().
             let v0 = v128_load(sp.add(o + base) as *const v128);
             let v1 = v128_load(sp.add(o + base + 4) as *const v128);
             for r in 0..M {
-                let av = v128_load32_splat(ap.add(kk * M + r) as *const u32);
+                let av = v128_load32_splat(ap.add(kk * mr + r0 + r) as *const u32);
                 c[r][0] = madd(av, v0, c[r][0]);
                 c[r][1] = madd(av, v1, c[r][1]);
             }
         }
         for r in 0..M {
-            v128_store(t[r].as_mut_ptr().add(at) as *mut v128, c[r][0]);
-            v128_store(t[r].as_mut_ptr().add(at + 4) as *mut v128, c[r][1]);
+            v128_store(t[r0 + r].as_mut_ptr().add(at) as *mut v128, c[r][0]);
+            v128_store(t[r0 + r].as_mut_ptr().add(at + 4) as *mut v128, c[r][1]);
         }
     }
 
+    /// Channels `r0..r0 + M` of a block of `mr` by the whole tile (both
+    /// halves): 4·M accumulators.
+    #[inline(always)]
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn whole<const M: usize>(a: &[f32], mr: usize, r0: usize, k: usize, src: &[f32], offsets: &[usize], b0: usize,
+                                    b1: usize, t: &mut [[f32; NR]; MR]) {
+        let (ap, sp) = (a.as_ptr(), src.as_ptr());
+        let mut c = [[f32x4_splat(0.0); 4]; M];
+        for (kk, &o) in offsets.iter().enumerate().take(k) {
+            // SAFETY (caller): as in `half`, for both halves.
+            let v = [v128_load(sp.add(o + b0) as *const v128), v128_load(sp.add(o + b0 + 4) as *const v128),
+                     v128_load(sp.add(o + b1) as *const v128), v128_load(sp.add(o + b1 + 4) as *const v128)];
+            for r in 0..M {
+                let av = v128_load32_splat(ap.add(kk * mr + r0 + r) as *const u32);
+                for q in 0..4 {
+                    c[r][q] = madd(av, v[q], c[r][q]);
+                }
+            }
+        }
+        for r in 0..M {
+            for q in 0..4 {
+                v128_store(t[r0 + r].as_mut_ptr().add(4 * q) as *mut v128, c[r][q]);
+            }
+        }
+    }
+
+    /// A block's tile in passes of at most 8 accumulators, which V8 keeps in
+    /// registers: 4 channels by each half, then the rest (2 or 1) by the
+    /// whole tile; 3 channels by each half. The 12 accumulators of 6
+    /// channels by a half it spilled on every k (1.7x slower in Chromium;
+    /// docs/ARCHITECTURE.md, "The kernels").
     pub(super) unsafe fn tile(a: &[f32], mr: usize, k: usize, src: &[f32], offsets: &[usize], b0: usize, b1: usize)
                               -> [[f32; NR]; MR] {
         let mut t = [[0f32; NR]; MR];
-        for (base, at) in [(b0, 0), (b1, HALF)] {
-            match mr {
-                6 => half::<6>(a, k, src, offsets, base, &mut t, at),
-                5 => half::<5>(a, k, src, offsets, base, &mut t, at),
-                4 => half::<4>(a, k, src, offsets, base, &mut t, at),
-                3 => half::<3>(a, k, src, offsets, base, &mut t, at),
-                2 => half::<2>(a, k, src, offsets, base, &mut t, at),
-                _ => half::<1>(a, k, src, offsets, base, &mut t, at),
-            }
+        if mr == 3 {
+            half::<3>(a, 3, 0, k, src, offsets, b0, &mut t, 0);
+            half::<3>(a, 3, 0, k, src, offsets, b1, &mut t, HALF);
+            return t;
+        }
+        let mut r0 = 0;
+        if mr >= 4 {
+            half::<4>(a, mr, 0, k, src, offsets, b0, &mut t, 0);
+            half::<4>(a, mr, 0, k, src, offsets, b1, &mut t, HALF);
+            r0 = 4;
+        }
+        match mr - r0 {
+            2 => whole::<2>(a, mr, r0, k, src, offsets, b0, b1, &mut t),
+            1 => whole::<1>(a, mr, r0, k, src, offsets, b0, b1, &mut t),
+            _ => {}
         }
         t
     }

@@ -210,9 +210,12 @@ unsafe fn gemm_avx2(a: &[f32], lda: usize, m: usize, b: &Packed, bias: Option<&[
     }
 }
 
-/// The wasm tiles: three rows by 16 columns (12 accumulators of the 16
-/// registers V8 has on x86-64), with relaxed-simd's fused multiply-add in a
-/// build that enables it.
+/// The wasm tiles: four rows by one half of a panel (8 columns), two rows
+/// by a whole panel, and one row with the sum over k split in two — 8
+/// accumulators each, which V8 keeps in registers. The 12 of a three-row
+/// tile (as the x86 tiles hold) it spilled around the loop's stack check on
+/// every k: 1.6x slower in Chromium with relaxed-simd's fused multiply-add,
+/// which a build that enables it uses (docs/ARCHITECTURE.md, "The kernels").
 #[cfg(target_arch = "wasm32")]
 mod wasm {
     use super::{store, Packed, NR};
@@ -220,27 +223,86 @@ mod wasm {
     use core::arch::wasm32::*;
 
     #[inline(always)]
-    unsafe fn tile<const M: usize>(a: &[f32], lda: usize, panel: &[f32], k: usize) -> [[f32; NR]; M] {
-        assert!(a.len() >= (M - 1) * lda + k && panel.len() >= k * NR);
-        let (ap, bp) = (a.as_ptr(), panel.as_ptr());
-        let mut c = [[f32x4_splat(0.0); 4]; M];
+    unsafe fn load4(b: *const f32) -> [v128; 4] {
+        [v128_load(b as *const v128), v128_load(b.add(4) as *const v128), v128_load(b.add(8) as *const v128),
+         v128_load(b.add(12) as *const v128)]
+    }
+
+    /// Four rows by the half of a panel from column `h` (0 or 8), into `t`'s columns h..h + 8.
+    #[inline(always)]
+    unsafe fn tile4h(a: &[f32], lda: usize, panel: &[f32], k: usize, h: usize, t: &mut [[f32; NR]; 4]) {
+        assert!(a.len() >= 3 * lda + k && panel.len() >= k * NR && h + 8 <= NR);
+        let (ap, bp) = (a.as_ptr(), panel.as_ptr().add(h));
+        let mut c = [[f32x4_splat(0.0); 2]; 4];
         for kk in 0..k {
-            // SAFETY: kk < k, r < M: in bounds by the assert.
-            let b = bp.add(kk * NR);
-            let v = [v128_load(b as *const v128), v128_load(b.add(4) as *const v128), v128_load(b.add(8) as *const v128),
-                     v128_load(b.add(12) as *const v128)];
-            for r in 0..M {
+            // SAFETY: kk < k, r < 4, h + 8 <= NR: in bounds by the assert.
+            let v0 = v128_load(bp.add(kk * NR) as *const v128);
+            let v1 = v128_load(bp.add(kk * NR + 4) as *const v128);
+            for r in 0..4 {
+                let av = v128_load32_splat(ap.add(r * lda + kk) as *const u32);
+                c[r][0] = madd(av, v0, c[r][0]);
+                c[r][1] = madd(av, v1, c[r][1]);
+            }
+        }
+        for r in 0..4 {
+            v128_store(t[r].as_mut_ptr().add(h) as *mut v128, c[r][0]);
+            v128_store(t[r].as_mut_ptr().add(h + 4) as *mut v128, c[r][1]);
+        }
+    }
+
+    #[inline(always)]
+    unsafe fn tile2(a: &[f32], lda: usize, panel: &[f32], k: usize) -> [[f32; NR]; 2] {
+        assert!(a.len() >= lda + k && panel.len() >= k * NR);
+        let (ap, bp) = (a.as_ptr(), panel.as_ptr());
+        let mut c = [[f32x4_splat(0.0); 4]; 2];
+        for kk in 0..k {
+            // SAFETY: kk < k, r < 2: in bounds by the assert.
+            let v = load4(bp.add(kk * NR));
+            for r in 0..2 {
                 let av = v128_load32_splat(ap.add(r * lda + kk) as *const u32);
                 for q in 0..4 {
                     c[r][q] = madd(av, v[q], c[r][q]);
                 }
             }
         }
-        let mut t = [[0f32; NR]; M];
-        for r in 0..M {
+        let mut t = [[0f32; NR]; 2];
+        for r in 0..2 {
             for q in 0..4 {
                 v128_store(t[r].as_mut_ptr().add(4 * q) as *mut v128, c[r][q]);
             }
+        }
+        t
+    }
+
+    /// One row: the even and the odd k summed apart (a single row's four
+    /// accumulators would wait on their own latency).
+    #[inline(always)]
+    unsafe fn tile1(a: &[f32], panel: &[f32], k: usize) -> [[f32; NR]; 1] {
+        assert!(a.len() >= k && panel.len() >= k * NR);
+        let (ap, bp) = (a.as_ptr(), panel.as_ptr());
+        let mut c = [[f32x4_splat(0.0); 4]; 2];
+        let mut kk = 0;
+        while kk + 2 <= k {
+            // SAFETY: kk + 1 < k: in bounds by the assert.
+            for u in 0..2 {
+                let v = load4(bp.add((kk + u) * NR));
+                let av = v128_load32_splat(ap.add(kk + u) as *const u32);
+                for q in 0..4 {
+                    c[u][q] = madd(av, v[q], c[u][q]);
+                }
+            }
+            kk += 2;
+        }
+        if kk < k {
+            let v = load4(bp.add(kk * NR));
+            let av = v128_load32_splat(ap.add(kk) as *const u32);
+            for q in 0..4 {
+                c[0][q] = madd(av, v[q], c[0][q]);
+            }
+        }
+        let mut t = [[0f32; NR]; 1];
+        for q in 0..4 {
+            v128_store(t[0].as_mut_ptr().add(4 * q) as *mut v128, f32x4_add(c[0][q], c[1][q]));
         }
         t
     }
@@ -253,14 +315,21 @@ mod wasm {
             let panel = &b.p[pi * k * NR..][..k * NR];
             let (c0, nc) = (pi * NR, NR.min(b.n - pi * NR));
             let mut i = 0;
-            while i + 3 <= m {
-                store(&tile::<3>(&a[i * lda..], lda, panel, k), 3, i, c0, nc, bias, c, ldc, add);
-                i += 3;
+            while i + 4 <= m {
+                let mut t = [[0f32; NR]; 4];
+                tile4h(&a[i * lda..], lda, panel, k, 0, &mut t);
+                if nc > 8 {
+                    tile4h(&a[i * lda..], lda, panel, k, 8, &mut t);
+                }
+                store(&t, 4, i, c0, nc, bias, c, ldc, add);
+                i += 4;
             }
-            match m - i {
-                2 => store(&tile::<2>(&a[i * lda..], lda, panel, k), 2, i, c0, nc, bias, c, ldc, add),
-                1 => store(&tile::<1>(&a[i * lda..], lda, panel, k), 1, i, c0, nc, bias, c, ldc, add),
-                _ => {}
+            if i + 2 <= m {
+                store(&tile2(&a[i * lda..], lda, panel, k), 2, i, c0, nc, bias, c, ldc, add);
+                i += 2;
+            }
+            if i < m {
+                store(&tile1(&a[i * lda..], panel, k), 1, i, c0, nc, bias, c, ldc, add);
             }
         }
     }

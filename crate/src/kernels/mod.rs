@@ -5,9 +5,9 @@
 //! At this project's sizes (tens of positions, widths of 24–192, one image)
 //! candle's ops cost more in dispatch, allocation and strided copies than in
 //! arithmetic, so everything here is one packed, register-tiled matrix
-//! product ([`gemm`]: AVX2 and FMA picked at run time natively; plain loops
-//! elsewhere, which the compiler vectorizes for wasm's `simd128`) and a few
-//! passes over rows. One-row products over a quantized file's Q8_0 blocks
+//! product ([`gemm`]: AVX2 and FMA picked at run time natively, `simd128`
+//! tiles of 8 accumulators in wasm, plain loops elsewhere), the direct
+//! convolutions ([`conv`]) and a few passes over rows. One-row products over a quantized file's Q8_0 blocks
 //! read them as int8 ([`q8`]). `crate/tests/kernels.rs` checks each kernel
 //! against candle's ops on odd sizes; docs/ARCHITECTURE.md says why they
 //! exist and how they were measured.

@@ -11,11 +11,11 @@
 //! - [`Clip::score`]: cosine similarity of the two, our CLIP-score.
 
 use candle_core::{Device, IndexOp, Module, Tensor};
-use candle_nn::{Embedding, LayerNorm, Linear};
+use candle_nn::{Embedding, LayerNorm};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
-use crate::model::layers::{embedding, l2_normalize, layer_norm_module, linear, linear_no_bias, Blocks, Vars};
+use crate::model::layers::{embedding, l2_normalize, layer_norm_module, linear, linear_no_bias, Blocks, Linear, Vars};
 use crate::io::weights::WeightFile;
 
 /// The CLIP's configuration; the same JSON schema as `train/model/clip.py`'s `ClipConfig`.

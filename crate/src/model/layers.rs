@@ -581,14 +581,38 @@ pub fn l2_normalize(x: &Tensor) -> Result<Tensor> {
     x.broadcast_div(&n)
 }
 
-/// candle_nn's linear layer (`weight`, `bias`) under `vb`.
-pub fn linear(d_in: usize, d_out: usize, vb: &Vars) -> Result<candle_nn::Linear> {
-    candle_nn::linear(d_in, d_out, vb.vb())
+/// A [`Dense`] layer on tensors, (…, d_in) -> (…, d_out): the layers written
+/// on candle's ops (the conditioner's projections, the action MLPs, Φ_V's
+/// patch embedding, the timestep MLPs) run the blocks' packed product too,
+/// not candle's matmul (which cost ~2.5% of the page's frame in wasm in
+/// dispatch and packing at these sizes).
+#[derive(Debug, Clone)]
+pub struct Linear(Dense);
+
+impl candle_core::Module for Linear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let d = &self.0;
+        let (dims, d_in) = (x.dims(), d.d_in());
+        if dims.last() != Some(&d_in) {
+            candle_core::bail!("a dense layer of {d_in} inputs given {dims:?}");
+        }
+        let m = x.elem_count() / d_in.max(1);
+        let mut out = vec![0f32; m * d.d_out()];
+        with_f32s(x, |xs| d.forward(xs, m, &mut out, false))?;
+        let mut od = dims.to_vec();
+        *od.last_mut().expect("dims has a last") = d.d_out();
+        Tensor::from_vec(out, od, x.device())
+    }
 }
 
-/// candle_nn's linear layer without a bias (`weight`) under `vb`.
-pub fn linear_no_bias(d_in: usize, d_out: usize, vb: &Vars) -> Result<candle_nn::Linear> {
-    candle_nn::linear_no_bias(d_in, d_out, vb.vb())
+/// A linear layer (`weight`, `bias`) under `vb`.
+pub fn linear(d_in: usize, d_out: usize, vb: &Vars) -> Result<Linear> {
+    Dense::load(d_in, d_out, vb).map(Linear)
+}
+
+/// A linear layer without a bias (`weight`) under `vb`.
+pub fn linear_no_bias(d_in: usize, d_out: usize, vb: &Vars) -> Result<Linear> {
+    Dense::shared(&vb.get((d_out, d_in), "weight")?, None, vb.q8_blocks("weight")).map(Linear)
 }
 
 /// candle_nn's LayerNorm (`weight`, `bias`, eps [`LN_EPS`]) under `vb`.

@@ -31,13 +31,13 @@ pub mod blind;
 pub mod decoder;
 
 use candle_core::{Device, IndexOp, Module, Tensor};
-use candle_nn::{Embedding, Linear};
+use candle_nn::Embedding;
 use serde::{Deserialize, Serialize};
 
 use crate::model::clip::{ClipConfig, VisionEncoder};
 use crate::error::{Error, Result};
 use decoder::{TokenCache, TokenDecoder};
-use crate::model::layers::{embedding, linear, Blocks, Vars};
+use crate::model::layers::{embedding, linear, Blocks, Linear, Vars};
 use crate::model::tokenizer::TextTokenizer;
 use crate::io::weights::WeightFile;
 

@@ -14,12 +14,11 @@
 //!   ablation run goes through the same pipeline and `egopm eval`.
 
 use candle_core::{Device, Module, Tensor};
-use candle_nn::Linear;
 use serde::{Deserialize, Serialize};
 
 use super::cca::CausalCrossAttention;
 use crate::error::{Error, Result};
-use crate::model::layers::{linear, Block, Vars};
+use crate::model::layers::{linear, Block, Linear, Vars};
 
 /// The same JSON schema as `train/model/stage2/fusion.py`'s `ConditionConfig`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -9,11 +9,10 @@
 //! cross-attention to C, MLP).
 
 use candle_core::{DType, Device, Module, Result, Tensor};
-use candle_nn::Linear;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result as EgoResult};
-use crate::model::layers::{linear, Conv1, Conv3, CrossBlock, Fuse, NormAct, Vars};
+use crate::model::layers::{linear, Conv1, Conv3, CrossBlock, Fuse, Linear, NormAct, Vars};
 
 /// The same JSON schema as `train/model/stage2/unet.py`'s `UnetConfig`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
