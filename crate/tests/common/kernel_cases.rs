@@ -103,7 +103,9 @@ pub fn convolutions_match_plain_loops() {
     for cout in 1..=13 {
         cases.push((3, cout, 5, 7));
     }
-    cases.extend([(1, 1, 1, 1), (2, 6, 1, 9), (8, 8, 9, 1), (32, 16, 8, 8), (6, 1, 12, 12), (5, 19, 4, 17)]);
+    // wide channels on odd sizes
+    cases.extend([(1, 1, 1, 1), (2, 6, 1, 9), (8, 8, 9, 1), (32, 16, 8, 8), (6, 1, 12, 12), (5, 19, 4, 17), (16, 9, 7, 5),
+                  (24, 13, 3, 9), (17, 8, 2, 2), (16, 8, 1, 5), (32, 32, 16, 16)]);
     for (n, &(cin, cout, h, w)) in cases.iter().enumerate() {
         let weight = uniform(cout * cin * 9, 10 + n as u64);
         let bias = uniform(cout, 20 + n as u64);
