@@ -64,16 +64,18 @@ ACT_SCALE = 12.0
 
 def stage1_fixture(out: Path = FIXTURES) -> None:
     """Stage I at the tiny config: the teacher-forced forward (logits, hidden
-    states, action decoder) and the end-to-end greedy rollout, for CoSMo and
-    the two ablations (predict only)."""
-    from train.model.stage1 import PRESETS as S1, ACTION_DIM, StageOne, StageOneConfig, predict, prefix_ids, prompt_pad_mask
+    states, action decoder) and the end-to-end greedy rollout, for CoSMo, the
+    two ablations, the short prefix and the decoder that reads the input
+    actions (predict only)."""
+    from train.model.stage1 import (PRESETS as S1, ACTION_DIM, StageOne, StageOneConfig, dec_inputs, predict, prefix_ids,
+                                    prompt_pad_mask)
     from train.model.stage1.train import tail_and_targets
 
     io = {}
     # "packed": the student's shorter prefix (a coarser pooling, fed the finer
     # features Stage II reads, and the prompt's [PAD]s masked as keys)
     for name, extra in [("cosmo", {}), ("text", {"action_mode": "text"}), ("single", {"states": 1}),
-                        ("packed", {"vision_pool": 4, "mask_prompt_pad": True})]:
+                        ("packed", {"vision_pool": 4, "mask_prompt_pad": True}), ("actions", {"act_dec_actions": True})]:
         torch.manual_seed(0)
         cfg = StageOneConfig(clip=PRESETS["tiny"], **{**S1["tiny"], **extra}).validate()
         model = StageOne(cfg).eval()
@@ -107,7 +109,7 @@ def stage1_fixture(out: Path = FIXTURES) -> None:
             ids, _, act_pos = tail_and_targets(cfg, prefix_ids(cfg, prompts, None, am), narr_ids, None)
             with torch.no_grad():
                 logits, h = model(ids, feats, vm, acts, am)
-                raw = model.decode(h[torch.arange(2), act_pos])
+                raw = model.decode(h[torch.arange(2), act_pos], dec_inputs(acts, am))
             io.update({f"{name}.ids": ids, f"{name}.vis_masked": vm.to(torch.uint8), f"{name}.act_masked": am.to(torch.uint8),
                        f"{name}.actions": acts, f"{name}.logits": logits, f"{name}.hidden": h, f"{name}.act_pos": act_pos,
                        f"{name}.raw": raw})

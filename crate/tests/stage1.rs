@@ -134,7 +134,8 @@ fn token_decoder_matches_the_teacher_forced_forward() {
 #[test]
 fn rollout_matches_pytorch_for_cosmo_and_ablations() {
     let io = io();
-    for name in ["cosmo", "text", "single", "packed"] {
+    // "actions": the decoder reads the input states' actions too (act_dec_actions)
+    for name in ["cosmo", "text", "single", "packed", "actions"] {
         let m = model(name);
         let feats = &io[&format!("{name}.feats")];
         let boxes = &io[&format!("{name}.boxes")];

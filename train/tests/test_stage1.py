@@ -1,4 +1,5 @@
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -37,7 +38,8 @@ def test_parity_fixtures_are_current(tmp_path):
     parity.stage1_fixture(tmp_path)
     parity.blind_fixture(tmp_path)
     for name, kind in [("stage1_tiny_cosmo", "stage1"), ("stage1_tiny_text", "stage1"),
-                       ("stage1_tiny_single", "stage1"), ("stage1_tiny_packed", "stage1"), ("blind_tiny", "blind")]:
+                       ("stage1_tiny_single", "stage1"), ("stage1_tiny_packed", "stage1"), ("stage1_tiny_actions", "stage1"),
+                       ("blind_tiny", "blind")]:
         ours, cfg = load_weights(tmp_path / f"{name}.safetensors", kind)
         shipped, shipped_cfg = load_weights(parity.FIXTURES / f"{name}.safetensors", kind)
         assert cfg == shipped_cfg and ours.keys() == shipped.keys(), f"{name}: rerun python -m train.parity"
@@ -294,3 +296,47 @@ def test_head_round_refits_the_decoder_alone_and_folds_the_standardization(tmp_p
         assert all(torch.equal(after[k], before[k]) for k in before)
     else:
         assert any(not torch.equal(after[k], before[k]) for k in before if k.startswith("act_dec."))
+
+
+def test_head_round_with_actions_starts_as_the_files_decoder_and_exports_one_that_reads_them(tmp_path, subset):
+    """`--with-actions`: the widened decoder is the file's own at the start (the new inputs'
+    weights zero), the export reads the input actions (act_dec_actions), the rest of the file is
+    unchanged, and the exported file rolled out gives the score it was chosen by."""
+    from train.io.weights import save_weights
+    from train.model.stage1 import head
+
+    cfg, sp, vision = subset
+    torch.manual_seed(1)
+    m = S.StageOne(cfg).eval()
+    m.vision.load_state_dict(vision.state_dict())
+    d = head.rollout_states(m, sp, sp.windows[:6], np.random.default_rng(0))
+    assert d["inputs"].shape == (12, cfg.states, S.ACTION_DIM)
+    with torch.no_grad():
+        before = m.decode(d["h"])
+        wide_cfg = head.widen_decoder(m)
+        assert wide_cfg.act_dec_actions and m.act_dec.fc1.in_features == cfg.width + cfg.states * S.ACTION_DIM
+        assert torch.allclose(m.decode(d["h"], d["inputs"]), before, atol=1e-6)
+    with pytest.raises(ValueError):
+        m.decode(d["h"])  # the widened decoder needs the actions
+    m = S.StageOne(cfg).eval()
+    m.vision.load_state_dict(vision.state_dict())
+    f = tmp_path / "s1.safetensors"
+    save_weights(f, m, "stage1", cfg.to_json())
+    assert head.main(["--stage1", str(f), "--clip", str(parity.ROOT / "assets/clip.safetensors"), "--data", str(SUBSET),
+                      "--tokenizer", str(parity.ROOT / "assets/tokenizer.json"), "--train-split", "test",
+                      "--eval-split", "test", "--windows", "48", "--eval-windows", "24", "--epochs", "3", "--with-actions",
+                      "--out", str(tmp_path / "head")]) == 0
+    before, _ = load_weights(f, "stage1")
+    after, c = load_weights(tmp_path / "head/stage1.safetensors", "stage1")
+    got = S.StageOneConfig.from_dict(c)
+    assert got.act_dec_actions and got == replace(cfg, act_dec_actions=True)
+    assert all(torch.equal(after[k], v) for k, v in before.items() if not k.startswith("act_dec."))
+    assert after["act_dec.fc1.weight"].shape == (cfg.action_hidden, cfg.width + cfg.states * S.ACTION_DIM)
+    ev = json.loads((tmp_path / "head/eval.json").read_text())
+    exported = S.StageOne(got).eval()
+    exported.load_state_dict(after)
+    W = sp.windows[np.sort(np.random.default_rng(0).permutation(len(sp.windows))[:24])]
+    d = head.rollout_states(exported, sp, W, None, generated=True)
+    with torch.no_grad():
+        iou = head.slot0_iou(exported.decode(d["h"], d["inputs"]), d, sp, got)
+    assert abs(sum(iou) / 2 - ev["best_iou_mean"]) < 1e-5, (iou, ev["best_iou_mean"])

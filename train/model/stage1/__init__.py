@@ -67,6 +67,10 @@ class StageOneConfig(JsonConfig):
     # out of the sequence (the same result; the student's shorter prefix)
     mask_prompt_pad: bool = False
     max_narration_tokens: int = 12
+    # the action decoder reads the input states' actions ([MASK]ed ones as zeros) beside the <ACT>
+    # state: the motion the box-only baseline reads, given to the decoder directly (the head round's
+    # --with-actions; docs/TRAINING.md)
+    act_dec_actions: bool = False
     vocab_size: int = 494
     # robot state normalization: (x - mean) / scale
     state_mean: list = field(default_factory=lambda: [0.0, 0.7, 0.15, 0.0])
@@ -98,6 +102,8 @@ class StageOneConfig(JsonConfig):
             raise ValueError(f"states must be 1 or 2, not {self.states}")
         if self.action_mode not in ("embedding", "text"):
             raise ValueError(f"action_mode must be 'embedding' or 'text', not {self.action_mode!r}")
+        if self.act_dec_actions and self.action_mode != "embedding":
+            raise ValueError("act_dec_actions needs action_mode 'embedding' (the text mode has no decoder)")
         if len(self.state_mean) != STATE_DIM or len(self.state_scale) != STATE_DIM:
             raise ValueError(f"state_mean and state_scale need {STATE_DIM} values")
         if len(self.digit_ids) != 10:
@@ -130,6 +136,25 @@ class StageOneConfig(JsonConfig):
     @property
     def max_seq(self) -> int:
         return self.narr_start + 1 + self.out_len
+
+
+def dec_width(cfg: StageOneConfig) -> int:
+    """The action decoder's input: the <ACT> state, and with `act_dec_actions` the input actions."""
+    return cfg.width + (cfg.states * ACTION_DIM if cfg.act_dec_actions else 0)
+
+
+def dec_inputs(actions: torch.Tensor, act_masked: torch.Tensor) -> torch.Tensor:
+    """The input actions (b, states, ACTION_DIM) as the decoder reads them: [MASK]ed slots zero."""
+    return torch.where(act_masked[..., None], 0.0, actions)
+
+
+def dec_input(cfg: StageOneConfig, h_act: torch.Tensor, inputs: torch.Tensor | None) -> torch.Tensor:
+    """What `act_dec` reads: h_act, then with `act_dec_actions` the flattened input actions."""
+    if not cfg.act_dec_actions:
+        return h_act
+    if inputs is None:
+        raise ValueError("this model's action decoder reads the input actions: pass them")
+    return torch.cat([h_act, inputs.flatten(-2)], -1)
 
 
 def vision_slots(cfg: StageOneConfig, s: int) -> int:
@@ -189,7 +214,7 @@ class StageOne(nn.Module):
         self.lm_head = nn.Linear(w, cfg.vocab_size, bias=False)
         if cfg.action_mode == "embedding":
             self.act_enc = Mlp3(ACTION_DIM, cfg.action_hidden, w)
-            self.act_dec = Mlp3(w, cfg.action_hidden, ACTION_DIM - 1)
+            self.act_dec = Mlp3(dec_width(cfg), cfg.action_hidden, ACTION_DIM - 1)
 
     def features(self, images: torch.Tensor, pool: int | None = None) -> torch.Tensor:
         """(b, 3, S, S) in [0, 1] -> (b, K, vision_width): Φ_V's pooled tokens
@@ -251,9 +276,10 @@ class StageOne(nn.Module):
         h = self.hidden(self.embed(ids, feats, vis_masked, actions, act_masked), km)
         return self.lm_head(h), h
 
-    def decode(self, h_act: torch.Tensor) -> torch.Tensor:
-        """(…, w) hidden at the generated <ACT> -> raw decoder output (…, ACTION_DIM - 1)."""
-        return self.act_dec(h_act)
+    def decode(self, h_act: torch.Tensor, inputs: torch.Tensor | None = None) -> torch.Tensor:
+        """(…, w) hidden at the generated <ACT> -> raw decoder output (…, ACTION_DIM - 1); with
+        `act_dec_actions`, `inputs` (…, states, ACTION_DIM) are the input actions (`dec_inputs`)."""
+        return self.act_dec(dec_input(self.cfg, h_act, inputs))
 
     @torch.no_grad()
     def generate(self, ids, feats, vis_masked, actions, act_masked):
@@ -297,7 +323,7 @@ class StageOne(nn.Module):
         _, h = self.forward(seq, feats, vis_masked, actions, act_masked)
         h_act = h[torch.arange(b), act_pos]
         last = cfg.states - 1
-        act = decode_action(self.decode(h_act), cfg, actions[:, last], ~act_masked[:, last])
+        act = decode_action(self.decode(h_act, dec_inputs(actions, act_masked)), cfg, actions[:, last], ~act_masked[:, last])
         return narr, act, h_act, narr_hidden(h, narr, cfg)
 
     def _digits_after(self, seq, feats, vis_masked, actions, act_masked, act_pos):

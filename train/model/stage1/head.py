@@ -8,7 +8,11 @@ states drift while it learns, and on the joint (two-domain) Stage I it lags
 what those states hold; refitting it on the frozen states costs minutes
 (docs/TRAINING.md, "The joint chain", has what it bought). The architecture
 is the paper's and the Rust side's as it is (the same `Mlp3` over the same
-state); only the decoder's weights change.
+state); only the decoder's weights change. With `--with-actions` the
+decoder also reads the two input states' actions (`act_dec_actions`; the
+motion the box-only baseline reads, which the `<ACT>` state carries only
+through the blocks), starting as the file's decoder (the new inputs'
+weights zero).
 
 The round: N train windows (domains, then tasks, balanced, as Stage I's
 batches), each rolled out as inference runs Algorithm 1 (step 2 sees t = 2
@@ -51,7 +55,7 @@ from torch.nn import functional as F
 from train.data import Dataset, default_data
 from train.geometry import box_iou
 from train.io.weights import load_module, save_weights
-from train.model.stage1 import StageOne, StageOneConfig, prefix_ids
+from train.model.stage1 import StageOne, StageOneConfig, dec_input, dec_inputs, dec_width, prefix_ids
 from train.model.stage1.action import ACTION_DIM, N_BOXES, STATE_DIM, Mlp3, decode_action, presence_logits
 from train.model.stage1.data import Split, load_vision
 from train.model.stage1.losses import LAMBDA2, action_loss
@@ -85,7 +89,7 @@ def rollout_states(model: StageOne, sp: Split, W: np.ndarray, rng: np.random.Gen
     cfg = model.cfg
     if cfg.states != 2 or cfg.action_mode != "embedding":
         raise SystemExit("the head round is for the CoSMo model with action embeddings (states 2)")
-    out = {"h": [[], []], "anchor": [[], []], "ok": [[], []], "target": [[], []]}
+    out = {"h": [[], []], "inputs": [[], []], "anchor": [[], []], "ok": [[], []], "target": [[], []]}
     for s in range(0, len(W), batch):
         w = W[s:s + batch]
         b = len(w)
@@ -114,10 +118,11 @@ def rollout_states(model: StageOne, sp: Split, W: np.ndarray, rng: np.random.Gen
                                                    [sp.narr_ids[int(t)] for t in tf], None)
                 _, h = model(ids, feats, torch.from_numpy(vm), acts, amt)
                 h_act = h[torch.arange(b), act_pos]
-                act = decode_action(model.decode(h_act), cfg, acts[:, 1], ok)
+                act = decode_action(model.decode(h_act, dec_inputs(acts, amt)), cfg, acts[:, 1], ok)
             if k == 0:
                 pred1 = act
-            for key, v in (("h", h_act), ("anchor", acts[:, 1]), ("ok", ok), ("target", torch.from_numpy(tf))):
+            for key, v in (("h", h_act), ("inputs", dec_inputs(acts, amt)), ("anchor", acts[:, 1]), ("ok", ok),
+                           ("target", torch.from_numpy(tf))):
                 out[key][k].append(v)
     return {k: torch.cat([torch.cat(v[0]), torch.cat(v[1])]) for k, v in out.items()}
 
@@ -165,6 +170,21 @@ class Standardized(torch.nn.Module):
         return s
 
 
+def widen_decoder(model: StageOne) -> StageOneConfig:
+    """The model's decoder made to read the input actions too (`act_dec_actions`), as the same
+    function: the new inputs' first-layer weights zero. -> the model's new config."""
+    from dataclasses import replace
+    cfg = replace(model.cfg, act_dec_actions=True).validate()
+    old = model.act_dec
+    new = Mlp3(dec_width(cfg), old.fc1.out_features, old.fc3.out_features)
+    with torch.no_grad():
+        new.load_state_dict({k: v for k, v in old.state_dict().items() if k != "fc1.weight"}, strict=False)
+        new.fc1.weight.zero_()
+        new.fc1.weight[:, : old.fc1.in_features] = old.fc1.weight
+    model.act_dec, model.cfg = new, cfg
+    return cfg
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--stage1", type=Path, required=True, help="the Stage I file whose decoder to refit")
@@ -183,6 +203,9 @@ def main(argv=None) -> int:
     p.add_argument("--rescore", type=int, default=3,
                    help="roll out the best N epochs again, each with its own t=2 action, and export the best of "
                         "them and the file's own decoder (0: the per-epoch score alone)")
+    p.add_argument("--with-actions", action="store_true",
+                   help="the decoder reads the two input states' actions beside the <ACT> state (act_dec_actions: "
+                        "the motion the box-only baseline reads); it starts as the file's decoder")
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--seed", type=int, default=0)
@@ -209,7 +232,7 @@ def main(argv=None) -> int:
     for role, split, n, rng in (("train", a.train_split, a.windows, np.random.default_rng(a.seed)),
                                 ("eval", a.eval_split, a.eval_windows, None)):
         gen = rng is None or a.narration == "generated"
-        cache = a.out / f"states-{role}-{split}-{sha[:12]}-{inputs}-{n}-{a.seed}{'-gen' if gen else ''}.pt"
+        cache = a.out / f"states2-{role}-{split}-{sha[:12]}-{inputs}-{n}-{a.seed}{'-gen' if gen else ''}.pt"
         sp = Split(ds, split, model.vision, cfg, tok, feat_sha, log=log)
         # the val windows are drawn without the train rng: the same ones whether or not the cache exists
         W = None if rng is not None else sp.windows[np.sort(np.random.default_rng(a.seed).permutation(len(sp.windows))[:n])]
@@ -227,9 +250,16 @@ def main(argv=None) -> int:
         data[role] = (sp, d)
     (sp_tr, tr), (sp_ev, ev) = data["train"], data["eval"]
     with torch.no_grad():
-        before = slot0_iou(model.decode(ev["h"]), ev, sp_ev, cfg)
+        before = slot0_iou(model.decode(ev["h"], ev["inputs"]), ev, sp_ev, cfg)
     log(f"{a.eval_split} Hand IoU of the file's decoder: {before[0]:.3f} / {before[1]:.3f}")
-    head = Standardized(model.act_dec, tr["h"].mean(0), tr["h"].std(0) + 1e-4)
+    if a.with_actions and not cfg.act_dec_actions:
+        cfg = widen_decoder(model)
+        log(f"the decoder reads the input actions too ({dec_width(cfg)} inputs, the new ones' weights starting at zero)")
+    x_tr, x_ev = (dec_input(cfg, d["h"], d["inputs"]) for d in (tr, ev))
+    # the <ACT> state standardized; the actions (boxes and flags in [0, 1], the normalized robot state) as they are
+    mean, std = x_tr.mean(0), x_tr.std(0) + 1e-4
+    mean[cfg.width:], std[cfg.width:] = 0.0, 1.0
+    head = Standardized(model.act_dec, mean, std)
     opt = torch.optim.AdamW(head.parameters(), a.lr, weight_decay=1e-4)
     n = len(tr["h"])
     per = -(-n // a.batch)
@@ -241,14 +271,14 @@ def main(argv=None) -> int:
         total = 0.0
         for s in range(0, n, a.batch):
             i = perm[s:s + a.batch]
-            loss = head_loss(head(tr["h"][i]), {k: v[i] for k, v in tr.items()}, sp_tr, cfg)
+            loss = head_loss(head(x_tr[i]), {k: v[i] for k, v in tr.items()}, sp_tr, cfg)
             opt.zero_grad()
             loss.backward()
             opt.step()
             sched.step()
             total += loss.item() * len(i)
         with torch.no_grad():
-            raw = head(ev["h"])
+            raw = head(x_ev)
             iou = slot0_iou(raw, ev, sp_ev, cfg)
             vl = head_loss(raw, ev, sp_ev, cfg).item()
         history.append({"epoch": ep, "train_loss": total / n, "val_loss": vl, "iou_t2": iou[0], "iou_t3": iou[1]})
@@ -269,7 +299,7 @@ def main(argv=None) -> int:
                 model.act_dec.load_state_dict(state)
                 d = rollout_states(model, sp_ev, val_windows, None, generated=True)
                 with torch.no_grad():
-                    iou = slot0_iou(model.decode(d["h"]), d, sp_ev, cfg)
+                    iou = slot0_iou(model.decode(d["h"], d["inputs"]), d, sp_ev, cfg)
             rescored.append({"epoch": ep, "approx": approx, "iou": iou})
             log(f"epoch {ep} rolled out with its own t=2 action: {a.eval_split} Hand IoU {iou[0]:.3f} / {iou[1]:.3f} "
                 f"(the per-epoch score {approx:.3f})")

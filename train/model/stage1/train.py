@@ -39,7 +39,7 @@ from train import ROOT, cache_dir, ddp
 from train.data import Dataset, default_data
 from train.eval.stage1 import evaluate
 from train.io.weights import save_weights
-from train.model.stage1 import PRESETS, StageOne, StageOneConfig, prefix_ids
+from train.model.stage1 import PRESETS, StageOne, StageOneConfig, dec_inputs, prefix_ids
 from train.model.stage1.action import (ACTION_DIM, N_BOXES, TEXT_DIGITS, action_vector, box_digits, decode_action,
                                        presence_logits)
 from train.model.stage1.data import Split, load_vision
@@ -162,7 +162,7 @@ def step_loss(model: StageOne, sp: Split, cfg, prompts, frames, vis_masked, act_
         pos = act_pos[:, None] + torch.arange(TEXT_DIGITS)[None]
         dl = logits[torch.arange(b)[:, None], pos][..., digit_ids]  # (b, 8, 10)
         return lang, torch.zeros(()), None, dl.argmax(-1)
-    raw = model.decode(h[torch.arange(b), act_pos])
+    raw = model.decode(h[torch.arange(b), act_pos], dec_inputs(acts, torch.from_numpy(act_masked)))
     last = cfg.states - 1
     pred = decode_action(raw, cfg, acts[:, last], ~torch.from_numpy(act_masked[:, last]))
     gt = acts_target(sp, tf, cfg)

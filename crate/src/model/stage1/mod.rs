@@ -86,6 +86,10 @@ pub struct StageOneConfig {
     #[serde(default)]
     pub mask_prompt_pad: bool,
     pub max_narration_tokens: usize,
+    /// The action decoder reads the input states' actions (`[MASK]`ed ones
+    /// as zeros) after the `<ACT>` state (the head round's `--with-actions`).
+    #[serde(default)]
+    pub act_dec_actions: bool,
     pub vocab_size: usize,
     /// Robot state normalization: (x - mean) / scale.
     pub state_mean: Vec<f32>,
@@ -106,6 +110,12 @@ pub struct StageOneConfig {
 }
 
 impl StageOneConfig {
+    /// The action decoder's input: the `<ACT>` state, and with
+    /// `act_dec_actions` the input states' actions.
+    pub fn decoder_width(&self) -> usize {
+        self.width + if self.act_dec_actions { self.states * ACTION_DIM } else { 0 }
+    }
+
     pub fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(Error::Invalid(format!("stage1 config: {m}")));
         self.clip.validate()?;
@@ -137,6 +147,9 @@ impl StageOneConfig {
         }
         if self.digit_ids.len() != 10 {
             return bad("digit_ids needs the ids of '0'..'9'".into());
+        }
+        if self.act_dec_actions && self.action_mode != ActionMode::Embedding {
+            return bad("act_dec_actions needs action_mode \"embedding\" (the text mode has no decoder)".into());
         }
         let ids = [self.pad_id, self.bos_id, self.eos_id, self.mask_id, self.act_id, self.img_start_id,
             self.img_end_id, self.state_start_id, self.state_end_id, self.prompt_id, self.narr_id];
@@ -458,7 +471,7 @@ impl StageOne {
         let (act_enc, act_dec) = match cfg.action_mode {
             ActionMode::Embedding => (
                 Some(Mlp3::new(ACTION_DIM, cfg.action_hidden, w, &vb.pp("act_enc"))?),
-                Some(Mlp3::new(w, cfg.action_hidden, ACTION_DIM - 1, &vb.pp("act_dec"))?),
+                Some(Mlp3::new(cfg.decoder_width(), cfg.action_hidden, ACTION_DIM - 1, &vb.pp("act_dec"))?),
             ),
             ActionMode::Text => (None, None),
         };
@@ -743,8 +756,12 @@ impl StageOne {
         let (action, digits) = match c.action_mode {
             ActionMode::Embedding => {
                 let dec = self.act_dec.as_ref().ok_or_else(|| Error::Invalid("this model has no action decoder".into()))?;
+                let mut x = h_last.clone();
+                if c.act_dec_actions {
+                    x.extend(states.iter().flat_map(|s| s.action.unwrap_or([0.0; ACTION_DIM])));
+                }
                 let raw: [f32; ACTION_DIM - 1] = dec
-                    .forward(&Tensor::from_slice(&h_last, (1, c.width), &Device::Cpu)?)?
+                    .forward(&Tensor::from_slice(&x, (1, x.len()), &Device::Cpu)?)?
                     .squeeze(0)?
                     .to_vec1::<f32>()?
                     .try_into()
