@@ -75,8 +75,9 @@ pub fn gemm(a: &[f32], lda: usize, m: usize, b: &Packed, bias: Option<&[f32]>, c
         return;
     }
     #[cfg(target_arch = "wasm32")]
-    {
-        // SAFETY: the bounds are checked above and in the tiles; simd128 is a compile-time feature of this build.
+    if b.k > 0 {
+        // SAFETY: the bounds are checked above and in the tiles (k > 0: the panels are not empty); simd128 is a
+        // compile-time feature of this build.
         unsafe { wasm::gemm(a, lda, m, b, bias, c, ldc, add) };
         return;
     }

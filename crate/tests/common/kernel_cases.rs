@@ -27,7 +27,7 @@ fn close(got: f32, want: f32, what: &str) {
 
 pub fn packed_product_matches_plain_loops() {
     let mut cases: Vec<(usize, usize, usize)> = (1..=13).map(|m| (m, 37, 40)).collect();
-    cases.extend([(1, 1, 1), (5, 7, 37), (13, 16, 16), (6, 33, 17), (20, 3, 50), (9, 128, 8), (3, 2, 9), (8, 64, 24)]);
+    cases.extend([(1, 1, 1), (5, 7, 37), (13, 16, 16), (6, 33, 17), (20, 3, 50), (9, 128, 8), (3, 2, 9), (8, 64, 24), (5, 0, 9)]);
     for (m, k, n) in cases {
         let (lda, ldc) = (k + 3, n + 2);
         let a = uniform(m * lda, 1 + m as u64);
@@ -118,7 +118,8 @@ pub fn convolutions_match_plain_loops() {
                 let extra = with_extra.then_some(&extra[..]);
                 let mut want = conv3_plain(&x, cin, h, w, sample, act, &weight, &bias, extra);
                 let init = uniform(cout * oh * ow, 50);
-                let mut got = if add { init.clone() } else { vec![0f32; cout * oh * ow] };
+                // NaN where the kernel must write: a value it leaves alone fails
+                let mut got = if add { init.clone() } else { vec![f32::NAN; cout * oh * ow] };
                 if add {
                     want.iter_mut().zip(&init).for_each(|(v, i)| *v += i);
                 }
@@ -134,7 +135,7 @@ pub fn convolutions_match_plain_loops() {
         let hw = h * w;
         for add in [false, true] {
             let init = uniform(cout * hw, 70);
-            let mut got = if add { init.clone() } else { vec![0f32; cout * hw] };
+            let mut got = if add { init.clone() } else { vec![f32::NAN; cout * hw] };
             conv1(&x, hw, &wt1, &mut got, add);
             for co in 0..cout {
                 for p in 0..hw {
