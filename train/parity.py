@@ -101,7 +101,7 @@ def stage1_fixture(out: Path = FIXTURES) -> None:
                    f"{name}.prompt0": torch.tensor(prompts[0]), f"{name}.prompt1": torch.tensor(prompts[1]),
                    f"{name}.pred_boxes": pb, f"{name}.pred_narr": pad(narr),
                    f"{name}.nobox_pred_boxes": nb, f"{name}.nobox_pred_narr": pad(nnarr)})
-        if name in ("cosmo", "packed"):
+        if name in ("cosmo", "packed", "actions"):
             vm = torch.tensor([[True, False], [False, False]])
             am = torch.tensor([[True, False], [False, True]])
             acts = torch.rand(2, 2, ACTION_DIM, generator=g)

@@ -78,8 +78,9 @@ fn kept_rows(io: &HashMap<String, Tensor>, name: &str, key: &str, r: usize) -> T
 #[test]
 fn features_and_teacher_forced_forward_match_pytorch() {
     let io = io();
-    // "packed": a coarser pooling fed the finer features (Stage II's) and the prompt's [PAD]s left out
-    for name in ["cosmo", "packed"] {
+    // "packed": a coarser pooling fed the finer features (Stage II's) and the prompt's [PAD]s left out;
+    // "actions": the decoder reads the input actions (the blocks are the same)
+    for name in ["cosmo", "packed", "actions"] {
         let m = model(name);
         let c = &m.cfg;
         let images = io[&format!("{name}.images")].flatten_to(1).unwrap();
@@ -175,6 +176,29 @@ fn rollout_matches_pytorch_for_cosmo_and_ablations() {
                 }
             }
         }
+    }
+}
+
+/// The action decoder's raw output on PyTorch's teacher-forced `<ACT>`
+/// states, for the decoder of the state alone and the one that reads the
+/// input actions too (random action vectors: both hands, robot state and
+/// flags; a [MASK]ed action in each row, read as zeros).
+#[test]
+fn raw_decoder_output_matches_pytorch_with_and_without_the_input_actions() {
+    let io = io();
+    for name in ["cosmo", "actions"] {
+        let m = model(name);
+        assert_eq!(m.cfg.act_dec_actions, name == "actions");
+        let raw = io[&format!("{name}.raw")].to_vec2::<f32>().unwrap();
+        let pos = io[&format!("{name}.act_pos")].to_dtype(DType::I64).unwrap().to_vec1::<i64>().unwrap();
+        for r in 0..2 {
+            let (states, _, _) = forced_row(&io, name, r);
+            let h = io[&format!("{name}.hidden")].i((r, pos[r] as usize)).unwrap().to_vec1::<f32>().unwrap();
+            let got = m.decode_raw(&h, &states).unwrap();
+            let d = got.iter().zip(&raw[r]).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            assert!(d < TOL, "{name} row {r}: the raw decoder output differs by {d}");
+        }
+        assert!(m.decode_raw(&[0.0; 3], &forced_row(&io, name, 0).0).is_err(), "a state of another width is refused");
     }
 }
 

@@ -552,6 +552,32 @@ impl StageOne {
         Ok(enc.forward(&x)?.squeeze(0)?)
     }
 
+    /// The action decoder's raw output (what [`decode_action`] reads) at the
+    /// `<ACT>` state `h_act` (width), after the input `states`; with
+    /// `act_dec_actions` it reads their actions too (a `[MASK]`ed one as zeros).
+    pub fn decode_raw(&self, h_act: &[f32], states: &[StateInput]) -> Result<[f32; ACTION_DIM - 1]> {
+        let c = &self.cfg;
+        let dec = self.act_dec.as_ref().ok_or_else(|| Error::Invalid("this model has no action decoder".into()))?;
+        if h_act.len() != c.width || states.len() != c.states {
+            return Err(Error::Invalid(format!(
+                "the action decoder reads a state of {} and {} input states, given {} and {}",
+                c.width,
+                c.states,
+                h_act.len(),
+                states.len()
+            )));
+        }
+        let mut x = h_act.to_vec();
+        if c.act_dec_actions {
+            x.extend(states.iter().flat_map(|s| s.action.unwrap_or([0.0; ACTION_DIM])));
+        }
+        dec.forward(&Tensor::from_slice(&x, (1, x.len()), &Device::Cpu)?)?
+            .squeeze(0)?
+            .to_vec1::<f32>()?
+            .try_into()
+            .map_err(|_| Error::Invalid("the action decoder's output has the wrong size".into()))
+    }
+
     /// What stands at a state's `<ACT>` slot: `<ACT>` + Φ_A(a), or the
     /// `[MASK]` embedding for `None` (mirror of `slot_embedding`): Stage II's
     /// action embedding of a time step.
@@ -755,19 +781,8 @@ impl StageOne {
         let action_embedding = h_last.clone();
         let (action, digits) = match c.action_mode {
             ActionMode::Embedding => {
-                let dec = self.act_dec.as_ref().ok_or_else(|| Error::Invalid("this model has no action decoder".into()))?;
-                let mut x = h_last.clone();
-                if c.act_dec_actions {
-                    x.extend(states.iter().flat_map(|s| s.action.unwrap_or([0.0; ACTION_DIM])));
-                }
-                let raw: [f32; ACTION_DIM - 1] = dec
-                    .forward(&Tensor::from_slice(&x, (1, x.len()), &Device::Cpu)?)?
-                    .squeeze(0)?
-                    .to_vec1::<f32>()?
-                    .try_into()
-                    .map_err(|_| Error::Invalid("the action decoder's output has the wrong size".into()))?;
                 let anchor = states.last().and_then(|s| s.action.as_ref());
-                (decode_action(&raw, anchor, c.anchor_step), None)
+                (decode_action(&self.decode_raw(&h_last, states)?, anchor, c.anchor_step), None)
             }
             ActionMode::Text => {
                 let mut d = [0u32; TEXT_DIGITS];
