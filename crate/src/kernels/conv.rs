@@ -434,8 +434,8 @@ mod wasm {
     /// A block's tile in passes of at most 8 accumulators, which V8 keeps in
     /// registers: 4 channels by each half, then the rest (2 or 1) by the
     /// whole tile; 3 channels by each half. The 12 accumulators of 6
-    /// channels by a half it spilled on every k (1.7x slower in Chromium;
-    /// docs/ARCHITECTURE.md, "The kernels").
+    /// channels by a half it spilled on every k (docs/ARCHITECTURE.md, "The
+    /// kernels").
     pub(super) unsafe fn tile(a: &[f32], mr: usize, k: usize, src: &[f32], offsets: &[usize], b0: usize, b1: usize)
                               -> [[f32; NR]; MR] {
         let mut t = [[0f32; NR]; MR];

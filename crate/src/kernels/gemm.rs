@@ -215,8 +215,8 @@ unsafe fn gemm_avx2(a: &[f32], lda: usize, m: usize, b: &Packed, bias: Option<&[
 /// by a whole panel, and one row with the sum over k split in two — 8
 /// accumulators each, which V8 keeps in registers. The 12 of a three-row
 /// tile (as the x86 tiles hold) it spilled around the loop's stack check on
-/// every k: 1.6x slower in Chromium with relaxed-simd's fused multiply-add,
-/// which a build that enables it uses (docs/ARCHITECTURE.md, "The kernels").
+/// every k (docs/ARCHITECTURE.md, "The kernels", has the frame before and
+/// after). Relaxed-simd's fused multiply-add in a build that enables it.
 #[cfg(target_arch = "wasm32")]
 mod wasm {
     use super::{store, Packed, NR};

@@ -584,8 +584,8 @@ pub fn l2_normalize(x: &Tensor) -> Result<Tensor> {
 /// A [`Dense`] layer on tensors, (…, d_in) -> (…, d_out): the layers written
 /// on candle's ops (the conditioner's projections, the action MLPs, Φ_V's
 /// patch embedding, the timestep MLPs) run the blocks' packed product too,
-/// not candle's matmul (which cost ~2.5% of the page's frame in wasm in
-/// dispatch and packing at these sizes).
+/// not candle's matmul (which at these sizes spends more in dispatch and
+/// packing than in arithmetic).
 #[derive(Debug, Clone)]
 pub struct Linear(Dense);
 

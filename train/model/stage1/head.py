@@ -46,6 +46,7 @@ import hashlib
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -173,7 +174,6 @@ class Standardized(torch.nn.Module):
 def widen_decoder(model: StageOne) -> StageOneConfig:
     """The model's decoder made to read the input actions too (`act_dec_actions`), as the same
     function: the new inputs' first-layer weights zero. -> the model's new config."""
-    from dataclasses import replace
     cfg = replace(model.cfg, act_dec_actions=True).validate()
     old = model.act_dec
     new = Mlp3(dec_width(cfg), old.fc1.out_features, old.fc3.out_features)
