@@ -302,10 +302,19 @@ def plan_joint(cfg: Config, R: Path) -> list[Stage]:
          "--eval-windows", "16" if sm else "512", *tok, "--out", f("stage1", ""), "--export", stage1], [stage1],
         steps=8000, val=("file", f("stage1", "eval.json")))
     rounds = ["--windows", "16", "--eval-windows", "8", "--epochs", "2"] if sm else ["--windows", "8000", "--epochs", "30"]
+    head_a, pick = f("stage1-head-actions", "stage1.safetensors"), f("stage1-pick", "stage1.safetensors")
     add("stage1-head", "its action decoder refitted on the frozen <ACT> states (the head round)",
         ["train.model.stage1.head", "--stage1", stage1, "--clip", clip, *D, *tok, *split, *ev, *rounds,
          "--out", f("stage1-head", ""), "--export", head], [head], trainer=False,
         val=("file", f("stage1-head", "eval.json")))
+    add("stage1-head-actions", "the head round with a decoder that also reads the input states' actions",
+        ["train.model.stage1.head", "--stage1", stage1, "--clip", clip, *D, *tok, *split, *ev, *rounds,
+         "--with-actions", "--out", f("stage1-head-actions", ""), "--export", head_a], [head_a], trainer=False,
+        val=("file", f("stage1-head-actions", "eval.json")))
+    add("stage1-pick", "the Stage I teacher: the better head round on val (Hand IoU, mean of t=2 and t=3)",
+        ["train.pick", "--key", "best_iou_mean", "--file", "stage1.safetensors", "--out", f("stage1-pick", ""),
+         f("stage1-head", ""), f("stage1-head-actions", "")], [pick], trainer=False,
+        val=("file", f("stage1-pick", "eval.json")))
     crops = [] if sm else ["--max-frames", "30000", "--crop", "64"]
     hd, hd_gan = f("vae-hd-wide", "vae.safetensors"), f("vae-hd-gan", "vae.safetensors")
     add("vae-hd-wide", "the 128x128 autoencoder (8x down, 16 latent channels) on 64x64 crops of both domains",
@@ -320,12 +329,18 @@ def plan_joint(cfg: Config, R: Path) -> list[Stage]:
     flow = f("teacher-flow", "stage2.safetensors")
     add("teacher-flow", "the generative Stage II teacher: rectified flow on the 128x128 latents, classifier-free "
         "guidance (text and action dropped 10% each), the loss weighted towards what changes",
-        ["train.model.stage2.train", "--config", "smoke" if sm else "maps", *D, "--stage1", head, "--vae", hd_gan,
+        ["train.model.stage2.train", "--config", "smoke" if sm else "maps", *D, "--stage1", pick, "--vae", hd_gan,
          "--clip", clip, *tok, *split, *ev, "--eval-windows", str(cfg.val_windows), "--prediction", "flow",
          "--drop-text", "0.1", "--drop-action", "0.1", "--changed-weight", "1.0",
          *([] if sm else ["--init", str(ROOT / "assets/stage2.safetensors")]), "--lr", "3e-4", "--steps", s(6000),
          "--batch", b(32), "--out", f("teacher-flow", ""), "--export", flow], [flow], steps=6000,
         val=("file", f("teacher-flow", "eval.json")))
+    guided = f("teacher-guidance", "stage2.safetensors")
+    add("teacher-guidance", "its classifier-free guidance scales (action, text) chosen on val by the PSNR over what "
+        "moves: the teacher",
+        ["train.eval.guidance", "--stage1", pick, "--stage2", flow, *D, "--split", cfg.val, *tok,
+         "--windows", "8" if sm else "256", *(["--action", "1", "2", "--text", "1", "2"] if sm else []),
+         "--out", f("teacher-guidance", "")], [guided], trainer=False, val=("file", f("teacher-guidance", "grid.json")))
     enc = f("student-encoder", "vae.safetensors")
     add("student-encoder", "the student's encoder (the page's input): no convolution at full or half resolution",
         ["train.distill", "encoder", "--vae", hd_gan, *D, *split, *ev, "--enc-channels", *(["0", "0", "8", "8"] if sm else
@@ -334,17 +349,65 @@ def plan_joint(cfg: Config, R: Path) -> list[Stage]:
         val=("file", f("student-encoder", "eval.json")))
     vision = f("student-vision", "clip.safetensors")
     add("student-vision", "the student's Φ_V: 1 of the teacher's vision blocks",
-        ["train.distill", "vision", "--stage1", head, "--clip", clip, *D, *split, *ev, "--vision-layers", "1",
+        ["train.distill", "vision", "--stage1", pick, "--clip", clip, *D, *split, *ev, "--vision-layers", "1",
          "--steps", s(3000), "--batch", b(64), "--out", f("student-vision", "")], [vision], steps=3000,
         val=("file", f("student-vision", "eval.json")))
     s1, s1_head = f("student-stage1", "stage1.safetensors"), f("student-stage1-head", "stage1.safetensors")
     add("student-stage1", "the Stage I student on that Φ_V: 2 layers, 5 vision tokens a frame, the prompt's padding masked",
-        ["train.distill", "stage1", "--stage1", head, "--vision", vision, "--vision-pool", "4", "--mask-prompt-pad",
+        ["train.distill", "stage1", "--stage1", pick, "--vision", vision, "--vision-pool", "4", "--mask-prompt-pad",
          *D, *split, *tok, "--steps", s(3000), "--batch", b(24), "--out", f("student-stage1", "")], [s1], steps=3000)
     add("student-stage1-head", "the Stage I student's head round",
         ["train.model.stage1.head", "--stage1", s1, "--clip", vision, *D, *tok, *split, *ev, *rounds,
          "--out", f("student-stage1-head", ""), "--export", s1_head], [s1_head], trainer=False,
         val=("file", f("student-stage1-head", "eval.json")))
+    # the student's Stage II: the small UNet distilled to N steps along the guided teacher's trajectories, its
+    # composite decoder on its own sampled frames, the student's encoder; then quantized and tested by egopm
+    n = "2" if sm else "4"
+    vw = str(cfg.val_windows)
+
+    def val2(stage2: str, decoder: str | None = None):
+        return "cmd", ["train.eval.stage2", "--stage1", s1_head, "--stage2", stage2, *D, "--split", cfg.val,
+                       "--windows", vw, *tok, *(["--decoder", decoder] if decoder else [])], None
+
+    d2 = ["--stage1", pick, *D, *split, *tok]
+    warm, unet = f("student-unet-warm", "stage2.safetensors"), f("student-unet", "stage2.safetensors")
+    s2d = ["train.distill", "stage2", "--unet", "small", *d2, "--student-stage1", s1_head, "--stage2", guided,
+           "--vae", hd_gan, "--batch", b(24)]
+    add("student-unet-warm", "the small UNet's warm start: the teacher's output at every time, on the student's conditions",
+        [*s2d, "--to", "0", "--steps", s(1500), "--out", f("student-unet-warm", "")], [warm], steps=1500)
+    add("student-unet", f"the small UNet distilled to {n} steps along the guided teacher's trajectories",
+        [*s2d, "--to", n, "--warm", warm, "--steps", s(2000), "--lr", "2e-4",
+         *(["--trajectories", "6"] if sm else []), "--out", f("student-unet", "")], [unet], steps=2000, val=val2(unet))
+    sdec = ["4", "4", "4", "0"] if sm else ["64", "32", "16", "0"]
+    dd = ["train.distill", "decoder", *d2, *(["--trajectories", "6"] if sm else []), "--batch", b(24),
+          "--dec-channels", *sdec]
+    plain = f("student-decoder", "vae.safetensors")
+    add("student-decoder", "the student's decoder (no convolution at full resolution) against the teacher's",
+        [*dd, "--stage2", guided, "--vae", hd_gan, "--steps", s(1500), "--out", f("student-decoder", "")], [plain],
+        steps=1500, val=val2(unet, plain))
+    g = f("student-unet", "teacher-dec-stage2.safetensors")
+    add("student-teacher-decoder", "the small UNet with the teacher's decoder (what the composite rounds learn from)",
+        ["train.distill", "assemble", "--out", f("student-unet", ""), "--to", n, "--decoder", hd_gan, "--export", g],
+        [g], trainer=False)
+    prev = plain
+    for k, (fw, adv, steps_, lr) in enumerate([("8", None, 2000, "3e-4"), ("8", "0.5", 1500, "2e-4")], 1):
+        name = f"composite-{k}"
+        add(name, f"the student's composite decoder on its own {n}-step frames, round {k} of 2"
+                  + (" (against a patch discriminator)" if adv else ""),
+            [*dd, "--stage2", g, "--vae", hd_gan, "--predicted", "0.9", "--composite", "--frame-weight", fw,
+             *(["--adv", adv, "--disc-lr", "1e-4"] if adv else []), "--init-decoder", prev, "--steps", s(steps_),
+             "--lr", lr, "--out", f(name, "")], [f(name, "vae.safetensors")], steps=steps_,
+            val=val2(unet, f(name, "vae.safetensors")))
+        prev = f(name, "vae.safetensors")
+    st2 = f("student", "stage2-f32.safetensors")
+    add("student-stage2", "the Stage II student in f32: the small UNet, the composite decoder, the student's encoder",
+        ["train.distill", "assemble", "--out", f("student-unet", ""), "--to", n, "--decoder", prev, "--encoder", enc,
+         "--export", st2], [st2], trainer=False, val=val2(st2))
+    q1, q2 = f("student", "stage1.safetensors"), f("student", "stage2.safetensors")
+    add("quantize", "the student, Q8_0: `egopm quantize`",
+        [["quantize", "--weights", s1_head, "--dtype", "q8_0", "--tokenizer", str(T), "--out", q1],
+         ["quantize", "--weights", st2, "--dtype", "q8_0", "--tokenizer", str(T), "--out", q2]],
+        [q1, q2], trainer=False, egopm=True)
     return out
 
 
@@ -546,7 +609,7 @@ def report_md(rep: dict, stages: list[Stage]) -> str:
             continue
         val = r.get("val", {})
         figs = ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in val.items()
-                         if k not in ("per_task", "split", "config"))
+                         if k not in ("per_task", "split", "config", "grid", "candidates", "history", "rescored"))
         mins = f"{r['seconds'] / 60:.1f}" if "seconds" in r else ""
         lines.append(f"| {st.name} | {st.what} | {r.get('status', '')} | {mins} | {figs} |")
     for p, text in rep["stages"].get("test-eval", {}).get("test", {}).items():

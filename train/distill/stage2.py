@@ -62,6 +62,8 @@ def add_args(p) -> None:
                    help="--to 1 from an x0 teacher: weight of an L1 + image-gradient loss on the student's x0 "
                         "decoded by --pixel-decoder, against the true frame")
     p.add_argument("--pixel-decoder", type=Path, default=None, help="--pixel: the (frozen) VAE that decodes")
+    p.add_argument("--warm", type=Path, default=None,
+                   help="--to N --unet small: the warm start's file (default: the --to 0 run's in its run folder)")
     p.add_argument("--drop-last-map", type=float, default=0.2)
 
 
@@ -197,6 +199,8 @@ def run(a) -> int:
         prepare(a, *((2400, 24, 5e-4) if small else (600, 24, 1e-4)))
     else:
         prepare(a, *((1500, 24, 5e-4) if a.to == 0 else (800, 24, 2e-4) if small else (400, 24, 1e-4)))
+    if a.warm is not None and not (small and a.to):
+        raise SystemExit("--warm starts a small N-step student from its warm start: give it with --to N --unet small")
     if a.init_student is not None and (not small or a.to != 1):
         raise SystemExit("--init-student starts a small 1-step student: give it with --to 1 --unet small")
     a.student_stage1 = a.student_stage1 or runs_dir("stage1", a.smoke) / "stage1.safetensors"
@@ -228,7 +232,7 @@ def run(a) -> int:
         if not small:  # the teacher's UNet and conditioner, fewer steps
             init = a.stage2
         else:
-            init = runs_dir("stage2-r0", a.smoke) / "stage2.safetensors"
+            init = a.warm or runs_dir("stage2-r0", a.smoke) / "stage2.safetensors"
             if not init.exists():
                 raise SystemExit(f"--to {n} starts from the warm start: run `python -m train.distill stage2 --to 0` "
                                  f"first ({init} is missing)")
@@ -237,7 +241,9 @@ def run(a) -> int:
             p.requires_grad_(not name.startswith(("text.", "vae.")))
         with ddp.rank_zero_first():
             traj = teacher_trajectories(a, ds, t1, t2, teacher_view(sp), tok, clip_cfg, z_all)
-    cfg = StageTwoConfig.from_dict({**json.loads(model.cfg.to_json()), "steps": n or teacher_steps})
+    cfg = StageTwoConfig.from_dict({**json.loads(model.cfg.to_json()), "steps": n or teacher_steps,
+                                    # it learns the guided trajectories in one pass a step: no guidance of its own
+                                    **({"guidance_action": 1.0, "guidance_text": 1.0} if n else {})})
     model.cfg = cfg
     out = a.out or runs_dir(stage2_run(n, a.unet), a.smoke)
     trainable = [x for x in model.parameters() if x.requires_grad]

@@ -4,7 +4,10 @@ figures come from `egopm eval stage2`): on `windows` windows of the split
 teacher-forced conditions: the true frames, boxes and narration), the
 frame Stage II samples (its own steps, from z_n noised as at inference;
 a composite decoder lays it over the last frame) against the true next
-frame, by PSNR over the whole frame, beside copying the last frame.
+frame, by PSNR over the whole frame and over the pixels that move (the
+true frame's pixels moving by more than 8/255 from the last one, dilated
+by one pixel: `egopm eval stage2`'s changed region without the boxes),
+beside copying the last frame.
 
     python -m train.eval.stage2 --stage1 F --stage2 F [--decoder VAE] [--split val] [--windows 256] [--json OUT]
 """
@@ -43,7 +46,7 @@ def evaluate(s1: StageOne, s2: StageTwo, sp: Split, frames: np.ndarray, z_all: t
     n = min(windows, len(sp.windows))
     idx = np.sort(rng.permutation(len(sp.windows))[:n])
     g = torch.Generator().manual_seed(seed)
-    drawn, copied = [], []
+    drawn, copied, moved, moved_copy = [], [], [], []
     for s in range(0, n, batch):
         W = sp.windows[idx[s:s + batch]]
         second = np.arange(s, s + len(W)) % 2 == 1
@@ -52,10 +55,29 @@ def evaluate(s1: StageOne, s2: StageTwo, sp: Split, frames: np.ndarray, z_all: t
         noise = torch.randn(z_last.shape, generator=g)
         z = s2.sample(z_last, c, noise, steps, s2.cfg.strength, maps=maps, guide=guide)
         last, true = images(frames, fl.numpy()), images(frames, fn.numpy())
-        drawn.append(psnr(s2.vae.decode(z, last, z_last).clamp(0, 1), true))
+        frame = s2.vae.decode(z, last, z_last).clamp(0, 1)
+        drawn.append(psnr(frame, true))
         copied.append(psnr(last, true))
-    return {"windows": n, "steps": steps, "psnr": float(torch.cat(drawn).mean()),
-            "psnr_copy_last": float(torch.cat(copied).mean())}
+        mask = changed_mask(last, true)
+        moved.append(masked_psnr(frame, true, mask))
+        moved_copy.append(masked_psnr(last, true, mask))
+    mean = lambda xs: float(torch.cat(xs).nanmean())
+    return {"windows": n, "steps": steps, "psnr": mean(drawn), "psnr_copy_last": mean(copied),
+            "psnr_changed": mean(moved), "psnr_changed_copy_last": mean(moved_copy)}
+
+
+def changed_mask(last: torch.Tensor, true: torch.Tensor, threshold: float = 8 / 255) -> torch.Tensor:
+    """(b, 1, h, w): the true frame's pixels moving by more than `threshold`
+    in some channel from the last frame, dilated by one pixel."""
+    moved = ((true - last).abs().amax(1, keepdim=True) > threshold).float()
+    return torch.nn.functional.max_pool2d(moved, 3, stride=1, padding=1)
+
+
+def masked_psnr(a: torch.Tensor, b: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """PSNR per image over the mask's pixels (NaN where the mask is empty)."""
+    n = mask.flatten(1).sum(1) * a.shape[1]
+    mse = (((a - b) ** 2) * mask).flatten(1).sum(1) / n
+    return torch.where(n > 0, 10 * torch.log10(1.0 / mse.clamp(min=1e-10)), torch.full_like(n, float("nan")))
 
 
 def load_pair(stage1: Path, stage2: Path, decoder: Path | None = None):

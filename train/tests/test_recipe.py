@@ -6,6 +6,7 @@ Rust CLI run when EGOPM_BIN names it and are skipped otherwise."""
 import json
 import os
 import time
+from pathlib import Path
 
 from train import recipe
 from train.io.weights import load_weights
@@ -65,9 +66,29 @@ def test_joint_smoke_recipe_chains_both_domains_and_resumes(tmp_path, monkeypatc
     assert [s.name for s in stages][:3] == ["joint-data", "tokenizer", "clip"]
     for st in stages:
         r = rep["stages"][st.name]
+        if st.egopm:
+            assert r["status"] == "skipped (no egopm)", st.name
+            continue
         assert r["status"] == "done" and all(os.path.exists(p) for p in st.outputs), st.name
         if st.val is not None:
             assert r["val"] and "failed" not in r["val"] and "missing" not in r["val"], (st.name, r["val"])
+    # Stage I is the better head round on val; the teacher reads it, with guidance chosen on val
+    chosen = json.loads((out / "stage1-pick/eval.json").read_text())
+    assert chosen["chosen"] in (str(out / "stage1-head"), str(out / "stage1-head-actions"))
+    assert chosen["best_iou_mean"] == max(chosen["candidates"].values())
+    assert (out / "stage1-pick/stage1.safetensors").read_bytes() == (Path(chosen["chosen"]) / "stage1.safetensors").read_bytes()
+    _, with_actions = load_weights(out / "stage1-head-actions/stage1.safetensors", "stage1")
+    assert with_actions["act_dec_actions"]
+    grid = json.loads((out / "teacher-guidance/grid.json").read_text())
+    assert len(grid["grid"]) == 4 and grid["psnr_changed"] == max(r["psnr_changed"] for r in grid["grid"])
+    _, guided = load_weights(out / "teacher-guidance/stage2.safetensors", "stage2")
+    assert (guided["guidance_action"], guided["guidance_text"]) == (grid["action"], grid["text"])
+    # the student: N steps, no guidance passes of its own, the composite decoder and the student's encoder
+    st2, s2 = load_weights(out / "student/stage2-f32.safetensors", "stage2")
+    enc, _ = load_weights(out / "student-encoder/vae.safetensors", "vae")
+    assert s2["steps"] == 2 and s2["guidance_action"] == s2["guidance_text"] == 1.0
+    assert s2["vae"]["composite"] and s2["vae"]["dec_channels"] == [4, 4, 4, 0]
+    assert all(torch.equal(st2[f"vae.{k}"], v) for k, v in enc.items() if k.startswith("encoder."))
     parts = json.loads((out / "data-joint/manifest.json").read_text())["parts"]
     assert [os.path.basename(p) for p in parts] == ["episodes", "episodes-egohand"]
     assert set(rep["stages"]["vae-hd-wide"]["val"]["domains"]) == {"metaworld", "ego-hand"}
@@ -87,4 +108,4 @@ def test_joint_smoke_recipe_chains_both_domains_and_resumes(tmp_path, monkeypatc
 
     capsys.readouterr()
     assert recipe.main(args) == 0  # everything done: skipped
-    assert capsys.readouterr().out.count("done before, skipped") == len(stages)
+    assert capsys.readouterr().out.count("done before, skipped") == sum(1 for s in stages if not s.egopm)
