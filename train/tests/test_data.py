@@ -100,6 +100,35 @@ def test_the_split_of_a_joint_dataset_balances_its_domains(tmp_path):
     assert 0.45 < other.mean() < 0.55
 
 
+def test_a_joint_split_reads_its_parts_features_cached_as_theirs(tmp_path, monkeypatch):
+    """Φ_V features of a joint dataset are its parts' in its shard order, each part cached under its own
+    key: a model of one domain (the blind baseline) and a model of both (Stage I) compute them once."""
+    import numpy as np
+    import torch
+
+    from train import cache_dir
+    from train.data.joint import write
+    from train.model.clip import PRESETS as CLIPS, VisionEncoder
+    from train.model.stage1 import StageOneConfig
+    from train.model.stage1.data import Split
+    from train.model.tokenizer import load
+
+    monkeypatch.setenv("EGOPM_CACHE", str(tmp_path / "cache"))
+    ego = ROOT / "assets/episodes-egohand"
+    torch.manual_seed(0)
+    vision, cfg, tok = VisionEncoder(CLIPS["tiny"]).eval(), StageOneConfig(clip=CLIPS["tiny"]), load(None)
+    mw = Split(D.Dataset(SUBSET), "test", vision, cfg, tok, "x", log=lambda s: None)
+    cached = sorted((cache_dir() / "features").iterdir())
+    joint = Split(write(tmp_path / "joint", [SUBSET, ego]), "test", vision, cfg, tok, "x", log=lambda s: None)
+    made = sorted(set((cache_dir() / "features").iterdir()) - set(cached))
+    assert len(cached) == 1 and len(made) == 1, "the joint split cached its own copy, or the parts' were not reused"
+    hands = Split(D.Dataset(ego), "test", vision, cfg, tok, "x", log=lambda s: None)
+    assert sorted((cache_dir() / "features").iterdir()) == sorted([*cached, *made])
+    assert torch.equal(joint.feats, torch.cat([mw.feats, hands.feats]))
+    assert len(joint.feats) == len(joint.boxes) == len(mw.boxes) + len(hands.boxes)
+    assert np.isfinite(joint.feats.float().numpy()).all()
+
+
 def test_gallery_examples_are_current_and_a_joint_dataset_is_refused(tmp_path):
     import importlib.util
 

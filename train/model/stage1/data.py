@@ -28,6 +28,35 @@ def load_vision(clip_path: Path) -> tuple[VisionEncoder, ClipConfig, str]:
     return enc, cfg, hashlib.sha256(Path(clip_path).read_bytes()).hexdigest()
 
 
+def split_features(ds: Dataset, split: str, vision, cfg, clip_sha: str, half: bool = True, log=print) -> np.ndarray:
+    """Every frame's pooled Φ_V features of a split (frames in shard order),
+    cached under $EGOPM_CACHE/features by Φ_V, the pooling, the data and the
+    split. A joint dataset's are its parts' (in its order: the first part's
+    shards, then the next's), each cached as that part's own, so a model of
+    one domain and a model of both share them."""
+    if ds.parts:
+        arrs = [a for a in (split_features(p, split, vision, cfg, clip_sha, half, log) for p in ds.parts) if len(a)]
+        return np.concatenate(arrs) if arrs else np.zeros((0, 0), np.float16 if half else np.float32)
+    key = hashlib.sha256(f"{clip_sha}:{cfg.vision_pool}:{ds.manifest['generator_version']}:{split}:"
+                         f"{ds.root.resolve()}".encode()).hexdigest()[:16] + ("" if half else "-f32")
+    fpath = cache_dir() / "features" / f"stage1-{split}-{key}.npy"
+    if fpath.exists():
+        return np.load(fpath)
+    shards = ds.shards(split)
+    feats = []
+    for n_done, i in enumerate(shards):
+        t = ds.load_shard(i)
+        with torch.no_grad():
+            x = torch.from_numpy(t[f"rgb_{cfg.clip.image_size}"]).permute(0, 3, 1, 2).float() / 255.0
+            f = torch.cat([pool_tokens(vision.tokens(x[s:s + 256]), cfg) for s in range(0, len(x), 256)])
+        feats.append((f.half() if half else f).numpy())
+        if n_done % 10 == 0:
+            log(f"  features {split}: shard {n_done + 1}/{len(shards)}")
+    arr = np.concatenate(feats) if feats else np.zeros((0, 0), np.float16 if half else np.float32)
+    write_atomically(fpath, lambda tmp: np.save(tmp, arr))
+    return arr
+
+
 class Split:
     """All frames of one split: pooled Φ_V features, boxes, robot state,
     narration ids per frame, prompt ids and task per episode, windows."""
@@ -38,30 +67,20 @@ class Split:
         uses them so) or float32 (as `egopm eval stage1` computes them)."""
         self.task_names = [t["name"] for t in ds.manifest["tasks"]]
         self.instructions = [t["instructions"] for t in ds.manifest["tasks"]]
-        boxes, count, ee, grip, feats = [], [], [], [], []
+        boxes, count, ee, grip = [], [], [], []
         self.narr_text, self.frame_task, self.frame_episode, self.frame_in_episode = [], [], [], []
         self.episodes = []  # dicts: task, instruction, start, n
         self.windows = []  # (episode, t0 | -1, t1, t2, t3) global frame indices
-        key = hashlib.sha256(f"{clip_sha}:{cfg.vision_pool}:{ds.manifest['generator_version']}:{split}:"
-                             f"{ds.root.resolve()}".encode()).hexdigest()[:16] + ("" if half else "-f32")
-        fpath = cache_dir() / "features" / f"stage1-{split}-{key}.npy"
-        have = fpath.exists()
         offset = 0
         shards = ds.shards(split)
-        for n_done, i in enumerate(shards):
+        self.feats = torch.from_numpy(split_features(ds, split, vision, cfg, clip_sha, half, log))
+        for i in shards:
             t = ds.load_shard(i)
             eps = ds.episodes(i)
             boxes.append(t["boxes"])
             count.append(t["box_count"])
             ee.append(t["ee_xyz"])
             grip.append(t["gripper"])
-            if not have:
-                with torch.no_grad():
-                    x = torch.from_numpy(t[f"rgb_{cfg.clip.image_size}"]).permute(0, 3, 1, 2).float() / 255.0
-                    f = torch.cat([pool_tokens(vision.tokens(x[s:s + 256]), cfg) for s in range(0, len(x), 256)])
-                feats.append((f.half() if half else f).numpy())
-                if n_done % 10 == 0:
-                    log(f"  features {split}: shard {n_done + 1}/{len(shards)}")
             for e, ep in enumerate(eps):
                 k = self.task_names.index(ep["task"])
                 gi = len(self.episodes)
@@ -76,19 +95,14 @@ class Split:
                 f0 = -1 if w.frames[0] is None else offset + w.frames[0]
                 self.windows.append((gi, f0, *(offset + f for f in w.frames[1:])))
             offset += len(t["boxes"])
-        if have:
-            self.feats = torch.from_numpy(np.load(fpath))
-        else:
-            arr = np.concatenate(feats)
-            write_atomically(fpath, lambda tmp: np.save(tmp, arr))
-            self.feats = torch.from_numpy(arr)
         self.boxes = torch.from_numpy(np.concatenate(boxes))
         cnt = torch.from_numpy(np.concatenate(count)).long()
         self.present = torch.arange(N_BOXES)[None, :] < cnt[:, None]
         self.ee = torch.from_numpy(np.concatenate(ee))
         self.grip = torch.from_numpy(np.concatenate(grip))
         if len(self.feats) != len(self.boxes):
-            raise ValueError(f"feature cache {fpath} does not match the data; delete it")
+            raise ValueError(f"the feature cache of {ds.root} ({split}) does not match the data; delete "
+                             f"{cache_dir() / 'features'}/stage1-{split}-*")
         # a student with its own Φ_V distils from a teacher reading the teacher's features (train.distill)
         self.teacher_feats: torch.Tensor | None = None
         uniq = sorted(set(self.narr_text))
