@@ -362,7 +362,9 @@ def plan_joint(cfg: Config, R: Path) -> list[Stage]:
         val=("file", f("student-stage1-head", "eval.json")))
     # the student's Stage II: the small UNet distilled to N steps along the guided teacher's trajectories, its
     # composite decoder on its own sampled frames, the student's encoder; then quantized and tested by egopm
-    n = "2" if sm else "4"
+    # 2 steps and a narrow decoder: the page re-imagines both frames while a box is dragged (issue 23: >= 15 a
+    # second); the 128x128 decoder [32, 32, 16, 0] is the shipped 64x64 student's [32, 32, 0] and a 16-channel level
+    n = "2"
     vw = str(cfg.val_windows)
 
     def val2(stage2: str, decoder: str | None = None):
@@ -378,7 +380,7 @@ def plan_joint(cfg: Config, R: Path) -> list[Stage]:
     add("student-unet", f"the small UNet distilled to {n} steps along the guided teacher's trajectories",
         [*s2d, "--to", n, "--warm", warm, "--steps", s(2000), "--lr", "2e-4",
          *(["--trajectories", "6"] if sm else []), "--out", f("student-unet", "")], [unet], steps=2000, val=val2(unet))
-    sdec = ["4", "4", "4", "0"] if sm else ["64", "32", "16", "0"]
+    sdec = ["4", "4", "4", "0"] if sm else ["32", "32", "16", "0"]
     dd = ["train.distill", "decoder", *d2, *(["--trajectories", "6"] if sm else []), "--batch", b(24),
           "--dec-channels", *sdec]
     plain = f("student-decoder", "vae.safetensors")
