@@ -32,8 +32,9 @@ pub struct BenchReport {
     pub steps: usize,
     pub load: f64,
     /// Reading the input frames (given as RGBA, as the page sends a drawn
-    /// canvas) and encoding them (Φ_V, ψ, the last frame's latents), once a
-    /// prediction of a new input.
+    /// canvas) and encoding them (Φ_V, the last frame's latents), once a
+    /// prediction of a new input; the prompt is the same each time, so ψ is
+    /// the one the pipeline kept.
     pub input: f64,
     /// Stage I for one predicted frame (the mean of t = 2 and t = 3), with
     /// Stage II's conditions and Φ_V of the drawn t = 2.

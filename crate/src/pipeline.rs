@@ -15,6 +15,8 @@
 //! the benchmark and the evaluations all drive a `Run`; no other loop over
 //! Algorithm 1 or the denoising steps exists.
 
+use std::sync::Mutex;
+
 use candle_core::{Device, Tensor};
 
 use crate::diffusion::{gaussian_noise, Scheduler};
@@ -54,6 +56,9 @@ pub struct Pipeline {
     pub ood: Option<OodStats>,
     /// SHA-256 of Stage I's file, where the pipeline was made from bytes.
     stage1_sha256: Option<String>,
+    /// ψ of the last prompt drawn, by its ids: a new input with the same
+    /// prompt (new frames, Try again, the futures) does not encode it again.
+    psi: Mutex<Option<(Vec<u32>, Tensor)>>,
 }
 
 /// One prediction to make.
@@ -131,7 +136,7 @@ impl Pipeline {
                 )));
             }
         }
-        Ok(Pipeline { stage1, tokenizer, stage2, ood: None, stage1_sha256: None })
+        Ok(Pipeline { stage1, tokenizer, stage2, ood: None, stage1_sha256: None, psi: Mutex::new(None) })
     }
 
     /// From the files' bytes; weights that name their tokenizer refuse another.
@@ -232,6 +237,7 @@ impl Pipeline {
                 Some([Action { boxes: b0, robot_state: state(0) }, Action { boxes: b1, robot_state: state(1) }])
             }
         };
+        let mut psi_ms = 0.0;
         let stage2 = match self.stage2.as_ref().filter(|_| req.draw) {
             Some(s2) => {
                 let steps = req.steps.unwrap_or(s2.cfg.steps);
@@ -243,8 +249,13 @@ impl Pipeline {
                 if guidance.iter().any(|g| !(g.is_finite() && (0.0..=20.0).contains(g))) {
                     return Err(Error::Invalid(format!("guidance scales must be between 0 and 20, got {guidance:?}")));
                 }
+                let ids = text_ids(s2, tok, req.prompt)?;
+                let t0 = now_ms();
+                let psi = self.psi_of(s2, &ids)?;
+                psi_ms = now_ms() - t0;
                 Some(Denoising {
-                    text_ids: text_ids(s2, tok, req.prompt)?,
+                    psi: Some(psi),
+                    text_ids: ids,
                     // one draw for every state: t = 2 and t = 3 get the same noise whatever the rollout's length
                     noise: gaussian_noise(req.seed, (req.states, s2.cfg.vae.latent_channels, ls, ls))?,
                     steps,
@@ -258,9 +269,24 @@ impl Pipeline {
         let spec = RunSpec { frames: Frames::Images(images), actions, first_masked: req.first_masked, prompt_ids: enc.ids, stage2,
                              sampling: req.sampling, states: req.states };
         let mut run = Run::new(s1, self.stage2.as_ref(), spec)?;
+        run.times.input += psi_ms;
         run.overrides = req.actions.clone();
         run.prompt_truncated = enc.truncated;
         Ok(run)
+    }
+
+    /// ψ of the prompt ids `ids` (1, L): the last prompt's kept, any other encoded (and kept).
+    fn psi_of(&self, s2: &StageTwo, ids: &Tensor) -> Result<Tensor> {
+        let key: Vec<u32> = ids.flatten_all()?.to_vec1()?;
+        let mut kept = self.psi.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some((k, psi)) = kept.as_ref() {
+            if *k == key {
+                return Ok(psi.clone());
+            }
+        }
+        let psi = s2.text.forward(ids)?.squeeze(0)?;
+        *kept = Some((key, psi.clone()));
+        Ok(psi)
     }
 
     /// [`Run::next`] with this pipeline's models.
@@ -316,6 +342,9 @@ pub enum Frames {
 pub struct Denoising {
     /// ψ's input ids of the prompt (1, L) ([`text_ids`]).
     pub text_ids: Tensor,
+    /// ψ of `text_ids` where the caller has it already (the pipeline keeps the
+    /// last prompt's); `None`: encoded with the input.
+    pub psi: Option<Tensor>,
     /// (2, C, s, s): each frame's starting noise.
     pub noise: Tensor,
     pub steps: usize,
@@ -362,7 +391,7 @@ pub enum Event {
 /// Milliseconds a run spent, by stage.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct RunTimes {
-    /// Φ_V of the input frames, ψ, the first latent.
+    /// Φ_V of the input frames, ψ (where the prompt is not the last one's), the first latent.
     pub input: f64,
     /// Stage I for both frames, with Stage II's conditions and Φ_V of the drawn t = 2.
     pub stage1: f64,
@@ -488,7 +517,10 @@ impl Run {
                 let f = s1.features_at(&at_size(&images, c.clip.image_size)?, s2.cfg.cond.vision_pool)?;
                 let last_image = images.narrow(0, 1, 1)?;
                 let drawing = Drawing {
-                    psi: s2.text.forward(&spec.text_ids)?.squeeze(0)?,
+                    psi: match &spec.psi {
+                        Some(psi) => psi.clone(),
+                        None => s2.text.forward(&spec.text_ids)?.squeeze(0)?,
+                    },
                     zeros: f.get(1)?.zeros_like()?,
                     z_last: s2.vae.encode(&last_image)?,
                     last_image,

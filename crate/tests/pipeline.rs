@@ -46,3 +46,23 @@ fn seeded_noise_is_standard_normal_and_reproducible() {
     let var = v.iter().map(|x| (x - mean).powi(2)).sum::<f32>() / n;
     assert!(mean.abs() < 0.1 && (var - 1.0).abs() < 0.1, "mean {mean} var {var}");
 }
+
+#[test]
+fn the_last_prompts_psi_is_kept_and_another_prompt_is_encoded_anew() {
+    // the pipeline keeps ψ of the last prompt: predictions after a switch of prompts draw what a fresh
+    // pipeline draws for each (text guidance on, so ψ reaches the frames through two passes a step)
+    use egopm::pipeline::{Pipeline, Request};
+    let tok = std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/tokenizer.json")).unwrap();
+    let load = || Pipeline::from_bytes(&fixture("stage1_tiny_cosmo.safetensors"), &tok, Some(&fixture("stage2_tiny_flow.safetensors"))).unwrap();
+    let p = load();
+    let n = p.resolution() as usize;
+    let a: Vec<u8> = (0..n * n * 3).map(|i| (i * 7 % 251) as u8).collect();
+    let b: Vec<u8> = (0..n * n * 3).map(|i| (i * 13 % 241) as u8).collect();
+    let draw = |p: &Pipeline, prompt: &str| p.predict(&Request::new([&a, &b], None, prompt, 3), |_, _, _| Ok(())).unwrap().frames.unwrap();
+    let (open, close) = ("open the drawer", "close the door");
+    let first = draw(&p, open);
+    let other = draw(&p, close);
+    assert_eq!(draw(&p, open), first, "the kept ψ draws what encoding it drew");
+    assert_eq!(other, draw(&load(), close), "a new prompt is not drawn with the last one's ψ");
+    assert_ne!(first, other);
+}

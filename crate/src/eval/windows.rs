@@ -50,6 +50,7 @@ pub(super) fn window_run(s1: &crate::model::stage1::StageOne, s2: &crate::model:
     let ls = s2.cfg.vae.latent_size();
     let stage2 = Denoising {
         text_ids: text_ids(s2, tok, instruction)?,
+        psi: None,
         noise: gaussian_noise(seed, (2, s2.cfg.vae.latent_channels, ls, ls))?,
         steps,
         strength: s2.cfg.strength,

@@ -28,7 +28,7 @@ pub fn check_against_pytorch(stage1: &[u8], stage2: &[u8], io: &HashMap<String, 
     let mut previews = Vec::new();
     let (steps, strength) = (s2.cfg.steps, s2.cfg.strength);
     let guidance = [s2.cfg.guidance_action, s2.cfg.guidance_text];
-    let stage2 = Denoising { text_ids, noise: io["noise"].clone(), steps, strength, previews: true, guidance };
+    let stage2 = Denoising { text_ids, psi: None, noise: io["noise"].clone(), steps, strength, previews: true, guidance };
     let spec = RunSpec { frames: Frames::Images(io["images"].clone()), actions: Some(actions), first_masked: false, prompt_ids: prompt,
                          stage2: Some(stage2), sampling: egopm::model::stage1::Sampling::Greedy, states: 2 };
     let mut run = Run::new(&s1, Some(&s2), spec).unwrap();
