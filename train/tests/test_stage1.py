@@ -340,3 +340,14 @@ def test_head_round_with_actions_starts_as_the_files_decoder_and_exports_one_tha
     with torch.no_grad():
         iou = head.slot0_iou(exported.decode(d["h"], d["inputs"]), d, sp, got)
     assert abs(sum(iou) / 2 - ev["best_iou_mean"]) < 1e-5, (iou, ev["best_iou_mean"])
+    # the student distilled from it keeps the decoder that reads the actions, and trains it (the joint chain's
+    # student Stage I when the head round with the actions is the one chosen on val)
+    from train.distill.cli import main as distill
+
+    student = tmp_path / "student"
+    assert distill(["stage1", "--stage1", str(tmp_path / "head/stage1.safetensors"), "--data", str(SUBSET),
+                    "--tokenizer", str(parity.ROOT / "assets/tokenizer.json"), "--train-split", "test", "--threads", "1",
+                    "--steps", "2", "--batch", "4", "--out", str(student)]) == 0
+    sw, sc = load_weights(student / "stage1.safetensors", "stage1")
+    assert sc["act_dec_actions"] and sw["act_dec.fc1.weight"].shape == after["act_dec.fc1.weight"].shape
+    assert not torch.equal(sw["act_dec.fc1.weight"], after["act_dec.fc1.weight"])
