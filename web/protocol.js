@@ -25,6 +25,7 @@
  * @property {(Box[] | null)[] | null} [actions]  boxes to act with in place of Stage I's, per predicted state (null: its own)
  *
  * @typedef {object} ReimagineRequest  The last prediction drawn again under other actions; its encoded input reused.
+ *   Answered like a prediction without `step` previews (the redraw is shown whole).
  * @property {'reimagine'} type
  * @property {number} id
  * @property {number} of                          the last prediction's id

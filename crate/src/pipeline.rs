@@ -589,6 +589,14 @@ impl Run {
         Ok(run)
     }
 
+    /// Whether every step's preview is decoded ([`Event::Step`]'s `preview`);
+    /// off, only the frames are (a redraw the page shows whole).
+    pub fn set_previews(&mut self, on: bool) {
+        if let Some(d) = self.drawing.as_mut() {
+            d.spec.previews = on;
+        }
+    }
+
     /// Stage I's own output for t = 2 as it came out of Stage I (before
     /// steering or an action override), once the run has made it.
     pub fn own_first(&self) -> Option<&StepOutput> {
@@ -728,14 +736,15 @@ impl Run {
                 let step_ms = ms();
                 self.times.denoise += step_ms;
                 let (mut preview, mut decode_ms) = (None, 0.0);
-                if d.spec.previews {
+                if d.spec.previews || last {
+                    // the last step's clean estimate is the frame, previews or not (the step lands on it)
                     let t1 = now_ms();
                     // a composite decoder draws over the frame before and reads the latents' change since it
                     let img = s2.vae.decode_over(&x0, Some((&d.last_image, &d.z_last)))?;
                     if last {
                         d.last_preview = Some(img.clone());
                     }
-                    preview = Some(img);
+                    preview = d.spec.previews.then_some(img);
                     decode_ms = now_ms() - t1;
                     self.times.decode += decode_ms;
                 }

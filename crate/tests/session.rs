@@ -145,6 +145,8 @@ fn reimagine_draws_the_last_prediction_again_under_another_action() {
     assert_eq!((id, &same_states, &same), (2, &states, &frames));
     let Some(Response::Prediction { timings_ms, .. }) = out.last() else { unreachable!() };
     assert_eq!(timings_ms.input, 0.0, "the input is not decoded or encoded again");
+    assert!(!out.iter().any(|r| matches!(r, Response::Step { .. })), "a redraw is shown whole: no step previews");
+    assert!(out.iter().any(|r| matches!(r, Response::Progress { .. })), "its steps still report progress");
     // t = 2's box moved: t = 2 is drawn under it (Stage I's narration of t = 2 stays its own), t = 3 follows from it
     let b = states[0].boxes[0];
     let moved = [b[0] + 0.2, b[1], (b[2] + 0.2).min(1.0), b[3]];

@@ -50,7 +50,8 @@ pub enum Request {
     /// Draw the last prediction (`of`, its id) again under other actions
     /// (per predicted state, `null`: Stage I's own): the input it encoded is
     /// reused, only what depends on the action is computed (a counterfactual
-    /// while a box is dragged). Answered like `predict`.
+    /// while a box is dragged). Answered like `predict`, but for the `step`
+    /// previews: the redraw is shown whole, so only the frames are decoded.
     Reimagine { id: u32, of: u32, actions: Vec<Option<Vec<[f32; 4]>>> },
     /// The files of the last finished prediction (`of`, its id): an animated
     /// GIF of every state and the same pictures as a PNG strip (what

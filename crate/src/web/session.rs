@@ -223,7 +223,9 @@ impl<C: Fn() -> f64> Session<C> {
                 }
                 let start = (self.clock)();
                 let begun = match &self.last {
-                    Some(l) if l.id == of => l.base.with_actions(&actions, l.first.clone()).and_then(|run| {
+                    Some(l) if l.id == of => l.base.with_actions(&actions, l.first.clone()).and_then(|mut run| {
+                        // the page shows a redraw whole (a drag asks for many in a row): no step previews
+                        run.set_previews(false);
                         self.begin(id, true, run, l.key.frames[1].clone(), l.seed, l.notes.clone(), Timings::default(), start)
                     }),
                     Some(l) => Err(Error::Invalid(format!("prediction {of} is not the last one ({}); predict again or reimagine that one", l.id))),
@@ -367,15 +369,15 @@ impl<C: Fn() -> f64> Session<C> {
             }
             Some(Event::Step { frame, index, total, timestep, ms, preview, .. }) => {
                 a.done_steps += 1;
-                let preview = match preview.map(|p| crate::pipeline::tensor_to_rgb(&p)) {
-                    Some(Ok(p)) => p,
+                let progress = Response::Progress { phase: ProgressPhase::Steps, loaded: a.done_steps, total: a.total_steps, file: None };
+                match preview.map(|p| crate::pipeline::tensor_to_rgb(&p)) {
+                    Some(Ok(p)) => vec![Response::Step { id, frame, index, total, timestep, ms, size: m.resolution(), rgba: rgba(&p).into() },
+                                        progress],
                     Some(Err(e)) => return vec![error(Some(id), ErrorKind::Model, e)],
+                    // a redraw (reimagine) is shown whole: its steps report progress only
+                    None if a.reimagined => vec![progress],
                     None => return vec![error(Some(id), ErrorKind::Model, "a step without its preview")],
-                };
-                vec![
-                    Response::Step { id, frame, index, total, timestep, ms, size: m.resolution(), rgba: rgba(&preview).into() },
-                    Response::Progress { phase: ProgressPhase::Steps, loaded: a.done_steps, total: a.total_steps, file: None },
-                ]
+                }
             }
             Some(Event::Frame { .. }) => vec![],
             None => {
